@@ -1,0 +1,284 @@
+//! Exact Euclidean minimum spanning trees in 3D.
+//!
+//! Small sets use Prim's algorithm on the implicit complete graph (O(n²), branch-free inner loop);
+//! larger sets use Borůvka rounds in which every point finds its nearest point of another component
+//! through a k-d tree whose nodes remember when all their points already share one component.
+//! Both order edges by (squared distance, smaller index, larger index), so ties are broken the same
+//! way and the result is a minimum spanning tree of the complete Euclidean graph.
+
+use crate::geometry::{Aabb, Point3, distance_squared};
+use crate::union_find::UnionFind;
+
+/// Below this many points Prim's dense loop beats building a tree.
+const PRIM_MAX_POINTS: usize = 160;
+const LEAF_SIZE: usize = 8;
+
+/// Edges `(i, j)` with `i < j` of a Euclidean minimum spanning tree of `points` (n − 1 edges for
+/// n ≥ 1 points, in no particular order). Points must be finite.
+pub fn euclidean_mst(points: &[Point3]) -> Vec<(u32, u32)> {
+    if points.len() <= PRIM_MAX_POINTS {
+        prim_complete_graph(points)
+    } else {
+        boruvka_kd_tree(points)
+    }
+}
+
+/// Prim's algorithm on the complete graph: the reference the fast path is tested against, and the
+/// fast path itself for small sets.
+pub fn prim_complete_graph(points: &[Point3]) -> Vec<(u32, u32)> {
+    let n = points.len();
+    if n < 2 {
+        return Vec::new();
+    }
+    let mut in_tree = vec![false; n];
+    let mut best = vec![f32::INFINITY; n];
+    let mut parent = vec![0u32; n];
+    let mut edges = Vec::with_capacity(n - 1);
+    let mut current = 0usize;
+    in_tree[0] = true;
+    for _ in 1..n {
+        let p = points[current];
+        let mut next = usize::MAX;
+        let mut next_key = (f32::INFINITY, u32::MAX, u32::MAX);
+        for j in 0..n {
+            if in_tree[j] {
+                continue;
+            }
+            let d = distance_squared(&p, &points[j]);
+            let candidate = edge_key(d, current as u32, j as u32);
+            if candidate < edge_key(best[j], parent[j], j as u32) {
+                best[j] = d;
+                parent[j] = current as u32;
+            }
+            let key = edge_key(best[j], parent[j], j as u32);
+            if key < next_key {
+                next_key = key;
+                next = j;
+            }
+        }
+        in_tree[next] = true;
+        let a = parent[next];
+        let b = next as u32;
+        edges.push((a.min(b), a.max(b)));
+        current = next;
+    }
+    edges
+}
+
+#[inline]
+fn edge_key(d2: f32, a: u32, b: u32) -> (f32, u32, u32) {
+    (d2, a.min(b), a.max(b))
+}
+
+#[inline]
+fn key_less(a: (f32, u32, u32), b: (f32, u32, u32)) -> bool {
+    a.0 < b.0 || (a.0 == b.0 && (a.1, a.2) < (b.1, b.2))
+}
+
+#[derive(Debug, Clone, Copy)]
+struct KdNode {
+    bbox: Aabb,
+    start: u32,
+    end: u32,
+    /// Index of the first child; the second child follows its subtree. 0 for leaves.
+    left: u32,
+    right: u32,
+}
+
+/// A k-d tree over point indices, leaves of at most `LEAF_SIZE` points.
+#[derive(Debug)]
+struct KdTree {
+    nodes: Vec<KdNode>,
+    order: Vec<u32>,
+}
+
+impl KdTree {
+    fn build(points: &[Point3]) -> Self {
+        let mut tree = KdTree { nodes: Vec::new(), order: (0..points.len() as u32).collect() };
+        tree.build_node(points, 0, points.len());
+        tree
+    }
+
+    fn build_node(&mut self, points: &[Point3], start: usize, end: usize) -> u32 {
+        let mut bbox = Aabb::EMPTY;
+        for &i in &self.order[start..end] {
+            bbox.grow(&points[i as usize]);
+        }
+        let id = self.nodes.len() as u32;
+        self.nodes.push(KdNode { bbox, start: start as u32, end: end as u32, left: 0, right: 0 });
+        if end - start > LEAF_SIZE {
+            let extent = [bbox.max[0] - bbox.min[0], bbox.max[1] - bbox.min[1], bbox.max[2] - bbox.min[2]];
+            let axis = if extent[0] >= extent[1] && extent[0] >= extent[2] {
+                0
+            } else if extent[1] >= extent[2] {
+                1
+            } else {
+                2
+            };
+            let mid = (start + end) / 2;
+            self.order[start..end].select_nth_unstable_by(mid - start, |&a, &b| {
+                points[a as usize][axis].total_cmp(&points[b as usize][axis])
+            });
+            let left = self.build_node(points, start, mid);
+            let right = self.build_node(points, mid, end);
+            self.nodes[id as usize].left = left;
+            self.nodes[id as usize].right = right;
+        }
+        id
+    }
+}
+
+const MIXED: u32 = u32::MAX;
+
+fn boruvka_kd_tree(points: &[Point3]) -> Vec<(u32, u32)> {
+    let n = points.len();
+    let tree = KdTree::build(points);
+    let mut uf = UnionFind::new(n);
+    let mut edges = Vec::with_capacity(n.saturating_sub(1));
+    let mut component = vec![0u32; n];
+    let mut node_component = vec![MIXED; tree.nodes.len()];
+    let mut best: Vec<(f32, u32, u32)> = vec![(f32::INFINITY, u32::MAX, u32::MAX); n];
+    let mut stack: Vec<u32> = Vec::with_capacity(64);
+    while edges.len() + 1 < n {
+        for (i, c) in component.iter_mut().enumerate() {
+            *c = uf.find(i as u32);
+        }
+        // Children come after their parent, so a reverse sweep sees children first.
+        for id in (0..tree.nodes.len()).rev() {
+            let node = tree.nodes[id];
+            node_component[id] = if node.left == 0 {
+                let members = &tree.order[node.start as usize..node.end as usize];
+                let first = component[members[0] as usize];
+                if members.iter().all(|&m| component[m as usize] == first) { first } else { MIXED }
+            } else {
+                let l = node_component[node.left as usize];
+                if l == node_component[node.right as usize] { l } else { MIXED }
+            };
+        }
+        for &q in &tree.order {
+            let c = component[q as usize];
+            let query = points[q as usize];
+            let mut found = best[c as usize];
+            stack.clear();
+            stack.push(0);
+            while let Some(id) = stack.pop() {
+                let node = &tree.nodes[id as usize];
+                if node_component[id as usize] == c || node.bbox.min_distance_squared(&query) > found.0 {
+                    continue;
+                }
+                if node.left == 0 {
+                    for &p in &tree.order[node.start as usize..node.end as usize] {
+                        if component[p as usize] == c {
+                            continue;
+                        }
+                        let key = edge_key(distance_squared(&query, &points[p as usize]), q, p);
+                        if key_less(key, found) {
+                            found = key;
+                        }
+                    }
+                } else {
+                    let (l, r) = (node.left, node.right);
+                    let dl = tree.nodes[l as usize].bbox.min_distance_squared(&query);
+                    let dr = tree.nodes[r as usize].bbox.min_distance_squared(&query);
+                    // Visit the nearer child first: push it last.
+                    if dl <= dr {
+                        stack.push(r);
+                        stack.push(l);
+                    } else {
+                        stack.push(l);
+                        stack.push(r);
+                    }
+                }
+            }
+            best[c as usize] = found;
+        }
+        let mut progressed = false;
+        for c in 0..n {
+            let (d2, a, b) = best[c];
+            if d2.is_finite() && uf.union(a, b) {
+                edges.push((a, b));
+                progressed = true;
+            }
+            best[c] = (f32::INFINITY, u32::MAX, u32::MAX);
+        }
+        if !progressed {
+            break; // only reachable with non-finite input
+        }
+    }
+    edges
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::geometry::distance;
+    use proptest::prelude::*;
+
+    fn weights_sorted(points: &[Point3], edges: &[(u32, u32)]) -> Vec<f32> {
+        let mut w: Vec<f32> =
+            edges.iter().map(|&(a, b)| distance(&points[a as usize], &points[b as usize])).collect();
+        w.sort_by(f32::total_cmp);
+        w
+    }
+
+    fn is_spanning_tree(n: usize, edges: &[(u32, u32)]) -> bool {
+        let mut uf = UnionFind::new(n);
+        edges.len() + 1 == n.max(1) && edges.iter().all(|&(a, b)| a < b && uf.union(a, b))
+    }
+
+    fn cloud() -> impl Strategy<Value = Vec<Point3>> {
+        prop::collection::vec(
+            (-5.0f32..5.0, -5.0f32..5.0, 0.1f32..10.0).prop_map(|(x, y, z)| [x, y, z]),
+            0..600,
+        )
+    }
+
+    /// Points on a coarse lattice: many exactly equal distances and duplicate points.
+    fn lattice_cloud() -> impl Strategy<Value = Vec<Point3>> {
+        prop::collection::vec((0u8..6, 0u8..6, 0u8..3).prop_map(|(x, y, z)| [x as f32, y as f32, z as f32]), 0..400)
+    }
+
+    proptest! {
+        #![proptest_config(ProptestConfig::with_cases(64))]
+        #[test]
+        fn boruvka_weight_equals_prim(points in cloud()) {
+            let fast = boruvka_kd_tree(&points);
+            let reference = prim_complete_graph(&points);
+            prop_assert!(is_spanning_tree(points.len(), &fast));
+            prop_assert!(is_spanning_tree(points.len(), &reference));
+            // All minimum spanning trees share the same multiset of weights ...
+            prop_assert_eq!(weights_sorted(&points, &fast), weights_sorted(&points, &reference));
+            // ... and with the same total order on edges the tree itself is unique.
+            let (mut f, mut r) = (fast.clone(), reference.clone());
+            f.sort_unstable();
+            r.sort_unstable();
+            prop_assert_eq!(f, r);
+        }
+
+        #[test]
+        fn ties_and_duplicates_still_give_a_minimum_tree(points in lattice_cloud()) {
+            let fast = euclidean_mst(&points);
+            let fast_tree = boruvka_kd_tree(&points);
+            let reference = prim_complete_graph(&points);
+            prop_assert!(is_spanning_tree(points.len(), &fast));
+            prop_assert_eq!(weights_sorted(&points, &fast), weights_sorted(&points, &reference));
+            prop_assert_eq!(weights_sorted(&points, &fast_tree), weights_sorted(&points, &reference));
+        }
+    }
+
+    #[test]
+    fn tiny_inputs() {
+        assert!(euclidean_mst(&[]).is_empty());
+        assert!(euclidean_mst(&[[0.0, 0.0, 1.0]]).is_empty());
+        assert_eq!(euclidean_mst(&[[0.0, 0.0, 1.0], [1.0, 0.0, 1.0]]), vec![(0, 1)]);
+    }
+
+    #[test]
+    fn chain_is_recovered() {
+        let points: Vec<Point3> = (0..1000).map(|i| [i as f32 * 0.01, 0.0, 1.0]).collect();
+        let mut edges = euclidean_mst(&points);
+        edges.sort_unstable();
+        let expected: Vec<(u32, u32)> = (0..999).map(|i| (i, i + 1)).collect();
+        assert_eq!(edges, expected);
+    }
+}

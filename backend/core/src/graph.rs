@@ -98,45 +98,64 @@ impl Default for BuildOptions {
     }
 }
 
-/// An undirected weighted graph in compressed sparse rows, each edge stored in both directions.
+/// One direction of an edge in a CSR row.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Arc {
+    pub target: u32,
+    pub weight: f32,
+}
+
+/// An undirected weighted graph in compressed sparse rows, each edge stored in both directions,
+/// rows sorted by target.
 #[derive(Debug, Clone, PartialEq, Default)]
 pub struct CsrGraph {
     pub(crate) offsets: Vec<u32>,
-    pub(crate) targets: Vec<u32>,
-    pub(crate) weights: Vec<f32>,
+    pub(crate) arcs: Vec<Arc>,
 }
 
 impl CsrGraph {
-    /// Builds from undirected edges `(a, b, w)` with `a != b`; parallel edges keep the lightest.
+    /// Builds from undirected edges `(a, b, w)`; parallel edges keep the lightest, self-loops are
+    /// dropped. Counting sort into rows, then each (short) row is sorted on its own.
     pub fn from_edges(node_count: usize, edges: &mut Vec<(u32, u32, f32)>) -> Self {
-        for e in edges.iter_mut() {
-            if e.0 > e.1 {
-                std::mem::swap(&mut e.0, &mut e.1);
-            }
-        }
-        edges.sort_unstable_by(|x, y| (x.0, x.1).cmp(&(y.0, y.1)).then(x.2.total_cmp(&y.2)));
-        edges.dedup_by(|later, kept| later.0 == kept.0 && later.1 == kept.1);
-        let mut degree = vec![0u32; node_count + 1];
+        edges.retain(|e| e.0 != e.1);
+        let mut offsets = vec![0u32; node_count + 1];
         for &(a, b, _) in edges.iter() {
-            degree[a as usize + 1] += 1;
-            degree[b as usize + 1] += 1;
+            offsets[a as usize + 1] += 1;
+            offsets[b as usize + 1] += 1;
         }
         for i in 0..node_count {
-            degree[i + 1] += degree[i];
+            offsets[i + 1] += offsets[i];
         }
-        let offsets = degree;
         let mut cursor: Vec<u32> = offsets[..node_count].to_vec();
-        let mut targets = vec![0u32; edges.len() * 2];
-        let mut weights = vec![0f32; edges.len() * 2];
-        for &(a, b, w) in edges.iter() {
-            for (from, to) in [(a, b), (b, a)] {
-                let slot = cursor[from as usize] as usize;
-                targets[slot] = to;
-                weights[slot] = w;
+        let mut arcs = vec![Arc { target: 0, weight: 0.0 }; edges.len() * 2];
+        for &(a, b, weight) in edges.iter() {
+            for (from, target) in [(a, b), (b, a)] {
+                arcs[cursor[from as usize] as usize] = Arc { target, weight };
                 cursor[from as usize] += 1;
             }
         }
-        Self { offsets, targets, weights }
+        // Sort each row and drop parallel arcs in place, compacting the rows towards the front.
+        let mut write = 0usize;
+        let mut row_start = 0usize;
+        for v in 0..node_count {
+            let row_end = offsets[v + 1] as usize;
+            let row = &mut arcs[row_start..row_end];
+            row.sort_unstable_by(|x, y| x.target.cmp(&y.target).then(x.weight.total_cmp(&y.weight)));
+            offsets[v] = write as u32;
+            let mut previous = u32::MAX;
+            for i in row_start..row_end {
+                let arc = arcs[i];
+                if arc.target != previous {
+                    arcs[write] = arc;
+                    write += 1;
+                    previous = arc.target;
+                }
+            }
+            row_start = row_end;
+        }
+        offsets[node_count] = write as u32;
+        arcs.truncate(write);
+        Self { offsets, arcs }
     }
 
     pub fn node_count(&self) -> usize {
@@ -145,17 +164,21 @@ impl CsrGraph {
 
     /// Number of undirected edges.
     pub fn edge_count(&self) -> usize {
-        self.targets.len() / 2
+        self.arcs.len() / 2
+    }
+
+    /// The arcs leaving `node`.
+    #[inline]
+    pub fn row(&self, node: u32) -> &[Arc] {
+        &self.arcs[self.offsets[node as usize] as usize..self.offsets[node as usize + 1] as usize]
     }
 
     /// Neighbours of `node` with edge weights.
-    #[inline]
     pub fn neighbours(&self, node: u32) -> impl Iterator<Item = (u32, f32)> + '_ {
-        let (s, e) = (self.offsets[node as usize] as usize, self.offsets[node as usize + 1] as usize);
-        self.targets[s..e].iter().copied().zip(self.weights[s..e].iter().copied())
+        self.row(node).iter().map(|a| (a.target, a.weight))
     }
 
-    /// Every undirected edge once, as `(a, b, w)` with `a < b`.
+    /// Every undirected edge once, as `(a, b, w)` with `a < b`, ascending.
     pub fn undirected_edges(&self) -> impl Iterator<Item = (u32, u32, f32)> + '_ {
         (0..self.node_count() as u32)
             .flat_map(move |a| self.neighbours(a).filter(move |&(b, _)| a < b).map(move |(b, w)| (a, b, w)))

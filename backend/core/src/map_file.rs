@@ -348,3 +348,102 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> std::io::Result<()> {
     }
     result
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::synthetic::{SceneSpec, synthetic_teach_run};
+
+    fn maps() -> Vec<PixelMap> {
+        let scene = synthetic_teach_run(&SceneSpec::small(6));
+        let mut out = Vec::new();
+        for intra in IntraStrategy::ALL {
+            for merge in [false, true] {
+                let opts = BuildOptions { intra, merge, min_confidence: Some(1.5), subsample: 3 };
+                out.push(PixelMap::build(&scene.run, &opts).unwrap());
+            }
+        }
+        out
+    }
+
+    #[test]
+    fn round_trip_is_exact() {
+        let dir = tempfile::tempdir().unwrap();
+        let dir = dir.path();
+        for (i, map) in maps().into_iter().enumerate() {
+            let path = dir.join(format!("m{i}.mnavmap"));
+            let bytes = map.save(&path, "bundle/here").unwrap();
+            let (back, source) = PixelMap::load(&path).unwrap();
+            assert_eq!(source, "bundle/here");
+            assert_eq!(bytes, std::fs::metadata(&path).unwrap().len());
+            // Build-time counters that are not stored come back as zero; everything else is equal.
+            let mut expected = map.clone();
+            expected.stats.correspondences = 0;
+            expected.stats.dropped_invalid = 0;
+            assert_eq!(back, expected);
+        }
+    }
+
+    #[test]
+    fn header_layout_is_pinned() {
+        let map = &maps()[0];
+        let bytes = map.to_bytes("");
+        assert_eq!(&bytes[..8], b"MNAVMAP\0");
+        assert_eq!(u32::from_le_bytes(bytes[8..12].try_into().unwrap()), 1);
+        assert_eq!(u32::from_le_bytes(bytes[16..20].try_into().unwrap()), 64);
+        assert_eq!(u32::from_le_bytes(bytes[20..24].try_into().unwrap()), 48);
+        assert_eq!(u32::from_le_bytes(bytes[24..28].try_into().unwrap()), 6);
+        assert_eq!(u32::from_le_bytes(bytes[32..36].try_into().unwrap()) as usize, map.node_count());
+        assert_eq!(u32::from_le_bytes(bytes[36..40].try_into().unwrap()) as usize, map.edge_count());
+        let payload = u64::from_le_bytes(bytes[60..68].try_into().unwrap()) as usize;
+        assert_eq!(bytes.len(), HEADER_LEN + payload);
+        // 4 bytes per frame offset, 16 per member (pixel + point), 4 per node offset, 8 per edge.
+        let expected = 4 * (6 + 1) + 16 * map.member_count() + 4 * (map.node_count() + 1) + 8 * map.edge_count();
+        assert_eq!(payload, expected);
+    }
+
+    #[test]
+    fn truncated_and_corrupted_files_are_refused() {
+        let map = &maps()[1];
+        let bytes = map.to_bytes("src");
+        let path = Path::new("test.mnavmap");
+        for cut in [0, 3, 8, 40, HEADER_LEN - 1, HEADER_LEN, bytes.len() / 2, bytes.len() - 1] {
+            let err = PixelMap::from_bytes(&bytes[..cut], path).unwrap_err();
+            assert!(matches!(err, CoreError::MapTruncated { .. }), "cut at {cut}: {err}");
+            assert!(err.to_string().contains("test.mnavmap"));
+        }
+        let mut extra = bytes.clone();
+        extra.push(0);
+        assert!(matches!(PixelMap::from_bytes(&extra, path), Err(CoreError::MapInvalid { .. })));
+        for at in [HEADER_LEN + 1, bytes.len() / 2, bytes.len() - 1, 20, 70] {
+            let mut bad = bytes.clone();
+            bad[at] ^= 0x40;
+            let err = PixelMap::from_bytes(&bad, path).unwrap_err();
+            assert!(matches!(err, CoreError::MapChecksum { .. } | CoreError::MapTruncated { .. }), "flip at {at}: {err}");
+        }
+        let mut wrong_magic = bytes.clone();
+        wrong_magic[0] = b'X';
+        assert!(matches!(PixelMap::from_bytes(&wrong_magic, path), Err(CoreError::MapMagic { .. })));
+        let mut future = bytes.clone();
+        future[8] = 2;
+        let err = PixelMap::from_bytes(&future, path).unwrap_err();
+        assert!(err.to_string().contains("version 2"), "{err}");
+    }
+
+    #[test]
+    fn structural_lies_are_caught_even_with_a_valid_checksum() {
+        let map = &maps()[0];
+        let mut bytes = map.to_bytes("");
+        // Point the first edge at a node that does not exist, then fix the checksum.
+        let edges_at = bytes.len() - 8 * map.edge_count();
+        bytes[edges_at..edges_at + 4].copy_from_slice(&u32::MAX.to_le_bytes());
+        let mut crc = crc32fast::Hasher::new();
+        crc.update(&bytes[..CRC_AT]);
+        crc.update(&bytes[HEADER_LEN..]);
+        let c = crc.finalize();
+        bytes[CRC_AT..HEADER_LEN].copy_from_slice(&c.to_le_bytes());
+        let err = PixelMap::from_bytes(&bytes, Path::new("x")).unwrap_err();
+        assert!(matches!(err, CoreError::MapInvalid { .. }), "{err}");
+    }
+
+}

@@ -94,6 +94,10 @@ fn region_centroid(pm: &Pointmap, region: &HashSet<u32>) -> Option<Point3> {
 }
 
 /// Multi-source Dijkstra: every node's least cost to any source (sources start at their own cost).
+///
+/// Half the edges of a pixel map are zero-cost correspondences; a node reached through one has the
+/// same cost as the node being settled, so it is settled right away from a stack instead of going
+/// through the heap.
 pub fn dijkstra(graph: &CsrGraph, sources: &[(u32, f32)]) -> NodeCosts {
     let n = graph.node_count();
     let mut cost = vec![f32::INFINITY; n];
@@ -102,24 +106,32 @@ pub fn dijkstra(graph: &CsrGraph, sources: &[(u32, f32)]) -> NodeCosts {
     let key = |c: f32, v: u32| ((c.to_bits() as u64) << 32) | v as u64;
     let mut heap = BinaryHeap::with_capacity(n / 4 + sources.len());
     for &(v, c) in sources {
+        let c = c.max(0.0);
         if (v as usize) < n && c < cost[v as usize] {
-            cost[v as usize] = c.max(0.0);
-            heap.push(Reverse(key(cost[v as usize], v)));
+            cost[v as usize] = c;
+            heap.push(Reverse(key(c, v)));
         }
     }
+    let mut same_cost: Vec<u32> = Vec::new();
     while let Some(Reverse(k)) = heap.pop() {
-        let v = (k & 0xffff_ffff) as u32;
-        if done[v as usize] {
-            continue;
-        }
-        done[v as usize] = true;
-        let cv = cost[v as usize];
-        let (s, e) = (graph.offsets[v as usize] as usize, graph.offsets[v as usize + 1] as usize);
-        for (&t, &w) in graph.targets[s..e].iter().zip(&graph.weights[s..e]) {
-            let c = cv + w;
-            if c < cost[t as usize] {
-                cost[t as usize] = c;
-                heap.push(Reverse(key(c, t)));
+        same_cost.push((k & 0xffff_ffff) as u32);
+        while let Some(v) = same_cost.pop() {
+            if done[v as usize] {
+                continue;
+            }
+            done[v as usize] = true;
+            let cv = cost[v as usize];
+            for arc in graph.row(v) {
+                let c = cv + arc.weight;
+                let t = arc.target as usize;
+                if c < cost[t] {
+                    cost[t] = c;
+                    if c == cv {
+                        same_cost.push(arc.target);
+                    } else {
+                        heap.push(Reverse(key(c, arc.target)));
+                    }
+                }
             }
         }
     }

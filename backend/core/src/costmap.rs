@@ -2,9 +2,9 @@
 //!
 //! All three are one operation: for query points `u` and sources `m` with known costs `c_m`,
 //! `cost(u) = min_m (‖u − m‖ + c_m)`. [`MinPlusDistance`] computes it exactly and fast: queries are
-//! bucketed by 8×8 image tiles; a recursion over rectangles of tiles keeps, for each rectangle, only
-//! the sources whose lower bound (distance to the rectangle's 3D box + cost) does not exceed the best
-//! upper bound (largest distance to the box + cost) of any source. Leaves evaluate the survivors with
+//! bucketed by 2×2 image tiles; a quadtree recursion over rectangles of tiles keeps, for each rectangle,
+//! only the sources that can beat the best source at the centre of the rectangle's 3D box somewhere
+//! in it (see [`prune`] for the bound). Leaves evaluate the survivors with
 //! the very expression the brute-force loop uses, so results are bit-identical to it.
 
 use crate::geometry::{Aabb, ImageSize, Pixel, Point3, Pointmap, distance};
@@ -21,13 +21,17 @@ pub struct WayPixelCostmap {
 
 impl WayPixelCostmap {
     pub fn at(&self, p: Pixel) -> f32 {
-        if self.size.contains(p) { self.costs[self.size.index(p) as usize] } else { f32::INFINITY }
+        if self.size.contains(p) {
+            self.costs[self.size.index(p) as usize]
+        } else {
+            f32::INFINITY
+        }
     }
 }
 
-const TILE: u32 = 8;
+const TILE: u32 = 2;
 /// Stop splitting a rectangle once this few sources survive: evaluating them directly is cheaper.
-const DIRECT_SOURCES: usize = 6;
+const DIRECT_SOURCES: usize = 4;
 
 /// Sources of known cost, stored as structure of arrays for the inner loops.
 #[derive(Debug, Clone, Default)]
@@ -82,7 +86,11 @@ pub struct MinPlusDistance<'a> {
 
 impl<'a> MinPlusDistance<'a> {
     /// Prepares queries: `(pixel, point)` pairs, each answer written to `out[slot]` by [`Self::solve`].
-    fn new(size: ImageSize, sources: &'a CostSources, queries: impl Iterator<Item = (Pixel, Point3, u32)>) -> Self {
+    fn new(
+        size: ImageSize,
+        sources: &'a CostSources,
+        queries: impl Iterator<Item = (Pixel, Point3, u32)>,
+    ) -> Self {
         let tiles_x = size.width.div_ceil(TILE).max(1);
         let tiles_y = size.height.div_ceil(TILE).max(1);
         let tile_count = (tiles_x * tiles_y) as usize;
@@ -107,18 +115,41 @@ impl<'a> MinPlusDistance<'a> {
             item_slots[i] = slot;
             tile_boxes[t].grow(&point);
         }
-        Self { sources, tiles_x, tiles_y, tile_boxes, tile_offsets, item_points, item_slots }
+        Self {
+            sources,
+            tiles_x,
+            tiles_y,
+            tile_boxes,
+            tile_offsets,
+            item_points,
+            item_slots,
+        }
     }
 
     fn solve(&self, out: &mut [f32]) {
         if self.sources.is_empty() || self.item_points.is_empty() {
             return;
         }
-        let all: Vec<u32> = (0..self.sources.len() as u32).collect();
-        let mut scratch = Scratch::default();
-        self.recurse(0, self.tiles_x, 0, self.tiles_y, &all, &mut scratch, out);
+        let mut levels = vec![Candidates::default()];
+        levels[0].x.clone_from(&self.sources.x);
+        levels[0].y.clone_from(&self.sources.y);
+        levels[0].z.clone_from(&self.sources.z);
+        levels[0].c.clone_from(&self.sources.c);
+        let mut distances = Vec::new();
+        self.recurse(
+            0,
+            self.tiles_x,
+            0,
+            self.tiles_y,
+            0,
+            &mut levels,
+            &mut distances,
+            out,
+        );
     }
 
+    /// Prunes `levels[depth]` for the rectangle of tiles into `levels[depth + 1]`, then either
+    /// evaluates the rectangle's items or splits it in four.
     #[allow(clippy::too_many_arguments)]
     fn recurse(
         &self,
@@ -126,8 +157,9 @@ impl<'a> MinPlusDistance<'a> {
         x1: u32,
         y0: u32,
         y1: u32,
-        candidates: &[u32],
-        scratch: &mut Scratch,
+        depth: usize,
+        levels: &mut Vec<Candidates>,
+        distances: &mut Vec<f32>,
         out: &mut [f32],
     ) {
         let mut bbox = Aabb::EMPTY;
@@ -139,87 +171,148 @@ impl<'a> MinPlusDistance<'a> {
         if bbox.is_empty() {
             return;
         }
-        let survivors = prune(self.sources, &bbox, candidates);
+        if levels.len() <= depth + 1 {
+            levels.push(Candidates::default());
+        }
+        let (parents, children) = levels.split_at_mut(depth + 1);
+        let survivors = &mut children[0];
+        prune(&parents[depth], &bbox, survivors, distances);
         let single_tile = x1 - x0 == 1 && y1 - y0 == 1;
         if single_tile || survivors.len() <= DIRECT_SOURCES {
-            scratch.gather(self.sources, &survivors);
             for ty in y0..y1 {
                 for tx in x0..x1 {
                     let t = (ty * self.tiles_x + tx) as usize;
-                    let range = self.tile_offsets[t] as usize..self.tile_offsets[t + 1] as usize;
-                    for i in range {
-                        out[self.item_slots[i] as usize] = scratch.evaluate(&self.item_points[i]);
+                    for i in self.tile_offsets[t] as usize..self.tile_offsets[t + 1] as usize {
+                        out[self.item_slots[i] as usize] = survivors.evaluate(&self.item_points[i]);
                     }
                 }
             }
             return;
         }
-        if x1 - x0 >= y1 - y0 {
-            let xm = (x0 + x1) / 2;
-            self.recurse(x0, xm, y0, y1, &survivors, scratch, out);
-            self.recurse(xm, x1, y0, y1, &survivors, scratch, out);
-        } else {
-            let ym = (y0 + y1) / 2;
-            self.recurse(x0, x1, y0, ym, &survivors, scratch, out);
-            self.recurse(x0, x1, ym, y1, &survivors, scratch, out);
+        let xm = if x1 - x0 > 1 { (x0 + x1) / 2 } else { x1 };
+        let ym = if y1 - y0 > 1 { (y0 + y1) / 2 } else { y1 };
+        for (ya, yb) in [(y0, ym), (ym, y1)] {
+            for (xa, xb) in [(x0, xm), (xm, x1)] {
+                if xa < xb && ya < yb {
+                    self.recurse(xa, xb, ya, yb, depth + 1, levels, distances, out);
+                }
+            }
         }
     }
 }
 
-/// Sources that may be the minimum for some point of `bbox`.
-fn prune(sources: &CostSources, bbox: &Aabb, candidates: &[u32]) -> Vec<u32> {
-    let mut upper = f32::INFINITY;
-    for &i in candidates {
-        let p = sources.point(i as usize);
-        upper = upper.min(bbox.max_distance_squared(&p).sqrt() + sources.c[i as usize]);
-    }
-    // Bounds and final values are rounded differently; the margin keeps pruning conservative.
-    let limit = upper + upper.abs() * 1e-5 + 1e-6;
-    candidates
-        .iter()
-        .copied()
-        .filter(|&i| {
-            let p = sources.point(i as usize);
-            bbox.min_distance_squared(&p).sqrt() + sources.c[i as usize] <= limit
-        })
-        .collect()
-}
-
-/// Survivors gathered contiguously, so the per-pixel loop runs over dense arrays.
+/// Candidate sources of one recursion level, structure of arrays.
 #[derive(Debug, Default)]
-struct Scratch {
+struct Candidates {
     x: Vec<f32>,
     y: Vec<f32>,
     z: Vec<f32>,
     c: Vec<f32>,
 }
 
-impl Scratch {
-    fn gather(&mut self, sources: &CostSources, ids: &[u32]) {
+impl Candidates {
+    fn len(&self) -> usize {
+        self.c.len()
+    }
+
+    fn clear(&mut self) {
         self.x.clear();
         self.y.clear();
         self.z.clear();
         self.c.clear();
-        for &i in ids {
-            let i = i as usize;
-            self.x.push(sources.x[i]);
-            self.y.push(sources.y[i]);
-            self.z.push(sources.z[i]);
-            self.c.push(sources.c[i]);
-        }
     }
 
+    fn push(&mut self, x: f32, y: f32, z: f32, c: f32) {
+        self.x.push(x);
+        self.y.push(y);
+        self.z.push(z);
+        self.c.push(c);
+    }
+
+    /// `min_m (‖p − m‖ + c_m)`, with the same expression as the brute-force loop.
     #[inline]
     fn evaluate(&self, p: &Point3) -> f32 {
+        let n = self.c.len();
+        let (xs, ys, zs, cs) = (&self.x[..n], &self.y[..n], &self.z[..n], &self.c[..n]);
         let mut best = f32::INFINITY;
-        for k in 0..self.c.len() {
-            let dx = p[0] - self.x[k];
-            let dy = p[1] - self.y[k];
-            let dz = p[2] - self.z[k];
-            let v = (dx * dx + dy * dy + dz * dz).sqrt() + self.c[k];
-            best = best.min(v);
+        for k in 0..n {
+            let dx = p[0] - xs[k];
+            let dy = p[1] - ys[k];
+            let dz = p[2] - zs[k];
+            let v = (dx * dx + dy * dy + dz * dz).sqrt() + cs[k];
+            best = if v < best { v } else { best };
         }
         best
+    }
+}
+
+/// Keeps the sources of `parent` that may be the minimum somewhere in `bbox`.
+///
+/// With `c` the box centre, `r` its half-diagonal and `k` the best source at `c`, a source `m` loses
+/// to `k` everywhere in the box when `v_m(c) − v_k(c) > r · G`, where `G` bounds the gradient of
+/// `|u − m| − |u − k|` over the ball of radius `r`: `|û_m − û_k| + 2r/|c − m| + 2r/|c − k|` (each unit
+/// vector turns by at most `2r/d`), and never more than 2. Sources in nearly the same direction as
+/// `k` — the many near-ties that a distance-like cost field produces — get a small `G` and are
+/// dropped unless they nearly tie at `c`; a plain box bound (slack ≈ 2r for every source) cannot.
+fn prune(parent: &Candidates, bbox: &Aabb, out: &mut Candidates, distances: &mut Vec<f32>) {
+    out.clear();
+    let n = parent.len();
+    if n == 0 {
+        return;
+    }
+    let c = [
+        0.5 * (bbox.min[0] + bbox.max[0]),
+        0.5 * (bbox.min[1] + bbox.max[1]),
+        0.5 * (bbox.min[2] + bbox.max[2]),
+    ];
+    let r = bbox.max_distance_squared(&c).sqrt();
+    let (xs, ys, zs, cs) = (&parent.x[..n], &parent.y[..n], &parent.z[..n], &parent.c[..n]);
+    distances.clear();
+    distances.extend((0..n).map(|i| {
+        let (dx, dy, dz) = (c[0] - xs[i], c[1] - ys[i], c[2] - zs[i]);
+        (dx * dx + dy * dy + dz * dz).sqrt()
+    }));
+    let mut best = (f32::INFINITY, 0usize);
+    for i in 0..n {
+        let v = distances[i] + cs[i];
+        if v < best.0 {
+            best = (v, i);
+        }
+    }
+    let (vk, k) = best;
+    let dk = distances[k];
+    let inv_dk = if dk > 0.0 { 1.0 / dk } else { 0.0 };
+    let unit_k = [
+        (c[0] - xs[k]) * inv_dk,
+        (c[1] - ys[k]) * inv_dk,
+        (c[2] - zs[k]) * inv_dk,
+    ];
+    // Bounds and final values round differently; the margins keep every test conservative.
+    let margin = (vk.abs() + r) * 1e-5 + 1e-6;
+    let two_r = 2.0 * r;
+    let k_term = if dk > two_r { two_r / dk } else { 2.0 };
+    let cap = two_r * (1.0 + 1e-4) + 1e-6;
+    for i in 0..n {
+        let d = distances[i];
+        let slack = d + cs[i] - vk - margin;
+        let keep = if slack <= 0.0 {
+            true
+        } else if slack > cap {
+            false // beaten everywhere even at the largest gradient, 2
+        } else if d <= two_r {
+            true
+        } else {
+            let inv = 1.0 / d;
+            let u = [(c[0] - xs[i]) * inv, (c[1] - ys[i]) * inv, (c[2] - zs[i]) * inv];
+            let (ex, ey, ez) = (u[0] - unit_k[0], u[1] - unit_k[1], u[2] - unit_k[2]);
+            let turn = (ex * ex + ey * ey + ez * ez).sqrt();
+            let gradient = (turn + two_r * inv + k_term).min(2.0);
+            // Unit vectors carry rounding of their own: widen by a relative hair.
+            slack <= r * gradient * (1.0 + 1e-4) + 1e-6
+        };
+        if keep {
+            out.push(xs[i], ys[i], zs[i], cs[i]);
+        }
     }
 }
 
@@ -328,14 +421,20 @@ impl PixelMap {
     ) -> Result<QueryCostmap, CoreError> {
         let size = self.image_size;
         if costs.0.len() != self.node_count() {
-            return Err(CoreError::CostCount { expected: self.node_count(), found: costs.0.len() });
+            return Err(CoreError::CostCount {
+                expected: self.node_count(),
+                found: costs.0.len(),
+            });
         }
         let frames = self.frame_count() as u32;
         let mut medians = Vec::with_capacity(query.references.len());
         let mut bridged: Vec<Vec<f32>> = Vec::with_capacity(query.references.len());
         for (reference, pointmap) in query.references.iter().zip(reference_pointmaps) {
             if reference.frame >= frames {
-                return Err(CoreError::QueryFrame { frame: reference.frame, frames });
+                return Err(CoreError::QueryFrame {
+                    frame: reference.frame,
+                    frames,
+                });
             }
             if pointmap.size() != size {
                 return Err(CoreError::QuerySize {
@@ -362,8 +461,10 @@ impl PixelMap {
             .collect();
         sparse.sort_unstable_by(|a, b| (a.0.y, a.0.x).cmp(&(b.0.y, b.0.x)).then(a.1.total_cmp(&b.1)));
         sparse.dedup_by_key(|s| s.0);
-        let points: Vec<Point3> =
-            sparse.iter().map(|(px, _)| query.pointmap.get(*px).unwrap_or([f32::NAN; 3])).collect();
+        let points: Vec<Point3> = sparse
+            .iter()
+            .map(|(px, _)| query.pointmap.get(*px).unwrap_or([f32::NAN; 3]))
+            .collect();
         let sparse_costs: Vec<f32> = sparse.iter().map(|s| s.1).collect();
         let sources = CostSources::new(&points, &sparse_costs);
         Ok(QueryCostmap {
@@ -418,9 +519,17 @@ mod tests {
                     }
                 })
                 .collect();
-            let sources = (0..m).map(|_| [rng.unit() * 2.0, rng.unit() * 1.5, 0.5 + rng.unit() * 4.0]).collect();
+            let sources = (0..m)
+                .map(|_| [rng.unit() * 2.0, rng.unit() * 1.5, 0.5 + rng.unit() * 4.0])
+                .collect();
             let costs = (0..m)
-                .map(|_| if rng.below(8) == 0 { f32::INFINITY } else { rng.unit() * 10.0 })
+                .map(|_| {
+                    if rng.below(8) == 0 {
+                        f32::INFINITY
+                    } else {
+                        rng.unit() * 10.0
+                    }
+                })
                 .collect();
             (Pointmap::new(size, points).unwrap(), sources, costs)
         })
@@ -461,7 +570,10 @@ mod tests {
         for f in 0..6u32 {
             let pm = &scene.run.pointmaps[f as usize];
             let sources = map.frame_sources(f, &costs);
-            assert_eq!(map.frame_costmap(f, pm, &costs), dense_costmap_brute_force(pm, &sources));
+            assert_eq!(
+                map.frame_costmap(f, pm, &costs),
+                dense_costmap_brute_force(pm, &sources)
+            );
         }
     }
 
@@ -471,7 +583,11 @@ mod tests {
         let map = PixelMap::build(&scene.run, &BuildOptions::default()).unwrap();
         let costs = map.plan(&scene.goal, Some(&scene.run.pointmaps[11])).unwrap();
         let query = synthetic_query(&scene, 5, 0.1, 0.05, ImageSize::new(64, 48), 2, 150);
-        let refs: Vec<&Pointmap> = query.references.iter().map(|r| &scene.run.pointmaps[r.frame as usize]).collect();
+        let refs: Vec<&Pointmap> = query
+            .references
+            .iter()
+            .map(|r| &scene.run.pointmaps[r.frame as usize])
+            .collect();
         let result = map.query_costmap(&query, &refs, &costs).unwrap();
         // Eq. 3 and 4 by brute force: every matched map pixel against every node of its frame.
         let mut best = (f32::INFINITY, u32::MAX);
@@ -483,7 +599,10 @@ mod tests {
                 .matches
                 .iter()
                 .map(|(_, p)| match pm.get(*p) {
-                    Some(q) => nodes.iter().zip(&node_costs).fold(f32::INFINITY, |b, (n, c)| b.min(distance(&q, n) + c)),
+                    Some(q) => nodes
+                        .iter()
+                        .zip(&node_costs)
+                        .fold(f32::INFINITY, |b, (n, c)| b.min(distance(&q, n) + c)),
                     None => f32::INFINITY,
                 })
                 .collect();

@@ -153,7 +153,10 @@ struct KdTree {
 
 impl KdTree {
     fn build(points: &[Point3]) -> Self {
-        let mut tree = KdTree { nodes: Vec::new(), order: (0..points.len() as u32).collect() };
+        let mut tree = KdTree {
+            nodes: Vec::new(),
+            order: (0..points.len() as u32).collect(),
+        };
         tree.build_node(points, 0, points.len());
         tree
     }
@@ -164,9 +167,19 @@ impl KdTree {
             bbox.grow(&points[i as usize]);
         }
         let id = self.nodes.len() as u32;
-        self.nodes.push(KdNode { bbox, start: start as u32, end: end as u32, left: 0, right: 0 });
+        self.nodes.push(KdNode {
+            bbox,
+            start: start as u32,
+            end: end as u32,
+            left: 0,
+            right: 0,
+        });
         if end - start > LEAF_SIZE {
-            let extent = [bbox.max[0] - bbox.min[0], bbox.max[1] - bbox.min[1], bbox.max[2] - bbox.min[2]];
+            let extent = [
+                bbox.max[0] - bbox.min[0],
+                bbox.max[1] - bbox.min[1],
+                bbox.max[2] - bbox.min[2],
+            ];
             let axis = if extent[0] >= extent[1] && extent[0] >= extent[2] {
                 0
             } else if extent[1] >= extent[2] {
@@ -208,10 +221,18 @@ fn boruvka_kd_tree(points: &[Point3]) -> Vec<(u32, u32)> {
             node_component[id] = if node.left == 0 {
                 let members = &tree.order[node.start as usize..node.end as usize];
                 let first = component[members[0] as usize];
-                if members.iter().all(|&m| component[m as usize] == first) { first } else { MIXED }
+                if members.iter().all(|&m| component[m as usize] == first) {
+                    first
+                } else {
+                    MIXED
+                }
             } else {
                 let l = node_component[node.left as usize];
-                if l == node_component[node.right as usize] { l } else { MIXED }
+                if l == node_component[node.right as usize] {
+                    l
+                } else {
+                    MIXED
+                }
             };
         }
         for &q in &tree.order {
@@ -274,8 +295,10 @@ mod tests {
     use proptest::prelude::*;
 
     fn weights_sorted(points: &[Point3], edges: &[(u32, u32)]) -> Vec<f32> {
-        let mut w: Vec<f32> =
-            edges.iter().map(|&(a, b)| distance(&points[a as usize], &points[b as usize])).collect();
+        let mut w: Vec<f32> = edges
+            .iter()
+            .map(|&(a, b)| distance(&points[a as usize], &points[b as usize]))
+            .collect();
         w.sort_by(f32::total_cmp);
         w
     }
@@ -294,7 +317,10 @@ mod tests {
 
     /// Points on a coarse lattice: many exactly equal distances and duplicate points.
     fn lattice_cloud() -> impl Strategy<Value = Vec<Point3>> {
-        prop::collection::vec((0u8..6, 0u8..6, 0u8..3).prop_map(|(x, y, z)| [x as f32, y as f32, z as f32]), 0..400)
+        prop::collection::vec(
+            (0u8..6, 0u8..6, 0u8..3).prop_map(|(x, y, z)| [x as f32, y as f32, z as f32]),
+            0..400,
+        )
     }
 
     proptest! {

@@ -36,7 +36,12 @@ pub enum CoreError {
     #[error("node costs are for {found} nodes but the map has {expected}")]
     CostCount { expected: usize, found: usize },
     #[error("query image is {query_width}x{query_height}, the map's images are {map_width}x{map_height}")]
-    QuerySize { query_width: u32, query_height: u32, map_width: u32, map_height: u32 },
+    QuerySize {
+        query_width: u32,
+        query_height: u32,
+        map_width: u32,
+        map_height: u32,
+    },
     #[error("query matches map frame {frame}, which is not in the map ({frames} frames)")]
     QueryFrame { frame: u32, frames: u32 },
     #[error("no submap frame has a matched pixel with a finite cost to the goal")]
@@ -46,11 +51,23 @@ pub enum CoreError {
     #[error("{path}: not a MASt3R-Nav map file (bad magic)")]
     MapMagic { path: PathBuf },
     #[error("{path}: map file version {found} is not supported (this build reads version {supported})")]
-    MapVersion { path: PathBuf, found: u32, supported: u32 },
+    MapVersion {
+        path: PathBuf,
+        found: u32,
+        supported: u32,
+    },
     #[error("{path}: map file is truncated ({found} bytes, header says {expected})")]
-    MapTruncated { path: PathBuf, found: u64, expected: u64 },
+    MapTruncated {
+        path: PathBuf,
+        found: u64,
+        expected: u64,
+    },
     #[error("{path}: map file is corrupted (checksum {found:08x}, expected {expected:08x})")]
-    MapChecksum { path: PathBuf, found: u32, expected: u32 },
+    MapChecksum {
+        path: PathBuf,
+        found: u32,
+        expected: u32,
+    },
     #[error("{path}: map file is inconsistent: {reason}")]
     MapInvalid { path: PathBuf, reason: String },
 }

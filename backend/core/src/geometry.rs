@@ -95,7 +95,10 @@ impl Pointmap {
 
     /// A pointmap whose every pixel is invalid.
     pub fn invalid(size: ImageSize) -> Self {
-        Self { size, points: vec![[f32::NAN; 3]; size.pixel_count()] }
+        Self {
+            size,
+            points: vec![[f32::NAN; 3]; size.pixel_count()],
+        }
     }
 
     pub fn size(&self) -> ImageSize {
@@ -188,7 +191,11 @@ impl TeachRun {
         let frames = self.pointmaps.len() as u32;
         for pair in &self.pairs {
             if pair.frame_a >= frames || pair.frame_b >= frames || pair.frame_a == pair.frame_b {
-                return Err(CoreError::PairFrames { frame_a: pair.frame_a, frame_b: pair.frame_b, frames });
+                return Err(CoreError::PairFrames {
+                    frame_a: pair.frame_a,
+                    frame_b: pair.frame_b,
+                    frames,
+                });
             }
             for (row, (a, b)) in pair.matches.iter().enumerate() {
                 if !size.contains(*a) || !size.contains(*b) {
@@ -212,7 +219,10 @@ pub struct Aabb {
 }
 
 impl Aabb {
-    pub const EMPTY: Aabb = Aabb { min: [f32::INFINITY; 3], max: [f32::NEG_INFINITY; 3] };
+    pub const EMPTY: Aabb = Aabb {
+        min: [f32::INFINITY; 3],
+        max: [f32::NEG_INFINITY; 3],
+    };
 
     pub fn is_empty(&self) -> bool {
         self.min[0] > self.max[0]
@@ -262,7 +272,9 @@ impl Aabb {
     pub fn box_min_distance_squared(&self, other: &Aabb) -> f32 {
         let mut d = 0.0;
         for k in 0..3 {
-            let e = (self.min[k] - other.max[k]).max(0.0).max(other.min[k] - self.max[k]);
+            let e = (self.min[k] - other.max[k])
+                .max(0.0)
+                .max(other.min[k] - self.max[k]);
             d += e * e;
         }
         d

@@ -28,7 +28,11 @@ pub enum IntraStrategy {
 }
 
 impl IntraStrategy {
-    pub const ALL: [IntraStrategy; 3] = [IntraStrategy::Emst, IntraStrategy::Delaunay, IntraStrategy::Exhaustive];
+    pub const ALL: [IntraStrategy; 3] = [
+        IntraStrategy::Emst,
+        IntraStrategy::Delaunay,
+        IntraStrategy::Exhaustive,
+    ];
 
     pub fn name(&self) -> &'static str {
         match self {
@@ -72,10 +76,9 @@ impl std::fmt::Display for IntraStrategy {
 impl FromStr for IntraStrategy {
     type Err = String;
     fn from_str(s: &str) -> Result<Self, Self::Err> {
-        Self::ALL
-            .into_iter()
-            .find(|k| k.name() == s)
-            .ok_or_else(|| format!("unknown intra-frame strategy {s:?} (expected emst, delaunay or exhaustive)"))
+        Self::ALL.into_iter().find(|k| k.name() == s).ok_or_else(|| {
+            format!("unknown intra-frame strategy {s:?} (expected emst, delaunay or exhaustive)")
+        })
     }
 }
 
@@ -94,7 +97,12 @@ pub struct BuildOptions {
 
 impl Default for BuildOptions {
     fn default() -> Self {
-        Self { intra: IntraStrategy::Emst, subsample: 10, merge: false, min_confidence: None }
+        Self {
+            intra: IntraStrategy::Emst,
+            subsample: 10,
+            merge: false,
+            min_confidence: None,
+        }
     }
 }
 
@@ -127,7 +135,13 @@ impl CsrGraph {
             offsets[i + 1] += offsets[i];
         }
         let mut cursor: Vec<u32> = offsets[..node_count].to_vec();
-        let mut arcs = vec![Arc { target: 0, weight: 0.0 }; edges.len() * 2];
+        let mut arcs = vec![
+            Arc {
+                target: 0,
+                weight: 0.0
+            };
+            edges.len() * 2
+        ];
         for &(a, b, weight) in edges.iter() {
             for (from, target) in [(a, b), (b, a)] {
                 arcs[cursor[from as usize] as usize] = Arc { target, weight };
@@ -180,8 +194,11 @@ impl CsrGraph {
 
     /// Every undirected edge once, as `(a, b, w)` with `a < b`, ascending.
     pub fn undirected_edges(&self) -> impl Iterator<Item = (u32, u32, f32)> + '_ {
-        (0..self.node_count() as u32)
-            .flat_map(move |a| self.neighbours(a).filter(move |&(b, _)| a < b).map(move |(b, w)| (a, b, w)))
+        (0..self.node_count() as u32).flat_map(move |a| {
+            self.neighbours(a)
+                .filter(move |&(b, _)| a < b)
+                .map(move |(b, w)| (a, b, w))
+        })
     }
 }
 
@@ -228,7 +245,10 @@ impl PixelMap {
     }
 
     /// Builds the map and reports how long each stage took.
-    pub fn build_timed(run: &TeachRun, options: &BuildOptions) -> Result<(PixelMap, BuildTimings), CoreError> {
+    pub fn build_timed(
+        run: &TeachRun,
+        options: &BuildOptions,
+    ) -> Result<(PixelMap, BuildTimings), CoreError> {
         run.validate()?;
         if options.subsample == 0 {
             return Err(CoreError::ZeroSubsample);
@@ -370,7 +390,10 @@ impl PixelMap {
             return 0;
         }
         let frame_of = self.member_frames();
-        self.graph.undirected_edges().filter(|&(a, b, _)| frame_of[a as usize] != frame_of[b as usize]).count()
+        self.graph
+            .undirected_edges()
+            .filter(|&(a, b, _)| frame_of[a as usize] != frame_of[b as usize])
+            .count()
     }
 
     fn member_frames(&self) -> Vec<u32> {
@@ -415,7 +438,10 @@ impl PixelMap {
 
     /// The members of one frame (an empty range for an unknown frame).
     pub fn frame_members(&self, frame: u32) -> std::ops::Range<usize> {
-        match (self.frame_offsets.get(frame as usize), self.frame_offsets.get(frame as usize + 1)) {
+        match (
+            self.frame_offsets.get(frame as usize),
+            self.frame_offsets.get(frame as usize + 1),
+        ) {
             (Some(&s), Some(&e)) => s as usize..e as usize,
             _ => 0..0,
         }
@@ -434,7 +460,11 @@ impl PixelMap {
     /// Graph node of a member.
     #[inline]
     pub fn member_node(&self, member: usize) -> u32 {
-        if self.member_node.is_empty() { member as u32 } else { self.member_node[member] }
+        if self.member_node.is_empty() {
+            member as u32
+        } else {
+            self.member_node[member]
+        }
     }
 
     /// Total members (frame appearances of nodes).
@@ -486,7 +516,10 @@ mod tests {
     #[test]
     fn nodes_edges_and_strategies() {
         let scene = synthetic_teach_run(&SceneSpec::small(8));
-        let opts = |intra| BuildOptions { intra, ..BuildOptions::default() };
+        let opts = |intra| BuildOptions {
+            intra,
+            ..BuildOptions::default()
+        };
         let emst = PixelMap::build(&scene.run, &opts(IntraStrategy::Emst)).unwrap();
         let full = PixelMap::build(&scene.run, &opts(IntraStrategy::Exhaustive)).unwrap();
         let delaunay = PixelMap::build(&scene.run, &opts(IntraStrategy::Delaunay)).unwrap();
@@ -511,13 +544,19 @@ mod tests {
             }
         }
         // Deterministic.
-        assert_eq!(emst, PixelMap::build(&scene.run, &opts(IntraStrategy::Emst)).unwrap());
+        assert_eq!(
+            emst,
+            PixelMap::build(&scene.run, &opts(IntraStrategy::Emst)).unwrap()
+        );
     }
 
     #[test]
     fn subsampling_keeps_every_nth_row_and_drops_invalid_points() {
         let mut scene = synthetic_teach_run(&SceneSpec::small(4));
-        let all = BuildOptions { subsample: 1, ..BuildOptions::default() };
+        let all = BuildOptions {
+            subsample: 1,
+            ..BuildOptions::default()
+        };
         let tenth = BuildOptions::default();
         let dense = PixelMap::build(&scene.run, &all).unwrap();
         let sparse = PixelMap::build(&scene.run, &tenth).unwrap();
@@ -539,13 +578,30 @@ mod tests {
     fn bad_runs_are_refused() {
         let scene = synthetic_teach_run(&SceneSpec::small(3));
         let mut run = scene.run.clone();
-        run.pairs[0].matches.push((crate::Pixel::new(64, 0), crate::Pixel::new(0, 0)));
-        assert!(matches!(PixelMap::build(&run, &BuildOptions::default()), Err(CoreError::MatchOutOfImage { .. })));
+        run.pairs[0]
+            .matches
+            .push((crate::Pixel::new(64, 0), crate::Pixel::new(0, 0)));
+        assert!(matches!(
+            PixelMap::build(&run, &BuildOptions::default()),
+            Err(CoreError::MatchOutOfImage { .. })
+        ));
         let mut run = scene.run.clone();
         run.pairs[0].frame_b = 7;
-        assert!(matches!(PixelMap::build(&run, &BuildOptions::default()), Err(CoreError::PairFrames { .. })));
-        let zero = BuildOptions { subsample: 0, ..BuildOptions::default() };
-        assert!(matches!(PixelMap::build(&scene.run, &zero), Err(CoreError::ZeroSubsample)));
-        assert!(matches!(PixelMap::build(&TeachRun::default(), &BuildOptions::default()), Err(CoreError::NoFrames)));
+        assert!(matches!(
+            PixelMap::build(&run, &BuildOptions::default()),
+            Err(CoreError::PairFrames { .. })
+        ));
+        let zero = BuildOptions {
+            subsample: 0,
+            ..BuildOptions::default()
+        };
+        assert!(matches!(
+            PixelMap::build(&scene.run, &zero),
+            Err(CoreError::ZeroSubsample)
+        ));
+        assert!(matches!(
+            PixelMap::build(&TeachRun::default(), &BuildOptions::default()),
+            Err(CoreError::NoFrames)
+        ));
     }
 }

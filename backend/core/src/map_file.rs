@@ -112,13 +112,19 @@ impl PixelMap {
     /// Writes the map file atomically (temporary file in the same folder, fsync, rename).
     pub fn save(&self, path: &Path, source: &str) -> Result<u64, CoreError> {
         let bytes = self.to_bytes(source);
-        write_atomic(path, &bytes).map_err(|source| CoreError::Io { path: path.to_path_buf(), source })?;
+        write_atomic(path, &bytes).map_err(|source| CoreError::Io {
+            path: path.to_path_buf(),
+            source,
+        })?;
         Ok(bytes.len() as u64)
     }
 
     /// Reads a map file; returns the map and its source label.
     pub fn load(path: &Path) -> Result<(PixelMap, String), CoreError> {
-        let bytes = std::fs::read(path).map_err(|source| CoreError::Io { path: path.to_path_buf(), source })?;
+        let bytes = std::fs::read(path).map_err(|source| CoreError::Io {
+            path: path.to_path_buf(),
+            source,
+        })?;
         Self::from_bytes(&bytes, path)
     }
 
@@ -142,10 +148,17 @@ impl PixelMap {
                 expected: HEADER_LEN as u64,
             });
         }
-        let mut header = Reader { bytes: &bytes[..HEADER_LEN], at: 8 };
+        let mut header = Reader {
+            bytes: &bytes[..HEADER_LEN],
+            at: 8,
+        };
         let version = header.u32();
         if version != MAP_FILE_VERSION {
-            return Err(CoreError::MapVersion { path: path_buf(), found: version, supported: MAP_FILE_VERSION });
+            return Err(CoreError::MapVersion {
+                path: path_buf(),
+                found: version,
+                supported: MAP_FILE_VERSION,
+            });
         }
         let flags = header.u32();
         let width = header.u32();
@@ -165,18 +178,32 @@ impl PixelMap {
         let stored_crc = header.u32();
         let expected_len = HEADER_LEN as u64 + payload_len;
         if (bytes.len() as u64) < expected_len {
-            return Err(CoreError::MapTruncated { path: path_buf(), found: bytes.len() as u64, expected: expected_len });
+            return Err(CoreError::MapTruncated {
+                path: path_buf(),
+                found: bytes.len() as u64,
+                expected: expected_len,
+            });
         }
-        let invalid = |reason: String| CoreError::MapInvalid { path: path_buf(), reason };
+        let invalid = |reason: String| CoreError::MapInvalid {
+            path: path_buf(),
+            reason,
+        };
         if bytes.len() as u64 > expected_len {
-            return Err(invalid(format!("{} bytes after the payload", bytes.len() as u64 - expected_len)));
+            return Err(invalid(format!(
+                "{} bytes after the payload",
+                bytes.len() as u64 - expected_len
+            )));
         }
         let mut crc = crc32fast::Hasher::new();
         crc.update(&bytes[..CRC_AT]);
         crc.update(&bytes[HEADER_LEN..]);
         let found_crc = crc.finalize();
         if found_crc != stored_crc {
-            return Err(CoreError::MapChecksum { path: path_buf(), found: found_crc, expected: stored_crc });
+            return Err(CoreError::MapChecksum {
+                path: path_buf(),
+                found: found_crc,
+                expected: stored_crc,
+            });
         }
         let merged = flags & 1 == 1;
         if flags & !1 != 0 {
@@ -191,16 +218,23 @@ impl PixelMap {
             + 4 * (nodes as u64 + 1)
             + 8 * edges as u64;
         if wanted != payload_len {
-            return Err(invalid(format!("payload is {payload_len} bytes but its counts need {wanted}")));
+            return Err(invalid(format!(
+                "payload is {payload_len} bytes but its counts need {wanted}"
+            )));
         }
         if !merged && nodes != members {
-            return Err(invalid(format!("{nodes} nodes but {members} members in an unmerged map")));
+            return Err(invalid(format!(
+                "{nodes} nodes but {members} members in an unmerged map"
+            )));
         }
         let size = ImageSize::new(width, height);
         if width == 0 || height == 0 {
             return Err(invalid("zero image size".into()));
         }
-        let mut r = Reader { bytes: &bytes[HEADER_LEN..], at: 0 };
+        let mut r = Reader {
+            bytes: &bytes[HEADER_LEN..],
+            at: 0,
+        };
         let source = String::from_utf8(r.take(source_len).to_vec())
             .map_err(|_| invalid("source label is not UTF-8".into()))?;
         let frame_offsets = r.u32s(frames + 1);
@@ -221,7 +255,9 @@ impl PixelMap {
         for f in 0..frames {
             let px = &member_pixel[frame_offsets[f] as usize..frame_offsets[f + 1] as usize];
             if px.windows(2).any(|w| w[0] >= w[1]) || px.iter().any(|&p| p as u64 >= pixel_count) {
-                return Err(invalid(format!("frame {f}: member pixels not ascending or outside the image")));
+                return Err(invalid(format!(
+                    "frame {f}: member pixels not ascending or outside the image"
+                )));
             }
         }
         if member_node.iter().any(|&n| n as usize >= nodes) {
@@ -279,7 +315,10 @@ impl PixelMap {
 
 impl BuildOptions {
     fn intra_code(&self) -> u8 {
-        IntraStrategy::ALL.iter().position(|s| *s == self.intra).unwrap_or(0) as u8
+        IntraStrategy::ALL
+            .iter()
+            .position(|s| *s == self.intra)
+            .unwrap_or(0) as u8
     }
 }
 
@@ -329,8 +368,14 @@ impl Reader<'_> {
 
 /// Writes `bytes` to `path` so that readers see the old file or the whole new one, never a part.
 pub fn write_atomic(path: &Path, bytes: &[u8]) -> std::io::Result<()> {
-    let dir = path.parent().filter(|p| !p.as_os_str().is_empty()).unwrap_or(Path::new("."));
-    let name = path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+    let dir = path
+        .parent()
+        .filter(|p| !p.as_os_str().is_empty())
+        .unwrap_or(Path::new("."));
+    let name = path
+        .file_name()
+        .map(|n| n.to_string_lossy().into_owned())
+        .unwrap_or_default();
     let tmp: PathBuf = dir.join(format!(".{name}.tmp-{}", std::process::id()));
     let result = (|| {
         let mut f = std::fs::File::create(&tmp)?;
@@ -359,7 +404,12 @@ mod tests {
         let mut out = Vec::new();
         for intra in IntraStrategy::ALL {
             for merge in [false, true] {
-                let opts = BuildOptions { intra, merge, min_confidence: Some(1.5), subsample: 3 };
+                let opts = BuildOptions {
+                    intra,
+                    merge,
+                    min_confidence: Some(1.5),
+                    subsample: 3,
+                };
                 out.push(PixelMap::build(&scene.run, &opts).unwrap());
             }
         }
@@ -393,12 +443,19 @@ mod tests {
         assert_eq!(u32::from_le_bytes(bytes[16..20].try_into().unwrap()), 64);
         assert_eq!(u32::from_le_bytes(bytes[20..24].try_into().unwrap()), 48);
         assert_eq!(u32::from_le_bytes(bytes[24..28].try_into().unwrap()), 6);
-        assert_eq!(u32::from_le_bytes(bytes[32..36].try_into().unwrap()) as usize, map.node_count());
-        assert_eq!(u32::from_le_bytes(bytes[36..40].try_into().unwrap()) as usize, map.edge_count());
+        assert_eq!(
+            u32::from_le_bytes(bytes[32..36].try_into().unwrap()) as usize,
+            map.node_count()
+        );
+        assert_eq!(
+            u32::from_le_bytes(bytes[36..40].try_into().unwrap()) as usize,
+            map.edge_count()
+        );
         let payload = u64::from_le_bytes(bytes[60..68].try_into().unwrap()) as usize;
         assert_eq!(bytes.len(), HEADER_LEN + payload);
         // 4 bytes per frame offset, 16 per member (pixel + point), 4 per node offset, 8 per edge.
-        let expected = 4 * (6 + 1) + 16 * map.member_count() + 4 * (map.node_count() + 1) + 8 * map.edge_count();
+        let expected =
+            4 * (6 + 1) + 16 * map.member_count() + 4 * (map.node_count() + 1) + 8 * map.edge_count();
         assert_eq!(payload, expected);
     }
 
@@ -407,23 +464,47 @@ mod tests {
         let map = &maps()[1];
         let bytes = map.to_bytes("src");
         let path = Path::new("test.mnavmap");
-        for cut in [0, 3, 8, 40, HEADER_LEN - 1, HEADER_LEN, bytes.len() / 2, bytes.len() - 1] {
+        for cut in [
+            0,
+            3,
+            8,
+            40,
+            HEADER_LEN - 1,
+            HEADER_LEN,
+            bytes.len() / 2,
+            bytes.len() - 1,
+        ] {
             let err = PixelMap::from_bytes(&bytes[..cut], path).unwrap_err();
-            assert!(matches!(err, CoreError::MapTruncated { .. }), "cut at {cut}: {err}");
+            assert!(
+                matches!(err, CoreError::MapTruncated { .. }),
+                "cut at {cut}: {err}"
+            );
             assert!(err.to_string().contains("test.mnavmap"));
         }
         let mut extra = bytes.clone();
         extra.push(0);
-        assert!(matches!(PixelMap::from_bytes(&extra, path), Err(CoreError::MapInvalid { .. })));
+        assert!(matches!(
+            PixelMap::from_bytes(&extra, path),
+            Err(CoreError::MapInvalid { .. })
+        ));
         for at in [HEADER_LEN + 1, bytes.len() / 2, bytes.len() - 1, 20, 70] {
             let mut bad = bytes.clone();
             bad[at] ^= 0x40;
             let err = PixelMap::from_bytes(&bad, path).unwrap_err();
-            assert!(matches!(err, CoreError::MapChecksum { .. } | CoreError::MapTruncated { .. }), "flip at {at}: {err}");
+            assert!(
+                matches!(
+                    err,
+                    CoreError::MapChecksum { .. } | CoreError::MapTruncated { .. }
+                ),
+                "flip at {at}: {err}"
+            );
         }
         let mut wrong_magic = bytes.clone();
         wrong_magic[0] = b'X';
-        assert!(matches!(PixelMap::from_bytes(&wrong_magic, path), Err(CoreError::MapMagic { .. })));
+        assert!(matches!(
+            PixelMap::from_bytes(&wrong_magic, path),
+            Err(CoreError::MapMagic { .. })
+        ));
         let mut future = bytes.clone();
         future[8] = 2;
         let err = PixelMap::from_bytes(&future, path).unwrap_err();
@@ -445,5 +526,4 @@ mod tests {
         let err = PixelMap::from_bytes(&bytes, Path::new("x")).unwrap_err();
         assert!(matches!(err, CoreError::MapInvalid { .. }), "{err}");
     }
-
 }

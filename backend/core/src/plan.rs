@@ -42,14 +42,22 @@ impl GoalSources {
     pub fn resolve(map: &PixelMap, goal: &Goal, goal_pointmap: Option<&Pointmap>) -> Result<Self, CoreError> {
         let frames = map.frame_count() as u32;
         if goal.frame >= frames {
-            return Err(CoreError::GoalFrame { frame: goal.frame, frames });
+            return Err(CoreError::GoalFrame {
+                frame: goal.frame,
+                frames,
+            });
         }
         if goal.pixels.is_empty() {
             return Err(CoreError::EmptyGoal);
         }
         let size = map.image_size();
         if let Some(p) = goal.pixels.iter().find(|p| !size.contains(**p)) {
-            return Err(CoreError::GoalPixel { x: p.x, y: p.y, width: size.width, height: size.height });
+            return Err(CoreError::GoalPixel {
+                x: p.x,
+                y: p.y,
+                width: size.width,
+                height: size.height,
+            });
         }
         let region: HashSet<u32> = goal.pixels.iter().map(|&p| size.index(p)).collect();
         let members = map.frame_members(goal.frame);
@@ -61,7 +69,10 @@ impl GoalSources {
         if !nodes.is_empty() {
             nodes.sort_unstable_by_key(|n| n.0);
             nodes.dedup_by_key(|n| n.0);
-            return Ok(Self { nodes, via_centroid: false });
+            return Ok(Self {
+                nodes,
+                via_centroid: false,
+            });
         }
         if members.is_empty() {
             return Err(CoreError::GoalFrameWithoutNodes { frame: goal.frame });
@@ -69,8 +80,13 @@ impl GoalSources {
         let centroid = goal_pointmap
             .and_then(|pm| region_centroid(pm, &region))
             .ok_or(CoreError::GoalWithoutGeometry { frame: goal.frame })?;
-        let nodes = members.map(|m| (map.member_node(m), distance(&centroid, &map.member_point[m]))).collect();
-        Ok(Self { nodes, via_centroid: true })
+        let nodes = members
+            .map(|m| (map.member_node(m), distance(&centroid, &map.member_point[m])))
+            .collect();
+        Ok(Self {
+            nodes,
+            via_centroid: true,
+        })
     }
 }
 
@@ -174,7 +190,9 @@ impl PixelMap {
 
     /// Cost of each member of one frame (its node's cost), aligned with [`PixelMap::frame_points`].
     pub fn frame_member_costs(&self, frame: u32, costs: &NodeCosts) -> Vec<f32> {
-        self.frame_members(frame).map(|m| costs.get(self.member_node(m))).collect()
+        self.frame_members(frame)
+            .map(|m| costs.get(self.member_node(m)))
+            .collect()
     }
 }
 
@@ -212,7 +230,10 @@ mod tests {
         let sources = GoalSources::resolve(&map, &scene.goal, Some(&scene.run.pointmaps[9])).unwrap();
         let fast = dijkstra(map.graph(), &sources.nodes);
         assert_eq!(fast, bellman_ford(map.graph(), &sources.nodes));
-        assert!(fast.reachable_count() > map.node_count() / 2, "most of a connected run is reachable");
+        assert!(
+            fast.reachable_count() > map.node_count() / 2,
+            "most of a connected run is reachable"
+        );
     }
 
     #[test]
@@ -225,18 +246,27 @@ mod tests {
         let pixel = (0..size.pixel_count() as u32)
             .find(|i| !node_pixels.contains(i) && scene.run.pointmaps[5].valid_at(*i).is_some())
             .unwrap();
-        let goal = Goal { frame, pixels: vec![size.pixel(pixel)] };
+        let goal = Goal {
+            frame,
+            pixels: vec![size.pixel(pixel)],
+        };
         let pm = &scene.run.pointmaps[5];
         let sources = GoalSources::resolve(&map, &goal, Some(pm)).unwrap();
         assert!(sources.via_centroid);
         assert_eq!(sources.nodes.len(), map.frame_members(frame).len());
         let c = pm.valid_at(pixel).unwrap();
         for (&(node, cost), p) in sources.nodes.iter().zip(map.frame_points(frame)) {
-            assert_eq!(node as usize, map.frame_members(frame).start + sources.nodes.iter().position(|s| s.0 == node).unwrap());
+            assert_eq!(
+                node as usize,
+                map.frame_members(frame).start + sources.nodes.iter().position(|s| s.0 == node).unwrap()
+            );
             assert_eq!(cost, distance(&c, p));
         }
         // Without the pointmap the centroid cannot be found: a clear error, not a silent empty plan.
-        assert!(matches!(GoalSources::resolve(&map, &goal, None), Err(CoreError::GoalWithoutGeometry { frame: 5 })));
+        assert!(matches!(
+            GoalSources::resolve(&map, &goal, None),
+            Err(CoreError::GoalWithoutGeometry { frame: 5 })
+        ));
     }
 
     #[test]
@@ -245,9 +275,27 @@ mod tests {
         let map = PixelMap::build(&scene.run, &BuildOptions::default()).unwrap();
         let px = |x, y| crate::geometry::Pixel::new(x, y);
         let cases = [
-            (Goal { frame: 9, pixels: vec![px(1, 1)] }, "not in the map"),
-            (Goal { frame: 0, pixels: vec![] }, "empty"),
-            (Goal { frame: 0, pixels: vec![px(64, 0)] }, "outside"),
+            (
+                Goal {
+                    frame: 9,
+                    pixels: vec![px(1, 1)],
+                },
+                "not in the map",
+            ),
+            (
+                Goal {
+                    frame: 0,
+                    pixels: vec![],
+                },
+                "empty",
+            ),
+            (
+                Goal {
+                    frame: 0,
+                    pixels: vec![px(64, 0)],
+                },
+                "outside",
+            ),
         ];
         for (goal, text) in cases {
             let err = map.plan(&goal, None).unwrap_err().to_string();

@@ -143,7 +143,11 @@ pub fn loop_pose(s: f32) -> FloorPose {
     ];
     for (sx, sz, heading, len) in segments {
         if s <= len {
-            return FloorPose { x: sx + heading.cos() * s, z: sz + heading.sin() * s, heading };
+            return FloorPose {
+                x: sx + heading.cos() * s,
+                z: sz + heading.sin() * s,
+                heading,
+            };
         }
         s -= len;
         if s <= arc {
@@ -153,11 +157,19 @@ pub fn loop_pose(s: f32) -> FloorPose {
             let (cx, cz) = (end_x - heading.sin() * r, end_z + heading.cos() * r);
             let turned = s / r;
             let a = heading - std::f32::consts::FRAC_PI_2 + turned;
-            return FloorPose { x: cx + r * a.cos(), z: cz + r * a.sin(), heading: heading + turned };
+            return FloorPose {
+                x: cx + r * a.cos(),
+                z: cz + r * a.sin(),
+                heading: heading + turned,
+            };
         }
         s -= arc;
     }
-    FloorPose { x: x0 + r, z: z0, heading: 0.0 }
+    FloorPose {
+        x: x0 + r,
+        z: z0,
+        heading: 0.0,
+    }
 }
 
 /// Exact pointmap seen from a pose.
@@ -206,8 +218,13 @@ fn wall_hit(x: f32, z: f32, dir: (f32, f32)) -> f32 {
     }
     for &px in &PILLARS_X {
         for &pz in &PILLARS_Z {
-            if let Some(t) = slab_entry(x, z, dir, (px - PILLAR_HALF, pz - PILLAR_HALF), (px + PILLAR_HALF, pz + PILLAR_HALF))
-                && t < best
+            if let Some(t) = slab_entry(
+                x,
+                z,
+                dir,
+                (px - PILLAR_HALF, pz - PILLAR_HALF),
+                (px + PILLAR_HALF, pz + PILLAR_HALF),
+            ) && t < best
             {
                 best = t;
             }
@@ -237,7 +254,11 @@ fn slab_entry(x: f32, z: f32, dir: (f32, f32), lo: (f32, f32), hi: (f32, f32)) -
 fn to_world(spec: &SceneSpec, pose: &FloorPose, p: &Point3) -> Point3 {
     let (fx, fz) = pose.forward();
     let (rx, rz) = pose.right();
-    [pose.x + p[0] * rx + p[2] * fx, spec.camera_height - p[1], pose.z + p[0] * rz + p[2] * fz]
+    [
+        pose.x + p[0] * rx + p[2] * fx,
+        spec.camera_height - p[1],
+        pose.z + p[0] * rz + p[2] * fz,
+    ]
 }
 
 fn to_camera(spec: &SceneSpec, pose: &FloorPose, w: &Point3) -> Point3 {
@@ -274,16 +295,27 @@ fn subset<T: Clone>(items: &[T], n: usize, rng: &mut SplitMix64) -> Vec<T> {
 
 /// Generates the teach run.
 pub fn synthetic_teach_run(spec: &SceneSpec) -> SyntheticScene {
-    let poses: Vec<FloorPose> = (0..spec.frames).map(|t| loop_pose(t as f32 * spec.step)).collect();
+    let poses: Vec<FloorPose> = (0..spec.frames)
+        .map(|t| loop_pose(t as f32 * spec.step))
+        .collect();
     let pointmaps: Vec<Pointmap> = poses.iter().map(|p| render_pointmap(spec, p)).collect();
     let mut rng = SplitMix64::new(spec.seed);
     let stride = grid_stride_for(spec);
     let mut pairs = Vec::new();
     for a in 0..spec.frames {
         for b in a + 1..(a + 1 + spec.window).min(spec.frames) {
-            let all = project_matches(spec, (&pointmaps[a], &poses[a]), (&pointmaps[b], &poses[b]), stride);
+            let all = project_matches(
+                spec,
+                (&pointmaps[a], &poses[a]),
+                (&pointmaps[b], &poses[b]),
+                stride,
+            );
             let matches = subset(&all, spec.matches_per_pair, &mut rng);
-            pairs.push(PairMatches { frame_a: a as u32, frame_b: b as u32, matches });
+            pairs.push(PairMatches {
+                frame_a: a as u32,
+                frame_b: b as u32,
+                matches,
+            });
         }
     }
     let (w, h) = (spec.size.width, spec.size.height);
@@ -291,10 +323,17 @@ pub fn synthetic_teach_run(spec: &SceneSpec) -> SyntheticScene {
     let goal_pixels = (h / 2 - half..h / 2 + half)
         .flat_map(|y| (w / 2 - half..w / 2 + half).map(move |x| Pixel::new(x, y)))
         .collect();
-    let goal = Goal { frame: spec.frames.saturating_sub(1) as u32, pixels: goal_pixels };
+    let goal = Goal {
+        frame: spec.frames.saturating_sub(1) as u32,
+        pixels: goal_pixels,
+    };
     SyntheticScene {
         spec: spec.clone(),
-        run: TeachRun { pointmaps, confidences: Vec::new(), pairs },
+        run: TeachRun {
+            pointmaps,
+            confidences: Vec::new(),
+            pairs,
+        },
         poses,
         goal,
     }
@@ -321,13 +360,20 @@ pub fn synthetic_query(
 ) -> Query {
     let base = scene.poses[near.min(scene.poses.len().saturating_sub(1))];
     let (rx, rz) = base.right();
-    let pose = FloorPose { x: base.x + rx * lateral, z: base.z + rz * lateral, heading: base.heading + turn };
+    let pose = FloorPose {
+        x: base.x + rx * lateral,
+        z: base.z + rz * lateral,
+        heading: base.heading + turn,
+    };
     let mut query_spec = scene.spec.clone();
     query_spec.size = size;
     // Keep the same field of view at another resolution.
     let pointmap = render_pointmap(&query_spec, &pose);
     let mut rng = SplitMix64::new(scene.spec.seed ^ 0x5155_4552_59);
-    let stride = grid_stride_for(&SceneSpec { matches_per_pair: matches_per_reference, ..query_spec.clone() });
+    let stride = grid_stride_for(&SceneSpec {
+        matches_per_pair: matches_per_reference,
+        ..query_spec.clone()
+    });
     let lo = near.saturating_sub(radius);
     let hi = (near + radius).min(scene.poses.len().saturating_sub(1));
     let references = (lo..=hi)
@@ -339,7 +385,10 @@ pub fn synthetic_query(
                 (&scene.run.pointmaps[r], &scene.poses[r]),
                 stride,
             );
-            ReferenceMatches { frame: r as u32, matches: subset(&all, matches_per_reference, &mut rng) }
+            ReferenceMatches {
+                frame: r as u32,
+                matches: subset(&all, matches_per_reference, &mut rng),
+            }
         })
         .collect();
     Query { pointmap, references }
@@ -360,7 +409,9 @@ fn project_matches_between(
     let mut out = Vec::new();
     for v in (offset..a.0.height()).step_by(grid_stride as usize) {
         for u in (offset..a.0.width()).step_by(grid_stride as usize) {
-            let Some(p) = a.0.get(Pixel::new(u, v)) else { continue };
+            let Some(p) = a.0.get(Pixel::new(u, v)) else {
+                continue;
+            };
             let q = to_camera(spec_b, b.1, &to_world(spec_a, a.1, &p));
             if q[2] < 0.05 {
                 continue;

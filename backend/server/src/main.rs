@@ -1,1 +1,155 @@
-fn main() {}
+//! `mast3r-nav`: the MASt3R-Nav command line (map pipeline, benchmarks; the server comes next).
+
+use std::path::PathBuf;
+
+use anyhow::Result;
+use clap::{Args, Parser, Subcommand};
+use mnav_core::IntraStrategy;
+
+mod bench;
+mod map_cmd;
+mod output;
+
+/// Visual navigation on a pixel-relative 3D map (MASt3R-Nav).
+#[derive(Debug, Parser)]
+#[command(name = "mast3r-nav", version, about, long_about = None, arg_required_else_help = false)]
+struct Cli {
+    /// Log filter (tracing `EnvFilter` syntax), e.g. `info` or `mnav_core=debug`.
+    #[arg(long, global = true, env = "MNAV_LOG", default_value = "warn")]
+    log: String,
+    #[command(subcommand)]
+    command: Option<Command>,
+}
+
+#[derive(Debug, Subcommand)]
+enum Command {
+    /// Build, plan on and cost queries against pixel-relative maps.
+    #[command(subcommand)]
+    Map(MapCommand),
+    /// Benchmarks on synthetic scenes at the paper's scales (release builds only give real numbers).
+    #[command(subcommand)]
+    Bench(BenchCommand),
+}
+
+#[derive(Debug, Subcommand)]
+enum MapCommand {
+    /// Build a map from a teach bundle (see FORMATS.md) and write the map file.
+    Build(BuildArgs),
+    /// Cost to the goal for every node; optionally every frame's dense costmap.
+    Plan(PlanArgs),
+    /// The dense WayPixel costmap of a query image (Eqs. 3-5).
+    Costmap(CostmapArgs),
+    /// Print what a map file holds.
+    Inspect(InspectArgs),
+}
+
+#[derive(Debug, Args)]
+struct BuildArgs {
+    /// Teach bundle folder (meta.json, pointmaps/, matches/, ...).
+    bundle: PathBuf,
+    /// Map file to write.
+    #[arg(long)]
+    out: PathBuf,
+    /// Intra-frame connectivity: emst, delaunay or exhaustive.
+    #[arg(long, default_value = "emst")]
+    intra: IntraStrategy,
+    /// Keep every N-th correspondence of each pair.
+    #[arg(long, default_value_t = 10)]
+    subsample: usize,
+    /// Merge nodes joined by zero-cost correspondences.
+    #[arg(long)]
+    merge: bool,
+    /// Drop correspondences whose pixels have a confidence below this (needs conf/ in the bundle).
+    #[arg(long)]
+    min_confidence: Option<f32>,
+    /// Print one JSON line with counts and stage timings as the last line.
+    #[arg(long)]
+    json: bool,
+}
+
+#[derive(Debug, Args)]
+struct PlanArgs {
+    /// Map file.
+    map: PathBuf,
+    /// Goal file {"frame": t, "pixels": [[x, y], ...]}; default: the bundle's goal.json.
+    #[arg(long)]
+    goal: Option<PathBuf>,
+    /// Teach bundle the map was built from; default: the path recorded in the map.
+    #[arg(long)]
+    bundle: Option<PathBuf>,
+    /// Write node costs as float32 (nodes,) .npy.
+    #[arg(long)]
+    out: Option<PathBuf>,
+    /// Write every frame's dense costmap as float32 (H, W) .npy files into this folder.
+    #[arg(long)]
+    frame_costmaps: Option<PathBuf>,
+    #[arg(long)]
+    json: bool,
+}
+
+#[derive(Debug, Args)]
+struct CostmapArgs {
+    /// Map file.
+    map: PathBuf,
+    /// Query folder (query/pointmap.npy, query/matches/RRRRRR.npy), or the folder that holds query/.
+    #[arg(long)]
+    query: PathBuf,
+    /// Output costmap, float32 (H, W) .npy (metres; inf where unreachable or invalid).
+    #[arg(long)]
+    out: PathBuf,
+    /// Goal file; default: the bundle's goal.json.
+    #[arg(long)]
+    goal: Option<PathBuf>,
+    /// Teach bundle the map was built from; default: the path recorded in the map.
+    #[arg(long)]
+    bundle: Option<PathBuf>,
+    #[arg(long)]
+    json: bool,
+}
+
+#[derive(Debug, Args)]
+struct InspectArgs {
+    map: PathBuf,
+    #[arg(long)]
+    json: bool,
+}
+
+#[derive(Debug, Subcommand)]
+enum BenchCommand {
+    /// Map build, Dijkstra, dense costmaps and map size at the paper's scales (Tables II and III).
+    Map(bench::BenchMapArgs),
+}
+
+fn main() -> std::process::ExitCode {
+    let cli = Cli::parse();
+    let filter = tracing_subscriber::EnvFilter::try_new(&cli.log)
+        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("warn"));
+    tracing_subscriber::fmt()
+        .with_env_filter(filter)
+        .with_writer(std::io::stderr)
+        .init();
+    match run(cli) {
+        Ok(()) => std::process::ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("error: {e:#}");
+            std::process::ExitCode::FAILURE
+        }
+    }
+}
+
+fn run(cli: Cli) -> Result<()> {
+    match cli.command {
+        None => {
+            // Until the navigation server lands, the bare command explains itself.
+            use clap::CommandFactory;
+            Cli::command().print_help()?;
+            println!();
+            Ok(())
+        }
+        Some(Command::Map(MapCommand::Build(a))) => map_cmd::build(a),
+        Some(Command::Map(MapCommand::Plan(a))) => map_cmd::plan(a),
+        Some(Command::Map(MapCommand::Costmap(a))) => map_cmd::costmap(a),
+        Some(Command::Map(MapCommand::Inspect(a))) => map_cmd::inspect(a),
+        Some(Command::Bench(BenchCommand::Map(a))) => bench::map(a),
+    }
+}

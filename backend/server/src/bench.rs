@@ -1,0 +1,313 @@
+//! `mast3r-nav bench map`: the map pipeline on synthetic scenes at the paper's scales.
+//!
+//! Table III's three scene sizes (178 / 417 / 639 frames, about 125 nodes per frame), Table II's
+//! 24k-node comparison of intra-frame strategies, and the dense WayPixel costmap at 320×240 and
+//! 512×384. Each timed stage runs `--repeats` times and the median is reported; the dense costmap is
+//! also checked against the brute-force loop so the speed is never bought with a wrong answer.
+
+use std::time::Instant;
+
+use anyhow::{Result, ensure};
+use clap::Args;
+use mnav_core::costmap::{CostSources, dense_costmap_brute_force, min_plus_distance_at};
+use mnav_core::synthetic::{SceneSpec, SyntheticScene, synthetic_query, synthetic_teach_run};
+use mnav_core::{BuildOptions, ImageSize, IntraStrategy, Pixel, PixelMap, Point3, dense_costmap};
+use serde_json::{Value, json};
+
+use crate::output::print_json_line;
+
+#[derive(Debug, Args)]
+pub struct BenchMapArgs {
+    /// Runs per timed stage (the median is reported).
+    #[arg(long, default_value_t = 5)]
+    repeats: usize,
+    /// Small scenes only (a smoke test of the benchmark itself, not the paper's scales).
+    #[arg(long)]
+    quick: bool,
+    /// Print one JSON line with every figure as the last line.
+    #[arg(long)]
+    json: bool,
+}
+
+/// Correspondences per pair that give about 125 nodes per frame after ×10 subsampling (Table III).
+const TABLE3_MATCHES_PER_PAIR: usize = 208;
+/// Table II: 62 frames of about 390 nodes each, 24k nodes in all.
+const TABLE2_FRAMES: usize = 62;
+const TABLE2_MATCHES_PER_PAIR: usize = 670;
+
+fn median_seconds(repeats: usize, mut f: impl FnMut()) -> f64 {
+    let mut times: Vec<f64> = (0..repeats.max(1))
+        .map(|_| {
+            let clock = Instant::now();
+            f();
+            clock.elapsed().as_secs_f64()
+        })
+        .collect();
+    times.sort_by(f64::total_cmp);
+    times[times.len() / 2]
+}
+
+fn scene(frames: usize, matches_per_pair: usize, quick: bool) -> SyntheticScene {
+    let mut spec = SceneSpec::paper_scale(frames);
+    spec.matches_per_pair = matches_per_pair;
+    if quick {
+        spec.size = ImageSize::new(160, 120);
+    }
+    synthetic_teach_run(&spec)
+}
+
+fn map_figures(scene: &SyntheticScene, options: &BuildOptions, repeats: usize) -> Result<Value> {
+    let mut stage_runs: Vec<[f64; 4]> = Vec::new();
+    let mut built = None;
+    let build_seconds = median_seconds(repeats, || {
+        if let Ok((map, t)) = PixelMap::build_timed(&scene.run, options) {
+            stage_runs.push([t.nodes, t.intra, t.merge, t.csr]);
+            built = Some(map);
+        }
+    });
+    let Some(map) = built else {
+        anyhow::bail!("building the synthetic map failed");
+    };
+    let stage = |k: usize| {
+        let mut v: Vec<f64> = stage_runs.iter().map(|s| s[k]).collect();
+        v.sort_by(f64::total_cmp);
+        v[v.len() / 2]
+    };
+    let goal_pm = &scene.run.pointmaps[scene.goal.frame as usize];
+    let sources = mnav_core::GoalSources::resolve(&map, &scene.goal, Some(goal_pm))?;
+    let mut reachable = 0;
+    let dijkstra_seconds = median_seconds(repeats, || {
+        reachable = mnav_core::plan::dijkstra(map.graph(), &sources.nodes).reachable_count();
+    });
+    let bytes = map.to_bytes("").len();
+    let elements = map.node_count() + map.edge_count();
+    Ok(json!({
+        "frames": map.frame_count(),
+        "nodes": map.node_count(),
+        "intra_edges": map.stats().intra_edges,
+        "inter_edges": map.stats().inter_edges,
+        "reachable_nodes": reachable,
+        "build_seconds": build_seconds,
+        "stage_seconds": {"nodes": stage(0), "intra": stage(1), "merge": stage(2), "csr": stage(3)},
+        "dijkstra_seconds": dijkstra_seconds,
+        "bytes": bytes,
+        "bytes_per_node_plus_edge": bytes as f64 / elements.max(1) as f64,
+    }))
+}
+
+/// Dense costmap of a query of `size` with about `matched` matched pixels costed through the map.
+fn costmap_figures(
+    scene: &SyntheticScene,
+    map: &PixelMap,
+    costs: &mnav_core::NodeCosts,
+    size: ImageSize,
+    matched: usize,
+    repeats: usize,
+) -> Result<Value> {
+    let near = scene.poses.len() / 2;
+    let query = synthetic_query(scene, near, 0.15, 0.1, size, 0, matched);
+    let reference = &query.references[0];
+    let map_pixels: Vec<Pixel> = reference.matches.iter().map(|m| m.1).collect();
+    let bridged = map.bridging_costs(
+        reference.frame,
+        &scene.run.pointmaps[reference.frame as usize],
+        &map_pixels,
+        costs,
+    );
+    let (points, source_costs): (Vec<Point3>, Vec<f32>) = reference
+        .matches
+        .iter()
+        .zip(&bridged)
+        .filter_map(|(m, &c)| query.pointmap.get(m.0).map(|p| (p, c)))
+        .unzip();
+    let sources = CostSources::new(&points, &source_costs);
+    ensure!(!sources.is_empty(), "the synthetic query has no costed matches");
+    let mut fast = None;
+    let seconds = median_seconds(repeats, || fast = Some(dense_costmap(&query.pointmap, &sources)));
+    let clock = Instant::now();
+    let slow = dense_costmap_brute_force(&query.pointmap, &sources);
+    let brute_seconds = clock.elapsed().as_secs_f64();
+    let fast = fast.ok_or_else(|| anyhow::anyhow!("no costmap computed"))?;
+    let max_abs_diff = fast
+        .costs
+        .iter()
+        .zip(&slow.costs)
+        .map(|(a, b)| if a == b { 0.0 } else { (a - b).abs() })
+        .fold(0.0f32, f32::max);
+    ensure!(
+        max_abs_diff == 0.0,
+        "dense costmap differs from brute force by {max_abs_diff}"
+    );
+    // The bridging step (Eq. 3) for the same pixels, for completeness.
+    let frame_sources = map.frame_sources(reference.frame, costs);
+    let bridge_seconds = median_seconds(repeats, || {
+        min_plus_distance_at(
+            &scene.run.pointmaps[reference.frame as usize],
+            &map_pixels,
+            &frame_sources,
+        );
+    });
+    Ok(json!({
+        "width": size.width,
+        "height": size.height,
+        "matched_pixels": sources.len(),
+        "seconds": seconds,
+        "brute_force_seconds": brute_seconds,
+        "speedup": brute_seconds / seconds,
+        "max_abs_diff": max_abs_diff,
+        "bridging_seconds": bridge_seconds,
+    }))
+}
+
+pub fn map(args: BenchMapArgs) -> Result<()> {
+    if cfg!(debug_assertions) {
+        tracing::warn!("debug build: timings are not representative; use --release");
+    }
+    let repeats = args.repeats;
+    let table3_frames: &[usize] = if args.quick { &[24, 48] } else { &[178, 417, 639] };
+    let mut table3 = Vec::new();
+    let mut largest: Option<(SyntheticScene, PixelMap)> = None;
+    for &frames in table3_frames {
+        let scene = scene(frames, TABLE3_MATCHES_PER_PAIR, args.quick);
+        let plain = map_figures(&scene, &BuildOptions::default(), repeats)?;
+        let merged = map_figures(
+            &scene,
+            &BuildOptions {
+                merge: true,
+                ..BuildOptions::default()
+            },
+            repeats,
+        )?;
+        let map = PixelMap::build(&scene.run, &BuildOptions::default())?;
+        let costs = map.plan(&scene.goal, Some(&scene.run.pointmaps[scene.goal.frame as usize]))?;
+        let clock = Instant::now();
+        for f in 0..map.frame_count() as u32 {
+            map.frame_costmap(f, &scene.run.pointmaps[f as usize], &costs);
+        }
+        let frame_costmaps_seconds = clock.elapsed().as_secs_f64();
+        table3.push(
+            json!({"emst": plain, "emst_merged": merged, "frame_costmaps_seconds": frame_costmaps_seconds}),
+        );
+        largest = Some((scene, map));
+    }
+
+    let table2_scene = scene(
+        if args.quick { 12 } else { TABLE2_FRAMES },
+        TABLE2_MATCHES_PER_PAIR,
+        args.quick,
+    );
+    let mut table2 = serde_json::Map::new();
+    for intra in IntraStrategy::ALL {
+        let figures = map_figures(
+            &table2_scene,
+            &BuildOptions {
+                intra,
+                ..BuildOptions::default()
+            },
+            repeats,
+        )?;
+        table2.insert(intra.name().to_string(), figures);
+    }
+    drop(table2_scene);
+
+    let Some((scene, map)) = largest else {
+        anyhow::bail!("no Table III scene was generated");
+    };
+    let costs = map.plan(&scene.goal, Some(&scene.run.pointmaps[scene.goal.frame as usize]))?;
+    let mut dense = Vec::new();
+    for (w, h, m) in [(320, 240, 2000), (512, 384, 2000), (512, 384, 5000)] {
+        dense.push(costmap_figures(
+            &scene,
+            &map,
+            &costs,
+            ImageSize::new(w, h),
+            m,
+            repeats,
+        )?);
+    }
+
+    let report = json!({
+        "bench": "map",
+        "quick": args.quick,
+        "repeats": repeats,
+        "table3": table3,
+        "table2": table2,
+        "dense_costmap": dense,
+    });
+    print_tables(&report);
+    if args.json {
+        print_json_line(&report)?;
+    }
+    Ok(())
+}
+
+fn print_tables(report: &Value) {
+    let ms = |v: &Value| v.as_f64().map(|s| format!("{:.2}", s * 1e3)).unwrap_or_default();
+    println!(
+        "Table III scales (EMST, subsample 10; times in ms, median of {})",
+        report["repeats"]
+    );
+    println!(
+        "{:>7} {:>8} {:>8} {:>8} {:>9} {:>9} {:>9} {:>10} {:>12} {:>11}",
+        "frames",
+        "nodes",
+        "edges",
+        "build",
+        "dijkstra",
+        "merged",
+        "dijk(m)",
+        "bytes",
+        "bytes/(n+e)",
+        "frame-cmaps"
+    );
+    for row in report["table3"].as_array().into_iter().flatten() {
+        let (p, m) = (&row["emst"], &row["emst_merged"]);
+        let edges = p["intra_edges"].as_u64().unwrap_or(0) + p["inter_edges"].as_u64().unwrap_or(0);
+        println!(
+            "{:>7} {:>8} {:>8} {:>8} {:>9} {:>9} {:>9} {:>10} {:>12.2} {:>11}",
+            p["frames"],
+            p["nodes"],
+            edges,
+            ms(&p["build_seconds"]),
+            ms(&p["dijkstra_seconds"]),
+            m["nodes"],
+            ms(&m["dijkstra_seconds"]),
+            p["bytes"],
+            p["bytes_per_node_plus_edge"].as_f64().unwrap_or(0.0),
+            ms(&row["frame_costmaps_seconds"]),
+        );
+    }
+    println!("\nTable II strategies (times in ms)");
+    println!(
+        "{:>11} {:>8} {:>12} {:>8} {:>8} {:>9} {:>10}",
+        "strategy", "nodes", "intra edges", "build", "intra", "dijkstra", "bytes"
+    );
+    for (name, f) in report["table2"].as_object().into_iter().flatten() {
+        println!(
+            "{:>11} {:>8} {:>12} {:>8} {:>8} {:>9} {:>10}",
+            name,
+            f["nodes"],
+            f["intra_edges"],
+            ms(&f["build_seconds"]),
+            ms(&f["stage_seconds"]["intra"]),
+            ms(&f["dijkstra_seconds"]),
+            f["bytes"]
+        );
+    }
+    println!("\nDense WayPixel costmap (Eq. 5; times in ms)");
+    println!(
+        "{:>9} {:>8} {:>8} {:>12} {:>9} {:>9}",
+        "size", "matched", "dense", "brute force", "speedup", "bridging"
+    );
+    for d in report["dense_costmap"].as_array().into_iter().flatten() {
+        println!(
+            "{:>9} {:>8} {:>8} {:>12} {:>9.0} {:>9}",
+            format!("{}x{}", d["width"], d["height"]),
+            d["matched_pixels"],
+            ms(&d["seconds"]),
+            ms(&d["brute_force_seconds"]),
+            d["speedup"].as_f64().unwrap_or(0.0),
+            ms(&d["bridging_seconds"]),
+        );
+    }
+}

@@ -7,6 +7,10 @@ fn main() {
     let scene = synthetic_teach_run(&spec);
     let map = PixelMap::build(&scene.run, &BuildOptions::default()).unwrap();
     let costs = map.plan(&scene.goal, Some(&scene.run.pointmaps[638])).unwrap();
+    let runs = std::env::args()
+        .nth(1)
+        .and_then(|a| a.parse().ok())
+        .unwrap_or(20usize);
     for near in [100usize, 300, 500] {
         let query = synthetic_query(&scene, near, 0.15, 0.1, ImageSize::new(320, 240), 0, 2000);
         let r = &query.references[0];
@@ -18,54 +22,17 @@ fn main() {
             .zip(&bridged)
             .filter_map(|(m, &c)| query.pointmap.get(m.0).map(|p| (p, c)))
             .unzip();
-        // dominance count
-        let n = points.len();
-        let mut dominated = 0;
-        for j in 0..n {
-            if (0..n).any(|i| {
-                i != j && cs[i] + geometry::distance(&points[i], &points[j]) < cs[j] * (1.0 - 1e-5) - 1e-6
-            }) {
-                dominated += 1;
-            }
-        }
         let sources = CostSources::new(&points, &cs);
+        let d = dense_costmap(&query.pointmap, &sources);
         let t = std::time::Instant::now();
-        let mut d = dense_costmap(&query.pointmap, &sources);
-        for _ in 0..20 {
-            d = dense_costmap(&query.pointmap, &sources);
-        }
-        let mut hist = [0usize; 5];
-        let deltas = [0.001f32, 0.01, 0.05, 0.1, 0.3];
-        let mut npx = 0;
-        for (i, u) in query.pointmap.points().iter().enumerate().step_by(100000) {
-            if d.costs[i].is_infinite() {
-                continue;
-            }
-            npx += 1;
-            let best = d.costs[i];
-            for (k, del) in deltas.iter().enumerate() {
-                hist[k] += points
-                    .iter()
-                    .zip(&cs)
-                    .filter(|(m, c)| geometry::distance(u, m) + **c <= best + del)
-                    .count();
-            }
+        for _ in 0..runs {
+            std::hint::black_box(dense_costmap(&query.pointmap, &sources));
         }
         println!(
-            "near-tie counts per pixel for deltas {:?}: {:?}",
-            deltas,
-            hist.iter().map(|h| *h as f64 / npx as f64).collect::<Vec<_>>()
-        );
-        println!(
-            "near {near} sources {} dominated {dominated} cost range {:?} dense {:.3} ms (per run) finite {}",
+            "near {near} sources {} dense {:.3} ms per run, finite {}",
             sources.len(),
-            cs.iter()
-                .cloned()
-                .fold((f32::INFINITY, 0.0f32), |a, c| (a.0.min(c), a.1.max(c))),
-            t.elapsed().as_secs_f64() * 1e3 / 21.0,
+            t.elapsed().as_secs_f64() * 1e3 / runs.max(1) as f64,
             d.costs.iter().filter(|c| c.is_finite()).count()
         );
     }
 }
-#[allow(dead_code)]
-fn ties() {}

@@ -2,11 +2,12 @@
 //!
 //! All three are one operation: for query points `u` and sources `m` with known costs `c_m`,
 //! `cost(u) = min_m (‖u − m‖ + c_m)`. [`MinPlusDistance`] computes it exactly and fast: queries are
-//! bucketed by 2×2 image tiles; a quadtree recursion over rectangles of tiles keeps, for each rectangle,
+//! bucketed by 4×4 image tiles; a quadtree recursion over rectangles of tiles keeps, for each rectangle,
 //! only the sources that can beat the best source at the centre of the rectangle's 3D box somewhere
 //! in it (see [`prune`] for the bound). Leaves evaluate the survivors with
 //! the very expression the brute-force loop uses, so results are bit-identical to it.
 
+use crate::emst::lane_minimum;
 use crate::geometry::{Aabb, ImageSize, Pixel, Point3, Pointmap, distance};
 use crate::graph::PixelMap;
 use crate::plan::NodeCosts;
@@ -29,9 +30,9 @@ impl WayPixelCostmap {
     }
 }
 
-const TILE: u32 = 2;
+const TILE: u32 = 4;
 /// Stop splitting a rectangle once this few sources survive: evaluating them directly is cheaper.
-const DIRECT_SOURCES: usize = 4;
+const DIRECT_SOURCES: usize = 16;
 
 /// Sources of known cost, stored as structure of arrays for the inner loops.
 #[derive(Debug, Clone, Default)]
@@ -135,7 +136,7 @@ impl<'a> MinPlusDistance<'a> {
         levels[0].y.clone_from(&self.sources.y);
         levels[0].z.clone_from(&self.sources.z);
         levels[0].c.clone_from(&self.sources.c);
-        let mut distances = Vec::new();
+        let mut scratch = PruneScratch::default();
         self.recurse(
             0,
             self.tiles_x,
@@ -143,7 +144,7 @@ impl<'a> MinPlusDistance<'a> {
             self.tiles_y,
             0,
             &mut levels,
-            &mut distances,
+            &mut scratch,
             out,
         );
     }
@@ -159,7 +160,7 @@ impl<'a> MinPlusDistance<'a> {
         y1: u32,
         depth: usize,
         levels: &mut Vec<Candidates>,
-        distances: &mut Vec<f32>,
+        scratch: &mut PruneScratch,
         out: &mut [f32],
     ) {
         let mut bbox = Aabb::EMPTY;
@@ -176,7 +177,7 @@ impl<'a> MinPlusDistance<'a> {
         }
         let (parents, children) = levels.split_at_mut(depth + 1);
         let survivors = &mut children[0];
-        prune(&parents[depth], &bbox, survivors, distances);
+        prune(&parents[depth], &bbox, survivors, scratch);
         let single_tile = x1 - x0 == 1 && y1 - y0 == 1;
         if single_tile || survivors.len() <= DIRECT_SOURCES {
             for ty in y0..y1 {
@@ -194,7 +195,7 @@ impl<'a> MinPlusDistance<'a> {
         for (ya, yb) in [(y0, ym), (ym, y1)] {
             for (xa, xb) in [(x0, xm), (xm, x1)] {
                 if xa < xb && ya < yb {
-                    self.recurse(xa, xb, ya, yb, depth + 1, levels, distances, out);
+                    self.recurse(xa, xb, ya, yb, depth + 1, levels, scratch, out);
                 }
             }
         }
@@ -222,11 +223,11 @@ impl Candidates {
         self.c.clear();
     }
 
-    fn push(&mut self, x: f32, y: f32, z: f32, c: f32) {
-        self.x.push(x);
-        self.y.push(y);
-        self.z.push(z);
-        self.c.push(c);
+    fn resize(&mut self, n: usize) {
+        self.x.resize(n, 0.0);
+        self.y.resize(n, 0.0);
+        self.z.resize(n, 0.0);
+        self.c.resize(n, 0.0);
     }
 
     /// `min_m (‖p − m‖ + c_m)`, with the same expression as the brute-force loop.
@@ -254,7 +255,7 @@ impl Candidates {
 /// vector turns by at most `2r/d`), and never more than 2. Sources in nearly the same direction as
 /// `k` — the many near-ties that a distance-like cost field produces — get a small `G` and are
 /// dropped unless they nearly tie at `c`; a plain box bound (slack ≈ 2r for every source) cannot.
-fn prune(parent: &Candidates, bbox: &Aabb, out: &mut Candidates, distances: &mut Vec<f32>) {
+fn prune(parent: &Candidates, bbox: &Aabb, out: &mut Candidates, scratch: &mut PruneScratch) {
     out.clear();
     let n = parent.len();
     if n == 0 {
@@ -267,21 +268,22 @@ fn prune(parent: &Candidates, bbox: &Aabb, out: &mut Candidates, distances: &mut
     ];
     let r = bbox.max_distance_squared(&c).sqrt();
     let (xs, ys, zs, cs) = (&parent.x[..n], &parent.y[..n], &parent.z[..n], &parent.c[..n]);
-    distances.clear();
-    distances.extend((0..n).map(|i| {
-        let (dx, dy, dz) = (c[0] - xs[i], c[1] - ys[i], c[2] - zs[i]);
-        (dx * dx + dy * dy + dz * dz).sqrt()
-    }));
-    let mut best = (f32::INFINITY, 0usize);
+    // Each pass is a straight loop over equal-length slices so that it vectorises.
+    scratch.distances.resize(n, 0.0);
+    scratch.values.resize(n, 0.0);
+    scratch.keep.resize(n, 0);
+    let distances = &mut scratch.distances[..n];
+    let values = &mut scratch.values[..n];
     for i in 0..n {
-        let v = distances[i] + cs[i];
-        if v < best.0 {
-            best = (v, i);
-        }
+        let (dx, dy, dz) = (c[0] - xs[i], c[1] - ys[i], c[2] - zs[i]);
+        let d = (dx * dx + dy * dy + dz * dz).sqrt();
+        distances[i] = d;
+        values[i] = d + cs[i];
     }
-    let (vk, k) = best;
+    let vk = lane_minimum(values);
+    let k = values.iter().position(|&v| v == vk).unwrap_or(0);
     let dk = distances[k];
-    let inv_dk = if dk > 0.0 { 1.0 / dk } else { 0.0 };
+    let inv_dk = 1.0 / dk.max(1e-30);
     let unit_k = [
         (c[0] - xs[k]) * inv_dk,
         (c[1] - ys[k]) * inv_dk,
@@ -290,30 +292,43 @@ fn prune(parent: &Candidates, bbox: &Aabb, out: &mut Candidates, distances: &mut
     // Bounds and final values round differently; the margins keep every test conservative.
     let margin = (vk.abs() + r) * 1e-5 + 1e-6;
     let two_r = 2.0 * r;
-    let k_term = if dk > two_r { two_r / dk } else { 2.0 };
+    let k_term = if dk > two_r { two_r * inv_dk } else { 2.0 };
     let cap = two_r * (1.0 + 1e-4) + 1e-6;
+    let keep = &mut scratch.keep[..n];
     for i in 0..n {
         let d = distances[i];
-        let slack = d + cs[i] - vk - margin;
-        let keep = if slack <= 0.0 {
-            true
-        } else if slack > cap {
-            false // beaten everywhere even at the largest gradient, 2
-        } else if d <= two_r {
-            true
-        } else {
-            let inv = 1.0 / d;
-            let u = [(c[0] - xs[i]) * inv, (c[1] - ys[i]) * inv, (c[2] - zs[i]) * inv];
-            let (ex, ey, ez) = (u[0] - unit_k[0], u[1] - unit_k[1], u[2] - unit_k[2]);
-            let turn = (ex * ex + ey * ey + ez * ez).sqrt();
-            let gradient = (turn + two_r * inv + k_term).min(2.0);
-            // Unit vectors carry rounding of their own: widen by a relative hair.
-            slack <= r * gradient * (1.0 + 1e-4) + 1e-6
-        };
-        if keep {
-            out.push(xs[i], ys[i], zs[i], cs[i]);
-        }
+        let slack = values[i] - vk - margin;
+        let inv = 1.0 / d.max(1e-30);
+        let ex = (c[0] - xs[i]) * inv - unit_k[0];
+        let ey = (c[1] - ys[i]) * inv - unit_k[1];
+        let ez = (c[2] - zs[i]) * inv - unit_k[2];
+        let turn = (ex * ex + ey * ey + ez * ez).sqrt();
+        let g = turn + two_r * inv + k_term;
+        let gradient = if g < 2.0 { g } else { 2.0 };
+        // Unit vectors carry rounding of their own: the bound is widened by a relative hair.
+        let within_gradient = slack <= r * gradient * (1.0 + 1e-4) + 1e-6;
+        // `d <= 2r`: the gradient may reach its cap of 2, so only the cap decides.
+        let kept = slack <= 0.0 || (slack <= cap && (d <= two_r || within_gradient));
+        keep[i] = u8::from(kept);
     }
+    out.resize(n);
+    let mut w = 0usize;
+    for i in 0..n {
+        out.x[w] = xs[i];
+        out.y[w] = ys[i];
+        out.z[w] = zs[i];
+        out.c[w] = cs[i];
+        w += keep[i] as usize;
+    }
+    out.resize(w);
+}
+
+/// Reused buffers of [`prune`].
+#[derive(Debug, Default)]
+struct PruneScratch {
+    distances: Vec<f32>,
+    values: Vec<f32>,
+    keep: Vec<u8>,
 }
 
 /// The dense WayPixel costmap (Eq. 5) of one image: every valid pixel gets

@@ -40,6 +40,7 @@ const INF: u32 = u32::MAX;
 const NO_CELL: u32 = u32::MAX;
 /// Largest input accepted (cell ids and conflict stamps must fit in `u32`).
 const MAX_POINTS: usize = 1 << 28;
+const _: () = assert!(MAX_POINTS < 1 << 29, "insertion stamps must fit in 29 bits");
 /// BRIO: the first round holds at most this many points.
 const FIRST_ROUND: usize = 32;
 /// Most bits per axis of the Hilbert key.
@@ -81,34 +82,38 @@ pub fn delaunay_edges(points: &[Point3]) -> Vec<(u32, u32)> {
     sorted_unique(pairs, points.len())
 }
 
-/// Sorts undirected edges over `n` vertices as `(low, high)` and drops repeats: two stable counting
-/// sorts (by high end, then by low end), then a pass over equal neighbours.
-fn sorted_unique(mut pairs: Vec<(u32, u32)>, n: usize) -> Vec<(u32, u32)> {
-    for e in &mut pairs {
-        if e.0 > e.1 {
-            *e = (e.1, e.0);
-        }
-    }
-    let by_high = counting_sort(&pairs, n, |e| e.1);
-    let mut sorted = counting_sort(&by_high, n, |e| e.0);
-    sorted.dedup();
-    sorted
-}
-
-/// Stable counting sort of `items` by `key(item) < n`.
-fn counting_sort(items: &[(u32, u32)], n: usize, key: impl Fn(&(u32, u32)) -> u32) -> Vec<(u32, u32)> {
+/// Sorts undirected edges over `n` vertices as `(low, high)` and drops repeats: a counting sort on
+/// the low end, then per bucket a marker pass that keeps first occurrences and a small sort.
+fn sorted_unique(pairs: Vec<(u32, u32)>, n: usize) -> Vec<(u32, u32)> {
     let mut start = vec![0u32; n + 1];
-    for e in items {
-        start[key(e) as usize + 1] += 1;
+    for &(a, b) in &pairs {
+        start[a.min(b) as usize + 1] += 1;
     }
     for i in 0..n {
         start[i + 1] += start[i];
     }
-    let mut out = vec![(0u32, 0u32); items.len()];
-    for e in items {
-        let slot = &mut start[key(e) as usize];
-        out[*slot as usize] = *e;
+    let mut fill = start.clone();
+    let mut highs = vec![0u32; pairs.len()];
+    for &(a, b) in &pairs {
+        let slot = &mut fill[a.min(b) as usize];
+        highs[*slot as usize] = a.max(b);
         *slot += 1;
+    }
+    drop(pairs);
+    let mut seen = vec![u32::MAX; n];
+    let mut out = Vec::with_capacity(highs.len() / 2 + 1);
+    for lo in 0..n {
+        let bucket = &mut highs[start[lo] as usize..start[lo + 1] as usize];
+        let mut kept = 0;
+        for x in 0..bucket.len() {
+            let hi = bucket[x];
+            bucket[kept] = hi;
+            kept += usize::from(seen[hi as usize] != lo as u32);
+            seen[hi as usize] = lo as u32;
+        }
+        let unique = &mut bucket[..kept];
+        unique.sort_unstable();
+        out.extend(unique.iter().map(|&hi| (lo as u32, hi)));
     }
     out
 }
@@ -303,7 +308,11 @@ fn insertion_order(coords: &[[f64; 3]]) -> Vec<u32> {
     // key and a point id pack into one u64.
     let bits = ((usize::BITS - m.leading_zeros()).div_ceil(3) + 4).clamp(4, HILBERT_BITS);
     let cells = f64::from((1u32 << bits) - 1);
-    let scale = if extent > 0.0 && extent.is_finite() { cells / extent } else { 0.0 };
+    let scale = if extent > 0.0 && extent.is_finite() {
+        cells / extent
+    } else {
+        0.0
+    };
     let mut keyed: Vec<u64> = coords
         .iter()
         .enumerate()
@@ -493,15 +502,14 @@ struct Rel {
     stamp: u32,
 }
 
-/// A slot of the face-matching hash table used by [`Triangulation::insert`]; empty unless `stamp`
-/// is the current insertion's.
+/// A slot of the face-matching hash table used by [`Triangulation::fill_cavity`]: `tag` is
+/// `stamp << 3 | paired << 2 | face`, and the slot is empty unless `stamp` is the current
+/// insertion's.
 #[derive(Clone, Copy, Default)]
 struct LinkSlot {
     key: u64,
-    stamp: u32,
     cell: u32,
-    face: u8,
-    paired: bool,
+    tag: u32,
 }
 
 /// A tetrahedralisation of the 3-sphere (points plus the vertex at infinity).
@@ -663,8 +671,7 @@ impl Triangulation {
 
     /// Is the point being inserted strictly inside the (perturbed) circumsphere of finite cell `c`?
     #[inline]
-    fn finite_conflict_cur(&mut self, c: u32) -> bool {
-        let v = self.cells[c as usize].v;
+    fn finite_conflict_cur(&mut self, v: [u32; 4]) -> bool {
         if v.contains(&INF) {
             return false;
         }
@@ -757,16 +764,16 @@ impl Triangulation {
     /// infinite: strictly outside its hull face, or on its plane and in conflict with the finite
     /// cell behind it)?
     #[inline]
-    fn in_conflict(&mut self, c: u32) -> bool {
-        let cell = self.cells[c as usize];
+    fn in_conflict(&mut self, cell: Cell) -> bool {
         match cell.v.iter().position(|&x| x == INF) {
-            None => self.finite_conflict_cur(c),
+            None => self.finite_conflict_cur(cell.v),
             Some(k) => {
                 let o = self.orient_cur(cell.v, k);
                 if o != 0.0 {
                     o > 0.0
                 } else {
-                    self.finite_conflict_cur(cell.n[k])
+                    let behind = self.cells[cell.n[k] as usize].v;
+                    self.finite_conflict_cur(behind)
                 }
             }
         }
@@ -803,23 +810,26 @@ impl Triangulation {
             return c;
         }
         for c in 0..self.cells.len() as u32 {
-            if self.alive[c as usize] && self.in_conflict(c) {
+            if self.alive[c as usize] && self.in_conflict(self.cells[c as usize]) {
                 return c;
             }
         }
         NO_CELL
     }
 
-    fn alloc(&mut self, cell: Cell) -> u32 {
+    /// A slot for `cell`: a freed one, or a new one (`None` once cell ids would overflow).
+    fn alloc(&mut self, cell: Cell) -> Option<u32> {
         if let Some(c) = self.free.pop() {
             self.cells[c as usize] = cell;
             self.alive[c as usize] = true;
-            c
-        } else {
+            Some(c)
+        } else if self.cells.len() < NO_CELL as usize {
             self.cells.push(cell);
             self.alive.push(true);
             self.mark.push(0);
-            (self.cells.len() - 1) as u32
+            Some((self.cells.len() - 1) as u32)
+        } else {
+            None
         }
     }
 
@@ -846,14 +856,15 @@ impl Triangulation {
         conflict.push(start);
         let mut ok = true;
         while let Some(c) = stack.pop() {
-            for i in 0..4 {
-                let nb = self.cells[c as usize].n[i];
+            let around = self.cells[c as usize].n;
+            for (i, &nb) in around.iter().enumerate() {
                 let mk = self.mark[nb as usize];
                 if mk == inside {
                     continue;
                 }
+                let cell = self.cells[nb as usize];
                 if mk != outside {
-                    if self.in_conflict(nb) {
+                    if self.in_conflict(cell) {
                         self.mark[nb as usize] = inside;
                         stack.push(nb);
                         conflict.push(nb);
@@ -861,7 +872,7 @@ impl Triangulation {
                     }
                     self.mark[nb as usize] = outside;
                 }
-                match self.cells[nb as usize].n.iter().position(|&x| x == c) {
+                match cell.n.iter().position(|&x| x == c) {
                     Some(k) => boundary.push(BoundaryFace {
                         cell: c,
                         outside: nb,
@@ -900,12 +911,14 @@ impl Triangulation {
         let mask = links.len() - 1;
         let shift = 64 - links.len().trailing_zeros();
         let mut open = 0usize;
-        let mut ok = true;
+        let mut bad = false;
         for f in boundary {
             let (i, fi) = (f.i as usize, f.i);
             let v = replaced(self.cells[f.cell as usize].v, i, p);
             let n = replaced([NO_CELL; 4], i, f.outside);
-            let id = self.alloc(Cell { v, n });
+            let Some(id) = self.alloc(Cell { v, n }) else {
+                return false;
+            };
             self.cells[f.outside as usize].n[f.k as usize] = id;
             self.last = id;
             for j in 0..4u8 {
@@ -919,24 +932,22 @@ impl Triangulation {
                 let mut h = (key.wrapping_mul(0x9E37_79B9_7F4A_7C15) >> shift) as usize;
                 loop {
                     let slot = &mut links[h];
-                    if slot.stamp != self.stamp {
+                    if slot.tag >> 3 != self.stamp {
                         *slot = LinkSlot {
                             key,
-                            stamp: self.stamp,
                             cell: id,
-                            face: j,
-                            paired: false,
+                            tag: (self.stamp << 3) | u32::from(j),
                         };
                         open += 1;
                         break;
                     }
                     if slot.key == key {
-                        if slot.paired {
-                            ok = false;
+                        if slot.tag & 4 != 0 {
+                            bad = true;
                         } else {
-                            slot.paired = true;
+                            slot.tag |= 4;
                             open -= 1;
-                            let (other, face) = (slot.cell, slot.face);
+                            let (other, face) = (slot.cell, slot.tag & 3);
                             self.cells[id as usize].n[j as usize] = other;
                             self.cells[other as usize].n[face as usize] = id;
                         }
@@ -946,30 +957,57 @@ impl Triangulation {
                 }
             }
         }
-        ok && open == 0
+        !bad && open == 0
     }
 
     /// Appends the edges (in input numbering) between vertices `< real`, with few repeats: the cells
     /// around an edge form a cycle, and only the cells whose id is below both cycle neighbours' emit
     /// it (at least one does: the smallest).
     fn edge_pairs(&self, real: u32, orig: &[u32], out: &mut Vec<(u32, u32)>) {
-        const PAIRS: [(usize, usize); 6] = [(0, 1), (0, 2), (0, 3), (1, 2), (1, 3), (2, 3)];
         out.reserve(self.cells.len() * 2);
         for (c, (cell, &alive)) in self.cells.iter().zip(&self.alive).enumerate() {
             if !alive {
                 continue;
             }
             let c = c as u32;
-            for (x, y) in PAIRS {
-                let (a, b) = (cell.v[x], cell.v[y]);
-                let (z, w) = OTHER_TWO[x][y];
-                if a < real && b < real && c < cell.n[z] && c < cell.n[w] {
-                    out.push((orig[a as usize], orig[b as usize]));
-                }
+            let (v, n) = (cell.v, cell.n);
+            let mut index = 0;
+            for x in 0..4 {
+                index |= (usize::from(v[x] < real) << x) | (usize::from(c < n[x]) << (x + 4));
+            }
+            let mut emit = EDGE_EMIT[index];
+            while emit != 0 {
+                let (x, y) = EDGE_PAIRS[emit.trailing_zeros() as usize];
+                out.push((orig[v[x] as usize], orig[v[y] as usize]));
+                emit &= emit - 1;
             }
         }
     }
 }
+
+/// The six edges of a cell, as position pairs.
+const EDGE_PAIRS: [(usize, usize); 6] = [(0, 1), (0, 2), (0, 3), (1, 2), (1, 3), (2, 3)];
+
+/// `EDGE_EMIT[real | below << 4]`, where bit x of `real` says vertex x is a real point and bit x of
+/// `below` that the cell's id is below that of its neighbour x: bit e is set iff edge
+/// `EDGE_PAIRS[e]` joins two real points and the cell is below both neighbours around it.
+const EDGE_EMIT: [u8; 256] = {
+    let mut table = [0u8; 256];
+    let mut index = 0;
+    while index < 256 {
+        let mut e = 0;
+        while e < 6 {
+            let (x, y) = EDGE_PAIRS[e];
+            let (z, w) = OTHER_TWO[x][y];
+            let real = (index >> x) & (index >> y) & 1;
+            let below = (index >> (z + 4)) & (index >> (w + 4)) & 1;
+            table[index] |= ((real & below) << e) as u8;
+            e += 1;
+        }
+        index += 1;
+    }
+    table
+};
 
 /// `v` with entry `i` replaced by `x` (built in registers: a store to one lane followed by a
 /// whole-array load would stall store forwarding).

@@ -66,7 +66,7 @@ fn prim_dense(points: &[Point3]) -> Vec<(u32, u32)> {
 }
 
 /// Minimum of non-NaN values with eight independent accumulators (vectorises without fast-math).
-fn lane_minimum(values: &[f32]) -> f32 {
+pub(crate) fn lane_minimum(values: &[f32]) -> f32 {
     let mut lanes = [f32::INFINITY; 8];
     let chunks = values.chunks_exact(8);
     let rest = chunks.remainder();

@@ -369,7 +369,7 @@ pub fn synthetic_query(
     query_spec.size = size;
     // Keep the same field of view at another resolution.
     let pointmap = render_pointmap(&query_spec, &pose);
-    let mut rng = SplitMix64::new(scene.spec.seed ^ 0x5155_4552_59);
+    let mut rng = SplitMix64::new(scene.spec.seed ^ 0x0051_5545_5259);
     let stride = grid_stride_for(&SceneSpec {
         matches_per_pair: matches_per_reference,
         ..query_spec.clone()

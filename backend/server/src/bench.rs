@@ -243,6 +243,8 @@ pub fn map(args: BenchMapArgs) -> Result<()> {
 
 fn print_tables(report: &Value) {
     let ms = |v: &Value| v.as_f64().map(|s| format!("{:.2}", s * 1e3)).unwrap_or_default();
+    // serde_json's Display ignores width, so cells go through strings.
+    let n = |v: &Value| v.to_string();
     println!(
         "Table III scales (EMST, subsample 10; times in ms, median of {})",
         report["repeats"]
@@ -265,14 +267,14 @@ fn print_tables(report: &Value) {
         let edges = p["intra_edges"].as_u64().unwrap_or(0) + p["inter_edges"].as_u64().unwrap_or(0);
         println!(
             "{:>7} {:>8} {:>8} {:>8} {:>9} {:>9} {:>9} {:>10} {:>12.2} {:>11}",
-            p["frames"],
-            p["nodes"],
+            n(&p["frames"]),
+            n(&p["nodes"]),
             edges,
             ms(&p["build_seconds"]),
             ms(&p["dijkstra_seconds"]),
-            m["nodes"],
+            n(&m["nodes"]),
             ms(&m["dijkstra_seconds"]),
-            p["bytes"],
+            n(&p["bytes"]),
             p["bytes_per_node_plus_edge"].as_f64().unwrap_or(0.0),
             ms(&row["frame_costmaps_seconds"]),
         );
@@ -286,12 +288,12 @@ fn print_tables(report: &Value) {
         println!(
             "{:>11} {:>8} {:>12} {:>8} {:>8} {:>9} {:>10}",
             name,
-            f["nodes"],
-            f["intra_edges"],
+            n(&f["nodes"]),
+            n(&f["intra_edges"]),
             ms(&f["build_seconds"]),
             ms(&f["stage_seconds"]["intra"]),
             ms(&f["dijkstra_seconds"]),
-            f["bytes"]
+            n(&f["bytes"])
         );
     }
     println!("\nDense WayPixel costmap (Eq. 5; times in ms)");
@@ -303,7 +305,7 @@ fn print_tables(report: &Value) {
         println!(
             "{:>9} {:>8} {:>8} {:>12} {:>9.0} {:>9}",
             format!("{}x{}", d["width"], d["height"]),
-            d["matched_pixels"],
+            n(&d["matched_pixels"]),
             ms(&d["seconds"]),
             ms(&d["brute_force_seconds"]),
             d["speedup"].as_f64().unwrap_or(0.0),

@@ -10,12 +10,19 @@ use mnav_core::{BuildOptions, ImageSize, IntraStrategy, PixelMap, Pointmap};
 use mnav_protocol::{CostmapReport, MapBuildReport, PlanReport};
 
 fn mast3r_nav(args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_mast3r-nav")).args(args).output().expect("run mast3r-nav")
+    Command::new(env!("CARGO_BIN_EXE_mast3r-nav"))
+        .args(args)
+        .output()
+        .expect("run mast3r-nav")
 }
 
 fn ok(args: &[&str]) -> String {
     let out = mast3r_nav(args);
-    assert!(out.status.success(), "{args:?} failed: {}", String::from_utf8_lossy(&out.stderr));
+    assert!(
+        out.status.success(),
+        "{args:?} failed: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
     String::from_utf8(out.stdout).unwrap()
 }
 
@@ -79,7 +86,10 @@ fn build_plan_and_costmap_agree_with_the_library() {
     assert_eq!(bits(&written.data), bits(&costs.0));
     let frame3 = read_npy::<f32>(&frame_dir.join("000003.npy")).unwrap();
     assert_eq!(frame3.shape, vec![48, 64]);
-    assert_eq!(bits(&frame3.data), bits(&expected.frame_costmap(3, &scene.run.pointmaps[3], &costs).costs));
+    assert_eq!(
+        bits(&frame3.data),
+        bits(&expected.frame_costmap(3, &scene.run.pointmaps[3], &costs).costs)
+    );
 
     let query = synthetic_query(&scene, 6, 0.1, 0.05, ImageSize::new(64, 48), 2, 150);
     let query_dir = tmp.path().join("q");
@@ -95,7 +105,11 @@ fn build_plan_and_costmap_agree_with_the_library() {
         out.to_str().unwrap(),
         "--json",
     ]));
-    let refs: Vec<&Pointmap> = query.references.iter().map(|r| &scene.run.pointmaps[r.frame as usize]).collect();
+    let refs: Vec<&Pointmap> = query
+        .references
+        .iter()
+        .map(|r| &scene.run.pointmaps[r.frame as usize])
+        .collect();
     let result = expected.query_costmap(&query, &refs, &costs).unwrap();
     assert_eq!(report.reference_frame, result.reference_frame);
     assert_eq!(report.medians.len(), query.references.len());
@@ -116,13 +130,32 @@ fn strategies_and_merging_from_the_command_line() {
         for merge in [false, true] {
             let map = tmp.path().join(format!("{intra}-{merge}.mnavmap"));
             let m = map.to_str().unwrap();
-            let mut args = vec!["map", "build", b, "--out", m, "--json", "--intra", intra.name(), "--subsample", "3"];
+            let mut args = vec![
+                "map",
+                "build",
+                b,
+                "--out",
+                m,
+                "--json",
+                "--intra",
+                intra.name(),
+                "--subsample",
+                "3",
+            ];
             if merge {
                 args.push("--merge");
             }
             let report: MapBuildReport = last_json(&ok(&args));
-            let options = BuildOptions { intra, merge, subsample: 3, min_confidence: None };
-            assert_eq!(report.nodes as usize, PixelMap::build(&scene.run, &options).unwrap().node_count());
+            let options = BuildOptions {
+                intra,
+                merge,
+                subsample: 3,
+                min_confidence: None,
+            };
+            assert_eq!(
+                report.nodes as usize,
+                PixelMap::build(&scene.run, &options).unwrap().node_count()
+            );
             let plan: PlanReport = last_json(&ok(&["map", "plan", m, "--json"]));
             reachable.push((merge, plan));
         }
@@ -131,7 +164,12 @@ fn strategies_and_merging_from_the_command_line() {
     for (_, plan) in &reachable {
         assert_eq!(plan.reachable_nodes, plan.nodes.unwrap());
     }
-    let inspect = ok(&["map", "inspect", tmp.path().join("emst-true.mnavmap").to_str().unwrap(), "--json"]);
+    let inspect = ok(&[
+        "map",
+        "inspect",
+        tmp.path().join("emst-true.mnavmap").to_str().unwrap(),
+        "--json",
+    ]);
     let summary: serde_json::Value = last_json(&inspect);
     assert_eq!(summary["merged"], true);
     assert_eq!(summary["intra"], "emst");

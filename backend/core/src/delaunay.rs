@@ -425,7 +425,7 @@ fn orient_sign(a: &[f64; 3], b: &[f64; 3], c: &[f64; 3], d: &[f64; 3]) -> f64 {
     if det > bound || -det > bound {
         det
     } else {
-        orient3d(c3(a), c3(b), c3(c), c3(d))
+        orient_exact(a, b, c, d)
     }
 }
 
@@ -471,8 +471,22 @@ fn insphere_sign(a: &[f64; 3], b: &[f64; 3], c: &[f64; 3], d: &[f64; 3], e: &[f6
     if det > bound || -det > bound {
         det
     } else {
-        insphere(c3(a), c3(b), c3(c), c3(d), c3(e))
+        insphere_exact(a, b, c, d, e)
     }
+}
+
+/// Shewchuk's exact adaptive `orient3d`, kept out of line: the filters rarely need it.
+#[cold]
+#[inline(never)]
+fn orient_exact(a: &[f64; 3], b: &[f64; 3], c: &[f64; 3], d: &[f64; 3]) -> f64 {
+    orient3d(c3(a), c3(b), c3(c), c3(d))
+}
+
+/// Shewchuk's exact adaptive `insphere`, kept out of line.
+#[cold]
+#[inline(never)]
+fn insphere_exact(a: &[f64; 3], b: &[f64; 3], c: &[f64; 3], d: &[f64; 3], e: &[f64; 3]) -> f64 {
+    insphere(c3(a), c3(b), c3(c), c3(d), c3(e))
 }
 
 /// A face of the conflict region: face `i` of the conflict cell `cell`, with the non-conflict cell
@@ -659,12 +673,7 @@ impl Triangulation {
         let det = if det > bound || -det > bound {
             det
         } else {
-            orient3d(
-                c3(self.pt(x)),
-                c3(self.pt(y)),
-                c3(self.pt(z)),
-                c3(self.pt(self.cur)),
-            )
+            orient_exact(self.pt(x), self.pt(y), self.pt(z), self.pt(self.cur))
         };
         sign * det
     }
@@ -701,12 +710,12 @@ impl Triangulation {
             return false;
         }
         let p = self.cur;
-        let s = insphere(
-            c3(self.pt(v[0])),
-            c3(self.pt(v[1])),
-            c3(self.pt(v[2])),
-            c3(self.pt(v[3])),
-            c3(self.pt(p)),
+        let s = insphere_exact(
+            self.pt(v[0]),
+            self.pt(v[1]),
+            self.pt(v[2]),
+            self.pt(v[3]),
+            self.pt(p),
         );
         if s != 0.0 {
             s > 0.0

@@ -430,14 +430,3 @@ fn project_matches_between(
     }
     out
 }
-
-/// World position (x, z) of the goal region's centre, for tests that check costs against geometry.
-pub fn goal_world_position(scene: &SyntheticScene) -> Option<(f32, f32)> {
-    let frame = scene.goal.frame as usize;
-    let pm = scene.run.pointmaps.get(frame)?;
-    let pose = scene.poses.get(frame)?;
-    let centre = scene.goal.pixels.get(scene.goal.pixels.len() / 2)?;
-    let p = pm.get(*centre)?;
-    let w = to_world(&scene.spec, pose, &p);
-    Some((w[0], w[2]))
-}

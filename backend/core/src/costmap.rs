@@ -2,7 +2,7 @@
 //!
 //! All three are one operation: for query points `u` and sources `m` with known costs `c_m`,
 //! `cost(u) = min_m (‖u − m‖ + c_m)`. [`MinPlusDistance`] computes it exactly and fast: queries are
-//! bucketed by 4×4 image tiles; a quadtree recursion over rectangles of tiles keeps, for each rectangle,
+//! bucketed by 8×8 image tiles; a quadtree recursion over rectangles of tiles keeps, for each rectangle,
 //! only the sources that can beat the best source at the centre of the rectangle's 3D box somewhere
 //! in it (see [`prune`] for the bound). Leaves evaluate the survivors with
 //! the very expression the brute-force loop uses, so results are bit-identical to it.
@@ -30,9 +30,9 @@ impl WayPixelCostmap {
     }
 }
 
-const TILE: u32 = 4;
+const TILE: u32 = 8;
 /// Stop splitting a rectangle once this few sources survive: evaluating them directly is cheaper.
-const DIRECT_SOURCES: usize = 16;
+const DIRECT_SOURCES: usize = 48;
 
 /// Sources of known cost, stored as structure of arrays for the inner loops.
 #[derive(Debug, Clone, Default)]
@@ -81,7 +81,10 @@ pub struct MinPlusDistance<'a> {
     tile_boxes: Vec<Aabb>,
     /// Query items bucketed by tile: `tile_offsets[t]..tile_offsets[t + 1]`.
     tile_offsets: Vec<u32>,
-    item_points: Vec<Point3>,
+    /// Query points, structure of arrays, in tile order.
+    item_x: Vec<f32>,
+    item_y: Vec<f32>,
+    item_z: Vec<f32>,
     item_slots: Vec<u32>,
 }
 
@@ -90,29 +93,32 @@ impl<'a> MinPlusDistance<'a> {
     fn new(
         size: ImageSize,
         sources: &'a CostSources,
-        queries: impl Iterator<Item = (Pixel, Point3, u32)>,
+        queries: impl Iterator<Item = (Pixel, Point3, u32)> + Clone,
     ) -> Self {
         let tiles_x = size.width.div_ceil(TILE).max(1);
         let tiles_y = size.height.div_ceil(TILE).max(1);
         let tile_count = (tiles_x * tiles_y) as usize;
         let tile_of = |p: Pixel| ((p.y / TILE) * tiles_x + p.x / TILE) as usize;
-        let items: Vec<(Pixel, Point3, u32)> = queries.collect();
+        // Two passes over the queries (count per tile, then place) instead of collecting them.
         let mut tile_offsets = vec![0u32; tile_count + 1];
-        for (p, _, _) in &items {
-            tile_offsets[tile_of(*p) + 1] += 1;
+        for (p, _, _) in queries.clone() {
+            tile_offsets[tile_of(p) + 1] += 1;
         }
+        let count = tile_offsets.iter().map(|&c| c as usize).sum::<usize>();
         for t in 0..tile_count {
             tile_offsets[t + 1] += tile_offsets[t];
         }
         let mut cursor = tile_offsets[..tile_count].to_vec();
-        let mut item_points = vec![[0f32; 3]; items.len()];
-        let mut item_slots = vec![0u32; items.len()];
+        let mut item_x = vec![0f32; count];
+        let mut item_y = vec![0f32; count];
+        let mut item_z = vec![0f32; count];
+        let mut item_slots = vec![0u32; count];
         let mut tile_boxes = vec![Aabb::EMPTY; tile_count];
-        for (p, point, slot) in items {
+        for (p, point, slot) in queries {
             let t = tile_of(p);
             let i = cursor[t] as usize;
             cursor[t] += 1;
-            item_points[i] = point;
+            (item_x[i], item_y[i], item_z[i]) = (point[0], point[1], point[2]);
             item_slots[i] = slot;
             tile_boxes[t].grow(&point);
         }
@@ -122,13 +128,15 @@ impl<'a> MinPlusDistance<'a> {
             tiles_y,
             tile_boxes,
             tile_offsets,
-            item_points,
+            item_x,
+            item_y,
+            item_z,
             item_slots,
         }
     }
 
     fn solve(&self, out: &mut [f32]) {
-        if self.sources.is_empty() || self.item_points.is_empty() {
+        if self.sources.is_empty() || self.item_slots.is_empty() {
             return;
         }
         let mut levels = vec![Candidates::default()];
@@ -183,8 +191,18 @@ impl<'a> MinPlusDistance<'a> {
             for ty in y0..y1 {
                 for tx in x0..x1 {
                     let t = (ty * self.tiles_x + tx) as usize;
-                    for i in self.tile_offsets[t] as usize..self.tile_offsets[t + 1] as usize {
-                        out[self.item_slots[i] as usize] = survivors.evaluate(&self.item_points[i]);
+                    let range = self.tile_offsets[t] as usize..self.tile_offsets[t + 1] as usize;
+                    let best = &mut scratch.best;
+                    best.clear();
+                    best.resize(range.len(), f32::INFINITY);
+                    survivors.evaluate_into(
+                        &self.item_x[range.clone()],
+                        &self.item_y[range.clone()],
+                        &self.item_z[range.clone()],
+                        best,
+                    );
+                    for (&slot, &b) in self.item_slots[range].iter().zip(best.iter()) {
+                        out[slot as usize] = b;
                     }
                 }
             }
@@ -230,20 +248,21 @@ impl Candidates {
         self.c.resize(n, 0.0);
     }
 
-    /// `min_m (‖p − m‖ + c_m)`, with the same expression as the brute-force loop.
-    #[inline]
-    fn evaluate(&self, p: &Point3) -> f32 {
-        let n = self.c.len();
-        let (xs, ys, zs, cs) = (&self.x[..n], &self.y[..n], &self.z[..n], &self.c[..n]);
-        let mut best = f32::INFINITY;
-        for k in 0..n {
-            let dx = p[0] - xs[k];
-            let dy = p[1] - ys[k];
-            let dz = p[2] - zs[k];
-            let v = (dx * dx + dy * dy + dz * dz).sqrt() + cs[k];
-            best = if v < best { v } else { best };
+    /// `best[i] = min(best[i], min_m (‖p_i − m‖ + c_m))` for a tile's points, with the same
+    /// expression as the brute-force loop. Points are the inner loop, so it vectorises.
+    fn evaluate_into(&self, px: &[f32], py: &[f32], pz: &[f32], best: &mut [f32]) {
+        let n = best.len();
+        let (px, py, pz) = (&px[..n], &py[..n], &pz[..n]);
+        for k in 0..self.c.len() {
+            let (sx, sy, sz, sc) = (self.x[k], self.y[k], self.z[k], self.c[k]);
+            for i in 0..n {
+                let dx = px[i] - sx;
+                let dy = py[i] - sy;
+                let dz = pz[i] - sz;
+                let v = (dx * dx + dy * dy + dz * dz).sqrt() + sc;
+                best[i] = if v < best[i] { v } else { best[i] };
+            }
         }
-        best
     }
 }
 
@@ -326,6 +345,7 @@ fn prune(parent: &Candidates, bbox: &Aabb, out: &mut Candidates, scratch: &mut P
 /// Reused buffers of [`prune`].
 #[derive(Debug, Default)]
 struct PruneScratch {
+    best: Vec<f32>,
     distances: Vec<f32>,
     values: Vec<f32>,
     keep: Vec<u8>,

@@ -212,6 +212,12 @@ enum Built {
 
 /// Triangulates the distinct points `coords` (see the module documentation for the degenerate cases).
 fn build(coords: &[[f64; 3]]) -> Built {
+    build_with(coords, LOCAL_VERTICES)
+}
+
+/// [`build`], linking cavities of at most `local_limit` boundary vertices by
+/// [`Triangulation::link_local`] (tests lower it to exercise the hashed fallback).
+fn build_with(coords: &[[f64; 3]], local_limit: usize) -> Built {
     let m = coords.len();
     if m < 2 {
         return Built::Nothing;
@@ -254,6 +260,7 @@ fn build(coords: &[[f64; 3]]) -> Built {
     let Some(mut tri) = Triangulation::new(pts, [a, b, c, d], 8 * m + 16) else {
         return Built::Failed;
     };
+    tri.local_limit = local_limit.min(LOCAL_VERTICES) as u64;
     for &p in &order {
         if p != a && p != b && p != c && p != d && !tri.insert(p) {
             return Built::Failed;
@@ -431,7 +438,7 @@ fn orient_sign(a: &[f64; 3], b: &[f64; 3], c: &[f64; 3], d: &[f64; 3]) -> f64 {
 
 /// `insphere(a, b, c, d, e)` up to a positive factor (exact sign: positive iff `e` is strictly
 /// inside the sphere through the positively oriented `a, b, c, d`), filtered like [`orient_sign`].
-#[inline]
+#[cfg(test)]
 fn insphere_sign(a: &[f64; 3], b: &[f64; 3], c: &[f64; 3], d: &[f64; 3], e: &[f64; 3]) -> f64 {
     let (ax, ay, az) = (a[0] - e[0], a[1] - e[1], a[2] - e[2]);
     let (bx, by, bz) = (b[0] - e[0], b[1] - e[1], b[2] - e[2]);
@@ -516,7 +523,7 @@ struct Rel {
     stamp: u32,
 }
 
-/// A slot of the face-matching hash table used by [`Triangulation::fill_cavity`]: `tag` is
+/// A slot of the face-matching hash table used by [`Triangulation::link_hashed`]: `tag` is
 /// `stamp << 3 | paired << 2 | face`, and the slot is empty unless `stamp` is the current
 /// insertion's.
 #[derive(Clone, Copy, Default)]
@@ -548,6 +555,30 @@ struct Triangulation {
     stack: Vec<u32>,
     conflict: Vec<u32>,
     boundary: Vec<BoundaryFace>,
+    scratch: Scratch,
+    /// At most [`LOCAL_VERTICES`]: cavities with more boundary vertices use the hash table.
+    local_limit: u64,
+}
+
+/// Largest number of cavity-boundary vertices handled by [`Triangulation::link_local`].
+const LOCAL_VERTICES: usize = 32;
+
+/// `TRIANGLE[i]`: for a positive cell whose new vertex is at position `i`, the positions `(a, b, c)`
+/// of the other three in the order making `(new, a, b, c)` an even permutation of the cell, so that
+/// `a -> b -> c` orients the cavity boundary consistently across cells.
+const TRIANGLE: [[usize; 3]; 4] = [[1, 2, 3], [0, 3, 2], [0, 1, 3], [0, 2, 1]];
+
+/// Buffers for linking the new cells of one insertion.
+#[derive(Default)]
+struct Scratch {
+    /// The new cells, in boundary-face order.
+    created: Vec<u32>,
+    /// Per vertex (and one slot for `INF`): `stamp << 32 | local number`.
+    local: Vec<u64>,
+    /// Per directed local edge: `stamp << 34 | cell << 2 | face`.
+    matrix: Vec<u64>,
+    /// Local numbers of each new cell's `(a, b, c)`.
+    ends: Vec<[u8; 3]>,
     links: Vec<LinkSlot>,
 }
 
@@ -589,6 +620,7 @@ impl Triangulation {
         let mut mark = Vec::with_capacity(capacity);
         mark.resize(5, 0);
         let rel = vec![Rel::default(); pts.len()];
+        let n_pts = pts.len();
         Some(Self {
             pts,
             cells,
@@ -603,7 +635,12 @@ impl Triangulation {
             stack: Vec::new(),
             conflict: Vec::new(),
             boundary: Vec::new(),
-            links: Vec::new(),
+            scratch: Scratch {
+                local: vec![0; n_pts + 1],
+                matrix: vec![0; LOCAL_VERTICES * LOCAL_VERTICES],
+                ..Scratch::default()
+            },
+            local_limit: LOCAL_VERTICES as u64,
         })
     }
 
@@ -725,7 +762,8 @@ impl Triangulation {
     }
 
     /// Is `p` strictly inside the (perturbed) circumsphere of the finite cell `c`? (Uncached; the
-    /// insertion uses [`Self::finite_conflict_cur`].)
+    /// insertion uses [`Self::finite_conflict_cur`]; this one checks it in tests.)
+    #[cfg(test)]
     fn finite_conflict(&self, c: u32, p: u32) -> bool {
         let v = self.cells[c as usize].v;
         if v.contains(&INF) {
@@ -855,7 +893,7 @@ impl Triangulation {
         let mut stack = std::mem::take(&mut self.stack);
         let mut conflict = std::mem::take(&mut self.conflict);
         let mut boundary = std::mem::take(&mut self.boundary);
-        let mut links = std::mem::take(&mut self.links);
+        let mut scratch = std::mem::take(&mut self.scratch);
         stack.clear();
         conflict.clear();
         boundary.clear();
@@ -894,7 +932,7 @@ impl Triangulation {
         }
 
         if ok {
-            ok = self.fill_cavity(p, &boundary, &mut links);
+            ok = self.fill_cavity(p, &boundary, &mut scratch);
             // Only now are the conflict cells free: the new ones were built from their vertices.
             for &c in &conflict {
                 self.alive[c as usize] = false;
@@ -904,14 +942,87 @@ impl Triangulation {
         self.stack = stack;
         self.conflict = conflict;
         self.boundary = boundary;
-        self.links = links;
+        self.scratch = scratch;
         ok
     }
 
     /// Builds the star of `p` over the cavity `boundary` and links it up; `false` if the boundary is
-    /// not a closed surface. Faces between new cells are matched through a small hash table keyed by
-    /// the boundary edge they contain (each such key occurs exactly twice).
-    fn fill_cavity(&mut self, p: u32, boundary: &[BoundaryFace], links: &mut Vec<LinkSlot>) -> bool {
+    /// not a closed surface.
+    fn fill_cavity(&mut self, p: u32, boundary: &[BoundaryFace], scratch: &mut Scratch) -> bool {
+        scratch.created.clear();
+        for f in boundary {
+            let i = f.i as usize;
+            let v = replaced(self.cells[f.cell as usize].v, i, p);
+            let n = replaced([NO_CELL; 4], i, f.outside);
+            let Some(id) = self.alloc(Cell { v, n }) else {
+                return false;
+            };
+            self.cells[f.outside as usize].n[f.k as usize] = id;
+            scratch.created.push(id);
+        }
+        if let Some(&id) = scratch.created.last() {
+            self.last = id;
+        }
+        match self.link_local(boundary, scratch) {
+            Some(ok) => ok,
+            None => self.link_hashed(boundary, scratch),
+        }
+    }
+
+    /// Links the new cells to each other through a small matrix indexed by (local numbers of) the
+    /// endpoints of directed cavity-boundary edges: the boundary is an oriented closed surface, so
+    /// each directed edge occurs once and its partner is the reverse edge. `None` if the cavity has
+    /// more than `local_limit` boundary vertices.
+    fn link_local(&mut self, boundary: &[BoundaryFace], scratch: &mut Scratch) -> Option<bool> {
+        let stamp = u64::from(self.stamp);
+        let inf_slot = self.pts.len();
+        let mut next = 0u64;
+        let mut ok = true;
+        let mut local = |v: u32, next: &mut u64| -> usize {
+            let slot = &mut scratch.local[if v == INF { inf_slot } else { v as usize }];
+            let fresh = *slot >> 32 != stamp;
+            let id = if fresh { *next } else { *slot & 0xFFFF_FFFF };
+            *slot = (stamp << 32) | id;
+            *next += u64::from(fresh);
+            id as usize
+        };
+        let mut ends = std::mem::take(&mut scratch.ends);
+        ends.clear();
+        for (f, &id) in boundary.iter().zip(&scratch.created) {
+            let v = self.cells[id as usize].v;
+            let [pa, pb, pc] = TRIANGLE[f.i as usize];
+            let la = local(v[pa], &mut next);
+            let lb = local(v[pb], &mut next);
+            let lc = local(v[pc], &mut next);
+            if next > self.local_limit {
+                scratch.ends = ends;
+                return None;
+            }
+            ends.push([la as u8, lb as u8, lc as u8]);
+            // Directed edge a->b lies on the face opposite c, and so on.
+            for (x, y, face) in [(la, lb, pc), (lb, lc, pa), (lc, la, pb)] {
+                let slot = &mut scratch.matrix[x * LOCAL_VERTICES + y];
+                ok &= *slot >> 34 != stamp;
+                *slot = (stamp << 34) | (u64::from(id) << 2) | face as u64;
+            }
+        }
+        for ((f, &id), e) in boundary.iter().zip(&scratch.created).zip(&ends) {
+            let [pa, pb, pc] = TRIANGLE[f.i as usize];
+            let [la, lb, lc] = e.map(usize::from);
+            for (x, y, face) in [(la, lb, pc), (lb, lc, pa), (lc, la, pb)] {
+                let partner = scratch.matrix[y * LOCAL_VERTICES + x];
+                ok &= partner >> 34 == stamp;
+                self.cells[id as usize].n[face] = ((partner >> 2) & 0xFFFF_FFFF) as u32;
+            }
+        }
+        scratch.ends = ends;
+        Some(ok)
+    }
+
+    /// As [`Self::link_local`] for large cavities: faces between new cells are matched through a
+    /// hash table keyed by the boundary edge they contain (each such key occurs exactly twice).
+    fn link_hashed(&mut self, boundary: &[BoundaryFace], scratch: &mut Scratch) -> bool {
+        let links = &mut scratch.links;
         let needed = (6 * boundary.len()).next_power_of_two().max(64);
         if links.len() < needed {
             links.clear();
@@ -921,17 +1032,11 @@ impl Triangulation {
         let shift = 64 - links.len().trailing_zeros();
         let mut open = 0usize;
         let mut bad = false;
-        for f in boundary {
-            let (i, fi) = (f.i as usize, f.i);
-            let v = replaced(self.cells[f.cell as usize].v, i, p);
-            let n = replaced([NO_CELL; 4], i, f.outside);
-            let Some(id) = self.alloc(Cell { v, n }) else {
-                return false;
-            };
-            self.cells[f.outside as usize].n[f.k as usize] = id;
-            self.last = id;
+        for (f, &id) in boundary.iter().zip(&scratch.created) {
+            let i = f.i as usize;
+            let v = self.cells[id as usize].v;
             for j in 0..4u8 {
-                if j == fi {
+                if j == f.i {
                     continue;
                 }
                 // Face j of the new cell holds p and the boundary edge without v[j]: the two
@@ -1274,8 +1379,14 @@ mod tests {
     /// Structural validity of the internal triangulation: orientation, adjacency, convex hull,
     /// local (hence global) Delaunay property including the perturbed tie-breaks, Euler characteristic.
     fn check_triangulation(pts: &[Point3]) {
+        check_triangulation_with(pts, LOCAL_VERTICES);
+        // The hash-table linking of large cavities, forced for every cavity.
+        check_triangulation_with(pts, 0);
+    }
+
+    fn check_triangulation_with(pts: &[Point3], local_limit: usize) {
         let prep = Prepared::new(pts);
-        let tri = match build(&prep.coords) {
+        let tri = match build_with(&prep.coords, local_limit) {
             Built::Tetrahedra(tri) => tri,
             Built::Failed => panic!("internal consistency check failed"),
             Built::Nothing | Built::Chain(_) => return,

@@ -139,12 +139,15 @@ impl<'a> MinPlusDistance<'a> {
         if self.sources.is_empty() || self.item_slots.is_empty() {
             return;
         }
-        let mut levels = vec![Candidates::default()];
-        levels[0].x.clone_from(&self.sources.x);
-        levels[0].y.clone_from(&self.sources.y);
-        levels[0].z.clone_from(&self.sources.z);
-        levels[0].c.clone_from(&self.sources.c);
-        let mut scratch = PruneScratch::default();
+        let all = Candidates {
+            len: self.sources.len(),
+            x: self.sources.x.clone(),
+            y: self.sources.y.clone(),
+            z: self.sources.z.clone(),
+            c: self.sources.c.clone(),
+        };
+        let mut levels = vec![all];
+        let mut scratch = PruneScratch::with_capacity(self.sources.len());
         self.recurse(
             0,
             self.tiles_x,
@@ -181,7 +184,7 @@ impl<'a> MinPlusDistance<'a> {
             return;
         }
         if levels.len() <= depth + 1 {
-            levels.push(Candidates::default());
+            levels.push(Candidates::with_capacity(self.sources.len()));
         }
         let (parents, children) = levels.split_at_mut(depth + 1);
         let survivors = &mut children[0];
@@ -220,9 +223,11 @@ impl<'a> MinPlusDistance<'a> {
     }
 }
 
-/// Candidate sources of one recursion level, structure of arrays.
-#[derive(Debug, Default)]
+/// Candidate sources of one recursion level, structure of arrays. The arrays keep the length of the
+/// full source set; `len` says how many are in use, so a level is refilled without clearing.
+#[derive(Debug)]
 struct Candidates {
+    len: usize,
     x: Vec<f32>,
     y: Vec<f32>,
     z: Vec<f32>,
@@ -230,22 +235,18 @@ struct Candidates {
 }
 
 impl Candidates {
+    fn with_capacity(n: usize) -> Self {
+        Self {
+            len: 0,
+            x: vec![0.0; n],
+            y: vec![0.0; n],
+            z: vec![0.0; n],
+            c: vec![0.0; n],
+        }
+    }
+
     fn len(&self) -> usize {
-        self.c.len()
-    }
-
-    fn clear(&mut self) {
-        self.x.clear();
-        self.y.clear();
-        self.z.clear();
-        self.c.clear();
-    }
-
-    fn resize(&mut self, n: usize) {
-        self.x.resize(n, 0.0);
-        self.y.resize(n, 0.0);
-        self.z.resize(n, 0.0);
-        self.c.resize(n, 0.0);
+        self.len
     }
 
     /// `best[i] = min(best[i], min_m (‖p_i − m‖ + c_m))` for a tile's points, with the same
@@ -253,7 +254,7 @@ impl Candidates {
     fn evaluate_into(&self, px: &[f32], py: &[f32], pz: &[f32], best: &mut [f32]) {
         let n = best.len();
         let (px, py, pz) = (&px[..n], &py[..n], &pz[..n]);
-        for k in 0..self.c.len() {
+        for k in 0..self.len {
             let (sx, sy, sz, sc) = (self.x[k], self.y[k], self.z[k], self.c[k]);
             for i in 0..n {
                 let dx = px[i] - sx;
@@ -275,7 +276,7 @@ impl Candidates {
 /// `k` — the many near-ties that a distance-like cost field produces — get a small `G` and are
 /// dropped unless they nearly tie at `c`; a plain box bound (slack ≈ 2r for every source) cannot.
 fn prune(parent: &Candidates, bbox: &Aabb, out: &mut Candidates, scratch: &mut PruneScratch) {
-    out.clear();
+    out.len = 0;
     let n = parent.len();
     if n == 0 {
         return;
@@ -288,9 +289,6 @@ fn prune(parent: &Candidates, bbox: &Aabb, out: &mut Candidates, scratch: &mut P
     let r = bbox.max_distance_squared(&c).sqrt();
     let (xs, ys, zs, cs) = (&parent.x[..n], &parent.y[..n], &parent.z[..n], &parent.c[..n]);
     // Each pass is a straight loop over equal-length slices so that it vectorises.
-    scratch.distances.resize(n, 0.0);
-    scratch.values.resize(n, 0.0);
-    scratch.keep.resize(n, 0);
     let distances = &mut scratch.distances[..n];
     let values = &mut scratch.values[..n];
     for i in 0..n {
@@ -330,7 +328,6 @@ fn prune(parent: &Candidates, bbox: &Aabb, out: &mut Candidates, scratch: &mut P
         let kept = slack <= 0.0 || (slack <= cap && (d <= two_r || within_gradient));
         keep[i] = u8::from(kept);
     }
-    out.resize(n);
     let mut w = 0usize;
     for i in 0..n {
         out.x[w] = xs[i];
@@ -339,16 +336,27 @@ fn prune(parent: &Candidates, bbox: &Aabb, out: &mut Candidates, scratch: &mut P
         out.c[w] = cs[i];
         w += keep[i] as usize;
     }
-    out.resize(w);
+    out.len = w;
 }
 
-/// Reused buffers of [`prune`].
+/// Reused buffers of [`prune`], as long as the full source set.
 #[derive(Debug, Default)]
 struct PruneScratch {
     best: Vec<f32>,
     distances: Vec<f32>,
     values: Vec<f32>,
     keep: Vec<u8>,
+}
+
+impl PruneScratch {
+    fn with_capacity(n: usize) -> Self {
+        Self {
+            best: Vec::new(),
+            distances: vec![0.0; n],
+            values: vec![0.0; n],
+            keep: vec![0; n],
+        }
+    }
 }
 
 /// The dense WayPixel costmap (Eq. 5) of one image: every valid pixel gets

@@ -2,11 +2,8 @@
 //! and of the dense WayPixel costmap (Eq. 5). `mast3r-nav bench map` prints the full table.
 
 use criterion::{Criterion, criterion_group, criterion_main};
-use mnav_core::costmap::CostSources;
-use mnav_core::synthetic::{SceneSpec, synthetic_query, synthetic_teach_run};
-use mnav_core::{
-    BuildOptions, ImageSize, IntraStrategy, Pixel, PixelMap, Point3, dense_costmap, plan::dijkstra,
-};
+use mnav_core::synthetic::{SceneSpec, costed_query, synthetic_teach_run};
+use mnav_core::{BuildOptions, ImageSize, IntraStrategy, PixelMap, dense_costmap, plan::dijkstra};
 
 fn pipeline(c: &mut Criterion) {
     let mut spec = SceneSpec::paper_scale(639);
@@ -43,17 +40,7 @@ fn pipeline(c: &mut Criterion) {
     let costs = map.plan(&scene.goal, Some(goal_pm)).expect("plan");
     let mut group = c.benchmark_group("dense_costmap");
     for (w, h) in [(320, 240), (512, 384)] {
-        let query = synthetic_query(&scene, 300, 0.15, 0.1, ImageSize::new(w, h), 0, 2000);
-        let r = &query.references[0];
-        let pixels: Vec<Pixel> = r.matches.iter().map(|m| m.1).collect();
-        let bridged = map.bridging_costs(r.frame, &scene.run.pointmaps[r.frame as usize], &pixels, &costs);
-        let (points, cs): (Vec<Point3>, Vec<f32>) = r
-            .matches
-            .iter()
-            .zip(&bridged)
-            .filter_map(|(m, &c)| query.pointmap.get(m.0).map(|p| (p, c)))
-            .unzip();
-        let sources = CostSources::new(&points, &cs);
+        let (query, sources) = costed_query(&scene, &map, &costs, ImageSize::new(w, h), 300, 2000);
         group.bench_function(format!("{w}x{h}_{}_matched", sources.len()), |b| {
             b.iter(|| dense_costmap(&query.pointmap, &sources))
         });

@@ -60,26 +60,25 @@ pub fn delaunay_edges(points: &[Point3]) -> Vec<(u32, u32)> {
         return Vec::new();
     }
     let prep = Prepared::new(points);
+    let built = build(&prep.coords);
+    assemble(&prep, built, points.len())
+}
+
+/// The output edge list of `points.len() == n` points from their distinct points and what was built.
+fn assemble(prep: &Prepared, built: Built, n: usize) -> Vec<(u32, u32)> {
     let mut pairs: Vec<(u32, u32)> = prep.dup_edges.clone();
-    match build(&prep.coords) {
+    let orig = |i: u32| prep.orig[i as usize];
+    match built {
         Built::Nothing => {}
-        Built::Chain(chain) => {
-            pairs.extend(
-                chain
-                    .windows(2)
-                    .map(|w| (prep.orig[w[0] as usize], prep.orig[w[1] as usize])),
-            );
-        }
+        Built::Chain(chain) => pairs.extend(chain.windows(2).map(|w| (orig(w[0]), orig(w[1])))),
         Built::Tetrahedra(tri) => tri.edge_pairs(prep.coords.len() as u32, &prep.orig, &mut pairs),
-        Built::Failed => {
-            pairs.extend(
-                prim_mst(&prep.coords)
-                    .into_iter()
-                    .map(|(a, b)| (prep.orig[a as usize], prep.orig[b as usize])),
-            );
-        }
+        Built::Failed => pairs.extend(
+            prim_mst(&prep.coords)
+                .into_iter()
+                .map(|(a, b)| (orig(a), orig(b))),
+        ),
     }
-    sorted_unique(pairs, points.len())
+    sorted_unique(pairs, n)
 }
 
 /// Sorts undirected edges over `n` vertices as `(low, high)` and drops repeats: a counting sort on
@@ -205,24 +204,25 @@ enum Built {
     Nothing,
     /// Collinear points: distinct-point ids in order along the line.
     Chain(Vec<u32>),
-    Tetrahedra(Triangulation),
+    Tetrahedra(Box<Triangulation>),
     /// An internal consistency check failed.
     Failed,
 }
 
 /// Triangulates the distinct points `coords` (see the module documentation for the degenerate cases).
 fn build(coords: &[[f64; 3]]) -> Built {
-    build_with(coords, LOCAL_VERTICES)
+    build_with(coords, LOCAL_VERTICES, None)
 }
 
 /// [`build`], linking cavities of at most `local_limit` boundary vertices by
-/// [`Triangulation::link_local`] (tests lower it to exercise the hashed fallback).
-fn build_with(coords: &[[f64; 3]], local_limit: usize) -> Built {
+/// [`Triangulation::link_local`], and inserting in `order` if given (tests use both to exercise the
+/// hashed fallback and the independence of the result from the insertion order).
+fn build_with(coords: &[[f64; 3]], local_limit: usize, order: Option<Vec<u32>>) -> Built {
     let m = coords.len();
     if m < 2 {
         return Built::Nothing;
     }
-    let order = insertion_order(coords);
+    let order = order.unwrap_or_else(|| insertion_order(coords));
     let (a, b) = (order[0], order[1]);
     let (pa, pb) = (&coords[a as usize], &coords[b as usize]);
     let Some(c) = order
@@ -266,7 +266,7 @@ fn build_with(coords: &[[f64; 3]], local_limit: usize) -> Built {
             return Built::Failed;
         }
     }
-    Built::Tetrahedra(tri)
+    Built::Tetrahedra(Box::new(tri))
 }
 
 /// A point strictly off the plane through the non-collinear `a`, `b`, `c` (all of `coords` lie on it).
@@ -1386,7 +1386,7 @@ mod tests {
 
     fn check_triangulation_with(pts: &[Point3], local_limit: usize) {
         let prep = Prepared::new(pts);
-        let tri = match build_with(&prep.coords, local_limit) {
+        let tri = match build_with(&prep.coords, local_limit, None) {
             Built::Tetrahedra(tri) => tri,
             Built::Failed => panic!("internal consistency check failed"),
             Built::Nothing | Built::Chain(_) => return,
@@ -1572,6 +1572,125 @@ mod tests {
         }
     }
 
+    /// Edges when the distinct points are inserted in the order given by `seed` (a plain shuffle).
+    fn edges_in_shuffled_order(pts: &[Point3], seed: u64) -> Vec<(u32, u32)> {
+        let prep = Prepared::new(pts);
+        let mut order: Vec<u32> = (0..prep.coords.len() as u32).collect();
+        let mut rng = SplitMix(seed);
+        for i in (1..order.len()).rev() {
+            order.swap(i, (rng.next() % (i as u64 + 1)) as usize);
+        }
+        let built = build_with(&prep.coords, LOCAL_VERTICES, Some(order));
+        assert!(!matches!(built, Built::Failed));
+        assemble(&prep, built, pts.len())
+    }
+
+    proptest! {
+        #![proptest_config(ProptestConfig::with_cases(100))]
+
+        /// The symbolic perturbation makes the triangulation unique, so even for massively degenerate
+        /// sets the insertion order must not matter.
+        #[test]
+        fn insertion_order_does_not_matter(
+            pts in prop::collection::vec(prop::array::uniform3(0i8..5), 0..70),
+            seed in any::<u64>(),
+        ) {
+            let pts: Vec<Point3> = pts.iter().map(|p| p.map(f32::from)).collect();
+            let reference = delaunay_edges(&pts);
+            prop_assert_eq!(edges_in_shuffled_order(&pts, seed), reference.clone());
+            prop_assert_eq!(edges_in_shuffled_order(&pts, seed ^ 0x5555), reference);
+        }
+    }
+
+    fn sign(x: f64) -> i8 {
+        if x > 0.0 {
+            1
+        } else if x < 0.0 {
+            -1
+        } else {
+            0
+        }
+    }
+
+    /// The floating-point filters (plain and cached) against the exact predicates, on random and on
+    /// nearly coplanar / cospherical configurations where the filters must hand over.
+    #[test]
+    fn filtered_predicates_agree_with_exact() {
+        let mut rng = SplitMix(77);
+        let mut u = move || (rng.next() >> 11) as f64 / (1u64 << 53) as f64 * 2.0 - 1.0;
+        let mut near_zero = 0;
+        for case in 0..20_000 {
+            let mut pts: Vec<[f64; 3]> = (0..5).map(|_| [u(), u(), u()]).collect();
+            match case % 4 {
+                // On a sphere, rounded to f32: nearly cospherical.
+                1 => {
+                    for p in &mut pts {
+                        let r = (p[0] * p[0] + p[1] * p[1] + p[2] * p[2]).sqrt();
+                        *p = p.map(|c| f64::from((c / r * 3.0) as f32));
+                    }
+                }
+                // The fifth point on the plane of the first three, rounded: nearly coplanar.
+                2 => {
+                    let (s, t) = (u(), u());
+                    pts[4] = [0, 1, 2].map(|k| {
+                        let v = pts[0][k] + s * (pts[1][k] - pts[0][k]) + t * (pts[2][k] - pts[0][k]);
+                        f64::from(v as f32)
+                    });
+                }
+                // Exactly cospherical integer points (the cube corners and friends).
+                3 => {
+                    let corner = |i: u64| [(i & 1) as f64, ((i >> 1) & 1) as f64, ((i >> 2) & 1) as f64];
+                    let pick = (u().abs() * 8.0) as u64;
+                    pts = (0..5).map(|k| corner((pick + 3 * k) % 8)).collect();
+                }
+                _ => {}
+            }
+            let c = |i: usize| c3(&pts[i]);
+            let o = orient3d(c(0), c(1), c(2), c(3));
+            assert_eq!(sign(orient_sign(&pts[0], &pts[1], &pts[2], &pts[3])), sign(o));
+            if o == 0.0 {
+                continue;
+            }
+            let exact = insphere(c(0), c(1), c(2), c(3), c(4));
+            if o > 0.0 {
+                assert_eq!(
+                    sign(insphere_sign(&pts[0], &pts[1], &pts[2], &pts[3], &pts[4])),
+                    sign(exact)
+                );
+            }
+            near_zero += usize::from(exact.abs() < 1e-12);
+            let Some(mut tri) = Triangulation::new(pts.clone(), [0, 1, 2, 3], 16) else {
+                panic!("non-degenerate tetrahedron rejected");
+            };
+            tri.stamp = 1;
+            tri.cur = 4;
+            let v = tri.cells[0].v;
+            for i in 0..4 {
+                let exact = tri.orient_sub(v, i, 4);
+                assert_eq!(sign(tri.orient_cur(v, i)), sign(exact), "case {case} face {i}");
+            }
+            assert_eq!(
+                tri.finite_conflict_cur(v),
+                tri.finite_conflict(0, 4),
+                "case {case}"
+            );
+            let sphere = insphere(
+                c3(&pts[v[0] as usize]),
+                c3(&pts[v[1] as usize]),
+                c3(&pts[v[2] as usize]),
+                c3(&pts[v[3] as usize]),
+                c(4),
+            );
+            if sphere != 0.0 {
+                assert_eq!(tri.finite_conflict_cur(v), sphere > 0.0);
+            }
+        }
+        assert!(
+            near_zero > 1000,
+            "near-degenerate cases not exercised ({near_zero})"
+        );
+    }
+
     #[test]
     fn tiny_inputs() {
         assert!(delaunay_edges(&[]).is_empty());
@@ -1668,7 +1787,8 @@ mod tests {
                 room.push([a as f32 * 0.1, 1.5 - b as f32 * 0.1, 3.4]);
             }
         }
-        room.extend_from_slice(&room[..10].to_vec());
+        let head: Vec<Point3> = room[..10].to_vec();
+        room.extend(head);
         check_contract(&room);
         // A noisy plane: nearly but not exactly coplanar.
         let noisy: Vec<Point3> = lcg_points(400, 11, 1.0)

@@ -430,3 +430,31 @@ fn project_matches_between(
     }
     out
 }
+
+/// A query beside teach frame `near` (displaced 0.15 m, turned 0.1 rad) matched against that frame
+/// alone, with its matched pixels costed through the map (Eq. 3): the sources of the query's dense
+/// costmap (Eq. 5). Benchmarks time the dense step on exactly this input.
+pub fn costed_query(
+    scene: &SyntheticScene,
+    map: &crate::PixelMap,
+    costs: &crate::NodeCosts,
+    size: ImageSize,
+    near: usize,
+    matched: usize,
+) -> (Query, crate::CostSources) {
+    let query = synthetic_query(scene, near, 0.15, 0.1, size, 0, matched);
+    let Some(reference) = query.references.first() else {
+        return (query, crate::CostSources::default());
+    };
+    let frame_pointmap = &scene.run.pointmaps[reference.frame as usize];
+    let map_pixels: Vec<Pixel> = reference.matches.iter().map(|m| m.1).collect();
+    let bridged = map.bridging_costs(reference.frame, frame_pointmap, &map_pixels, costs);
+    let (points, source_costs): (Vec<Point3>, Vec<f32>) = reference
+        .matches
+        .iter()
+        .zip(&bridged)
+        .filter_map(|(m, &c)| query.pointmap.get(m.0).map(|p| (p, c)))
+        .unzip();
+    let sources = crate::CostSources::new(&points, &source_costs);
+    (query, sources)
+}

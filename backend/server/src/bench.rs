@@ -9,9 +9,9 @@ use std::time::Instant;
 
 use anyhow::{Result, ensure};
 use clap::Args;
-use mnav_core::costmap::{CostSources, dense_costmap_brute_force, min_plus_distance_at};
-use mnav_core::synthetic::{SceneSpec, SyntheticScene, synthetic_query, synthetic_teach_run};
-use mnav_core::{BuildOptions, ImageSize, IntraStrategy, Pixel, PixelMap, Point3, dense_costmap};
+use mnav_core::costmap::{dense_costmap_brute_force, min_plus_distance_at};
+use mnav_core::synthetic::{SceneSpec, SyntheticScene, costed_query, synthetic_teach_run};
+use mnav_core::{BuildOptions, ImageSize, IntraStrategy, Pixel, PixelMap, dense_costmap};
 use serde_json::{Value, json};
 
 use crate::output::print_json_line;
@@ -104,23 +104,7 @@ fn costmap_figures(
     matched: usize,
     repeats: usize,
 ) -> Result<Value> {
-    let near = scene.poses.len() / 2;
-    let query = synthetic_query(scene, near, 0.15, 0.1, size, 0, matched);
-    let reference = &query.references[0];
-    let map_pixels: Vec<Pixel> = reference.matches.iter().map(|m| m.1).collect();
-    let bridged = map.bridging_costs(
-        reference.frame,
-        &scene.run.pointmaps[reference.frame as usize],
-        &map_pixels,
-        costs,
-    );
-    let (points, source_costs): (Vec<Point3>, Vec<f32>) = reference
-        .matches
-        .iter()
-        .zip(&bridged)
-        .filter_map(|(m, &c)| query.pointmap.get(m.0).map(|p| (p, c)))
-        .unzip();
-    let sources = CostSources::new(&points, &source_costs);
+    let (query, sources) = costed_query(scene, map, costs, size, scene.poses.len() / 2, matched);
     ensure!(!sources.is_empty(), "the synthetic query has no costed matches");
     let mut fast = None;
     let seconds = median_seconds(repeats, || fast = Some(dense_costmap(&query.pointmap, &sources)));
@@ -138,7 +122,9 @@ fn costmap_figures(
         max_abs_diff == 0.0,
         "dense costmap differs from brute force by {max_abs_diff}"
     );
-    // The bridging step (Eq. 3) for the same pixels, for completeness.
+    // The bridging step (Eq. 3) for the same matches, for completeness.
+    let reference = &query.references[0];
+    let map_pixels: Vec<Pixel> = reference.matches.iter().map(|m| m.1).collect();
     let frame_sources = map.frame_sources(reference.frame, costs);
     let bridge_seconds = median_seconds(repeats, || {
         min_plus_distance_at(

@@ -6,8 +6,10 @@
 //! present. Points are inserted in a biased randomised order (BRIO: rounds of doubling size, each
 //! sorted along a 3D Hilbert curve, alternate rounds reversed) and located by a visibility walk from
 //! the most recently created tetrahedron; the conflict region is grown by a search over neighbours
-//! and re-filled with the star of new tetrahedra around the point. Every predicate is Shewchuk's
-//! exact `orient3d` / `insphere` from the `robust` crate on the exact `f64` images of the `f32` input.
+//! and re-filled with the star of new tetrahedra around the point. All predicates are exact, on the
+//! exact `f64` images of the `f32` input: a floating-point evaluation with a proven error bound
+//! decides almost always, and otherwise Shewchuk's adaptive `orient3d` / `insphere` (`robust` crate)
+//! do (or the floating-point value itself, when small integer coordinates make it exact).
 //!
 //! **Degeneracies.**
 //! - Cospherical ties (`insphere == 0`) are broken by symbolic perturbation of the lifting
@@ -49,12 +51,16 @@ const HILBERT_BITS: u32 = 10;
 /// Unique undirected edges (i < j, sorted ascending) of the 3D Delaunay tetrahedralisation of `points`.
 /// Degenerate inputs still give a connected edge set over all distinct points:
 /// fewer than 4 points or all points coplanar/collinear -> fall back to the 2D Delaunay triangulation in the
-/// best-fit plane / a chain along the line (document exactly what you do); exact duplicate points are joined
+/// best-fit plane / a chain along the line; exact duplicate points are joined
 /// to their first copy by one edge (distance 0). Never panics, never loops forever, on any finite input.
 ///
-/// Exactly what is done for degenerate inputs is described in the module documentation: exactly
-/// coplanar points give the exact 2D Delaunay triangulation within their common plane, exactly
-/// collinear points a chain in order along their line, and non-finite points no edge at all.
+/// Precisely (see the module documentation): cospherical ties are broken by a symbolic perturbation,
+/// so the result is one valid Delaunay triangulation, the same whatever the order of insertion. It
+/// contains every edge whose endpoints lie on a sphere with no other point inside or on it (such an
+/// edge is in every Delaunay triangulation), in particular every Euclidean MST edge. Exactly coplanar
+/// points (3 non-collinear points included) give the exact 2D Delaunay triangulation within their
+/// common plane, exactly collinear points (2 included) a chain in order along their line; non-finite
+/// points get no edge.
 pub fn delaunay_edges(points: &[Point3]) -> Vec<(u32, u32)> {
     if points.len() > MAX_POINTS {
         return Vec::new();
@@ -279,7 +285,10 @@ fn apex_off_plane(coords: &[[f64; 3]], a: &[f64; 3], b: &[f64; 3], c: &[f64; 3])
             hi[i] = hi[i].max(p[i]);
         }
     }
-    let extent = (0..3).map(|i| hi[i] - lo[i]).fold(0.0f64, f64::max).max(1.0);
+    // At about the points' own scale from them (the exact predicates do not care, but the filters
+    // decide more often for well-shaped tetrahedra).
+    let extent = (0..3).map(|i| hi[i] - lo[i]).fold(0.0f64, f64::max);
+    let extent = if extent > 0.0 { extent } else { 1.0 };
     let centre = [
         (lo[0] + hi[0]) * 0.5,
         (lo[1] + hi[1]) * 0.5,
@@ -432,7 +441,7 @@ fn orient_sign(a: &[f64; 3], b: &[f64; 3], c: &[f64; 3], d: &[f64; 3]) -> f64 {
     if det > bound || -det > bound {
         det
     } else {
-        orient_exact(a, b, c, d)
+        orient_exact(a, b, c, d, det)
     }
 }
 
@@ -478,22 +487,41 @@ fn insphere_sign(a: &[f64; 3], b: &[f64; 3], c: &[f64; 3], d: &[f64; 3], e: &[f6
     if det > bound || -det > bound {
         det
     } else {
-        insphere_exact(a, b, c, d, e)
+        insphere_exact(a, b, c, d, e, det)
     }
 }
 
-/// Shewchuk's exact adaptive `orient3d`, kept out of line: the filters rarely need it.
+/// Exact `orient3d(a, b, c, d)` where the filter could not decide on its floating-point value
+/// `det`. That value is exact when every coordinate is an integer of magnitude at most 2^15 (all
+/// differences, products and sums are then integers below 2^53), as on lattice inputs; otherwise
+/// Shewchuk's adaptive predicate decides. Kept out of line: random inputs almost never get here.
 #[cold]
 #[inline(never)]
-fn orient_exact(a: &[f64; 3], b: &[f64; 3], c: &[f64; 3], d: &[f64; 3]) -> f64 {
-    orient3d(c3(a), c3(b), c3(c), c3(d))
+fn orient_exact(a: &[f64; 3], b: &[f64; 3], c: &[f64; 3], d: &[f64; 3], det: f64) -> f64 {
+    if small_integers(&[a, b, c, d], 32768.0) {
+        det
+    } else {
+        orient3d(c3(a), c3(b), c3(c), c3(d))
+    }
 }
 
-/// Shewchuk's exact adaptive `insphere`, kept out of line.
+/// Whether every coordinate of `pts` is an integer of magnitude at most `limit` (`<= 2^31`).
+fn small_integers(pts: &[&[f64; 3]], limit: f64) -> bool {
+    pts.iter()
+        .all(|p| p.iter().all(|&x| x.abs() <= limit && f64::from(x as i32) == x))
+}
+
+/// As [`orient_exact`] for `insphere(a, b, c, d, e)`, whose floating-point value `det` is exact for
+/// integer coordinates of magnitude at most 256 (differences at most 2^9, every intermediate value
+/// below 2^52).
 #[cold]
 #[inline(never)]
-fn insphere_exact(a: &[f64; 3], b: &[f64; 3], c: &[f64; 3], d: &[f64; 3], e: &[f64; 3]) -> f64 {
-    insphere(c3(a), c3(b), c3(c), c3(d), c3(e))
+fn insphere_exact(a: &[f64; 3], b: &[f64; 3], c: &[f64; 3], d: &[f64; 3], e: &[f64; 3], det: f64) -> f64 {
+    if small_integers(&[a, b, c, d, e], 256.0) {
+        det
+    } else {
+        insphere(c3(a), c3(b), c3(c), c3(d), c3(e))
+    }
 }
 
 /// A face of the conflict region: face `i` of the conflict cell `cell`, with the non-conflict cell
@@ -710,7 +738,7 @@ impl Triangulation {
         let det = if det > bound || -det > bound {
             det
         } else {
-            orient_exact(self.pt(x), self.pt(y), self.pt(z), self.pt(self.cur))
+            orient_exact(self.pt(x), self.pt(y), self.pt(z), self.pt(self.cur), det)
         };
         sign * det
     }
@@ -753,6 +781,7 @@ impl Triangulation {
             self.pt(v[2]),
             self.pt(v[3]),
             self.pt(p),
+            det,
         );
         if s != 0.0 {
             s > 0.0
@@ -1468,6 +1497,19 @@ mod tests {
             check_contract(&pts);
         }
 
+        /// Any finite coordinates, from subnormal to huge: no panic, a valid triangulation, connected.
+        /// (The MST check is skipped: `f64` distances cannot rank such edges exactly.)
+        #[test]
+        fn arbitrary_finite_coordinates(pts in prop::collection::vec(
+            prop::array::uniform3(
+                prop::num::f32::NORMAL | prop::num::f32::SUBNORMAL | prop::num::f32::ZERO
+                    | prop::num::f32::NEGATIVE | prop::num::f32::POSITIVE
+            ),
+            0..40,
+        )) {
+            check_contract_with(&pts, false);
+        }
+
         #[test]
         fn lattice_sets_degenerate(pts in prop::collection::vec(prop::array::uniform3(0i8..4), 0..80)) {
             let pts: Vec<Point3> = pts.iter().map(|p| p.map(f32::from)).collect();
@@ -1545,15 +1587,20 @@ mod tests {
             // Without the duplicates the edges are those of the distinct points.
             let firsts = first_copies(&pts);
             let distinct: Vec<Point3> = firsts.iter().map(|&i| pts[i as usize]).collect();
-            let sub: BTreeSet<(u32, u32)> =
-                delaunay_edges(&distinct).into_iter().map(|(a, b)| (firsts[a as usize], firsts[b as usize])).collect();
+            let sub: BTreeSet<(u32, u32)> = delaunay_edges(&distinct)
+                .into_iter()
+                .map(|(a, b)| (firsts[a as usize], firsts[b as usize]))
+                .collect();
             let kept: BTreeSet<(u32, u32)> =
                 all.iter().copied().filter(|(a, b)| firsts.contains(a) && firsts.contains(b)).collect();
             prop_assert_eq!(kept, sub);
         }
 
         #[test]
-        fn permutation_invariant_in_general_position(pts in prop::collection::vec(point(), 4..60), seed in any::<u64>()) {
+        fn permutation_invariant_in_general_position(
+            pts in prop::collection::vec(point(), 4..60),
+            seed in any::<u64>(),
+        ) {
             let mut perm: Vec<usize> = (0..pts.len()).collect();
             let mut rng = SplitMix(seed);
             for i in (1..perm.len()).rev() {
@@ -1621,7 +1668,7 @@ mod tests {
         let mut near_zero = 0;
         for case in 0..20_000 {
             let mut pts: Vec<[f64; 3]> = (0..5).map(|_| [u(), u(), u()]).collect();
-            match case % 4 {
+            match case % 6 {
                 // On a sphere, rounded to f32: nearly cospherical.
                 1 => {
                     for p in &mut pts {
@@ -1642,6 +1689,34 @@ mod tests {
                     let corner = |i: u64| [(i & 1) as f64, ((i >> 1) & 1) as f64, ((i >> 2) & 1) as f64];
                     let pick = (u().abs() * 8.0) as u64;
                     pts = (0..5).map(|k| corner((pick + 3 * k) % 8)).collect();
+                }
+                // Exactly cospherical integers near the limit of the exact floating-point path:
+                // signed permutations of (72, 108, 216), all at distance 252 from the origin.
+                4 => {
+                    let base = [72.0, 108.0, 216.0];
+                    let perms = [[0, 1, 2], [0, 2, 1], [1, 0, 2], [1, 2, 0], [2, 0, 1], [2, 1, 0]];
+                    let mut chosen: Vec<[f64; 3]> = Vec::new();
+                    while chosen.len() < 5 {
+                        let k = (u().abs() * 48.0) as usize % 48;
+                        let (perm, signs) = (perms[k % 6], k / 6);
+                        let q = [0, 1, 2].map(|i| {
+                            if (signs >> i) & 1 == 1 {
+                                -base[perm[i]]
+                            } else {
+                                base[perm[i]]
+                            }
+                        });
+                        if !chosen.contains(&q) {
+                            chosen.push(q);
+                        }
+                    }
+                    pts = chosen;
+                }
+                // Large integers, the fifth point exactly on the plane of the first three.
+                5 => {
+                    let mut int = || [0, 1, 2].map(|_| (u() * 10000.0).round());
+                    let (a, b, c, d) = (int(), int(), int(), int());
+                    pts = vec![a, b, c, d, [0, 1, 2].map(|k| b[k] + c[k] - a[k])];
                 }
                 _ => {}
             }

@@ -1,0 +1,2 @@
+//! The built-in simulator (in progress).
+pub mod scene;

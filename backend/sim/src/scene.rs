@@ -1,0 +1,181 @@
+//! What a scene is made of: axis-aligned boxes on a floor plane, with instance ids and categories.
+//!
+//! World frame: x east, z north, y up, metres; the floor is y = 0 and the ceiling y = `height`.
+//! Walls, door frames and furniture are all [`SceneBox`]es, which keeps rendering, collision and
+//! geodesics exact and fast.
+
+use serde::{Deserialize, Serialize};
+
+/// An axis-aligned rectangle on the floor plane (x, z).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct Rect {
+    pub min: [f32; 2],
+    pub max: [f32; 2],
+}
+
+impl Rect {
+    pub const fn new(x0: f32, z0: f32, x1: f32, z1: f32) -> Self {
+        Self {
+            min: [x0, z0],
+            max: [x1, z1],
+        }
+    }
+
+    pub fn width(&self) -> f32 {
+        self.max[0] - self.min[0]
+    }
+
+    pub fn depth(&self) -> f32 {
+        self.max[1] - self.min[1]
+    }
+
+    pub fn centre(&self) -> [f32; 2] {
+        [
+            0.5 * (self.min[0] + self.max[0]),
+            0.5 * (self.min[1] + self.max[1]),
+        ]
+    }
+
+    pub fn contains(&self, p: [f32; 2]) -> bool {
+        p[0] >= self.min[0] && p[0] <= self.max[0] && p[1] >= self.min[1] && p[1] <= self.max[1]
+    }
+
+    /// The rectangle grown by `d` on every side.
+    pub fn inflated(&self, d: f32) -> Rect {
+        Rect::new(self.min[0] - d, self.min[1] - d, self.max[0] + d, self.max[1] + d)
+    }
+
+    /// Distance from a point to the rectangle (0 inside).
+    pub fn distance_to(&self, p: [f32; 2]) -> f32 {
+        let dx = (self.min[0] - p[0]).max(0.0).max(p[0] - self.max[0]);
+        let dz = (self.min[1] - p[1]).max(0.0).max(p[1] - self.max[1]);
+        (dx * dx + dz * dz).sqrt()
+    }
+}
+
+/// What an object is, for goal picking and segmentation.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Category {
+    Wall,
+    Floor,
+    Ceiling,
+    Bed,
+    Sofa,
+    Table,
+    Chair,
+    Cabinet,
+    Shelf,
+    Plant,
+    Television,
+    Counter,
+    Bin,
+    Other,
+}
+
+impl Category {
+    /// Furniture categories a procedural house draws from, with footprint and height ranges (metres).
+    pub const FURNITURE: [(Category, [f32; 2], [f32; 2], [f32; 2]); 10] = [
+        (Category::Bed, [1.4, 2.0], [1.9, 2.1], [0.45, 0.6]),
+        (Category::Sofa, [1.6, 2.2], [0.8, 0.95], [0.7, 0.9]),
+        (Category::Table, [0.8, 1.6], [0.8, 1.0], [0.72, 0.78]),
+        (Category::Chair, [0.45, 0.55], [0.45, 0.55], [0.8, 1.0]),
+        (Category::Cabinet, [0.6, 1.2], [0.4, 0.6], [0.8, 1.9]),
+        (Category::Shelf, [0.8, 1.4], [0.3, 0.4], [1.6, 2.0]),
+        (Category::Plant, [0.35, 0.5], [0.35, 0.5], [0.6, 1.4]),
+        (Category::Television, [0.9, 1.4], [0.35, 0.45], [1.0, 1.3]),
+        (Category::Counter, [1.2, 2.4], [0.55, 0.65], [0.88, 0.92]),
+        (Category::Bin, [0.3, 0.4], [0.3, 0.4], [0.4, 0.6]),
+    ];
+
+    pub fn name(&self) -> &'static str {
+        match self {
+            Category::Wall => "wall",
+            Category::Floor => "floor",
+            Category::Ceiling => "ceiling",
+            Category::Bed => "bed",
+            Category::Sofa => "sofa",
+            Category::Table => "table",
+            Category::Chair => "chair",
+            Category::Cabinet => "cabinet",
+            Category::Shelf => "shelf",
+            Category::Plant => "plant",
+            Category::Television => "television",
+            Category::Counter => "counter",
+            Category::Bin => "bin",
+            Category::Other => "other",
+        }
+    }
+}
+
+/// A solid axis-aligned box: its floor footprint and vertical extent.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct SceneBox {
+    pub footprint: Rect,
+    pub y0: f32,
+    pub y1: f32,
+    /// Instance id shown in the segmentation image (unique per object; walls share one per wall).
+    pub instance: u32,
+    pub category: Category,
+    /// Seed of the box's procedural texture.
+    pub texture: u32,
+}
+
+/// A room of a house (for naming goals and for the floor plan).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Room {
+    pub rect: Rect,
+    pub name: String,
+}
+
+/// A door: the gap in a wall between two rooms.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct Door {
+    pub rect: Rect,
+    pub rooms: [usize; 2],
+}
+
+/// Instance ids of the floor and the ceiling; 0 means "no surface" (outside the scene).
+pub const FLOOR_INSTANCE: u32 = 1;
+pub const CEILING_INSTANCE: u32 = 2;
+
+/// A whole scene.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Scene {
+    pub name: String,
+    /// Everything lies inside these bounds (the outer walls included).
+    pub bounds: Rect,
+    pub height: f32,
+    pub boxes: Vec<SceneBox>,
+    pub rooms: Vec<Room>,
+    pub doors: Vec<Door>,
+    pub floor_texture: u32,
+    pub ceiling_texture: u32,
+}
+
+impl Scene {
+    /// Boxes a robot of height `robot_height` can collide with (everything that reaches below it).
+    pub fn obstacles(&self, robot_height: f32) -> impl Iterator<Item = &SceneBox> {
+        self.boxes
+            .iter()
+            .filter(move |b| b.y0 < robot_height && b.y1 > 0.0)
+    }
+
+    /// Footprints of those obstacles.
+    pub fn obstacle_footprints(&self, robot_height: f32) -> Vec<Rect> {
+        self.obstacles(robot_height).map(|b| b.footprint).collect()
+    }
+
+    /// Objects (not walls, floor or ceiling), one entry per instance.
+    pub fn objects(&self) -> impl Iterator<Item = &SceneBox> {
+        self.boxes.iter().filter(|b| b.category != Category::Wall)
+    }
+
+    /// Whether a disc of `radius` at `p` overlaps no obstacle and stays inside the bounds.
+    pub fn is_free(&self, p: [f32; 2], radius: f32, robot_height: f32) -> bool {
+        self.bounds.inflated(-radius).contains(p)
+            && self
+                .obstacles(robot_height)
+                .all(|b| b.footprint.distance_to(p) >= radius)
+    }
+}

@@ -2,6 +2,8 @@
 //! stored, reloaded, planned on and queried, compared with the same pipeline in memory and with the
 //! scene's true geometry.
 
+#![allow(clippy::unwrap_used, clippy::expect_used)]
+
 use mnav_core::geometry::distance;
 use mnav_core::synthetic::{SceneSpec, synthetic_query, synthetic_teach_run};
 use mnav_core::{BuildOptions, GoalSources, ImageSize, PixelMap, Pointmap};

@@ -203,7 +203,10 @@ mod tests {
     use crate::synthetic::{SceneSpec, synthetic_teach_run};
     use proptest::prelude::*;
 
-    fn random_graph() -> impl Strategy<Value = (usize, Vec<(u32, u32, f32)>, Vec<(u32, f32)>)> {
+    /// Node count, undirected edges and sources.
+    type RandomGraph = (usize, Vec<(u32, u32, f32)>, Vec<(u32, f32)>);
+
+    fn random_graph() -> impl Strategy<Value = RandomGraph> {
         (1usize..60).prop_flat_map(|n| {
             let edge = (0..n as u32, 0..n as u32, prop_oneof![Just(0.0f32), 0.0f32..5.0]);
             (

@@ -1,6 +1,8 @@
 //! The `mast3r-nav map` commands end to end: a bundle on disk in, map files, costs and costmaps out,
 //! each compared with the library computing the same thing in memory.
 
+#![allow(clippy::unwrap_used, clippy::expect_used)]
+
 use std::path::Path;
 use std::process::{Command, Output};
 

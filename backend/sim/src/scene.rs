@@ -75,7 +75,7 @@ pub enum Category {
 
 impl Category {
     /// Furniture categories a procedural house draws from, with footprint and height ranges (metres).
-    pub const FURNITURE: [(Category, [f32; 2], [f32; 2], [f32; 2]); 10] = [
+    pub const FURNITURE: [FurnitureSpec; 10] = [
         (Category::Bed, [1.4, 2.0], [1.9, 2.1], [0.45, 0.6]),
         (Category::Sofa, [1.6, 2.2], [0.8, 0.95], [0.7, 0.9]),
         (Category::Table, [0.8, 1.6], [0.8, 1.0], [0.72, 0.78]),
@@ -107,6 +107,9 @@ impl Category {
         }
     }
 }
+
+/// A furniture category with its width, depth and height ranges (metres).
+pub type FurnitureSpec = (Category, [f32; 2], [f32; 2], [f32; 2]);
 
 /// A solid axis-aligned box: its floor footprint and vertical extent.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]

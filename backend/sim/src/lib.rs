@@ -1,2 +1,3 @@
 //! The built-in simulator (in progress).
+pub mod house;
 pub mod scene;

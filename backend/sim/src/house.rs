@@ -9,7 +9,7 @@
 
 use mnav_core::synthetic::SplitMix64;
 
-use crate::scene::{CEILING_INSTANCE, Category, Door, FLOOR_INSTANCE, Rect, Room, Scene, SceneBox};
+use crate::scene::{CEILING_INSTANCE, Category, Door, Rect, Room, Scene, SceneBox};
 
 /// How big a house to make.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -96,10 +96,11 @@ pub fn procedural_house(seed: u64, size: HouseSize) -> Scene {
     let extra = (walls.len() / 3).max(1);
     for _ in 0..extra {
         let i = rng.below(walls.len().max(1));
-        if i < walls.len() && walls[i].to - walls[i].from > 3.0 * DOOR_WIDTH {
-            if let Some(at) = door_position(&walls, i, &mut rng) {
-                walls[i].doors.push(at);
-            }
+        if i < walls.len()
+            && walls[i].to - walls[i].from > 3.0 * DOOR_WIDTH
+            && let Some(at) = door_position(&walls, i, &mut rng)
+        {
+            walls[i].doors.push(at);
         }
     }
 
@@ -528,6 +529,5 @@ mod tests {
             procedural_house(1, HouseSize::Small),
             procedural_house(2, HouseSize::Small)
         );
-        assert_eq!(FLOOR_INSTANCE, 1);
     }
 }

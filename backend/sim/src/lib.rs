@@ -1,3 +1,4 @@
 //! The built-in simulator (in progress).
 pub mod house;
+pub mod render;
 pub mod scene;

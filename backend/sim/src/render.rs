@@ -1,0 +1,617 @@
+//! The CPU renderer: RGB, metric depth and instance ids of a level pinhole camera, exactly.
+//!
+//! Every surface is an axis-aligned box face, the floor or the ceiling, and the camera is level, so
+//! an image column is one vertical plane: per column the boxes it crosses are found once (a slab
+//! test each, cut off at the first full-height wall), then each pixel takes the nearest of the
+//! crossed boxes' faces (front, top or underside), the floor and the ceiling. Colours come from a
+//! procedural texture that is a pure function of the surface's seed and the world position, so the
+//! same point looks the same from every view (what a feature matcher needs) and no two surfaces
+//! share a pattern.
+
+use crate::scene::{CEILING_INSTANCE, FLOOR_INSTANCE, Scene};
+
+/// The camera: image size, horizontal field of view and height above the floor.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct CameraSpec {
+    pub width: u32,
+    pub height: u32,
+    pub hfov_degrees: f32,
+    /// Height of the optical centre above the floor (metres).
+    pub mount_height: f32,
+}
+
+impl Default for CameraSpec {
+    fn default() -> Self {
+        Self {
+            width: 320,
+            height: 240,
+            hfov_degrees: 120.0,
+            mount_height: 0.4,
+        }
+    }
+}
+
+impl CameraSpec {
+    /// Focal length in pixels (square pixels, principal point at the image centre).
+    pub fn focal(&self) -> f32 {
+        (self.width as f32 / 2.0) / (self.hfov_degrees.to_radians() / 2.0).tan()
+    }
+
+    pub fn principal_point(&self) -> [f32; 2] {
+        [self.width as f32 / 2.0, self.height as f32 / 2.0]
+    }
+}
+
+/// A pose on the floor: position (x, z) and heading. Forward is `(cos yaw, sin yaw)` in (x, z) and
+/// right is `(−sin yaw, cos yaw)`, which with y up makes camera ← world a proper rotation.
+#[derive(Debug, Clone, Copy, PartialEq, Default, serde::Serialize, serde::Deserialize)]
+pub struct Pose2 {
+    pub x: f32,
+    pub z: f32,
+    pub yaw: f32,
+}
+
+impl Pose2 {
+    pub fn forward(&self) -> [f32; 2] {
+        [self.yaw.cos(), self.yaw.sin()]
+    }
+
+    pub fn right(&self) -> [f32; 2] {
+        [-self.yaw.sin(), self.yaw.cos()]
+    }
+
+    pub fn position(&self) -> [f32; 2] {
+        [self.x, self.z]
+    }
+}
+
+/// A camera-frame point (x right, y down, z forward) of a camera at `pose`, to the world (x, y up, z).
+pub fn camera_to_world(pose: &Pose2, mount_height: f32, p: &[f32; 3]) -> [f32; 3] {
+    let (f, r) = (pose.forward(), pose.right());
+    [
+        pose.x + p[0] * r[0] + p[2] * f[0],
+        mount_height - p[1],
+        pose.z + p[0] * r[1] + p[2] * f[1],
+    ]
+}
+
+/// The inverse of [`camera_to_world`].
+pub fn world_to_camera(pose: &Pose2, mount_height: f32, w: &[f32; 3]) -> [f32; 3] {
+    let (f, r) = (pose.forward(), pose.right());
+    let (dx, dz) = (w[0] - pose.x, w[2] - pose.z);
+    [dx * r[0] + dz * r[1], mount_height - w[1], dx * f[0] + dz * f[1]]
+}
+
+/// One rendered frame, row-major.
+#[derive(Debug, Clone, PartialEq, Default)]
+pub struct Frame {
+    pub width: u32,
+    pub height: u32,
+    /// RGB, 3 bytes per pixel.
+    pub rgb: Vec<u8>,
+    /// Metric depth along the optical axis (camera z), metres.
+    pub depth: Vec<f32>,
+    /// Instance id of the surface seen (0: nothing).
+    pub instance: Vec<u32>,
+}
+
+impl Frame {
+    /// The pointmap (camera frame) implied by the depth image.
+    pub fn pointmap(&self, camera: &CameraSpec) -> mnav_core::Pointmap {
+        let f = camera.focal();
+        let [cx, cy] = camera.principal_point();
+        let size = mnav_core::ImageSize::new(self.width, self.height);
+        let points = self
+            .depth
+            .iter()
+            .enumerate()
+            .map(|(i, &z)| {
+                if !(z.is_finite() && z > 0.0) {
+                    return [f32::NAN; 3];
+                }
+                let (u, v) = ((i as u32 % self.width) as f32, (i as u32 / self.width) as f32);
+                [(u + 0.5 - cx) / f * z, (v + 0.5 - cy) / f * z, z]
+            })
+            .collect();
+        mnav_core::Pointmap::new(size, points).unwrap_or_else(|_| mnav_core::Pointmap::invalid(size))
+    }
+}
+
+/// A box crossed by one image column.
+#[derive(Debug, Clone, Copy)]
+struct ColumnHit {
+    t_in: f32,
+    t_out: f32,
+    /// Which footprint axis the ray entered through (0: an x face, 1: a z face).
+    entry_axis: u8,
+    index: u32,
+}
+
+/// What a pixel sees.
+#[derive(Debug, Clone, Copy)]
+struct Surface {
+    t: f32,
+    instance: u32,
+    texture: u32,
+    /// Texture coordinates on the surface (metres).
+    uv: [f32; 2],
+}
+
+/// Renders scenes; keeps per-column scratch space between frames.
+#[derive(Debug, Default)]
+pub struct Renderer {
+    hits: Vec<ColumnHit>,
+}
+
+impl Renderer {
+    pub fn new() -> Self {
+        Self::default()
+    }
+
+    /// Renders `scene` from a camera at `pose` into `frame` (resized as needed).
+    pub fn render(&mut self, scene: &Scene, camera: &CameraSpec, pose: &Pose2, frame: &mut Frame) {
+        let (w, h) = (camera.width as usize, camera.height as usize);
+        frame.width = camera.width;
+        frame.height = camera.height;
+        frame.rgb.resize(w * h * 3, 0);
+        frame.depth.resize(w * h, 0.0);
+        frame.instance.resize(w * h, 0);
+        let f = camera.focal();
+        let [cx, cy] = camera.principal_point();
+        let (fw, rt) = (pose.forward(), pose.right());
+        let eye = camera.mount_height;
+        let mut texture = Texture::new(scene.floor_texture);
+        for u in 0..w {
+            let a = (u as f32 + 0.5 - cx) / f;
+            // Not normalised: the ray parameter t is then the camera depth z.
+            let dir = [fw[0] + a * rt[0], fw[1] + a * rt[1]];
+            self.collect_hits(scene, pose.position(), dir);
+            for v in 0..h {
+                let b = (v as f32 + 0.5 - cy) / f;
+                let s = self.nearest_surface(scene, pose.position(), dir, eye, b);
+                let i = v * w + u;
+                frame.depth[i] = s.t;
+                frame.instance[i] = s.instance;
+                // Neighbouring pixels mostly see the same surface: keep its texture parameters.
+                if texture.seed() != s.texture {
+                    texture = Texture::new(s.texture);
+                }
+                let rgb = texture.rgb(s.uv);
+                frame.rgb[3 * i..3 * i + 3].copy_from_slice(&rgb);
+            }
+        }
+    }
+
+    /// Boxes crossed by the column's vertical plane, by entry distance, up to the first wall that
+    /// spans floor to ceiling (nothing behind it can be seen).
+    fn collect_hits(&mut self, scene: &Scene, origin: [f32; 2], dir: [f32; 2]) {
+        self.hits.clear();
+        let mut wall_at = f32::INFINITY;
+        for (index, b) in scene.boxes.iter().enumerate() {
+            let Some((t_in, t_out, entry_axis)) = slab(origin, dir, b.footprint.min, b.footprint.max) else {
+                continue;
+            };
+            if t_in > wall_at {
+                continue;
+            }
+            if b.y0 <= 0.0 && b.y1 >= scene.height && t_in > 0.0 {
+                wall_at = wall_at.min(t_in);
+            }
+            self.hits.push(ColumnHit {
+                t_in,
+                t_out,
+                entry_axis,
+                index: index as u32,
+            });
+        }
+        self.hits.retain(|h| h.t_in <= wall_at);
+        self.hits.sort_unstable_by(|a, b| a.t_in.total_cmp(&b.t_in));
+    }
+
+    fn nearest_surface(&self, scene: &Scene, origin: [f32; 2], dir: [f32; 2], eye: f32, b: f32) -> Surface {
+        // Floor or ceiling first; boxes can only come nearer.
+        let mut best = if b > 0.0 {
+            let t = eye / b;
+            Surface {
+                t,
+                instance: FLOOR_INSTANCE,
+                texture: scene.floor_texture,
+                uv: at(origin, dir, t),
+            }
+        } else if b < 0.0 {
+            let t = (scene.height - eye) / -b;
+            Surface {
+                t,
+                instance: CEILING_INSTANCE,
+                texture: scene.ceiling_texture,
+                uv: at(origin, dir, t),
+            }
+        } else {
+            Surface {
+                t: f32::INFINITY,
+                instance: 0,
+                texture: 0,
+                uv: [0.0; 2],
+            }
+        };
+        for hit in &self.hits {
+            if hit.t_in >= best.t {
+                break;
+            }
+            let bx = &scene.boxes[hit.index as usize];
+            let t_enter = hit.t_in.max(0.0);
+            let y_enter = eye - b * t_enter;
+            let (t, uv) = if hit.t_in > 0.0 && y_enter >= bx.y0 && y_enter <= bx.y1 {
+                // The vertical face the ray entered through.
+                let p = at(origin, dir, t_enter);
+                let along = if hit.entry_axis == 0 { p[1] } else { p[0] };
+                (t_enter, [along, y_enter])
+            } else if y_enter > bx.y1 && b > 0.0 {
+                let t = (eye - bx.y1) / b;
+                if t > hit.t_out {
+                    continue;
+                }
+                (t, at(origin, dir, t))
+            } else if y_enter < bx.y0 && b < 0.0 {
+                let t = (bx.y0 - eye) / -b;
+                if t > hit.t_out {
+                    continue;
+                }
+                (t, at(origin, dir, t))
+            } else {
+                continue;
+            };
+            if t < best.t && t > 0.0 {
+                best = Surface {
+                    t,
+                    instance: bx.instance,
+                    texture: bx.texture,
+                    uv,
+                };
+            }
+        }
+        best
+    }
+}
+
+#[inline]
+fn at(origin: [f32; 2], dir: [f32; 2], t: f32) -> [f32; 2] {
+    [origin[0] + dir[0] * t, origin[1] + dir[1] * t]
+}
+
+/// Entry and exit parameters of a 2D ray through a rectangle (exit > 0), and the entry axis.
+fn slab(origin: [f32; 2], dir: [f32; 2], lo: [f32; 2], hi: [f32; 2]) -> Option<(f32, f32, u8)> {
+    let mut t0 = f32::NEG_INFINITY;
+    let mut t1 = f32::INFINITY;
+    let mut axis = 0u8;
+    for k in 0..2 {
+        if dir[k].abs() < 1e-12 {
+            if origin[k] < lo[k] || origin[k] > hi[k] {
+                return None;
+            }
+            continue;
+        }
+        let inv = 1.0 / dir[k];
+        let (a, b) = ((lo[k] - origin[k]) * inv, (hi[k] - origin[k]) * inv);
+        let (near, far) = if a < b { (a, b) } else { (b, a) };
+        if near > t0 {
+            t0 = near;
+            axis = k as u8;
+        }
+        t1 = t1.min(far);
+    }
+    (t0 <= t1 && t1 > 0.0).then_some((t0, t1, axis))
+}
+
+/// 32-bit integer hash (lowbias32).
+#[inline]
+fn hash(mut x: u32) -> u32 {
+    x ^= x >> 16;
+    x = x.wrapping_mul(0x7feb_352d);
+    x ^= x >> 15;
+    x = x.wrapping_mul(0x846c_a68b);
+    x ^= x >> 16;
+    x
+}
+
+#[inline]
+fn lattice(seed: u32, i: i32, j: i32) -> f32 {
+    let h = hash(seed ^ (i as u32).wrapping_mul(0x9e37_79b9) ^ (j as u32).wrapping_mul(0x85eb_ca6b));
+    (h >> 8) as f32 / (1u32 << 24) as f32
+}
+
+/// `floor` without a libm call (the default x86-64 target has no SSE4.1 `roundss`).
+#[inline]
+fn floor_i32(x: f32) -> i32 {
+    let t = x as i32;
+    t - i32::from(x < t as f32)
+}
+
+/// Smooth value noise in [0, 1].
+#[inline]
+fn value_noise(seed: u32, x: f32, y: f32) -> f32 {
+    let (i, j) = (floor_i32(x), floor_i32(y));
+    let (fx, fy) = (x - i as f32, y - j as f32);
+    let (sx, sy) = (fx * fx * (3.0 - 2.0 * fx), fy * fy * (3.0 - 2.0 * fy));
+    let a = lattice(seed, i, j);
+    let b = lattice(seed, i + 1, j);
+    let c = lattice(seed, i, j + 1);
+    let d = lattice(seed, i + 1, j + 1);
+    let top = a + (b - a) * sx;
+    let bottom = c + (d - c) * sx;
+    top + (bottom - top) * sy
+}
+
+/// A surface's procedural texture: two colours mixed by smooth noise, fine grain on a 2 cm lattice,
+/// and for some seeds stripes or tiles. Deterministic in (seed, uv).
+#[derive(Debug, Clone, Copy)]
+pub struct Texture {
+    seed: u32,
+    hashed: u32,
+    c0: [f32; 3],
+    c1: [f32; 3],
+    scale: f32,
+}
+
+impl Texture {
+    pub fn new(seed: u32) -> Self {
+        let hashed = hash(seed.wrapping_add(0x51ed_270b));
+        let colour = |v: u32| {
+            [
+                (v & 0xff) as f32,
+                ((v >> 8) & 0xff) as f32,
+                ((v >> 16) & 0xff) as f32,
+            ]
+        };
+        Self {
+            seed,
+            hashed,
+            c0: colour(hash(hashed ^ 1)),
+            c1: colour(hash(hashed ^ 2)),
+            scale: 1.5 + (hashed >> 24) as f32 / 64.0,
+        }
+    }
+
+    pub fn seed(&self) -> u32 {
+        self.seed
+    }
+
+    pub fn rgb(&self, uv: [f32; 2]) -> [u8; 3] {
+        let h = self.hashed;
+        let mut t = value_noise(h, uv[0] * self.scale, uv[1] * self.scale);
+        let grain = lattice(h ^ 0xabcd, floor_i32(uv[0] * 50.0), floor_i32(uv[1] * 50.0));
+        match h % 3 {
+            1 => {
+                let s = (uv[0] + uv[1] * 0.3) * (4.0 + (h % 7) as f32);
+                let stripes = s - floor_i32(s) as f32;
+                t = 0.7 * t + 0.3 * f32::from(stripes > 0.5);
+            }
+            2 => {
+                let tile = (floor_i32(uv[0] * 3.0) + floor_i32(uv[1] * 3.0)) & 1;
+                t = 0.75 * t + 0.25 * tile as f32;
+            }
+            _ => {}
+        }
+        let k = (t * 0.85 + grain * 0.15).clamp(0.0, 1.0);
+        let mix = |a: f32, b: f32| (a + (b - a) * k).clamp(0.0, 255.0) as u8;
+        [
+            mix(self.c0[0], self.c1[0]),
+            mix(self.c0[1], self.c1[1]),
+            mix(self.c0[2], self.c1[2]),
+        ]
+    }
+}
+
+/// The colour of a surface point (see [`Texture`]).
+pub fn texture_rgb(seed: u32, uv: [f32; 2]) -> [u8; 3] {
+    Texture::new(seed).rgb(uv)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::house::{HouseSize, procedural_house};
+    use crate::scene::{Category, Rect, SceneBox};
+
+    fn empty_room() -> Scene {
+        Scene {
+            name: "box".into(),
+            bounds: Rect::new(0.0, 0.0, 10.0, 8.0),
+            height: 3.0,
+            boxes: vec![
+                SceneBox {
+                    footprint: Rect::new(-0.1, -0.1, 10.1, 0.0),
+                    y0: 0.0,
+                    y1: 3.0,
+                    instance: 3,
+                    category: Category::Wall,
+                    texture: 1,
+                },
+                SceneBox {
+                    footprint: Rect::new(-0.1, 8.0, 10.1, 8.1),
+                    y0: 0.0,
+                    y1: 3.0,
+                    instance: 4,
+                    category: Category::Wall,
+                    texture: 2,
+                },
+                SceneBox {
+                    footprint: Rect::new(-0.1, 0.0, 0.0, 8.0),
+                    y0: 0.0,
+                    y1: 3.0,
+                    instance: 5,
+                    category: Category::Wall,
+                    texture: 3,
+                },
+                SceneBox {
+                    footprint: Rect::new(10.0, 0.0, 10.1, 8.0),
+                    y0: 0.0,
+                    y1: 3.0,
+                    instance: 6,
+                    category: Category::Wall,
+                    texture: 4,
+                },
+                // A low box (top visible from 0.4 m? no: 0.3 m high, below the eye) and a table-like box.
+                SceneBox {
+                    footprint: Rect::new(6.0, 3.0, 7.0, 5.0),
+                    y0: 0.0,
+                    y1: 0.3,
+                    instance: 7,
+                    category: Category::Bin,
+                    texture: 5,
+                },
+                SceneBox {
+                    footprint: Rect::new(3.0, 0.5, 4.0, 1.5),
+                    y0: 0.0,
+                    y1: 0.75,
+                    instance: 8,
+                    category: Category::Table,
+                    texture: 6,
+                },
+            ],
+            rooms: vec![],
+            doors: vec![],
+            floor_texture: 9,
+            ceiling_texture: 10,
+        }
+    }
+
+    /// Brute-force ray cast of one pixel against every face, as the reference.
+    fn reference_depth(scene: &Scene, cam: &CameraSpec, pose: &Pose2, u: u32, v: u32) -> (f32, u32) {
+        let f = cam.focal();
+        let [cx, cy] = cam.principal_point();
+        let ray_cam = [(u as f32 + 0.5 - cx) / f, (v as f32 + 0.5 - cy) / f, 1.0];
+        let o = [pose.x, cam.mount_height, pose.z];
+        let end = camera_to_world(pose, cam.mount_height, &ray_cam);
+        let d = [end[0] - o[0], end[1] - o[1], end[2] - o[2]];
+        let mut best = (f32::INFINITY, 0);
+        if d[1] < 0.0 {
+            best = (o[1] / -d[1], FLOOR_INSTANCE);
+        } else if d[1] > 0.0 {
+            best = ((scene.height - o[1]) / d[1], CEILING_INSTANCE);
+        }
+        for bx in &scene.boxes {
+            let lo = [bx.footprint.min[0], bx.y0, bx.footprint.min[1]];
+            let hi = [bx.footprint.max[0], bx.y1, bx.footprint.max[1]];
+            let (mut t0, mut t1) = (0.0f32, f32::INFINITY);
+            let mut hit = true;
+            for k in 0..3 {
+                if d[k].abs() < 1e-12 {
+                    if o[k] < lo[k] || o[k] > hi[k] {
+                        hit = false;
+                    }
+                    continue;
+                }
+                let (a, b) = ((lo[k] - o[k]) / d[k], (hi[k] - o[k]) / d[k]);
+                t0 = t0.max(a.min(b));
+                t1 = t1.min(a.max(b));
+            }
+            if hit && t0 <= t1 && t0 > 0.0 && t0 < best.0 {
+                best = (t0, bx.instance);
+            }
+        }
+        best
+    }
+
+    #[test]
+    fn depth_matches_a_brute_force_ray_caster() {
+        let cam = CameraSpec {
+            width: 64,
+            height: 48,
+            ..CameraSpec::default()
+        };
+        let mut renderer = Renderer::new();
+        let mut frame = Frame::default();
+        let scenes = [
+            empty_room(),
+            procedural_house(3, HouseSize::Small),
+            procedural_house(8, HouseSize::Medium),
+        ];
+        let mut rendered = 0;
+        for scene in &scenes {
+            let poses = [
+                Pose2 {
+                    x: 2.0,
+                    z: 4.0,
+                    yaw: 0.3,
+                },
+                Pose2 {
+                    x: 5.0,
+                    z: 2.0,
+                    yaw: -2.0,
+                },
+                Pose2 {
+                    x: 1.3,
+                    z: 1.7,
+                    yaw: 1.2,
+                },
+            ];
+            for pose in poses.iter().filter(|p| scene.is_free(p.position(), 0.2, 0.5)) {
+                renderer.render(scene, &cam, pose, &mut frame);
+                rendered += 1;
+                for v in 0..48 {
+                    for u in 0..64 {
+                        let i = (v * 64 + u) as usize;
+                        let (t, id) = reference_depth(scene, &cam, pose, u, v);
+                        assert!(
+                            (frame.depth[i] - t).abs() <= 1e-3 * t.max(1.0),
+                            "pixel ({u},{v}): {} vs {t}",
+                            frame.depth[i]
+                        );
+                        if (frame.depth[i] - t).abs() < 1e-4 {
+                            // Ties at box edges may pick either box; elsewhere the instance agrees.
+                            assert_eq!(frame.instance[i], id, "pixel ({u},{v})");
+                        }
+                    }
+                }
+            }
+        }
+        assert!(rendered >= 5, "only {rendered} poses were free");
+    }
+
+    #[test]
+    fn pointmap_round_trips_through_the_world() {
+        let scene = procedural_house(5, HouseSize::Small);
+        let cam = CameraSpec {
+            width: 80,
+            height: 60,
+            ..CameraSpec::default()
+        };
+        let pose = (0..200)
+            .map(|i| Pose2 {
+                x: 1.0 + (i % 20) as f32 * 0.3,
+                z: 1.0 + (i / 20) as f32 * 0.8,
+                yaw: i as f32,
+            })
+            .find(|p| scene.is_free(p.position(), 0.2, 0.5))
+            .unwrap();
+        let mut frame = Frame::default();
+        Renderer::new().render(&scene, &cam, &pose, &mut frame);
+        let pm = frame.pointmap(&cam);
+        for p in pm.points() {
+            let w = camera_to_world(&pose, cam.mount_height, p);
+            let back = world_to_camera(&pose, cam.mount_height, &w);
+            for k in 0..3 {
+                assert!((back[k] - p[k]).abs() < 1e-3);
+            }
+            assert!(
+                w[1] >= -1e-3 && w[1] <= scene.height + 1e-3,
+                "points stay between floor and ceiling"
+            );
+        }
+    }
+
+    #[test]
+    fn textures_are_deterministic_and_distinct() {
+        assert_eq!(texture_rgb(7, [1.25, 0.5]), texture_rgb(7, [1.25, 0.5]));
+        let differs = (0..50)
+            .filter(|&s| texture_rgb(s, [0.3, 0.7]) != texture_rgb(s + 1, [0.3, 0.7]))
+            .count();
+        assert!(differs > 45);
+        // Texture varies within a surface (matchers need texture, not flat colour).
+        let values: std::collections::HashSet<[u8; 3]> = (0..100)
+            .map(|i| texture_rgb(11, [i as f32 * 0.037, i as f32 * 0.011]))
+            .collect();
+        assert!(values.len() > 50);
+    }
+}

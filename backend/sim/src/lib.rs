@@ -1,4 +1,6 @@
 //! The built-in simulator (in progress).
 pub mod house;
+pub mod oracle;
 pub mod render;
+pub mod robot;
 pub mod scene;

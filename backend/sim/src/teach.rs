@@ -1,0 +1,268 @@
+//! Teach runs in the simulator: drive a route, keep keyframes, and turn them into a teach run
+//! (pointmaps and windowed matches from the oracle matcher) plus a goal object in the last frame.
+
+use mnav_core::{Goal, PairMatches, Pixel, TeachRun};
+
+use crate::oracle::{NoiseModel, View, oracle_matches};
+use crate::render::{CameraSpec, Frame, Pose2, Renderer};
+use crate::robot::{RobotSpec, wrap_angle};
+use crate::scene::{CEILING_INSTANCE, Category, FLOOR_INSTANCE, Scene};
+
+/// How a teach run is recorded.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct TeachConfig {
+    pub camera: CameraSpec,
+    pub robot: RobotSpec,
+    /// A keyframe is kept after this much driving (metres) ...
+    pub keyframe_distance: f32,
+    /// ... or this much turning (radians).
+    pub keyframe_angle: f32,
+    /// Each keyframe is matched with this many following keyframes (|W|).
+    pub window: usize,
+    /// The oracle samples one pixel in `match_stride × match_stride`.
+    pub match_stride: u32,
+    pub noise: NoiseModel,
+    /// Give up driving after this many steps.
+    pub max_steps: usize,
+}
+
+impl Default for TeachConfig {
+    fn default() -> Self {
+        Self {
+            camera: CameraSpec::default(),
+            robot: RobotSpec::default(),
+            keyframe_distance: 0.3,
+            keyframe_angle: 15f32.to_radians(),
+            window: 3,
+            match_stride: 4,
+            noise: NoiseModel {
+                preset: crate::oracle::NoisePreset::None,
+                seed: 0,
+            },
+            max_steps: 40_000,
+        }
+    }
+}
+
+/// Drives along a polyline with a pure-pursuit follower; returns every step's pose.
+pub fn drive_path(
+    scene: &Scene,
+    robot: &RobotSpec,
+    start: Pose2,
+    path: &[[f32; 2]],
+    max_steps: usize,
+) -> Vec<Pose2> {
+    let mut pose = start;
+    let mut poses = vec![pose];
+    let Some(&goal) = path.last() else {
+        return poses;
+    };
+    let lookahead = 0.4;
+    let mut segment = 0usize;
+    for _ in 0..max_steps {
+        let p = pose.position();
+        if dist(p, goal) < 0.08 {
+            break;
+        }
+        // Advance along the path while the next vertex is closer than the lookahead.
+        while segment + 1 < path.len() && dist(p, path[segment + 1]) < lookahead {
+            segment += 1;
+        }
+        let target = if segment + 1 < path.len() {
+            path[segment + 1]
+        } else {
+            goal
+        };
+        let wanted = (target[1] - p[1]).atan2(target[0] - p[0]);
+        let error = wrap_angle(wanted - pose.yaw);
+        // ROS convention: positive angular turns left, which lowers this crate's yaw.
+        let angular = -error;
+        let linear = if error.abs() < 0.35 {
+            robot.max_linear_step.min(dist(p, goal))
+        } else {
+            0.0
+        };
+        robot.step(scene, &mut pose, linear, angular);
+        poses.push(pose);
+    }
+    poses
+}
+
+fn dist(a: [f32; 2], b: [f32; 2]) -> f32 {
+    ((a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2)).sqrt()
+}
+
+/// The keyframes of a trajectory: the first pose, then one whenever the robot has driven
+/// `keyframe_distance` or turned `keyframe_angle` since the last, and the final pose.
+pub fn keyframes(trajectory: &[Pose2], config: &TeachConfig) -> Vec<Pose2> {
+    let mut out: Vec<Pose2> = Vec::new();
+    for pose in trajectory {
+        let keep = match out.last() {
+            None => true,
+            Some(last) => {
+                dist(last.position(), pose.position()) >= config.keyframe_distance
+                    || wrap_angle(last.yaw - pose.yaw).abs() >= config.keyframe_angle
+            }
+        };
+        if keep {
+            out.push(*pose);
+        }
+    }
+    if let (Some(last), Some(end)) = (out.last(), trajectory.last())
+        && last != end
+    {
+        out.push(*end);
+    }
+    out
+}
+
+/// A recorded teach run: keyframe poses and renders, and the teach run the map is built from.
+#[derive(Debug, Clone)]
+pub struct TeachRecording {
+    pub poses: Vec<Pose2>,
+    pub frames: Vec<Frame>,
+    pub run: TeachRun,
+    pub goal: Option<Goal>,
+    /// Instance id of the goal object.
+    pub goal_instance: Option<u32>,
+}
+
+/// Renders the keyframes and computes pointmaps (with confidence) and windowed oracle matches.
+pub fn record_teach(scene: &Scene, keyframe_poses: &[Pose2], config: &TeachConfig) -> TeachRecording {
+    let mut renderer = Renderer::new();
+    let frames: Vec<Frame> = keyframe_poses
+        .iter()
+        .map(|pose| {
+            let mut frame = Frame::default();
+            renderer.render(scene, &config.camera, pose, &mut frame);
+            frame
+        })
+        .collect();
+    let mut pointmaps = Vec::with_capacity(frames.len());
+    let mut confidences = Vec::with_capacity(frames.len());
+    for (i, frame) in frames.iter().enumerate() {
+        let (pm, conf) = config.noise.pointmap(frame, &config.camera, i as u64);
+        pointmaps.push(pm);
+        confidences.push(conf);
+    }
+    let mut pairs = Vec::new();
+    let view = |i: usize| View {
+        frame: &frames[i],
+        pose: keyframe_poses[i],
+        camera: config.camera,
+    };
+    for a in 0..frames.len() {
+        for b in a + 1..(a + 1 + config.window).min(frames.len()) {
+            let exact = oracle_matches(&view(a), &view(b), config.match_stride);
+            let index = (a * config.window + (b - a)) as u64;
+            let matches = config
+                .noise
+                .matches(exact, config.camera.width, config.camera.height, index);
+            pairs.push(PairMatches {
+                frame_a: a as u32,
+                frame_b: b as u32,
+                matches,
+            });
+        }
+    }
+    let (goal, goal_instance) = match frames.last() {
+        Some(last) => goal_in_frame(scene, last, frames.len() as u32 - 1),
+        None => (None, None),
+    };
+    TeachRecording {
+        poses: keyframe_poses.to_vec(),
+        frames,
+        run: TeachRun {
+            pointmaps,
+            confidences,
+            pairs,
+        },
+        goal,
+        goal_instance,
+    }
+}
+
+/// The goal object of a frame: the object (not wall, floor or ceiling) covering the most pixels.
+pub fn goal_in_frame(scene: &Scene, frame: &Frame, frame_index: u32) -> (Option<Goal>, Option<u32>) {
+    let mut counts: std::collections::BTreeMap<u32, usize> = std::collections::BTreeMap::new();
+    for &id in &frame.instance {
+        if id != 0 && id != FLOOR_INSTANCE && id != CEILING_INSTANCE {
+            *counts.entry(id).or_default() += 1;
+        }
+    }
+    let is_object = |id: u32| {
+        scene
+            .boxes
+            .iter()
+            .any(|b| b.instance == id && b.category != Category::Wall)
+    };
+    let best = counts
+        .iter()
+        .filter(|(id, n)| is_object(**id) && **n >= 30)
+        .max_by_key(|(id, n)| (**n, u32::MAX - **id));
+    let Some((&instance, _)) = best else {
+        return (None, None);
+    };
+    let pixels = frame
+        .instance
+        .iter()
+        .enumerate()
+        .filter(|(_, id)| **id == instance)
+        .map(|(i, _)| Pixel::new(i as u32 % frame.width, i as u32 / frame.width))
+        .collect();
+    (
+        Some(Goal {
+            frame: frame_index,
+            pixels,
+        }),
+        Some(instance),
+    )
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::house::{HouseSize, procedural_house};
+
+    #[test]
+    fn a_driven_path_gives_a_connected_teach_run() {
+        let scene = procedural_house(9, HouseSize::Small);
+        let config = TeachConfig {
+            camera: CameraSpec {
+                width: 96,
+                height: 72,
+                ..CameraSpec::default()
+            },
+            ..TeachConfig::default()
+        };
+        let room = scene.rooms[0].rect;
+        let start = Pose2 {
+            x: room.centre()[0],
+            z: room.centre()[1],
+            yaw: 0.0,
+        };
+        assert!(config.robot.fits(&scene, start.position()));
+        // A short loop inside the first room.
+        let c = room.centre();
+        let path = [
+            c,
+            [c[0] + 0.8, c[1]],
+            [c[0] + 0.8, c[1] + 0.6],
+            [c[0], c[1] + 0.6],
+        ];
+        let trajectory = drive_path(&scene, &config.robot, start, &path, config.max_steps);
+        let end = trajectory.last().unwrap().position();
+        assert!(dist(end, path[3]) < 0.1, "the follower reaches the end: {end:?}");
+        let keys = keyframes(&trajectory, &config);
+        assert!(keys.len() >= 6, "{} keyframes", keys.len());
+        let recording = record_teach(&scene, &keys, &config);
+        assert_eq!(recording.run.frame_count(), keys.len());
+        assert!(recording.run.validate().is_ok());
+        assert!(
+            recording.run.pairs.iter().all(|p| !p.matches.is_empty()),
+            "consecutive keyframes overlap"
+        );
+        let map = mnav_core::PixelMap::build(&recording.run, &mnav_core::BuildOptions::default()).unwrap();
+        assert!(map.node_count() > 100);
+    }
+}

@@ -10,6 +10,8 @@ use crate::npy::NpyError;
 pub enum BundleError {
     #[error("{}: {source}", path.display())]
     Io { path: PathBuf, source: std::io::Error },
+    #[error("{}: {reason}", path.display())]
+    Image { path: PathBuf, reason: String },
     #[error("{}: missing; {rule}", path.display())]
     MissingFile { path: PathBuf, rule: String },
     #[error("{}: {source}", path.display())]

@@ -39,6 +39,7 @@
 
 mod atomic;
 mod error;
+mod frames;
 mod goal;
 mod layout;
 pub mod npy;
@@ -48,6 +49,7 @@ mod teach;
 mod test_support;
 
 pub use error::BundleError;
+pub use frames::{FRAMES_FOLDER, frame_image_name, write_frame_png};
 pub use goal::{check_goal, load_goal, write_goal};
 pub use layout::{
     CONFIDENCE_FOLDER, GOAL_FILE, MATCH_FOLDER, META_FILE, POINTMAP_FOLDER, QUERY_FOLDER,

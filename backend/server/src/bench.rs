@@ -299,3 +299,88 @@ fn print_tables(report: &Value) {
         );
     }
 }
+
+#[derive(Debug, Args)]
+pub struct BenchSimArgs {
+    /// Scene to render.
+    #[arg(long, default_value = "procedural:3:medium")]
+    scene: mnav_sim::SceneSource,
+    /// Frames to render.
+    #[arg(long, default_value_t = 600)]
+    frames: usize,
+    /// Print one JSON line as the last line.
+    #[arg(long)]
+    json: bool,
+}
+
+/// Rendering speed on one core along a teach route, and geodesic map build and query times.
+pub fn sim(args: BenchSimArgs) -> Result<()> {
+    use mnav_sim::render::{CameraSpec, Frame, Renderer};
+    use mnav_sim::robot::RobotSpec;
+    use mnav_sim::teach::drive_path;
+
+    if cfg!(debug_assertions) {
+        tracing::warn!("debug build: timings are not representative; use --release");
+    }
+    let scene = args.scene.build()?;
+    let robot = RobotSpec::default();
+    let clock = Instant::now();
+    let geodesics = mnav_sim::route::route_planner(&scene, &robot);
+    let geodesic_build_seconds = clock.elapsed().as_secs_f64();
+    let (start, path) = mnav_sim::route::teach_route(&scene, &geodesics, &robot, 1, 4)
+        .ok_or_else(|| anyhow::anyhow!("{}: no teach route", scene.name))?;
+    let trajectory = drive_path(&scene, &robot, start, &path, 40_000);
+    let poses: Vec<_> = trajectory
+        .iter()
+        .cycle()
+        .step_by(3)
+        .take(args.frames.max(1))
+        .copied()
+        .collect();
+    let camera = CameraSpec::default();
+    let mut renderer = Renderer::new();
+    let mut frame = Frame::default();
+    let clock = Instant::now();
+    for pose in &poses {
+        renderer.render(&scene, &camera, pose, &mut frame);
+    }
+    let render_seconds = clock.elapsed().as_secs_f64();
+    let fps = poses.len() as f64 / render_seconds;
+    // Geodesic queries between points of the route.
+    let points: Vec<[f32; 2]> = trajectory.iter().step_by(50).map(|p| p.position()).collect();
+    let mut queries = 0usize;
+    let clock = Instant::now();
+    for (i, a) in points.iter().enumerate() {
+        for b in points.iter().skip(i + 1).step_by(7) {
+            std::hint::black_box(geodesics.distance(*a, *b));
+            queries += 1;
+        }
+    }
+    let geodesic_seconds = clock.elapsed().as_secs_f64() / queries.max(1) as f64;
+    let report = json!({
+        "bench": "sim",
+        "scene": scene.name,
+        "boxes": scene.boxes.len(),
+        "width": camera.width,
+        "height": camera.height,
+        "frames": poses.len(),
+        "fps_per_core": fps,
+        "geodesic_build_seconds": geodesic_build_seconds,
+        "geodesic_seconds": geodesic_seconds,
+        "geodesic_queries": queries,
+    });
+    println!(
+        "{}: {} boxes; RGB-D {}x{} at {:.0} frames/s on one core; geodesic map built in {:.1} ms, {:.1} µs per query",
+        scene.name,
+        scene.boxes.len(),
+        camera.width,
+        camera.height,
+        fps,
+        geodesic_build_seconds * 1e3,
+        geodesic_seconds * 1e6
+    );
+    if args.json {
+        print_json_line(&report)?;
+    }
+    Ok(())
+}

@@ -9,6 +9,7 @@ use mnav_core::IntraStrategy;
 mod bench;
 mod map_cmd;
 mod output;
+mod sim_cmd;
 
 /// Visual navigation on a pixel-relative 3D map (MASt3R-Nav).
 #[derive(Debug, Parser)]
@@ -26,7 +27,10 @@ enum Command {
     /// Build, plan on and cost queries against pixel-relative maps.
     #[command(subcommand)]
     Map(MapCommand),
-    /// Benchmarks on synthetic scenes at the paper's scales (release builds only give real numbers).
+    /// The built-in simulator: teach bundles from procedural houses.
+    #[command(subcommand)]
+    Sim(SimCommand),
+    /// Benchmarks (release builds only give real numbers).
     #[command(subcommand)]
     Bench(BenchCommand),
 }
@@ -115,9 +119,17 @@ struct InspectArgs {
 }
 
 #[derive(Debug, Subcommand)]
+enum SimCommand {
+    /// Drive a teach route through a scene and write it as a teach bundle (FORMATS.md).
+    Bundle(sim_cmd::SimBundleArgs),
+}
+
+#[derive(Debug, Subcommand)]
 enum BenchCommand {
     /// Map build, Dijkstra, dense costmaps and map size at the paper's scales (Tables II and III).
     Map(bench::BenchMapArgs),
+    /// Simulator rendering speed and geodesic queries.
+    Sim(bench::BenchSimArgs),
 }
 
 fn main() -> std::process::ExitCode {
@@ -150,6 +162,8 @@ fn run(cli: Cli) -> Result<()> {
         Some(Command::Map(MapCommand::Plan(a))) => map_cmd::plan(a),
         Some(Command::Map(MapCommand::Costmap(a))) => map_cmd::costmap(a),
         Some(Command::Map(MapCommand::Inspect(a))) => map_cmd::inspect(a),
+        Some(Command::Sim(SimCommand::Bundle(a))) => sim_cmd::bundle(a),
         Some(Command::Bench(BenchCommand::Map(a))) => bench::map(a),
+        Some(Command::Bench(BenchCommand::Sim(a))) => bench::sim(a),
     }
 }

@@ -20,10 +20,13 @@
 //! # Ok::<(), mnav_sim::SimError>(())
 //! ```
 
+pub mod geodesic;
 pub mod house;
+pub mod metrics;
 pub mod oracle;
 pub mod render;
 pub mod robot;
+pub mod route;
 pub mod scene;
 pub mod teach;
 

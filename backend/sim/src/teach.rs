@@ -34,7 +34,7 @@ impl Default for TeachConfig {
             keyframe_distance: 0.3,
             keyframe_angle: 15f32.to_radians(),
             window: 3,
-            match_stride: 4,
+            match_stride: 8,
             noise: NoiseModel {
                 preset: crate::oracle::NoisePreset::None,
                 seed: 0,
@@ -45,6 +45,10 @@ impl Default for TeachConfig {
 }
 
 /// Drives along a polyline with a pure-pursuit follower; returns every step's pose.
+///
+/// The robot's progress is its projection on the path, searched only a little ahead so that a path
+/// doubling back is followed to its turn; it steers at the point `LOOKAHEAD` metres further along
+/// the path (not the nearest vertex by straight distance, which may lie behind a door post).
 pub fn drive_path(
     scene: &Scene,
     robot: &RobotSpec,
@@ -52,27 +56,21 @@ pub fn drive_path(
     path: &[[f32; 2]],
     max_steps: usize,
 ) -> Vec<Pose2> {
+    const LOOKAHEAD: f32 = 0.3;
     let mut pose = start;
     let mut poses = vec![pose];
     let Some(&goal) = path.last() else {
         return poses;
     };
-    let lookahead = 0.4;
-    let mut segment = 0usize;
+    let polyline = Polyline::new(path);
+    let mut progress = 0.0f32;
     for _ in 0..max_steps {
         let p = pose.position();
-        if dist(p, goal) < 0.08 {
+        progress = polyline.project(p, progress, progress + 4.0 * robot.max_linear_step + 0.5);
+        if polyline.length - progress < 0.05 && dist(p, goal) < 0.08 {
             break;
         }
-        // Advance along the path while the next vertex is closer than the lookahead.
-        while segment + 1 < path.len() && dist(p, path[segment + 1]) < lookahead {
-            segment += 1;
-        }
-        let target = if segment + 1 < path.len() {
-            path[segment + 1]
-        } else {
-            goal
-        };
+        let target = polyline.point_at(progress + LOOKAHEAD);
         let wanted = (target[1] - p[1]).atan2(target[0] - p[0]);
         let error = wrap_angle(wanted - pose.yaw);
         // ROS convention: positive angular turns left, which lowers this crate's yaw.
@@ -86,6 +84,71 @@ pub fn drive_path(
         poses.push(pose);
     }
     poses
+}
+
+/// A polyline with cumulative lengths.
+struct Polyline<'a> {
+    points: &'a [[f32; 2]],
+    cumulative: Vec<f32>,
+    length: f32,
+}
+
+impl<'a> Polyline<'a> {
+    fn new(points: &'a [[f32; 2]]) -> Self {
+        let mut cumulative = vec![0.0];
+        for w in points.windows(2) {
+            let last = cumulative.last().copied().unwrap_or(0.0);
+            cumulative.push(last + dist(w[0], w[1]));
+        }
+        let length = cumulative.last().copied().unwrap_or(0.0);
+        Self {
+            points,
+            cumulative,
+            length,
+        }
+    }
+
+    /// Arc length of the point of the path nearest `p` among arc lengths in `[from, to]`.
+    fn project(&self, p: [f32; 2], from: f32, to: f32) -> f32 {
+        let mut best = (f32::INFINITY, from);
+        for i in 0..self.points.len().saturating_sub(1) {
+            let (s0, s1) = (self.cumulative[i], self.cumulative[i + 1]);
+            if s1 < from || s0 > to {
+                continue;
+            }
+            let (a, b) = (self.points[i], self.points[i + 1]);
+            let (dx, dz) = (b[0] - a[0], b[1] - a[1]);
+            let len2 = dx * dx + dz * dz;
+            let t = if len2 > 0.0 {
+                (((p[0] - a[0]) * dx + (p[1] - a[1]) * dz) / len2).clamp(0.0, 1.0)
+            } else {
+                0.0
+            };
+            let s = (s0 + t * (s1 - s0)).clamp(from, to);
+            let q = self.point_at(s);
+            let d = dist(p, q);
+            if d < best.0 {
+                best = (d, s);
+            }
+        }
+        best.1.max(from)
+    }
+
+    fn point_at(&self, s: f32) -> [f32; 2] {
+        let s = s.clamp(0.0, self.length);
+        let i = self
+            .cumulative
+            .partition_point(|&c| c <= s)
+            .saturating_sub(1)
+            .min(self.points.len().saturating_sub(2));
+        if self.points.len() < 2 {
+            return self.points.first().copied().unwrap_or([0.0; 2]);
+        }
+        let (s0, s1) = (self.cumulative[i], self.cumulative[i + 1]);
+        let t = if s1 > s0 { (s - s0) / (s1 - s0) } else { 0.0 };
+        let (a, b) = (self.points[i], self.points[i + 1]);
+        [a[0] + (b[0] - a[0]) * t, a[1] + (b[1] - a[1]) * t]
+    }
 }
 
 fn dist(a: [f32; 2], b: [f32; 2]) -> f32 {

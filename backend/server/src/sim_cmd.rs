@@ -1,0 +1,158 @@
+//! `mast3r-nav sim …`: the simulator from the command line.
+
+use std::path::PathBuf;
+use std::time::Instant;
+
+use anyhow::{Context, Result};
+use clap::Args;
+use mnav_bundle::Intrinsics;
+use mnav_sim::SceneSource;
+use mnav_sim::oracle::{NoiseModel, NoisePreset};
+use mnav_sim::render::CameraSpec;
+use mnav_sim::robot::RobotSpec;
+use mnav_sim::route::teach_route;
+use mnav_sim::teach::{TeachConfig, drive_path, keyframes, record_teach};
+use serde_json::json;
+
+use crate::output::{Stages, print_json_line};
+
+#[derive(Debug, Args)]
+pub struct SimBundleArgs {
+    /// Scene: procedural:SEED[:small|medium|large].
+    #[arg(long)]
+    scene: SceneSource,
+    /// Output folder (must be empty or absent).
+    #[arg(long)]
+    out: PathBuf,
+    /// Seed of the route and of the noise.
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Rooms the teach route visits after its start room.
+    #[arg(long, default_value_t = 3)]
+    rooms: usize,
+    /// Oracle matcher noise: none or mast3r-like.
+    #[arg(long, default_value = "none")]
+    noise: NoisePreset,
+    /// Camera height above the floor during teaching (the published protocol teaches at 1.31 m).
+    #[arg(long, default_value_t = 0.4)]
+    teach_height: f32,
+    #[arg(long, default_value_t = 320)]
+    width: u32,
+    #[arg(long, default_value_t = 240)]
+    height: u32,
+    #[arg(long, default_value_t = 120.0)]
+    hfov: f32,
+    /// Keyframe spacing while driving (metres).
+    #[arg(long, default_value_t = 0.3)]
+    keyframe_distance: f32,
+    /// Matches each keyframe with this many following keyframes.
+    #[arg(long, default_value_t = 3)]
+    window: usize,
+    /// Skip writing frames/NNNNNN.png.
+    #[arg(long)]
+    no_images: bool,
+    /// Print one JSON line with counts and timings as the last line.
+    #[arg(long)]
+    json: bool,
+}
+
+pub fn bundle(args: SimBundleArgs) -> Result<()> {
+    let mut stages = Stages::default();
+    let clock = Instant::now();
+    let scene = args.scene.build()?;
+    let robot = RobotSpec::default();
+    let geodesics = mnav_sim::route::route_planner(&scene, &robot);
+    stages.insert("scene", clock.elapsed().as_secs_f64());
+    let clock = Instant::now();
+    let (start, path) = teach_route(&scene, &geodesics, &robot, args.seed, args.rooms)
+        .with_context(|| format!("{}: no route between rooms was found", scene.name))?;
+    let camera = CameraSpec {
+        width: args.width,
+        height: args.height,
+        hfov_degrees: args.hfov,
+        mount_height: args.teach_height,
+    };
+    let config = TeachConfig {
+        camera,
+        robot,
+        keyframe_distance: args.keyframe_distance,
+        window: args.window,
+        noise: NoiseModel {
+            preset: args.noise,
+            seed: args.seed,
+        },
+        ..TeachConfig::default()
+    };
+    let trajectory = drive_path(&scene, &robot, start, &path, config.max_steps);
+    let keys = keyframes(&trajectory, &config);
+    stages.insert("drive", clock.elapsed().as_secs_f64());
+    let clock = Instant::now();
+    let recording = record_teach(&scene, &keys, &config);
+    stages.insert("render_and_match", clock.elapsed().as_secs_f64());
+    let clock = Instant::now();
+    let f = f64::from(camera.focal());
+    let [cx, cy] = camera.principal_point();
+    let intrinsics = Intrinsics {
+        fx: f,
+        fy: f,
+        cx: f64::from(cx),
+        cy: f64::from(cy),
+    };
+    mnav_bundle::write_teach_bundle(
+        &args.out,
+        &recording.run,
+        recording.goal.as_ref(),
+        Some(intrinsics),
+    )?;
+    if !args.no_images {
+        for (i, frame) in recording.frames.iter().enumerate() {
+            mnav_bundle::write_frame_png(&args.out, i as u32, frame.width, frame.height, &frame.rgb)?;
+        }
+    }
+    let route_length: f32 = trajectory
+        .windows(2)
+        .map(|w| (w[1].x - w[0].x).hypot(w[1].z - w[0].z))
+        .sum();
+    let sim = json!({
+        "scene": scene.name,
+        "seed": args.seed,
+        "noise": args.noise.name(),
+        "camera": {"width": camera.width, "height": camera.height, "hfov_degrees": camera.hfov_degrees,
+                   "mount_height": camera.mount_height},
+        "keyframes": keys.iter().map(|p| [p.x, p.z, p.yaw]).collect::<Vec<_>>(),
+        "goal_instance": recording.goal_instance,
+        "route_length": route_length,
+    });
+    let sim_path = args.out.join("sim.json");
+    std::fs::write(&sim_path, serde_json::to_vec_pretty(&sim)?)
+        .with_context(|| format!("writing {}", sim_path.display()))?;
+    stages.insert("write", clock.elapsed().as_secs_f64());
+    let matches: usize = recording.run.pairs.iter().map(|p| p.matches.len()).sum();
+    let report = json!({
+        "frames": recording.frames.len(),
+        "pairs": recording.run.pairs.len(),
+        "matches": matches,
+        "route_length": route_length,
+        "goal_instance": recording.goal_instance,
+        "seconds": stages.into_map(),
+    });
+    if args.json {
+        print_json_line(&report)
+    } else {
+        println!(
+            "{}: {} keyframes over {:.1} m of {}, {} pairs, {} matches{}",
+            args.out.display(),
+            recording.frames.len(),
+            route_length,
+            scene.name,
+            recording.run.pairs.len(),
+            matches,
+            if recording.goal.is_some() {
+                ", goal object in the last frame"
+            } else {
+                ", no goal object in view"
+            }
+        );
+        Ok(())
+    }
+}

@@ -1,0 +1,88 @@
+//! `mast3r-nav sim bundle` end to end: a procedural house driven, written as a teach bundle that the
+//! map pipeline then builds, plans on and reaches the goal object through.
+
+#![allow(clippy::unwrap_used, clippy::expect_used)]
+
+use std::process::Command;
+
+fn mast3r_nav(args: &[&str]) -> String {
+    let out = Command::new(env!("CARGO_BIN_EXE_mast3r-nav"))
+        .args(args)
+        .output()
+        .expect("run mast3r-nav");
+    assert!(
+        out.status.success(),
+        "{args:?} failed: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    String::from_utf8(out.stdout).unwrap()
+}
+
+fn last_json(stdout: &str) -> serde_json::Value {
+    serde_json::from_str(stdout.lines().last().unwrap()).unwrap()
+}
+
+#[test]
+fn sim_bundle_feeds_the_map_pipeline() {
+    let tmp = tempfile::tempdir().unwrap();
+    let bundle = tmp.path().join("teach");
+    let b = bundle.to_str().unwrap();
+    let report = last_json(&mast3r_nav(&[
+        "sim",
+        "bundle",
+        "--scene",
+        "procedural:5:small",
+        "--out",
+        b,
+        "--width",
+        "128",
+        "--height",
+        "96",
+        "--json",
+    ]));
+    let frames = report["frames"].as_u64().unwrap();
+    assert!(frames >= 10, "{report}");
+    assert!(report["matches"].as_u64().unwrap() > frames * 100);
+    assert!(bundle.join("frames/000000.png").exists());
+    assert!(
+        bundle.join("goal.json").exists(),
+        "a goal object is in view at the end of the route"
+    );
+    let loaded = mnav_bundle::load_teach_bundle(&bundle).unwrap();
+    assert_eq!(loaded.meta.frames as u64, frames);
+    assert_eq!(loaded.meta.width, 128);
+    assert!(loaded.intrinsics.is_some());
+
+    // The same command again gives the same bundle (determinism for a seed).
+    let again = tmp.path().join("again");
+    mast3r_nav(&[
+        "sim",
+        "bundle",
+        "--scene",
+        "procedural:5:small",
+        "--out",
+        again.to_str().unwrap(),
+        "--width",
+        "128",
+        "--height",
+        "96",
+        "--no-images",
+    ]);
+    let second = mnav_bundle::load_teach_bundle(&again).unwrap();
+    assert_eq!(second.run.pairs, loaded.run.pairs);
+    assert_eq!(second.goal, loaded.goal);
+
+    let map = tmp.path().join("teach.mnavmap");
+    let build = last_json(&mast3r_nav(&[
+        "map",
+        "build",
+        b,
+        "--out",
+        map.to_str().unwrap(),
+        "--json",
+    ]));
+    assert!(build["nodes"].as_u64().unwrap() > 100);
+    let plan = last_json(&mast3r_nav(&["map", "plan", map.to_str().unwrap(), "--json"]));
+    // A teach route is one connected traversal: every node reaches the goal object.
+    assert_eq!(plan["reachable_nodes"], plan["nodes"], "{plan}");
+}

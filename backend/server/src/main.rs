@@ -122,6 +122,8 @@ struct InspectArgs {
 enum SimCommand {
     /// Drive a teach route through a scene and write it as a teach bundle (FORMATS.md).
     Bundle(sim_cmd::SimBundleArgs),
+    /// Run one episode headless: summary.json (success, SPL, ...) and topdown.png.
+    Episode(sim_cmd::SimEpisodeArgs),
 }
 
 #[derive(Debug, Subcommand)]
@@ -163,6 +165,7 @@ fn run(cli: Cli) -> Result<()> {
         Some(Command::Map(MapCommand::Costmap(a))) => map_cmd::costmap(a),
         Some(Command::Map(MapCommand::Inspect(a))) => map_cmd::inspect(a),
         Some(Command::Sim(SimCommand::Bundle(a))) => sim_cmd::bundle(a),
+        Some(Command::Sim(SimCommand::Episode(a))) => sim_cmd::episode(a),
         Some(Command::Bench(BenchCommand::Map(a))) => bench::map(a),
         Some(Command::Bench(BenchCommand::Sim(a))) => bench::sim(a),
     }

@@ -7,6 +7,7 @@ use anyhow::{Context, Result};
 use clap::Args;
 use mnav_bundle::Intrinsics;
 use mnav_sim::SceneSource;
+use mnav_sim::geodesic::GeodesicMap;
 use mnav_sim::oracle::{NoiseModel, NoisePreset};
 use mnav_sim::render::CameraSpec;
 use mnav_sim::robot::RobotSpec;
@@ -152,6 +153,103 @@ pub fn bundle(args: SimBundleArgs) -> Result<()> {
             } else {
                 ", no goal object in view"
             }
+        );
+        Ok(())
+    }
+}
+
+#[derive(Debug, Args)]
+pub struct SimEpisodeArgs {
+    /// Scene: procedural:SEED[:small|medium|large].
+    #[arg(long)]
+    scene: SceneSource,
+    /// imitate, alt-goal, shortcut or reverse.
+    #[arg(long)]
+    task: mnav_sim::episode::Task,
+    /// Who drives: expert (follows the geodesic shortest path). Learnt controllers come next.
+    #[arg(long, default_value = "expert")]
+    controller: String,
+    /// Output folder for summary.json and topdown.png.
+    #[arg(long)]
+    out: PathBuf,
+    /// Seed of the teach route.
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Print the summary as one JSON line as the last line.
+    #[arg(long)]
+    json: bool,
+}
+
+pub fn episode(args: SimEpisodeArgs) -> Result<()> {
+    use mnav_sim::episode::{ExpertController, run_episode, setup_episode};
+    use mnav_sim::topdown::{DRIVEN_RED, FloorPlan, GOAL_GREEN, START_ORANGE, TEACH_BLUE};
+
+    if args.controller != "expert" {
+        anyhow::bail!(
+            "unknown controller {:?}: this build has `expert` (learnt controllers come with PixelReact)",
+            args.controller
+        );
+    }
+    let scene = args.scene.build()?;
+    let config = TeachConfig::default();
+    let robot = config.robot;
+    let geodesics = GeodesicMap::new(
+        scene.bounds,
+        &scene.obstacle_footprints(robot.height),
+        robot.radius,
+    );
+    let planner = mnav_sim::route::route_planner(&scene, &robot);
+    let setup = setup_episode(&scene, &geodesics, &config, args.task, args.seed)?;
+    let mut controller = ExpertController::new(&planner, &geodesics, setup.goal, robot)
+        .with_context(|| format!("{}: the goal cannot be reached", scene.name))?;
+    let (summary, driven) = run_episode(&scene, &geodesics, &robot, &setup, &mut controller);
+
+    std::fs::create_dir_all(&args.out).with_context(|| format!("creating {}", args.out.display()))?;
+    let summary_path = args.out.join("summary.json");
+    let mut value = serde_json::to_value(&summary)?;
+    value["scene"] = json!(scene.name);
+    value["seed"] = json!(args.seed);
+    value["goal"] = json!(setup.goal);
+    value["goal_instance"] = json!(setup.goal_instance);
+    value["start"] = json!([setup.start.x, setup.start.z, setup.start.yaw]);
+    mnav_core::map_file::write_atomic(&summary_path, &serde_json::to_vec_pretty(&value)?)
+        .with_context(|| format!("writing {}", summary_path.display()))?;
+    let mut plan = FloorPlan::new(&scene, 40.0);
+    let teach: Vec<[f32; 2]> = setup.teach_trajectory.iter().map(|p| p.position()).collect();
+    let path: Vec<[f32; 2]> = driven.iter().map(|p| p.position()).collect();
+    plan.polyline(&teach, TEACH_BLUE, 3);
+    plan.polyline(&path, DRIVEN_RED, 3);
+    plan.disc(setup.start.position(), robot.radius, START_ORANGE);
+    plan.disc(
+        setup.goal,
+        mnav_sim::episode::SUCCESS_DISTANCE.min(0.3),
+        GOAL_GREEN,
+    );
+    let png = args.out.join("topdown.png");
+    image::save_buffer(
+        &png,
+        &plan.image.rgb,
+        plan.image.width,
+        plan.image.height,
+        image::ExtendedColorType::Rgb8,
+    )
+    .with_context(|| format!("writing {}", png.display()))?;
+    if args.json {
+        print_json_line(&value)
+    } else {
+        println!(
+            "{} {} on {}: {} in {} steps, SPL {:.3}, soft SPL {:.3}, {:.2} m driven for {:.2} m shortest, {} collisions -> {}",
+            summary.controller,
+            summary.task,
+            scene.name,
+            if summary.success { "success" } else { "failure" },
+            summary.steps,
+            summary.spl,
+            summary.soft_spl,
+            summary.path_length,
+            summary.shortest_path,
+            summary.collisions,
+            args.out.display()
         );
         Ok(())
     }

@@ -245,6 +245,10 @@ fn every_subcommand_has_help() {
         vec!["map", "inspect", "--help"],
         vec!["bench", "--help"],
         vec!["bench", "map", "--help"],
+        vec!["bench", "sim", "--help"],
+        vec!["sim", "--help"],
+        vec!["sim", "bundle", "--help"],
+        vec!["sim", "episode", "--help"],
     ] {
         let out = ok(&args);
         assert!(out.contains("Usage"), "{args:?}: {out}");

@@ -86,3 +86,59 @@ fn sim_bundle_feeds_the_map_pipeline() {
     // A teach route is one connected traversal: every node reaches the goal object.
     assert_eq!(plan["reachable_nodes"], plan["nodes"], "{plan}");
 }
+
+#[test]
+fn sim_episode_is_deterministic_and_the_expert_succeeds() {
+    let tmp = tempfile::tempdir().unwrap();
+    for task in ["imitate", "reverse"] {
+        let run = |name: &str| {
+            let out = tmp.path().join(format!("{task}-{name}"));
+            let line = last_json(&mast3r_nav(&[
+                "sim",
+                "episode",
+                "--scene",
+                "procedural:11:small",
+                "--task",
+                task,
+                "--out",
+                out.to_str().unwrap(),
+                "--json",
+            ]));
+            assert!(out.join("topdown.png").exists());
+            let written: serde_json::Value =
+                serde_json::from_slice(&std::fs::read(out.join("summary.json")).unwrap()).unwrap();
+            assert_eq!(written, line);
+            line
+        };
+        let first = run("a");
+        assert_eq!(first, run("b"), "same scene, task and seed give the same episode");
+        assert_eq!(first["success"], true, "{first}");
+        for key in [
+            "spl",
+            "soft_spl",
+            "spl_published",
+            "steps",
+            "collisions",
+            "path_length",
+            "shortest_path",
+        ] {
+            assert!(first.get(key).is_some(), "summary lacks {key}");
+        }
+        assert!(first["spl"].as_f64().unwrap() > 0.85);
+    }
+    let out = Command::new(env!("CARGO_BIN_EXE_mast3r-nav"))
+        .args([
+            "sim",
+            "episode",
+            "--scene",
+            "procedural:1",
+            "--task",
+            "explore",
+            "--out",
+            "/nonexistent",
+        ])
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("explore"));
+}

@@ -20,6 +20,7 @@
 //! # Ok::<(), mnav_sim::SimError>(())
 //! ```
 
+pub mod episode;
 pub mod geodesic;
 pub mod house;
 pub mod metrics;
@@ -29,6 +30,7 @@ pub mod robot;
 pub mod route;
 pub mod scene;
 pub mod teach;
+pub mod topdown;
 
 use std::str::FromStr;
 

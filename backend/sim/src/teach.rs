@@ -86,6 +86,31 @@ pub fn drive_path(
     poses
 }
 
+/// How far along the path the follower aims (metres).
+pub const LOOKAHEAD: f32 = 0.3;
+
+/// The command that heads for `target`: turn towards it, driving only when roughly facing it, and
+/// never further than `remaining`. ROS convention: positive angular turns left, which lowers this
+/// crate's yaw.
+fn steer(robot: &RobotSpec, pose: &Pose2, target: [f32; 2], remaining: f32) -> (f32, f32) {
+    let p = pose.position();
+    let wanted = (target[1] - p[1]).atan2(target[0] - p[0]);
+    let error = wrap_angle(wanted - pose.yaw);
+    let linear = if error.abs() < 0.35 {
+        robot.max_linear_step.min(remaining)
+    } else {
+        0.0
+    };
+    (linear, -error)
+}
+
+/// The pure-pursuit command for a path that starts at the robot (as a geodesic query returns it),
+/// aiming `lookahead` metres along it (shorter cuts corners less).
+pub fn pursue(robot: &RobotSpec, pose: &Pose2, path: &[[f32; 2]], lookahead: f32) -> (f32, f32) {
+    let polyline = Polyline::new(path);
+    steer(robot, pose, polyline.point_at(lookahead), polyline.length)
+}
+
 /// A polyline with cumulative lengths.
 struct Polyline<'a> {
     points: &'a [[f32; 2]],

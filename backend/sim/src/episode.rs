@@ -1,0 +1,433 @@
+//! Episodes of the published evaluation protocol: tasks, start states, the oracle stop and metrics.
+//!
+//! A teach route is driven first. Then, per task (as in the published ObjectReact / MASt3R-Nav code):
+//! - **Imitate**: the goal is the end of the teach route; start at the teach state whose geodesic
+//!   distance to the goal is closest to 5 m.
+//! - **Alt Goal**: the goal is an object seen from the route but never driven to (its nearest free point
+//!   is at least 1.5 m from the route); the map ends at the frame that sees it best; start 5 m away.
+//! - **Shortcut**: the teach route detours to such an object and then goes on to its end, the goal;
+//!   start on the detour 8 m from the goal, so the shortest way skips the rest of the detour.
+//! - **Reverse**: the goal is the first teach state at least 1 m (geodesic) from the route's start;
+//!   start 6 m from it, facing back along the route.
+//!
+//! The episode succeeds when the geodesic distance to the goal is at most 1 m, checked before every
+//! step (oracle stop), within 300 steps.
+
+use std::str::FromStr;
+
+use serde::{Deserialize, Serialize};
+
+use crate::geodesic::GeodesicMap;
+use crate::metrics::{EpisodeMetrics, EpisodeOutcome};
+use crate::render::{CameraSpec, Frame, Pose2, Renderer};
+use crate::robot::{RobotSpec, wrap_angle};
+use crate::route::{free_point_near, route_planner, teach_route};
+use crate::scene::{Category, Scene};
+use crate::teach::{LOOKAHEAD, TeachConfig, drive_path, keyframes, pursue};
+
+/// The four tasks of the paper's Table I.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Task {
+    Imitate,
+    AltGoal,
+    Shortcut,
+    Reverse,
+}
+
+impl Task {
+    pub const ALL: [Task; 4] = [Task::Imitate, Task::AltGoal, Task::Shortcut, Task::Reverse];
+
+    pub fn name(&self) -> &'static str {
+        match self {
+            Task::Imitate => "imitate",
+            Task::AltGoal => "alt-goal",
+            Task::Shortcut => "shortcut",
+            Task::Reverse => "reverse",
+        }
+    }
+
+    /// Geodesic distance from the goal at which the start is chosen (published protocol).
+    pub fn start_distance(&self) -> f32 {
+        match self {
+            Task::Imitate | Task::AltGoal => 5.0,
+            Task::Shortcut => 8.0,
+            Task::Reverse => 6.0,
+        }
+    }
+}
+
+impl FromStr for Task {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
+        Task::ALL
+            .into_iter()
+            .find(|t| t.name() == s)
+            .ok_or_else(|| format!("unknown task {s:?} (expected imitate, alt-goal, shortcut or reverse)"))
+    }
+}
+
+impl std::fmt::Display for Task {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+/// Why an episode could not be set up.
+#[derive(Debug, thiserror::Error)]
+pub enum EpisodeError {
+    #[error("{scene}: no teach route between rooms was found")]
+    NoRoute { scene: String },
+    #[error("{scene}: no object is seen from the route without being visited (alt-goal / shortcut need one)")]
+    NoAltGoal { scene: String },
+    #[error("{scene}: the goal cannot be reached from the teach route")]
+    Unreachable { scene: String },
+}
+
+/// Protocol constants.
+pub const SUCCESS_DISTANCE: f32 = 1.0;
+pub const MAX_STEPS: usize = 300;
+
+/// Everything an episode needs, before any controller acts.
+#[derive(Debug, Clone)]
+pub struct EpisodeSetup {
+    pub task: Task,
+    /// Every pose of the teach drive, and its keyframes (what a map is built from).
+    pub teach_trajectory: Vec<Pose2>,
+    pub teach_keyframes: Vec<Pose2>,
+    /// Keyframes kept in the map (Alt Goal truncates the map at the goal's best view).
+    pub map_frames: usize,
+    /// The navigable goal point, and the object it belongs to (if any).
+    pub goal: [f32; 2],
+    pub goal_instance: Option<u32>,
+    pub start: Pose2,
+    /// Geodesic distance from the start to the goal.
+    pub shortest_path: f32,
+}
+
+/// Sets up an episode of `task` in `scene`, deterministic for `seed`.
+pub fn setup_episode(
+    scene: &Scene,
+    geodesics: &GeodesicMap,
+    config: &TeachConfig,
+    task: Task,
+    seed: u64,
+) -> Result<EpisodeSetup, EpisodeError> {
+    let robot = &config.robot;
+    let planner = route_planner(scene, robot);
+    let no_route = || EpisodeError::NoRoute {
+        scene: scene.name.clone(),
+    };
+    let (route_start, route) = teach_route(scene, &planner, robot, seed, 3).ok_or_else(no_route)?;
+    let mut trajectory = drive_path(scene, robot, route_start, &route, config.max_steps);
+    let (goal, goal_instance, map_frames_hint) = match task {
+        Task::Imitate => (end_of(&trajectory), None, None),
+        Task::Reverse => {
+            let origin = trajectory[0].position();
+            let goal = trajectory
+                .iter()
+                .map(|p| p.position())
+                .find(|&p| geodesics.distance(origin, p).is_some_and(|d| d >= 1.0))
+                .ok_or_else(no_route)?;
+            (goal, None, None)
+        }
+        Task::AltGoal | Task::Shortcut => {
+            let keys = keyframes(&trajectory, config);
+            let (instance, point, frame) = alt_goal(scene, &keys, &trajectory, &config.camera, robot)
+                .ok_or_else(|| EpisodeError::NoAltGoal {
+                    scene: scene.name.clone(),
+                })?;
+            if task == Task::Shortcut {
+                // Teach again: start → the object → the route's end; the goal is the end.
+                let end = end_of(&trajectory);
+                let mut detour = planner.path(route_start.position(), point).ok_or_else(no_route)?;
+                let onward = planner.path(point, end).ok_or_else(no_route)?;
+                detour.extend(onward.into_iter().skip(1));
+                trajectory = drive_path(scene, robot, route_start, &detour, config.max_steps);
+                (end_of(&trajectory), None, None)
+            } else {
+                (point, Some(instance), Some(frame))
+            }
+        }
+    };
+    let teach_keyframes = keyframes(&trajectory, config);
+    let map_frames = map_frames_hint.map_or(teach_keyframes.len(), |f| (f + 1).min(teach_keyframes.len()));
+    let unreachable = || EpisodeError::Unreachable {
+        scene: scene.name.clone(),
+    };
+    let field = geodesics.distance_field(goal).ok_or_else(unreachable)?;
+    // Start: the teach state (within the mapped part) whose geodesic distance is closest to the
+    // task's distance; Reverse faces back along the route.
+    let mapped_until = match map_frames_hint {
+        Some(_) => teach_keyframes
+            .get(map_frames - 1)
+            .and_then(|k| trajectory.iter().position(|p| p == k)),
+        None => None,
+    }
+    .unwrap_or(trajectory.len() - 1);
+    let wanted = task.start_distance();
+    let (start, shortest_path) = trajectory[..=mapped_until]
+        .iter()
+        .filter_map(|p| field.distance_from(p.position()).map(|d| (*p, d)))
+        .min_by(|a, b| (a.1 - wanted).abs().total_cmp(&(b.1 - wanted).abs()))
+        .ok_or_else(unreachable)?;
+    let start = if task == Task::Reverse {
+        Pose2 {
+            yaw: wrap_angle(start.yaw + std::f32::consts::PI),
+            ..start
+        }
+    } else {
+        start
+    };
+    Ok(EpisodeSetup {
+        task,
+        teach_trajectory: trajectory,
+        teach_keyframes,
+        map_frames,
+        goal,
+        goal_instance,
+        start,
+        shortest_path,
+    })
+}
+
+fn end_of(trajectory: &[Pose2]) -> [f32; 2] {
+    trajectory.last().map(|p| p.position()).unwrap_or([0.0; 2])
+}
+
+/// An object seen from the route (≥ 150 pixels in some keyframe at 80×60) whose nearest free point
+/// is at least 1.5 m from every teach pose: its instance, goal point and best keyframe.
+fn alt_goal(
+    scene: &Scene,
+    keys: &[Pose2],
+    trajectory: &[Pose2],
+    camera: &CameraSpec,
+    robot: &RobotSpec,
+) -> Option<(u32, [f32; 2], usize)> {
+    let small = CameraSpec {
+        width: 80,
+        height: 60,
+        ..*camera
+    };
+    let mut renderer = Renderer::new();
+    let mut frame = Frame::default();
+    let mut best: std::collections::BTreeMap<u32, (usize, usize)> = std::collections::BTreeMap::new();
+    for (k, pose) in keys.iter().enumerate() {
+        renderer.render(scene, &small, pose, &mut frame);
+        let mut counts: std::collections::BTreeMap<u32, usize> = std::collections::BTreeMap::new();
+        for &id in &frame.instance {
+            *counts.entry(id).or_default() += 1;
+        }
+        for (id, n) in counts {
+            let entry = best.entry(id).or_insert((0, k));
+            if n > entry.0 {
+                *entry = (n, k);
+            }
+        }
+    }
+    let mut candidates: Vec<(usize, u32, [f32; 2], usize)> = scene
+        .objects()
+        .filter(|b| b.category != Category::Wall)
+        .filter_map(|b| {
+            let &(pixels, frame) = best.get(&b.instance)?;
+            if pixels < 150 {
+                return None;
+            }
+            let point = free_point_near(scene, robot, b.footprint.centre())?;
+            let far = trajectory
+                .iter()
+                .all(|p| (p.x - point[0]).hypot(p.z - point[1]) >= 1.5);
+            far.then_some((pixels, b.instance, point, frame))
+        })
+        .collect();
+    candidates.sort_by(|a, b| b.0.cmp(&a.0).then(a.1.cmp(&b.1)));
+    candidates.first().map(|c| (c.1, c.2, c.3))
+}
+
+/// What a controller sees each step.
+#[derive(Debug)]
+pub struct Observation<'a> {
+    pub pose: Pose2,
+    pub step: usize,
+    pub setup: &'a EpisodeSetup,
+}
+
+/// Something that drives the robot: one (linear, angular) command per step (ROS conventions).
+pub trait Controller {
+    fn name(&self) -> &str;
+    fn act(&mut self, observation: &Observation) -> (f32, f32);
+}
+
+/// Follows the geodesic shortest path to the goal: checks the metrics (SPL close to 1) and later
+/// produces training labels. It plans with the route clearance, and falls back to the exact map when
+/// tracking error has taken it inside that clearance.
+#[derive(Debug)]
+pub struct ExpertController<'a> {
+    with_clearance: crate::geodesic::DistanceField<'a>,
+    exact: crate::geodesic::DistanceField<'a>,
+    robot: RobotSpec,
+}
+
+impl<'a> ExpertController<'a> {
+    /// `planner` is a [`route_planner`] map and `geodesics` the exact map of the scene.
+    pub fn new(
+        planner: &'a GeodesicMap,
+        geodesics: &'a GeodesicMap,
+        goal: [f32; 2],
+        robot: RobotSpec,
+    ) -> Option<Self> {
+        Some(Self {
+            with_clearance: planner.distance_field(goal)?,
+            exact: geodesics.distance_field(goal)?,
+            robot,
+        })
+    }
+}
+
+impl Controller for ExpertController<'_> {
+    fn name(&self) -> &str {
+        "expert"
+    }
+
+    fn act(&mut self, observation: &Observation) -> (f32, f32) {
+        let p = observation.pose.position();
+        if let Some(path) = self.with_clearance.path_from(p) {
+            return pursue(&self.robot, &observation.pose, &path, LOOKAHEAD);
+        }
+        // Inside the clearance: the exact path grazes obstacles, so aim close to cut no corner.
+        match self.exact.path_from(p) {
+            Some(path) => pursue(
+                &self.robot,
+                &observation.pose,
+                &path,
+                2.0 * self.robot.max_linear_step,
+            ),
+            None => (0.0, 0.0),
+        }
+    }
+}
+
+/// The result of an episode.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct EpisodeSummary {
+    pub task: Task,
+    pub controller: String,
+    pub success: bool,
+    pub spl: f32,
+    pub soft_spl: f32,
+    pub spl_published: f32,
+    pub soft_spl_published: f32,
+    pub steps: usize,
+    pub collisions: usize,
+    pub path_length: f32,
+    pub shortest_path: f32,
+    pub final_distance: f32,
+}
+
+/// Runs an episode: oracle stop within [`SUCCESS_DISTANCE`], at most [`MAX_STEPS`] steps.
+/// Returns the summary and every pose driven.
+pub fn run_episode(
+    scene: &Scene,
+    geodesics: &GeodesicMap,
+    robot: &RobotSpec,
+    setup: &EpisodeSetup,
+    controller: &mut dyn Controller,
+) -> (EpisodeSummary, Vec<Pose2>) {
+    let mut pose = setup.start;
+    let mut driven = vec![pose];
+    let mut path_length = 0.0;
+    let mut collisions = 0;
+    let mut steps = 0;
+    let goal_distance = |p: [f32; 2]| geodesics.distance(p, setup.goal).unwrap_or(f32::INFINITY);
+    let mut distance = goal_distance(pose.position());
+    while steps < MAX_STEPS && distance > SUCCESS_DISTANCE {
+        let (linear, angular) = controller.act(&Observation {
+            pose,
+            step: steps,
+            setup,
+        });
+        let outcome = robot.step(scene, &mut pose, linear, angular);
+        path_length += outcome.moved;
+        collisions += usize::from(outcome.collided);
+        steps += 1;
+        driven.push(pose);
+        distance = goal_distance(pose.position());
+    }
+    let outcome = EpisodeOutcome {
+        success: distance <= SUCCESS_DISTANCE,
+        shortest_path: setup.shortest_path,
+        path_length,
+        final_distance: distance,
+    };
+    let EpisodeMetrics {
+        spl,
+        soft_spl,
+        spl_published,
+        soft_spl_published,
+    } = outcome.metrics();
+    let summary = EpisodeSummary {
+        task: setup.task,
+        controller: controller.name().to_string(),
+        success: outcome.success,
+        spl,
+        soft_spl,
+        spl_published,
+        soft_spl_published,
+        steps,
+        collisions,
+        path_length,
+        shortest_path: setup.shortest_path,
+        final_distance: distance,
+    };
+    (summary, driven)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::house::{HouseSize, procedural_house};
+
+    #[test]
+    fn the_expert_solves_every_task_with_spl_near_one() {
+        let config = TeachConfig::default();
+        let robot = config.robot;
+        let mut solved = 0;
+        for seed in 0..3u64 {
+            let scene = procedural_house(seed + 10, HouseSize::Medium);
+            let geodesics = GeodesicMap::new(
+                scene.bounds,
+                &scene.obstacle_footprints(robot.height),
+                robot.radius,
+            );
+            let planner = route_planner(&scene, &robot);
+            for task in Task::ALL {
+                let Ok(setup) = setup_episode(&scene, &geodesics, &config, task, seed) else {
+                    continue;
+                };
+                assert!(
+                    setup.shortest_path > SUCCESS_DISTANCE,
+                    "{task}: the start is not already at the goal"
+                );
+                let mut expert = ExpertController::new(&planner, &geodesics, setup.goal, robot).unwrap();
+                let (summary, driven) = run_episode(&scene, &geodesics, &robot, &setup, &mut expert);
+                assert!(summary.success, "{task} seed {seed}: {summary:?}");
+                assert!(summary.spl > 0.85, "{task} seed {seed}: SPL {}", summary.spl);
+                assert_eq!(driven.len(), summary.steps + 1);
+                // Deterministic.
+                let again = setup_episode(&scene, &geodesics, &config, task, seed).unwrap();
+                assert_eq!(again.start, setup.start);
+                assert_eq!(again.goal, setup.goal);
+                solved += 1;
+            }
+        }
+        assert!(solved >= 9, "only {solved} of 12 episodes could be set up");
+    }
+
+    #[test]
+    fn task_names_parse() {
+        for t in Task::ALL {
+            assert_eq!(t.name().parse::<Task>(), Ok(t));
+        }
+        assert!("explore".parse::<Task>().unwrap_err().contains("explore"));
+    }
+}

@@ -275,8 +275,8 @@ fn build_with(coords: &[[f64; 3]], local_limit: usize, order: Option<Vec<u32>>) 
     Built::Tetrahedra(Box::new(tri))
 }
 
-/// A point strictly off the plane through the non-collinear `a`, `b`, `c` (all of `coords` lie on it).
-fn apex_off_plane(coords: &[[f64; 3]], a: &[f64; 3], b: &[f64; 3], c: &[f64; 3]) -> Option<[f64; 3]> {
+/// Per-axis minimum and maximum of the coordinates.
+fn bounding_box(coords: &[[f64; 3]]) -> ([f64; 3], [f64; 3]) {
     let mut lo = [f64::INFINITY; 3];
     let mut hi = [f64::NEG_INFINITY; 3];
     for p in coords {
@@ -285,6 +285,12 @@ fn apex_off_plane(coords: &[[f64; 3]], a: &[f64; 3], b: &[f64; 3], c: &[f64; 3])
             hi[i] = hi[i].max(p[i]);
         }
     }
+    (lo, hi)
+}
+
+/// A point strictly off the plane through the non-collinear `a`, `b`, `c` (all of `coords` lie on it).
+fn apex_off_plane(coords: &[[f64; 3]], a: &[f64; 3], b: &[f64; 3], c: &[f64; 3]) -> Option<[f64; 3]> {
+    let (lo, hi) = bounding_box(coords);
     // At about the points' own scale from them (the exact predicates do not care, but the filters
     // decide more often for well-shaped tetrahedra).
     let extent = (0..3).map(|i| hi[i] - lo[i]).fold(0.0f64, f64::max);
@@ -311,14 +317,7 @@ fn apex_off_plane(coords: &[[f64; 3]], a: &[f64; 3], b: &[f64; 3], c: &[f64; 3])
 /// along a Hilbert curve (every other round reversed, so that consecutive rounds join up).
 fn insertion_order(coords: &[[f64; 3]]) -> Vec<u32> {
     let m = coords.len();
-    let mut lo = [f64::INFINITY; 3];
-    let mut hi = [f64::NEG_INFINITY; 3];
-    for p in coords {
-        for i in 0..3 {
-            lo[i] = lo[i].min(p[i]);
-            hi[i] = hi[i].max(p[i]);
-        }
-    }
+    let (lo, hi) = bounding_box(coords);
     let extent = (0..3).map(|i| hi[i] - lo[i]).fold(0.0f64, f64::max);
     // About 16 cells per point along each axis (m^(1/3) points per axis), at most 10 bits so that a
     // key and a point id pack into one u64.

@@ -23,6 +23,7 @@
 //! The crate does no I/O except reading and writing its own map files ([`PixelMap::save`],
 //! [`PixelMap::load`]); the teach-bundle folders are read by `mnav-bundle`.
 
+pub mod atomic_write;
 pub mod costmap;
 pub mod delaunay;
 pub mod emst;

@@ -24,8 +24,7 @@
 //! Loading checks the magic, version, length, checksum and every structural invariant, so a
 //! truncated or corrupted file is refused with a message instead of producing a wrong map.
 
-use std::io::Write;
-use std::path::{Path, PathBuf};
+use std::path::Path;
 
 use crate::CoreError;
 use crate::geometry::ImageSize;
@@ -112,7 +111,7 @@ impl PixelMap {
     /// Writes the map file atomically (temporary file in the same folder, fsync, rename).
     pub fn save(&self, path: &Path, source: &str) -> Result<u64, CoreError> {
         let bytes = self.to_bytes(source);
-        write_atomic(path, &bytes).map_err(|source| CoreError::Io {
+        crate::atomic_write::write_atomic(path, &bytes).map_err(|source| CoreError::Io {
             path: path.to_path_buf(),
             source,
         })?;
@@ -364,34 +363,6 @@ impl Reader<'_> {
     fn u32s(&mut self, n: usize) -> Vec<u32> {
         (0..n).map(|_| self.u32()).collect()
     }
-}
-
-/// Writes `bytes` to `path` so that readers see the old file or the whole new one, never a part.
-pub fn write_atomic(path: &Path, bytes: &[u8]) -> std::io::Result<()> {
-    let dir = path
-        .parent()
-        .filter(|p| !p.as_os_str().is_empty())
-        .unwrap_or(Path::new("."));
-    let name = path
-        .file_name()
-        .map(|n| n.to_string_lossy().into_owned())
-        .unwrap_or_default();
-    let tmp: PathBuf = dir.join(format!(".{name}.tmp-{}", std::process::id()));
-    let result = (|| {
-        let mut f = std::fs::File::create(&tmp)?;
-        f.write_all(bytes)?;
-        f.sync_all()?;
-        std::fs::rename(&tmp, path)?;
-        // Make the rename itself durable; not every platform lets a directory be opened.
-        if let Ok(d) = std::fs::File::open(dir) {
-            let _ = d.sync_all();
-        }
-        Ok(())
-    })();
-    if result.is_err() {
-        let _ = std::fs::remove_file(&tmp);
-    }
-    result
 }
 
 #[cfg(test)]

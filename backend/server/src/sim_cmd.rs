@@ -212,7 +212,7 @@ pub fn episode(args: SimEpisodeArgs) -> Result<()> {
     value["goal"] = json!(setup.goal);
     value["goal_instance"] = json!(setup.goal_instance);
     value["start"] = json!([setup.start.x, setup.start.z, setup.start.yaw]);
-    mnav_core::map_file::write_atomic(&summary_path, &serde_json::to_vec_pretty(&value)?)
+    mnav_core::atomic_write::write_atomic(&summary_path, &serde_json::to_vec_pretty(&value)?)
         .with_context(|| format!("writing {}", summary_path.display()))?;
     let mut plan = FloorPlan::new(&scene, 40.0);
     let teach: Vec<[f32; 2]> = setup.teach_trajectory.iter().map(|p| p.position()).collect();

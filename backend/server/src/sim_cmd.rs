@@ -19,7 +19,7 @@ use crate::output::{Stages, print_json_line};
 
 #[derive(Debug, Args)]
 pub struct SimBundleArgs {
-    /// Scene: procedural:SEED[:small|medium|large].
+    /// Scene: procedural:SEED[:small|medium|large] or mesh:PATH[?up=z&scale=0.01] (OBJ+MTL, glTF, GLB).
     #[arg(long)]
     scene: SceneSource,
     /// Output folder (must be empty or absent).
@@ -160,7 +160,7 @@ pub fn bundle(args: SimBundleArgs) -> Result<()> {
 
 #[derive(Debug, Args)]
 pub struct SimEpisodeArgs {
-    /// Scene: procedural:SEED[:small|medium|large].
+    /// Scene: procedural:SEED[:small|medium|large] or mesh:PATH[?up=z&scale=0.01] (OBJ+MTL, glTF, GLB).
     #[arg(long)]
     scene: SceneSource,
     /// imitate, alt-goal, shortcut or reverse.

@@ -340,8 +340,12 @@ pub fn run_episode(
     let mut steps = 0;
     // One field from the goal, then each step's distance is a cheap query.
     let field = geodesics.distance_field(setup.goal);
-    let goal_distance =
-        |p: [f32; 2]| field.as_ref().and_then(|f| f.distance_from(p)).unwrap_or(f32::INFINITY);
+    let goal_distance = |p: [f32; 2]| {
+        field
+            .as_ref()
+            .and_then(|f| f.distance_from(p))
+            .unwrap_or(f32::INFINITY)
+    };
     let mut distance = goal_distance(pose.position());
     while steps < MAX_STEPS && distance > SUCCESS_DISTANCE {
         let (linear, angular) = controller.act(&Observation {

@@ -179,6 +179,8 @@ pub fn procedural_house(seed: u64, size: HouseSize) -> Scene {
         doors,
         floor_texture: rng.next_u64() as u32,
         ceiling_texture: rng.next_u64() as u32,
+        mesh: None,
+        collision: Vec::new(),
     };
     furnish(&mut scene, &mut rng, &mut instance);
     scene

@@ -7,6 +7,8 @@
 //!   [`render::Pose2`]; [`robot::RobotSpec::step`] drives the robot with collisions and sliding.
 //! - [`oracle::oracle_matches`] gives exact, occlusion-tested correspondences; [`oracle::NoiseModel`]
 //!   degrades them like MASt3R when asked.
+//! - [`mesh::load_mesh_scene`] imports a scene from an OBJ (with MTL) or glTF/GLB file a user has;
+//!   [`render::Renderer`] ray-casts its triangles and invisible boxes stand in for it in collisions.
 //! - [`teach::record_teach`] turns a driven route into a [`mnav_core::TeachRun`] and a goal.
 //!
 //! ```
@@ -23,6 +25,7 @@
 pub mod episode;
 pub mod geodesic;
 pub mod house;
+pub mod mesh;
 pub mod metrics;
 pub mod oracle;
 pub mod render;
@@ -32,24 +35,46 @@ pub mod scene;
 pub mod teach;
 pub mod topdown;
 
+use std::path::PathBuf;
 use std::str::FromStr;
 
 use house::{HouseSize, procedural_house};
+use mesh::{MeshOptions, UpAxis, load_mesh_scene};
 
 /// Errors of the simulator's public entry points.
 #[derive(Debug, thiserror::Error)]
 pub enum SimError {
-    #[error("scene {0:?}: expected procedural:SEED[:small|medium|large] or mesh:PATH")]
+    #[error(
+        "scene {0:?}: expected procedural:SEED[:small|medium|large] or mesh:PATH[?up=y|z][&scale=METRES_PER_UNIT]"
+    )]
     SceneSyntax(String),
-    #[error("scene {0:?}: mesh import is not available yet; use a procedural:SEED scene")]
-    MeshUnsupported(String),
+    #[error("{}: cannot read the mesh file: {source}", path.display())]
+    MeshRead { path: PathBuf, source: std::io::Error },
+    #[error("{}: unknown mesh format; expected a .obj, .gltf or .glb file", path.display())]
+    MeshExtension { path: PathBuf },
+    #[error("{}: not a usable mesh: {reason}", path.display())]
+    MeshFormat { path: PathBuf, reason: String },
+    #[error("{}: the mesh has no triangles", path.display())]
+    MeshEmpty { path: PathBuf },
+    /// A file the mesh refers to (material library, texture, buffer) is missing or unreadable.
+    #[error("{}: {}: {reason}", path.display(), file.display())]
+    MeshFile {
+        path: PathBuf,
+        file: PathBuf,
+        reason: String,
+    },
 }
 
-/// Where a scene comes from, as written on the command line.
+/// Where a scene comes from, as written on the command line:
+///
+/// - `procedural:SEED[:small|medium|large]`: a procedural house (medium by default);
+/// - `mesh:PATH`: an OBJ (with its MTL), glTF or GLB file in metres, Y up;
+/// - `mesh:PATH?up=z&scale=0.01`: the same with options, in any order: `up=y|z` (which file axis
+///   points up) and `scale=S` (metres per file unit, e.g. 0.01 for centimetres).
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub enum SceneSource {
     Procedural { seed: u64, size: HouseSize },
-    Mesh(std::path::PathBuf),
+    Mesh { path: PathBuf, options: MeshOptions },
 }
 
 impl FromStr for SceneSource {
@@ -71,8 +96,30 @@ impl FromStr for SceneSource {
             }
             return Ok(SceneSource::Procedural { seed, size });
         }
-        if let Some(path) = s.strip_prefix("mesh:").filter(|p| !p.is_empty()) {
-            return Ok(SceneSource::Mesh(path.into()));
+        if let Some(rest) = s.strip_prefix("mesh:") {
+            let (path, query) = rest.split_once('?').unwrap_or((rest, ""));
+            if path.is_empty() {
+                return Err(syntax());
+            }
+            let mut options = MeshOptions::default();
+            for pair in query.split('&').filter(|p| !p.is_empty()) {
+                match pair.split_once('=').ok_or_else(syntax)? {
+                    ("up", "y" | "Y") => options.up = UpAxis::Y,
+                    ("up", "z" | "Z") => options.up = UpAxis::Z,
+                    ("scale", value) => {
+                        options.scale = value
+                            .parse::<f32>()
+                            .ok()
+                            .filter(|v| v.is_finite() && *v > 0.0)
+                            .ok_or_else(syntax)?;
+                    }
+                    _ => return Err(syntax()),
+                }
+            }
+            return Ok(SceneSource::Mesh {
+                path: path.into(),
+                options,
+            });
         }
         Err(syntax())
     }
@@ -82,7 +129,7 @@ impl SceneSource {
     pub fn build(&self) -> Result<scene::Scene, SimError> {
         match self {
             SceneSource::Procedural { seed, size } => Ok(procedural_house(*seed, *size)),
-            SceneSource::Mesh(path) => Err(SimError::MeshUnsupported(path.display().to_string())),
+            SceneSource::Mesh { path, options } => load_mesh_scene(path, options),
         }
     }
 }
@@ -114,13 +161,40 @@ mod tests {
             "procedural:1:small:2",
             "house",
             "mesh:",
+            "mesh:?up=z",
+            "mesh:a.obj?up=x",
+            "mesh:a.obj?scale=-1",
+            "mesh:a.obj?scale",
+            "mesh:a.obj?colour=red",
         ] {
             let err = bad.parse::<SceneSource>().unwrap_err().to_string();
             assert!(err.contains(bad), "{err}");
         }
-        assert!(matches!(
-            "mesh:/tmp/a.obj".parse::<SceneSource>().unwrap().build(),
-            Err(SimError::MeshUnsupported(_))
-        ));
+        assert_eq!(
+            "mesh:/tmp/a.obj".parse::<SceneSource>().unwrap(),
+            SceneSource::Mesh {
+                path: "/tmp/a.obj".into(),
+                options: MeshOptions::default()
+            }
+        );
+        assert_eq!(
+            "mesh:rooms/flat.glb?scale=0.01&up=z"
+                .parse::<SceneSource>()
+                .unwrap(),
+            SceneSource::Mesh {
+                path: "rooms/flat.glb".into(),
+                options: MeshOptions {
+                    up: UpAxis::Z,
+                    scale: 0.01
+                }
+            }
+        );
+        let missing = "mesh:/nonexistent/dir/a.obj"
+            .parse::<SceneSource>()
+            .unwrap()
+            .build();
+        let err = missing.unwrap_err();
+        assert!(matches!(err, SimError::MeshRead { .. }), "{err}");
+        assert!(err.to_string().contains("/nonexistent/dir/a.obj"), "{err}");
     }
 }

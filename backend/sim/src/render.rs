@@ -7,7 +7,12 @@
 //! procedural texture that is a pure function of the surface's seed and the world position, so the
 //! same point looks the same from every view (what a feature matcher needs) and no two surfaces
 //! share a pattern.
+//!
+//! A mesh scene ([`Scene::mesh`]) is ray-cast instead: one ray per pixel through the mesh's BVH
+//! (nearest hit, both triangle sides), coloured by its materials, vertex colours and textures; its
+//! invisible collision boxes are not drawn. Rows are split over a few threads.
 
+use crate::mesh::MeshGeometry;
 use crate::scene::{CEILING_INSTANCE, FLOOR_INSTANCE, Scene};
 
 /// The camera: image size, horizontal field of view and height above the floor.
@@ -156,6 +161,10 @@ impl Renderer {
         frame.rgb.resize(w * h * 3, 0);
         frame.depth.resize(w * h, 0.0);
         frame.instance.resize(w * h, 0);
+        if let Some(mesh) = scene.mesh.as_deref() {
+            render_mesh(mesh, camera, pose, frame);
+            return;
+        }
         let f = camera.focal();
         let [cx, cy] = camera.principal_point();
         let (fw, rt) = (pose.forward(), pose.right());
@@ -272,6 +281,58 @@ impl Renderer {
         }
         best
     }
+}
+
+/// Ray-casts every pixel of a mesh scene (see the module docs); no hit gives depth +inf, instance 0
+/// and black.
+fn render_mesh(mesh: &MeshGeometry, camera: &CameraSpec, pose: &Pose2, frame: &mut Frame) {
+    let w = camera.width as usize;
+    if w == 0 || camera.height == 0 {
+        return;
+    }
+    let f = camera.focal();
+    let [cx, cy] = camera.principal_point();
+    let (fw, rt) = (pose.forward(), pose.right());
+    let origin = [pose.x, camera.mount_height, pose.z];
+    let rows = |first_row: usize, rgb: &mut [u8], depth: &mut [f32], instance: &mut [u32]| {
+        for (k, (d, id)) in depth.iter_mut().zip(instance.iter_mut()).enumerate() {
+            let (u, v) = (k % w, first_row + k / w);
+            let a = (u as f32 + 0.5 - cx) / f;
+            let b = (v as f32 + 0.5 - cy) / f;
+            // Camera ray (a, b, 1) in the world; its parameter t is the camera depth z.
+            let dir = [fw[0] + a * rt[0], -b, fw[1] + a * rt[1]];
+            let px = &mut rgb[3 * k..3 * k + 3];
+            match mesh.intersect(origin, dir, 1e-4, f32::INFINITY) {
+                Some(hit) => {
+                    *d = hit.t;
+                    *id = mesh.triangles()[hit.triangle as usize].instance;
+                    px.copy_from_slice(&mesh.shade(&hit));
+                }
+                None => {
+                    *d = f32::INFINITY;
+                    *id = 0;
+                    px.fill(0);
+                }
+            }
+        }
+    };
+    let threads = std::thread::available_parallelism().map_or(1, |n| n.get()).min(8);
+    let band = (camera.height as usize).div_ceil(threads).max(1);
+    if threads <= 1 || mesh.triangles().len() < 256 {
+        rows(0, &mut frame.rgb, &mut frame.depth, &mut frame.instance);
+        return;
+    }
+    std::thread::scope(|s| {
+        let chunks = frame
+            .rgb
+            .chunks_mut(3 * w * band)
+            .zip(frame.depth.chunks_mut(w * band))
+            .zip(frame.instance.chunks_mut(w * band));
+        for (i, ((rgb, depth), instance)) in chunks.enumerate() {
+            let rows = &rows;
+            s.spawn(move || rows(i * band, rgb, depth, instance));
+        }
+    });
 }
 
 #[inline]
@@ -473,6 +534,8 @@ mod tests {
             doors: vec![],
             floor_texture: 9,
             ceiling_texture: 10,
+            mesh: None,
+            collision: Vec::new(),
         }
     }
 

@@ -154,13 +154,22 @@ pub struct Scene {
     pub doors: Vec<Door>,
     pub floor_texture: u32,
     pub ceiling_texture: u32,
+    /// Triangles of an imported mesh scene ([`crate::mesh`]); `None` for procedural scenes. When set,
+    /// the renderer draws these instead of `boxes` and the floor and ceiling planes. Not serialised.
+    #[serde(skip)]
+    pub mesh: Option<std::sync::Arc<crate::mesh::MeshGeometry>>,
+    /// Invisible boxes that stand in for the mesh in collisions and geodesics (never drawn).
+    #[serde(default)]
+    pub collision: Vec<SceneBox>,
 }
 
 impl Scene {
-    /// Boxes a robot of height `robot_height` can collide with (everything that reaches below it).
+    /// Boxes a robot of height `robot_height` can collide with (everything that reaches below it),
+    /// the invisible collision proxies of a mesh scene included.
     pub fn obstacles(&self, robot_height: f32) -> impl Iterator<Item = &SceneBox> {
         self.boxes
             .iter()
+            .chain(&self.collision)
             .filter(move |b| b.y0 < robot_height && b.y1 > 0.0)
     }
 

@@ -283,6 +283,11 @@ pub fn goal_in_frame(scene: &Scene, frame: &Frame, frame_index: u32) -> (Option<
             .boxes
             .iter()
             .any(|b| b.instance == id && b.category != Category::Wall)
+            || scene.mesh.as_ref().is_some_and(|m| {
+                m.instances().iter().any(|i| {
+                    i.id == id && !matches!(i.category, Category::Wall | Category::Floor | Category::Ceiling)
+                })
+            })
     };
     let best = counts
         .iter()

@@ -45,7 +45,13 @@ impl FloorPlan {
         };
         plan.fill_rect(scene.bounds.min, scene.bounds.max, [236, 232, 224]);
         // Furniture first, walls on top; lintels (above head height) are not drawn.
-        for b in scene.boxes.iter().filter(|b| b.category != Category::Wall) {
+        // A mesh scene's collision proxies stand for all of its obstacles, walls included.
+        for b in scene
+            .boxes
+            .iter()
+            .chain(&scene.collision)
+            .filter(|b| b.category != Category::Wall)
+        {
             plan.fill_rect(b.footprint.min, b.footprint.max, [160, 160, 170]);
         }
         for b in scene

@@ -1,0 +1,1325 @@
+//! Scene import from mesh files: OBJ (with its MTL) and glTF 2.0 (`.gltf` with external or embedded
+//! buffers and images, or a binary `.glb`).
+//!
+//! Every OBJ object or group (by name) and every glTF node with a mesh becomes one object instance
+//! (ids from 3 upward; 1 and 2 stay the procedural floor and ceiling), with a [`Category`] guessed from
+//! its name. Colours are the material's diffuse colour (`Kd`, `baseColorFactor`) times per-vertex
+//! colours (OBJ `v x y z r g b`, glTF `COLOR_0`) times a diffuse texture (`map_Kd`,
+//! `baseColorTexture`, sampled bilinearly with wrap-around).
+//!
+//! Frames: the file's units times [`MeshOptions::scale`] are metres. A Y-up file is used as is; a Z-up
+//! file (Blender, 3ds Max, most scans) is turned by the proper rotation `(x, y, z) → (x, z, −y)`
+//! (−90° about x, what Blender's glTF exporter does), so right-handedness is kept. The result is then
+//! shifted so the lowest point is the floor y = 0 and the floor plan's min corner is (0, 0).
+//!
+//! Collision: triangle parts between [`PROXY_LOW`] and [`PROXY_HIGH`] above the floor are rasterised
+//! on a [`PROXY_CELL`] grid, and occupied cells are merged into rectangles that become invisible
+//! [`SceneBox`]es in [`Scene::collision`], so robot collisions and geodesics work unchanged.
+//!
+//! ```no_run
+//! use mnav_sim::mesh::{MeshOptions, UpAxis, load_mesh_scene};
+//!
+//! let options = MeshOptions { up: UpAxis::Z, scale: 0.01 }; // a Z-up file in centimetres
+//! let scene = load_mesh_scene(std::path::Path::new("flat.obj"), &options)?;
+//! assert!(scene.mesh.is_some());
+//! # Ok::<(), mnav_sim::SimError>(())
+//! ```
+
+use std::cell::RefCell;
+use std::collections::HashMap;
+use std::fmt;
+use std::io::BufReader;
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+
+use crate::SimError;
+use crate::scene::{Category, Rect, Room, Scene, SceneBox};
+
+/// Lowest height above the floor (metres) of geometry that blocks the robot.
+pub const PROXY_LOW: f32 = 0.05;
+/// Highest height above the floor (metres) of geometry that blocks the robot.
+pub const PROXY_HIGH: f32 = 1.0;
+/// Side of a collision-grid cell (metres).
+pub const PROXY_CELL: f32 = 0.05;
+/// First instance id given to a mesh group (1 and 2 are the floor and ceiling of procedural scenes).
+pub const FIRST_MESH_INSTANCE: u32 = 3;
+
+/// Which file axis points up.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum UpAxis {
+    #[default]
+    Y,
+    Z,
+}
+
+/// How to read a mesh file.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct MeshOptions {
+    pub up: UpAxis,
+    /// Metres per file unit (1.0: the file is in metres; 0.01: centimetres).
+    pub scale: f32,
+}
+
+impl Default for MeshOptions {
+    fn default() -> Self {
+        Self {
+            up: UpAxis::Y,
+            scale: 1.0,
+        }
+    }
+}
+
+/// Only finite positive scales are accepted by [`load_mesh_scene`] and `SceneSource`'s parser, so
+/// equality is an equivalence on every value that is used.
+impl Eq for MeshOptions {}
+
+/// A decoded RGB texture, row-major, row 0 at the top (v = 0).
+#[derive(Clone, PartialEq)]
+pub struct MeshTexture {
+    pub width: u32,
+    pub height: u32,
+    pub rgb: Vec<u8>,
+}
+
+impl fmt::Debug for MeshTexture {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        write!(f, "MeshTexture({}x{})", self.width, self.height)
+    }
+}
+
+impl MeshTexture {
+    /// Bilinear sample at `uv` (wrapping around), as RGB in [0, 1].
+    pub fn sample(&self, uv: [f32; 2]) -> [f32; 3] {
+        let (w, h) = (self.width as i64, self.height as i64);
+        if w == 0 || h == 0 || self.rgb.len() < (w * h * 3) as usize {
+            return [1.0; 3];
+        }
+        let x = (uv[0] - uv[0].floor()) * w as f32 - 0.5;
+        let y = (uv[1] - uv[1].floor()) * h as f32 - 0.5;
+        let (x0, y0) = (x.floor(), y.floor());
+        let (fx, fy) = (x - x0, y - y0);
+        let texel = |i: i64, j: i64| {
+            let (i, j) = (i.rem_euclid(w), j.rem_euclid(h));
+            let k = ((j * w + i) * 3) as usize;
+            [
+                f32::from(self.rgb[k]),
+                f32::from(self.rgb[k + 1]),
+                f32::from(self.rgb[k + 2]),
+            ]
+        };
+        let (x0, y0) = (x0 as i64, y0 as i64);
+        let (a, b, c, d) = (
+            texel(x0, y0),
+            texel(x0 + 1, y0),
+            texel(x0, y0 + 1),
+            texel(x0 + 1, y0 + 1),
+        );
+        let mut out = [0.0; 3];
+        for k in 0..3 {
+            let top = a[k] + (b[k] - a[k]) * fx;
+            let bottom = c[k] + (d[k] - c[k]) * fx;
+            out[k] = (top + (bottom - top) * fy) / 255.0;
+        }
+        out
+    }
+}
+
+/// One mesh group: an object instance.
+#[derive(Debug, Clone, PartialEq)]
+pub struct MeshInstance {
+    pub id: u32,
+    pub name: String,
+    pub category: Category,
+    /// World-frame bounding box of the instance's triangles.
+    pub min: [f32; 3],
+    pub max: [f32; 3],
+}
+
+/// A triangle with its shading: per-vertex colour (RGB in [0, 1], display space), per-vertex texture
+/// coordinates and the texture they index, if any.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct MeshTriangle {
+    pub positions: [[f32; 3]; 3],
+    pub colours: [[f32; 3]; 3],
+    pub uvs: [[f32; 2]; 3],
+    pub texture: Option<u32>,
+    pub instance: u32,
+}
+
+/// A nearest ray hit.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct MeshHit {
+    /// Ray parameter (in units of the ray direction's length).
+    pub t: f32,
+    /// Index into [`MeshGeometry::triangles`].
+    pub triangle: u32,
+    /// Barycentric weights of vertices 1 and 2.
+    pub bary: [f32; 2],
+}
+
+/// Precomputed Möller–Trumbore data of a triangle.
+#[derive(Debug, Clone, Copy, PartialEq)]
+struct TriEdges {
+    v0: [f32; 3],
+    e1: [f32; 3],
+    e2: [f32; 3],
+}
+
+/// A BVH node: a leaf holds `count` triangles from `start`; an inner node (count 0) has its left child
+/// right after it and its right child at `start`.
+#[derive(Debug, Clone, Copy, PartialEq)]
+struct BvhNode {
+    min: [f32; 3],
+    max: [f32; 3],
+    start: u32,
+    count: u32,
+}
+
+/// Triangles of an imported scene (world frame) with a bounding-volume hierarchy for ray casts.
+#[derive(Clone, PartialEq)]
+pub struct MeshGeometry {
+    triangles: Vec<MeshTriangle>,
+    edges: Vec<TriEdges>,
+    nodes: Vec<BvhNode>,
+    textures: Vec<MeshTexture>,
+    instances: Vec<MeshInstance>,
+}
+
+impl fmt::Debug for MeshGeometry {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.debug_struct("MeshGeometry")
+            .field("triangles", &self.triangles.len())
+            .field("bvh_nodes", &self.nodes.len())
+            .field("textures", &self.textures)
+            .field("instances", &self.instances.len())
+            .finish()
+    }
+}
+
+const LEAF_SIZE: usize = 4;
+const BINS: usize = 12;
+const MAX_DEPTH: usize = 48;
+
+impl MeshGeometry {
+    /// Builds the BVH (binned surface-area heuristic); triangles are reordered into its leaves.
+    pub fn new(
+        triangles: Vec<MeshTriangle>,
+        textures: Vec<MeshTexture>,
+        instances: Vec<MeshInstance>,
+    ) -> Self {
+        let centroids: Vec<[f32; 3]> = triangles
+            .iter()
+            .map(|t| {
+                let p = &t.positions;
+                [0, 1, 2].map(|k| (p[0][k] + p[1][k] + p[2][k]) / 3.0)
+            })
+            .collect();
+        let mut order: Vec<u32> = (0..triangles.len() as u32).collect();
+        let mut nodes = Vec::with_capacity(2 * triangles.len() / LEAF_SIZE + 1);
+        if !triangles.is_empty() {
+            build_node(&triangles, &centroids, &mut order, 0, 0, &mut nodes);
+        }
+        let triangles: Vec<MeshTriangle> = order.iter().map(|&i| triangles[i as usize]).collect();
+        let edges = triangles
+            .iter()
+            .map(|t| {
+                let [a, b, c] = t.positions;
+                TriEdges {
+                    v0: a,
+                    e1: sub3(b, a),
+                    e2: sub3(c, a),
+                }
+            })
+            .collect();
+        Self {
+            triangles,
+            edges,
+            nodes,
+            textures,
+            instances,
+        }
+    }
+
+    pub fn triangles(&self) -> &[MeshTriangle] {
+        &self.triangles
+    }
+
+    pub fn textures(&self) -> &[MeshTexture] {
+        &self.textures
+    }
+
+    pub fn instances(&self) -> &[MeshInstance] {
+        &self.instances
+    }
+
+    /// The nearest triangle the ray `origin + t·dir` hits with `t_min < t < t_max` (both sides count).
+    pub fn intersect(&self, origin: [f32; 3], dir: [f32; 3], t_min: f32, t_max: f32) -> Option<MeshHit> {
+        let root = self.nodes.first()?;
+        let inv = dir.map(|d| 1.0 / d);
+        let mut best: Option<MeshHit> = None;
+        let mut t_best = t_max;
+        if box_entry(root, origin, inv, t_best) == f32::INFINITY {
+            return None;
+        }
+        let mut stack = [0u32; 64];
+        let mut depth = 0usize;
+        let mut index = 0u32;
+        loop {
+            let node = &self.nodes[index as usize];
+            if node.count > 0 {
+                let start = node.start as usize;
+                for (k, e) in self.edges[start..start + node.count as usize].iter().enumerate() {
+                    if let Some((t, b1, b2)) = moller_trumbore(e, origin, dir)
+                        && t > t_min
+                        && t < t_best
+                    {
+                        t_best = t;
+                        best = Some(MeshHit {
+                            t,
+                            triangle: (start + k) as u32,
+                            bary: [b1, b2],
+                        });
+                    }
+                }
+            } else {
+                let (left, right) = (index + 1, node.start);
+                let tl = box_entry(&self.nodes[left as usize], origin, inv, t_best);
+                let tr = box_entry(&self.nodes[right as usize], origin, inv, t_best);
+                let (near, far, t_near, t_far) = if tl <= tr {
+                    (left, right, tl, tr)
+                } else {
+                    (right, left, tr, tl)
+                };
+                if t_near < f32::INFINITY {
+                    if t_far < f32::INFINITY {
+                        stack[depth] = far;
+                        depth += 1;
+                    }
+                    index = near;
+                    continue;
+                }
+            }
+            // Pop the next node still nearer than the best hit.
+            loop {
+                if depth == 0 {
+                    return best;
+                }
+                depth -= 1;
+                let candidate = stack[depth];
+                if box_entry(&self.nodes[candidate as usize], origin, inv, t_best) < f32::INFINITY {
+                    index = candidate;
+                    break;
+                }
+            }
+        }
+    }
+
+    /// The colour of a hit (RGB bytes): vertex colours times the texture, interpolated.
+    pub fn shade(&self, hit: &MeshHit) -> [u8; 3] {
+        let Some(tri) = self.triangles.get(hit.triangle as usize) else {
+            return [0; 3];
+        };
+        let [b1, b2] = hit.bary;
+        let b0 = 1.0 - b1 - b2;
+        let mut colour = [0.0f32; 3];
+        for k in 0..3 {
+            colour[k] = b0 * tri.colours[0][k] + b1 * tri.colours[1][k] + b2 * tri.colours[2][k];
+        }
+        if let Some(texture) = tri.texture.and_then(|i| self.textures.get(i as usize)) {
+            let uv = [0, 1].map(|k| b0 * tri.uvs[0][k] + b1 * tri.uvs[1][k] + b2 * tri.uvs[2][k]);
+            let texel = texture.sample(uv);
+            for k in 0..3 {
+                colour[k] *= texel[k];
+            }
+        }
+        colour.map(|c| (c * 255.0 + 0.5).clamp(0.0, 255.0) as u8)
+    }
+}
+
+fn sub3(a: [f32; 3], b: [f32; 3]) -> [f32; 3] {
+    [a[0] - b[0], a[1] - b[1], a[2] - b[2]]
+}
+
+fn dot3(a: [f32; 3], b: [f32; 3]) -> f32 {
+    a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
+}
+
+fn cross3(a: [f32; 3], b: [f32; 3]) -> [f32; 3] {
+    [
+        a[1] * b[2] - a[2] * b[1],
+        a[2] * b[0] - a[0] * b[2],
+        a[0] * b[1] - a[1] * b[0],
+    ]
+}
+
+/// Barycentric slack so that rays through a shared edge hit at least one of its triangles.
+const BARY_SLACK: f32 = 1e-6;
+/// Padding of BVH boxes (metres), for the same reason at box faces.
+const BOX_PAD: f32 = 1e-4;
+
+/// Ray–triangle intersection (Möller–Trumbore): `(t, b1, b2)`.
+#[inline]
+fn moller_trumbore(e: &TriEdges, origin: [f32; 3], dir: [f32; 3]) -> Option<(f32, f32, f32)> {
+    let p = cross3(dir, e.e2);
+    let det = dot3(e.e1, p);
+    if det.abs() < 1e-12 {
+        return None;
+    }
+    let inv = 1.0 / det;
+    let s = sub3(origin, e.v0);
+    let b1 = dot3(s, p) * inv;
+    if !(-BARY_SLACK..=1.0 + BARY_SLACK).contains(&b1) {
+        return None;
+    }
+    let q = cross3(s, e.e1);
+    let b2 = dot3(dir, q) * inv;
+    if b2 < -BARY_SLACK || b1 + b2 > 1.0 + BARY_SLACK {
+        return None;
+    }
+    Some((dot3(e.e2, q) * inv, b1, b2))
+}
+
+/// Entry parameter of the ray into the node's box, or infinity when it misses or enters beyond `t_max`.
+#[inline]
+fn box_entry(node: &BvhNode, origin: [f32; 3], inv: [f32; 3], t_max: f32) -> f32 {
+    let mut t0 = 0.0f32;
+    let mut t1 = t_max;
+    for k in 0..3 {
+        let a = (node.min[k] - origin[k]) * inv[k];
+        let b = (node.max[k] - origin[k]) * inv[k];
+        // NaN (0 · ∞ on a box face) must not shrink the interval: min/max ignore a NaN operand.
+        t0 = t0.max(a.min(b));
+        t1 = t1.min(a.max(b));
+    }
+    if t0 <= t1 { t0 } else { f32::INFINITY }
+}
+
+fn bounds_of(triangles: &[MeshTriangle], order: &[u32]) -> ([f32; 3], [f32; 3]) {
+    let mut lo = [f32::INFINITY; 3];
+    let mut hi = [f32::NEG_INFINITY; 3];
+    for &i in order {
+        for p in &triangles[i as usize].positions {
+            for k in 0..3 {
+                lo[k] = lo[k].min(p[k]);
+                hi[k] = hi[k].max(p[k]);
+            }
+        }
+    }
+    (lo, hi)
+}
+
+fn half_area(lo: [f32; 3], hi: [f32; 3]) -> f32 {
+    let d = [0, 1, 2].map(|k| (hi[k] - lo[k]).max(0.0));
+    d[0] * d[1] + d[1] * d[2] + d[2] * d[0]
+}
+
+/// Builds the subtree over `order` (triangles `offset..offset + order.len()` of the final order).
+fn build_node(
+    triangles: &[MeshTriangle],
+    centroids: &[[f32; 3]],
+    order: &mut [u32],
+    offset: usize,
+    depth: usize,
+    nodes: &mut Vec<BvhNode>,
+) {
+    let (lo, hi) = bounds_of(triangles, order);
+    let me = nodes.len();
+    nodes.push(BvhNode {
+        min: lo.map(|v| v - BOX_PAD),
+        max: hi.map(|v| v + BOX_PAD),
+        start: offset as u32,
+        count: order.len() as u32,
+    });
+    // The traversal stack holds 64 entries: stay well inside it.
+    if order.len() <= LEAF_SIZE || depth >= MAX_DEPTH {
+        return;
+    }
+    // Binned SAH over centroids on each axis.
+    let mut c_lo = [f32::INFINITY; 3];
+    let mut c_hi = [f32::NEG_INFINITY; 3];
+    for &i in order.iter() {
+        let c = centroids[i as usize];
+        for k in 0..3 {
+            c_lo[k] = c_lo[k].min(c[k]);
+            c_hi[k] = c_hi[k].max(c[k]);
+        }
+    }
+    let mut best: Option<(f32, usize, f32)> = None; // (cost, axis, split position)
+    for axis in 0..3 {
+        let extent = c_hi[axis] - c_lo[axis];
+        if extent <= 1e-9 {
+            continue;
+        }
+        let mut counts = [0usize; BINS];
+        let mut b_lo = [[f32::INFINITY; 3]; BINS];
+        let mut b_hi = [[f32::NEG_INFINITY; 3]; BINS];
+        let bin_of = |c: f32| (((c - c_lo[axis]) / extent * BINS as f32) as usize).min(BINS - 1);
+        for &i in order.iter() {
+            let b = bin_of(centroids[i as usize][axis]);
+            counts[b] += 1;
+            for p in &triangles[i as usize].positions {
+                for k in 0..3 {
+                    b_lo[b][k] = b_lo[b][k].min(p[k]);
+                    b_hi[b][k] = b_hi[b][k].max(p[k]);
+                }
+            }
+        }
+        // Sweep from the right to get the right-side areas, then from the left.
+        let mut right_cost = [0.0f32; BINS];
+        let (mut lo_acc, mut hi_acc, mut n) = ([f32::INFINITY; 3], [f32::NEG_INFINITY; 3], 0usize);
+        for b in (1..BINS).rev() {
+            for k in 0..3 {
+                lo_acc[k] = lo_acc[k].min(b_lo[b][k]);
+                hi_acc[k] = hi_acc[k].max(b_hi[b][k]);
+            }
+            n += counts[b];
+            right_cost[b] = if n > 0 {
+                n as f32 * half_area(lo_acc, hi_acc)
+            } else {
+                0.0
+            };
+        }
+        let (mut lo_acc, mut hi_acc, mut n) = ([f32::INFINITY; 3], [f32::NEG_INFINITY; 3], 0usize);
+        for b in 0..BINS - 1 {
+            for k in 0..3 {
+                lo_acc[k] = lo_acc[k].min(b_lo[b][k]);
+                hi_acc[k] = hi_acc[k].max(b_hi[b][k]);
+            }
+            n += counts[b];
+            if n == 0 || n == order.len() {
+                continue;
+            }
+            let cost = n as f32 * half_area(lo_acc, hi_acc) + right_cost[b + 1];
+            if best.is_none_or(|(c, _, _)| cost < c) {
+                let split = c_lo[axis] + extent * (b + 1) as f32 / BINS as f32;
+                best = Some((cost, axis, split));
+            }
+        }
+    }
+    let leaf_cost = order.len() as f32 * half_area(lo, hi);
+    let mid = match best {
+        Some((cost, axis, split)) if cost < leaf_cost || order.len() > 4 * LEAF_SIZE => {
+            let mut mid = partition(order, |i| centroids[i as usize][axis] < split);
+            if mid == 0 || mid == order.len() {
+                mid = order.len() / 2;
+            }
+            mid
+        }
+        Some(_) => return,
+        None if order.len() > 4 * LEAF_SIZE => order.len() / 2, // all centroids coincide
+        None => return,
+    };
+    let (left, right) = order.split_at_mut(mid);
+    build_node(triangles, centroids, left, offset, depth + 1, nodes);
+    let right_index = nodes.len() as u32;
+    build_node(triangles, centroids, right, offset + mid, depth + 1, nodes);
+    nodes[me].count = 0;
+    nodes[me].start = right_index;
+}
+
+/// In-place partition; returns how many elements satisfy `pred` (now at the front).
+fn partition(order: &mut [u32], pred: impl Fn(u32) -> bool) -> usize {
+    let mut mid = 0;
+    for i in 0..order.len() {
+        if pred(order[i]) {
+            order.swap(i, mid);
+            mid += 1;
+        }
+    }
+    mid
+}
+
+/// A category from an object's name (case-insensitive substring match, walls and floors first).
+pub fn category_from_name(name: &str) -> Category {
+    let name = name.to_lowercase();
+    const KEYS: [(&str, Category); 22] = [
+        ("wall", Category::Wall),
+        ("floor", Category::Floor),
+        ("ceiling", Category::Ceiling),
+        ("cabinet", Category::Cabinet),
+        ("wardrobe", Category::Cabinet),
+        ("drawer", Category::Cabinet),
+        ("bed", Category::Bed),
+        ("sofa", Category::Sofa),
+        ("couch", Category::Sofa),
+        ("table", Category::Table),
+        ("desk", Category::Table),
+        ("chair", Category::Chair),
+        ("stool", Category::Chair),
+        ("shelf", Category::Shelf),
+        ("bookcase", Category::Shelf),
+        ("plant", Category::Plant),
+        ("television", Category::Television),
+        ("tv", Category::Television),
+        ("counter", Category::Counter),
+        ("trash", Category::Bin),
+        ("bin", Category::Bin),
+        ("other", Category::Other),
+    ];
+    KEYS.iter()
+        .find(|(key, _)| name.contains(key))
+        .map_or(Category::Other, |(_, c)| *c)
+}
+
+/// Triangles as read from a file (file frame), with their instances' names and the textures.
+#[derive(Debug, Default)]
+struct RawMesh {
+    triangles: Vec<MeshTriangle>,
+    /// Name of instance `FIRST_MESH_INSTANCE + i`.
+    names: Vec<String>,
+    textures: Vec<MeshTexture>,
+}
+
+fn format_error(path: &Path, reason: impl Into<String>) -> SimError {
+    SimError::MeshFormat {
+        path: path.to_path_buf(),
+        reason: reason.into(),
+    }
+}
+
+/// Loads a mesh file as a [`Scene`]; the parser is picked by extension (`.obj`, `.gltf`, `.glb`).
+pub fn load_mesh_scene(path: &Path, options: &MeshOptions) -> Result<Scene, SimError> {
+    if !(options.scale.is_finite() && options.scale > 0.0) {
+        return Err(format_error(
+            path,
+            format!("scale must be a positive number, not {}", options.scale),
+        ));
+    }
+    let extension = path
+        .extension()
+        .and_then(|e| e.to_str())
+        .map(str::to_ascii_lowercase)
+        .unwrap_or_default();
+    let bytes = std::fs::read(path).map_err(|source| SimError::MeshRead {
+        path: path.to_path_buf(),
+        source,
+    })?;
+    let raw = match extension.as_str() {
+        "obj" => read_obj(path, &bytes)?,
+        "gltf" => read_gltf(path, &bytes)?,
+        "glb" => {
+            if bytes.get(..4) != Some(b"glTF".as_slice()) {
+                let found = bytes.get(..4).unwrap_or(&bytes);
+                return Err(format_error(
+                    path,
+                    format!("not a GLB file: magic bytes {found:?}, expected \"glTF\""),
+                ));
+            }
+            read_gltf(path, &bytes)?
+        }
+        _ => {
+            return Err(SimError::MeshExtension {
+                path: path.to_path_buf(),
+            });
+        }
+    };
+    assemble(path, raw, options)
+}
+
+// ---------------------------------------------------------------------------------------------- OBJ
+
+fn read_obj(path: &Path, bytes: &[u8]) -> Result<RawMesh, SimError> {
+    let dir = path.parent().unwrap_or(Path::new(".")).to_path_buf();
+    let mtl_failures: RefCell<Vec<SimError>> = RefCell::new(Vec::new());
+    let options = tobj::LoadOptions {
+        triangulate: true,
+        single_index: true,
+        ..Default::default()
+    };
+    let loaded = tobj::load_obj_buf(&mut BufReader::new(bytes), &options, |mtl: &Path| {
+        let file = dir.join(mtl);
+        match std::fs::read(&file) {
+            Ok(data) => tobj::load_mtl_buf(&mut BufReader::new(data.as_slice())).inspect_err(|e| {
+                mtl_failures.borrow_mut().push(SimError::MeshFile {
+                    path: path.to_path_buf(),
+                    file: file.clone(),
+                    reason: format!("material library: {e}"),
+                });
+            }),
+            Err(e) => {
+                mtl_failures.borrow_mut().push(SimError::MeshFile {
+                    path: path.to_path_buf(),
+                    file,
+                    reason: format!("material library cannot be read: {e}"),
+                });
+                Err(tobj::LoadError::OpenFileFailed)
+            }
+        }
+    });
+    if let Some(first) = mtl_failures.into_inner().into_iter().next() {
+        return Err(first);
+    }
+    let (models, materials) = loaded.map_err(|e| format_error(path, format!("OBJ: {e}")))?;
+    let materials = materials.map_err(|e| format_error(path, format!("OBJ materials: {e}")))?;
+
+    let mut raw = RawMesh::default();
+    // Textures by resolved file, and material index → texture index.
+    let mut texture_of_file: HashMap<PathBuf, u32> = HashMap::new();
+    let mut material_texture: Vec<Option<u32>> = Vec::with_capacity(materials.len());
+    for m in &materials {
+        let Some(name) = m
+            .diffuse_texture
+            .as_deref()
+            .map(texture_file_name)
+            .filter(|n| !n.is_empty())
+        else {
+            material_texture.push(None);
+            continue;
+        };
+        let file = dir.join(name);
+        let index = match texture_of_file.get(&file) {
+            Some(&i) => i,
+            None => {
+                let texture = read_texture_file(path, &file)?;
+                let i = raw.textures.len() as u32;
+                raw.textures.push(texture);
+                texture_of_file.insert(file, i);
+                i
+            }
+        };
+        material_texture.push(Some(index));
+    }
+
+    let mut instance_of_name: HashMap<String, u32> = HashMap::new();
+    for model in &models {
+        let mesh = &model.mesh;
+        let instance = match instance_of_name.get(&model.name) {
+            Some(&id) => id,
+            None => {
+                let id = FIRST_MESH_INSTANCE + raw.names.len() as u32;
+                raw.names.push(model.name.clone());
+                instance_of_name.insert(model.name.clone(), id);
+                id
+            }
+        };
+        let material = mesh.material_id.and_then(|i| materials.get(i));
+        let texture = mesh
+            .material_id
+            .and_then(|i| material_texture.get(i).copied().flatten());
+        let has_colours = !mesh.vertex_color.is_empty();
+        let base = match material.and_then(|m| m.diffuse) {
+            Some(kd) => kd,
+            None if texture.is_some() || has_colours => [1.0; 3],
+            None => [0.8; 3],
+        };
+        let vertices = mesh.positions.len() / 3;
+        if mesh.indices.len() % 3 != 0 {
+            return Err(format_error(
+                path,
+                format!("object {:?}: faces are not triangles", model.name),
+            ));
+        }
+        for (f, face) in mesh.indices.chunks_exact(3).enumerate() {
+            let mut tri = MeshTriangle {
+                positions: [[0.0; 3]; 3],
+                colours: [base; 3],
+                uvs: [[0.0; 2]; 3],
+                texture,
+                instance,
+            };
+            for (c, &index) in face.iter().enumerate() {
+                let i = index as usize;
+                if i >= vertices {
+                    return Err(format_error(
+                        path,
+                        format!(
+                            "object {:?}, face {f}: vertex index {} out of range ({vertices} vertices)",
+                            model.name,
+                            i + 1
+                        ),
+                    ));
+                }
+                tri.positions[c] = [
+                    mesh.positions[3 * i],
+                    mesh.positions[3 * i + 1],
+                    mesh.positions[3 * i + 2],
+                ];
+                if has_colours && let Some(rgb) = mesh.vertex_color.get(3 * i..3 * i + 3) {
+                    for k in 0..3 {
+                        tri.colours[c][k] = base[k] * rgb[k];
+                    }
+                }
+                if let Some(uv) = mesh.texcoords.get(2 * i..2 * i + 2) {
+                    // OBJ's v grows upwards in the image; ours grows downwards (as glTF's).
+                    tri.uvs[c] = [uv[0], 1.0 - uv[1]];
+                }
+            }
+            raw.triangles.push(tri);
+        }
+    }
+    Ok(raw)
+}
+
+/// The file name of a `map_Kd` statement, without its options (`-s 1 1 1 wood.png` → `wood.png`).
+fn texture_file_name(map: &str) -> &str {
+    let map = map.trim();
+    if map.starts_with('-') {
+        map.split_whitespace().last().unwrap_or("")
+    } else {
+        map
+    }
+}
+
+fn read_texture_file(path: &Path, file: &Path) -> Result<MeshTexture, SimError> {
+    let bytes = std::fs::read(file).map_err(|e| SimError::MeshFile {
+        path: path.to_path_buf(),
+        file: file.to_path_buf(),
+        reason: format!("texture cannot be read: {e}"),
+    })?;
+    decode_texture(&bytes).map_err(|reason| SimError::MeshFile {
+        path: path.to_path_buf(),
+        file: file.to_path_buf(),
+        reason,
+    })
+}
+
+fn decode_texture(bytes: &[u8]) -> Result<MeshTexture, String> {
+    let image = image::load_from_memory(bytes).map_err(|e| format!("texture cannot be decoded: {e}"))?;
+    let rgb = image.to_rgb8();
+    Ok(MeshTexture {
+        width: rgb.width(),
+        height: rgb.height(),
+        rgb: rgb.into_raw(),
+    })
+}
+
+// --------------------------------------------------------------------------------------------- glTF
+
+/// 4×4 column-major matrix product `a · b`.
+fn mat_mul(a: &[[f32; 4]; 4], b: &[[f32; 4]; 4]) -> [[f32; 4]; 4] {
+    let mut out = [[0.0; 4]; 4];
+    for col in 0..4 {
+        for row in 0..4 {
+            out[col][row] = (0..4).map(|k| a[k][row] * b[col][k]).sum();
+        }
+    }
+    out
+}
+
+fn transform_point(m: &[[f32; 4]; 4], p: [f32; 3]) -> [f32; 3] {
+    [0, 1, 2].map(|r| m[0][r] * p[0] + m[1][r] * p[1] + m[2][r] * p[2] + m[3][r])
+}
+
+/// Linear to display (sRGB-like, gamma 2.2) colour: glTF factors and vertex colours are linear.
+fn to_display(c: f32) -> f32 {
+    c.clamp(0.0, 1.0).powf(1.0 / 2.2)
+}
+
+fn is_data_uri(uri: &str) -> bool {
+    uri.starts_with("data:")
+}
+
+/// Decodes the payload of a base64 `data:` URI.
+fn decode_data_uri(uri: &str) -> Option<Vec<u8>> {
+    let (header, payload) = uri.split_once(',')?;
+    if !header.ends_with(";base64") {
+        return None;
+    }
+    let value = |c: u8| match c {
+        b'A'..=b'Z' => Some(u32::from(c - b'A')),
+        b'a'..=b'z' => Some(u32::from(c - b'a') + 26),
+        b'0'..=b'9' => Some(u32::from(c - b'0') + 52),
+        b'+' | b'-' => Some(62),
+        b'/' | b'_' => Some(63),
+        _ => None,
+    };
+    let mut out = Vec::with_capacity(payload.len() * 3 / 4);
+    let (mut acc, mut bits) = (0u32, 0u32);
+    for c in payload.bytes().filter(|c| !c.is_ascii_whitespace() && *c != b'=') {
+        acc = (acc << 6) | value(c)?;
+        bits += 6;
+        if bits >= 8 {
+            bits -= 8;
+            out.push((acc >> bits) as u8);
+            acc &= (1 << bits) - 1;
+        }
+    }
+    Some(out)
+}
+
+fn read_gltf(path: &Path, bytes: &[u8]) -> Result<RawMesh, SimError> {
+    let base = path.parent().unwrap_or(Path::new("."));
+    let gltf = gltf::Gltf::from_slice(bytes).map_err(|e| format_error(path, format!("glTF: {e}")))?;
+    let document = gltf.document;
+    for buffer in document.buffers() {
+        if let gltf::buffer::Source::Uri(uri) = buffer.source()
+            && !is_data_uri(uri)
+            && !base.join(uri).is_file()
+        {
+            return Err(SimError::MeshFile {
+                path: path.to_path_buf(),
+                file: base.join(uri),
+                reason: "buffer file is missing".into(),
+            });
+        }
+    }
+    let buffers = gltf::import_buffers(&document, Some(base), gltf.blob)
+        .map_err(|e| format_error(path, format!("glTF buffers: {e}")))?;
+
+    let mut raw = RawMesh::default();
+    for image in document.images() {
+        let texture = match image.source() {
+            gltf::image::Source::View { view, .. } => {
+                let data = buffers
+                    .get(view.buffer().index())
+                    .and_then(|b| b.0.get(view.offset()..view.offset() + view.length()))
+                    .ok_or_else(|| {
+                        format_error(path, format!("image {}: buffer view out of range", image.index()))
+                    })?;
+                decode_texture(data)
+                    .map_err(|e| format_error(path, format!("image {}: {e}", image.index())))?
+            }
+            gltf::image::Source::Uri { uri, .. } if is_data_uri(uri) => {
+                let data = decode_data_uri(uri)
+                    .ok_or_else(|| format_error(path, format!("image {}: bad data URI", image.index())))?;
+                decode_texture(&data)
+                    .map_err(|e| format_error(path, format!("image {}: {e}", image.index())))?
+            }
+            gltf::image::Source::Uri { uri, .. } => read_texture_file(path, &base.join(uri))?,
+        };
+        raw.textures.push(texture);
+    }
+
+    let roots: Vec<gltf::Node<'_>> = match document.default_scene().or_else(|| document.scenes().next()) {
+        Some(scene) => scene.nodes().collect(),
+        None => document.nodes().collect(),
+    };
+    let identity = [
+        [1.0, 0.0, 0.0, 0.0],
+        [0.0, 1.0, 0.0, 0.0],
+        [0.0, 0.0, 1.0, 0.0],
+        [0.0, 0.0, 0.0, 1.0],
+    ];
+    let mut stack: Vec<(gltf::Node<'_>, [[f32; 4]; 4], usize)> =
+        roots.into_iter().rev().map(|n| (n, identity, 0)).collect();
+    while let Some((node, parent, depth)) = stack.pop() {
+        if depth > 64 {
+            return Err(format_error(path, "glTF node hierarchy is deeper than 64 levels"));
+        }
+        let world = mat_mul(&parent, &node.transform().matrix());
+        if let Some(mesh) = node.mesh() {
+            let name = node
+                .name()
+                .or(mesh.name())
+                .map_or_else(|| format!("node {}", node.index()), str::to_string);
+            let instance = FIRST_MESH_INSTANCE + raw.names.len() as u32;
+            raw.names.push(name.clone());
+            for primitive in mesh.primitives() {
+                read_primitive(path, &name, &primitive, &buffers, &world, instance, &mut raw)?;
+            }
+        }
+        for child in node.children().collect::<Vec<_>>().into_iter().rev() {
+            stack.push((child, world, depth + 1));
+        }
+    }
+    Ok(raw)
+}
+
+fn read_primitive(
+    path: &Path,
+    name: &str,
+    primitive: &gltf::Primitive<'_>,
+    buffers: &[gltf::buffer::Data],
+    world: &[[f32; 4]; 4],
+    instance: u32,
+    raw: &mut RawMesh,
+) -> Result<(), SimError> {
+    if primitive.mode() != gltf::mesh::Mode::Triangles {
+        return Ok(()); // points, lines and strips carry no surfaces we draw
+    }
+    let reader = primitive.reader(|b| buffers.get(b.index()).map(|d| d.0.as_slice()));
+    let positions: Vec<[f32; 3]> = reader
+        .read_positions()
+        .ok_or_else(|| {
+            format_error(
+                path,
+                format!("mesh {name:?}: a primitive has no readable POSITION"),
+            )
+        })?
+        .map(|p| transform_point(world, p))
+        .collect();
+    let material = primitive.material();
+    let pbr = material.pbr_metallic_roughness();
+    let factor = pbr.base_color_factor();
+    let texture = pbr.base_color_texture();
+    let colours: Option<Vec<[f32; 3]>> = reader.read_colors(0).map(|c| c.into_rgb_f32().collect());
+    let uvs: Option<Vec<[f32; 2]>> = texture
+        .as_ref()
+        .and_then(|t| reader.read_tex_coords(t.tex_coord()))
+        .map(|t| t.into_f32().collect());
+    let texture_index = texture.as_ref().map(|t| t.texture().source().index() as u32);
+    if let Some(i) = texture_index
+        && i as usize >= raw.textures.len()
+    {
+        return Err(format_error(
+            path,
+            format!("mesh {name:?}: texture image {i} is missing"),
+        ));
+    }
+    let indices: Vec<u32> = match reader.read_indices() {
+        Some(i) => i.into_u32().collect(),
+        None => (0..positions.len() as u32).collect(),
+    };
+    for (what, len) in [
+        ("COLOR_0", colours.as_ref().map(Vec::len)),
+        ("TEXCOORD", uvs.as_ref().map(Vec::len)),
+    ] {
+        if let Some(len) = len
+            && len < positions.len()
+        {
+            return Err(format_error(
+                path,
+                format!(
+                    "mesh {name:?}: {what} has {len} entries for {} vertices",
+                    positions.len()
+                ),
+            ));
+        }
+    }
+    for (f, face) in indices.chunks_exact(3).enumerate() {
+        let mut tri = MeshTriangle {
+            positions: [[0.0; 3]; 3],
+            colours: [[1.0; 3]; 3],
+            uvs: [[0.0; 2]; 3],
+            texture: texture_index,
+            instance,
+        };
+        for (c, &index) in face.iter().enumerate() {
+            let i = index as usize;
+            let Some(&p) = positions.get(i) else {
+                return Err(format_error(
+                    path,
+                    format!(
+                        "mesh {name:?}, triangle {f}: index {i} out of range ({} vertices)",
+                        positions.len()
+                    ),
+                ));
+            };
+            tri.positions[c] = p;
+            let vertex = colours
+                .as_ref()
+                .and_then(|v| v.get(i))
+                .copied()
+                .unwrap_or([1.0; 3]);
+            tri.colours[c] = [0, 1, 2].map(|k| to_display(factor[k] * vertex[k]));
+            if let Some(uv) = uvs.as_ref().and_then(|v| v.get(i)) {
+                tri.uvs[c] = *uv;
+            }
+        }
+        raw.triangles.push(tri);
+    }
+    Ok(())
+}
+
+// ----------------------------------------------------------------------------------- the scene
+
+/// File frame → world frame (scale, then the up-axis rotation).
+fn to_world(p: [f32; 3], options: &MeshOptions) -> [f32; 3] {
+    let [x, y, z] = p.map(|c| c * options.scale);
+    match options.up {
+        UpAxis::Y => [x, y, z],
+        UpAxis::Z => [x, z, -y],
+    }
+}
+
+fn assemble(path: &Path, mut raw: RawMesh, options: &MeshOptions) -> Result<Scene, SimError> {
+    if raw.triangles.is_empty() {
+        return Err(SimError::MeshEmpty {
+            path: path.to_path_buf(),
+        });
+    }
+    let mut lo = [f32::INFINITY; 3];
+    let mut hi = [f32::NEG_INFINITY; 3];
+    for tri in &mut raw.triangles {
+        for p in &mut tri.positions {
+            *p = to_world(*p, options);
+            if !p.iter().all(|c| c.is_finite()) {
+                return Err(format_error(path, "a vertex position is not a finite number"));
+            }
+            for k in 0..3 {
+                lo[k] = lo[k].min(p[k]);
+                hi[k] = hi[k].max(p[k]);
+            }
+        }
+    }
+    let mut instances: Vec<MeshInstance> = raw
+        .names
+        .iter()
+        .enumerate()
+        .map(|(i, name)| MeshInstance {
+            id: FIRST_MESH_INSTANCE + i as u32,
+            name: name.clone(),
+            category: category_from_name(name),
+            min: [f32::INFINITY; 3],
+            max: [f32::NEG_INFINITY; 3],
+        })
+        .collect();
+    for tri in &mut raw.triangles {
+        for p in &mut tri.positions {
+            for k in 0..3 {
+                p[k] -= lo[k];
+            }
+        }
+        if let Some(inst) = instances.get_mut((tri.instance - FIRST_MESH_INSTANCE) as usize) {
+            for p in &tri.positions {
+                for k in 0..3 {
+                    inst.min[k] = inst.min[k].min(p[k]);
+                    inst.max[k] = inst.max[k].max(p[k]);
+                }
+            }
+        }
+    }
+    instances.retain(|i| i.min[0] <= i.max[0]);
+    let extent = [hi[0] - lo[0], hi[1] - lo[1], hi[2] - lo[2]];
+    let bounds = Rect::new(0.0, 0.0, extent[0], extent[2]);
+    let height = extent[1];
+    let collision = collision_proxies(&raw.triangles, bounds, height);
+    let geometry = MeshGeometry::new(raw.triangles, raw.textures, instances);
+    Ok(Scene {
+        name: format!("mesh:{}", path.display()),
+        bounds,
+        height,
+        boxes: Vec::new(),
+        rooms: vec![Room {
+            rect: bounds,
+            name: "scene".into(),
+        }],
+        doors: Vec::new(),
+        floor_texture: 0,
+        ceiling_texture: 0,
+        mesh: Some(Arc::new(geometry)),
+        collision,
+    })
+}
+
+/// Clips a polygon to the half-space `sign · (y − level) >= 0`.
+fn clip_y(poly: &[[f32; 3]], level: f32, sign: f32) -> Vec<[f32; 3]> {
+    let mut out = Vec::with_capacity(poly.len() + 2);
+    for i in 0..poly.len() {
+        let (a, b) = (poly[i], poly[(i + 1) % poly.len()]);
+        let (da, db) = (sign * (a[1] - level), sign * (b[1] - level));
+        if da >= 0.0 {
+            out.push(a);
+        }
+        if (da >= 0.0) != (db >= 0.0) {
+            let t = da / (da - db);
+            out.push([a[0] + (b[0] - a[0]) * t, level, a[2] + (b[2] - a[2]) * t]);
+        }
+    }
+    out
+}
+
+/// Whether a convex polygon (x, z; possibly degenerate: a segment or a point) overlaps a rectangle.
+fn polygon_overlaps_rect(poly: &[[f32; 2]], lo: [f32; 2], hi: [f32; 2]) -> bool {
+    for k in 0..2 {
+        let (pmin, pmax) = poly.iter().fold((f32::INFINITY, f32::NEG_INFINITY), |(a, b), p| {
+            (a.min(p[k]), b.max(p[k]))
+        });
+        if pmax < lo[k] || pmin > hi[k] {
+            return false;
+        }
+    }
+    let corners = [lo, [hi[0], lo[1]], hi, [lo[0], hi[1]]];
+    for i in 0..poly.len() {
+        let (a, b) = (poly[i], poly[(i + 1) % poly.len()]);
+        let n = [a[1] - b[1], b[0] - a[0]];
+        if n[0].abs() + n[1].abs() < 1e-9 {
+            continue;
+        }
+        let proj = |p: [f32; 2]| n[0] * p[0] + n[1] * p[1];
+        let (pmin, pmax) = poly.iter().fold((f32::INFINITY, f32::NEG_INFINITY), |(x, y), p| {
+            (x.min(proj(*p)), y.max(proj(*p)))
+        });
+        let (rmin, rmax) = corners
+            .iter()
+            .fold((f32::INFINITY, f32::NEG_INFINITY), |(x, y), p| {
+                (x.min(proj(*p)), y.max(proj(*p)))
+            });
+        if pmax < rmin - 1e-6 || pmin > rmax + 1e-6 {
+            return false;
+        }
+    }
+    true
+}
+
+/// Invisible boxes standing in for the mesh in collisions and geodesics (see the module docs).
+fn collision_proxies(triangles: &[MeshTriangle], bounds: Rect, height: f32) -> Vec<SceneBox> {
+    let cell = PROXY_CELL;
+    let nx = ((bounds.width() / cell).ceil() as usize).max(1);
+    let nz = ((bounds.depth() / cell).ceil() as usize).max(1);
+    // Top of the geometry over each cell; negative: free.
+    let mut top = vec![-1.0f32; nx * nz];
+    for tri in triangles {
+        let t_top = tri
+            .positions
+            .iter()
+            .fold(f32::NEG_INFINITY, |a, p| a.max(p[1]))
+            .min(height);
+        let clipped = clip_y(&clip_y(&tri.positions, PROXY_LOW, 1.0), PROXY_HIGH, -1.0);
+        if clipped.is_empty() {
+            continue;
+        }
+        let flat: Vec<[f32; 2]> = clipped.iter().map(|p| [p[0], p[2]]).collect();
+        let (mut lo, mut hi) = ([f32::INFINITY; 2], [f32::NEG_INFINITY; 2]);
+        for p in &flat {
+            for k in 0..2 {
+                lo[k] = lo[k].min(p[k]);
+                hi[k] = hi[k].max(p[k]);
+            }
+        }
+        let cells = |v: f32, n: usize| ((v / cell).floor().max(0.0) as usize).min(n - 1);
+        for iz in cells(lo[1], nz)..=cells(hi[1], nz) {
+            for ix in cells(lo[0], nx)..=cells(hi[0], nx) {
+                let c_lo = [ix as f32 * cell, iz as f32 * cell];
+                let c_hi = [c_lo[0] + cell, c_lo[1] + cell];
+                let i = iz * nx + ix;
+                if top[i] < t_top && polygon_overlaps_rect(&flat, c_lo, c_hi) {
+                    top[i] = t_top;
+                }
+            }
+        }
+    }
+    // Greedy merge: a run along x, grown along z while the whole run stays occupied.
+    let mut covered = vec![false; nx * nz];
+    let mut proxies = Vec::new();
+    for iz in 0..nz {
+        let mut ix = 0;
+        while ix < nx {
+            let i = iz * nx + ix;
+            if top[i] < 0.0 || covered[i] {
+                ix += 1;
+                continue;
+            }
+            let mut ix1 = ix;
+            while ix1 < nx && top[iz * nx + ix1] >= 0.0 && !covered[iz * nx + ix1] {
+                ix1 += 1;
+            }
+            let mut iz1 = iz + 1;
+            while iz1 < nz && (ix..ix1).all(|x| top[iz1 * nx + x] >= 0.0 && !covered[iz1 * nx + x]) {
+                iz1 += 1;
+            }
+            let mut y1 = 0.0f32;
+            for z in iz..iz1 {
+                for x in ix..ix1 {
+                    covered[z * nx + x] = true;
+                    y1 = y1.max(top[z * nx + x]);
+                }
+            }
+            let x1 = (ix1 as f32 * cell).min(bounds.max[0]);
+            let z1 = (iz1 as f32 * cell).min(bounds.max[1]);
+            proxies.push(SceneBox {
+                footprint: Rect::new(ix as f32 * cell, iz as f32 * cell, x1, z1),
+                y0: 0.0,
+                y1: y1.max(PROXY_LOW),
+                instance: 0,
+                category: Category::Other,
+                texture: 0,
+            });
+            ix = ix1;
+        }
+    }
+    proxies
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn tri(a: [f32; 3], b: [f32; 3], c: [f32; 3], instance: u32) -> MeshTriangle {
+        MeshTriangle {
+            positions: [a, b, c],
+            colours: [[1.0; 3]; 3],
+            uvs: [[0.0; 2]; 3],
+            texture: None,
+            instance,
+        }
+    }
+
+    #[test]
+    fn bvh_agrees_with_brute_force() {
+        // Deterministic pseudo-random triangles in a 10 m cube.
+        let mut state = 0x2545_f491_u32;
+        let mut next = || {
+            state ^= state << 13;
+            state ^= state >> 17;
+            state ^= state << 5;
+            (state >> 8) as f32 / (1u32 << 24) as f32
+        };
+        let triangles: Vec<MeshTriangle> = (0..3000)
+            .map(|i| {
+                let c = [next() * 10.0, next() * 10.0, next() * 10.0];
+                let p = |c: [f32; 3], r: &mut dyn FnMut() -> f32| [0, 1, 2].map(|k| c[k] + r() - 0.5);
+                tri(p(c, &mut next), p(c, &mut next), p(c, &mut next), i)
+            })
+            .collect();
+        let mesh = MeshGeometry::new(triangles, Vec::new(), Vec::new());
+        let mut hits = 0;
+        for _ in 0..2000 {
+            let o = [next() * 10.0, next() * 10.0, next() * 10.0];
+            let d = [next() - 0.5, next() - 0.5, next() - 0.5];
+            let fast = mesh.intersect(o, d, 1e-4, f32::INFINITY);
+            let brute = mesh
+                .edges
+                .iter()
+                .enumerate()
+                .filter_map(|(i, e)| moller_trumbore(e, o, d).map(|(t, _, _)| (t, i)))
+                .filter(|(t, _)| *t > 1e-4)
+                .min_by(|a, b| a.0.total_cmp(&b.0));
+            match (fast, brute) {
+                (Some(f), Some((t, _))) => {
+                    assert!((f.t - t).abs() < 1e-5, "{} vs {t}", f.t);
+                    hits += 1;
+                }
+                (None, None) => {}
+                (f, b) => panic!("{f:?} vs {b:?}"),
+            }
+        }
+        assert!(hits > 500, "{hits}");
+    }
+
+    #[test]
+    fn names_give_categories() {
+        assert_eq!(category_from_name("Kitchen_Cabinet.003"), Category::Cabinet);
+        assert_eq!(category_from_name("OfficeChair"), Category::Chair);
+        assert_eq!(category_from_name("bedroom wall"), Category::Wall);
+        assert_eq!(category_from_name("Floor_tiles"), Category::Floor);
+        assert_eq!(category_from_name("lamp"), Category::Other);
+    }
+
+    #[test]
+    fn textures_wrap_and_data_uris_decode() {
+        let texture = MeshTexture {
+            width: 2,
+            height: 1,
+            rgb: vec![255, 0, 0, 0, 0, 255],
+        };
+        // Texel centres, and the same point one period over.
+        assert_eq!(texture.sample([0.25, 0.5]), [1.0, 0.0, 0.0]);
+        assert_eq!(texture.sample([1.75, -0.5]), [0.0, 0.0, 1.0]);
+        // Between the right texel and the wrapped-around left one.
+        let mid = texture.sample([1.0, 0.5]);
+        assert!((mid[0] - 0.5).abs() < 1e-6 && (mid[2] - 0.5).abs() < 1e-6);
+        assert_eq!(
+            decode_data_uri("data:application/octet-stream;base64,TWFuIGlzIGRpc3Rpbmd1aXNoZWQ=").unwrap(),
+            b"Man is distinguished"
+        );
+        assert!(decode_data_uri("data:text/plain,hello").is_none());
+    }
+
+    #[test]
+    fn z_up_turns_properly() {
+        let z = MeshOptions {
+            up: UpAxis::Z,
+            scale: 2.0,
+        };
+        // File up (z) becomes world up (y); file x stays x; handedness is kept (det +1).
+        assert_eq!(to_world([0.0, 0.0, 1.0], &z), [0.0, 2.0, 0.0]);
+        assert_eq!(to_world([1.0, 0.0, 0.0], &z), [2.0, 0.0, 0.0]);
+        let (x, y, zz) = (
+            to_world([1.0, 0.0, 0.0], &z),
+            to_world([0.0, 1.0, 0.0], &z),
+            to_world([0.0, 0.0, 1.0], &z),
+        );
+        assert!((dot3(cross3(x, y), zz) - 8.0).abs() < 1e-6);
+    }
+}

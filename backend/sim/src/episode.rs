@@ -22,7 +22,7 @@ use crate::metrics::{EpisodeMetrics, EpisodeOutcome};
 use crate::render::{CameraSpec, Frame, Pose2, Renderer};
 use crate::robot::{RobotSpec, wrap_angle};
 use crate::route::{free_point_near, route_planner, teach_route};
-use crate::scene::{Category, Scene};
+use crate::scene::Scene;
 use crate::teach::{LOOKAHEAD, TeachConfig, drive_path, keyframes, pursue};
 
 /// The four tasks of the paper's Table I.
@@ -226,18 +226,18 @@ fn alt_goal(
         }
     }
     let mut candidates: Vec<(usize, u32, [f32; 2], usize)> = scene
-        .objects()
-        .filter(|b| b.category != Category::Wall)
-        .filter_map(|b| {
-            let &(pixels, frame) = best.get(&b.instance)?;
+        .goal_objects()
+        .into_iter()
+        .filter_map(|(instance, footprint)| {
+            let &(pixels, frame) = best.get(&instance)?;
             if pixels < 150 {
                 return None;
             }
-            let point = free_point_near(scene, robot, b.footprint.centre())?;
+            let point = free_point_near(scene, robot, footprint.centre())?;
             let far = trajectory
                 .iter()
                 .all(|p| (p.x - point[0]).hypot(p.z - point[1]) >= 1.5);
-            far.then_some((pixels, b.instance, point, frame))
+            far.then_some((pixels, instance, point, frame))
         })
         .collect();
     candidates.sort_by(|a, b| b.0.cmp(&a.0).then(a.1.cmp(&b.1)));

@@ -54,13 +54,25 @@ pub fn teach_route(
     rooms: usize,
 ) -> Option<(Pose2, Vec<[f32; 2]>)> {
     let mut rng = SplitMix64::new(seed ^ 0x0052_4f55_5445);
-    let mut order: Vec<usize> = (0..scene.rooms.len()).collect();
-    for i in (1..order.len()).rev() {
-        order.swap(i, rng.below(i + 1));
+    // Room centres; a scene of one room (an imported mesh) gets a jittered 3 × 3 grid instead.
+    let mut targets: Vec<[f32; 2]> = scene.rooms.iter().map(|r| r.rect.centre()).collect();
+    if targets.len() < 2 {
+        targets.clear();
+        let b = scene.bounds;
+        for i in 0..3 {
+            for j in 0..3 {
+                let u = (i as f32 + 0.25 + 0.5 * rng.unit()) / 3.0;
+                let v = (j as f32 + 0.25 + 0.5 * rng.unit()) / 3.0;
+                targets.push([b.min[0] + u * b.width(), b.min[1] + v * b.depth()]);
+            }
+        }
     }
-    let mut points = order
-        .iter()
-        .filter_map(|&r| free_point_near(scene, robot, scene.rooms[r].rect.centre()));
+    for i in (1..targets.len()).rev() {
+        targets.swap(i, rng.below(i + 1));
+    }
+    let mut points = targets
+        .into_iter()
+        .filter_map(|t| free_point_near(scene, robot, t));
     let start = points.next()?;
     let mut path = vec![start];
     let mut here = start;

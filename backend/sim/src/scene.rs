@@ -183,6 +183,27 @@ impl Scene {
         self.boxes.iter().filter(|b| b.category != Category::Wall)
     }
 
+    /// Every object a goal can be (boxes and mesh instances that are not wall, floor or ceiling):
+    /// instance id and floor footprint.
+    pub fn goal_objects(&self) -> Vec<(u32, Rect)> {
+        let structural = |c: Category| matches!(c, Category::Wall | Category::Floor | Category::Ceiling);
+        let mut out: Vec<(u32, Rect)> = self
+            .boxes
+            .iter()
+            .filter(|b| !structural(b.category))
+            .map(|b| (b.instance, b.footprint))
+            .collect();
+        if let Some(mesh) = &self.mesh {
+            out.extend(
+                mesh.instances()
+                    .iter()
+                    .filter(|i| !structural(i.category))
+                    .map(|i| (i.id, Rect::new(i.min[0], i.min[2], i.max[0], i.max[2]))),
+            );
+        }
+        out
+    }
+
     /// Whether a disc of `radius` at `p` overlaps no obstacle and stays inside the bounds.
     pub fn is_free(&self, p: [f32; 2], radius: f32, robot_height: f32) -> bool {
         self.bounds.inflated(-radius).contains(p)

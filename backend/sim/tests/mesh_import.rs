@@ -600,3 +600,37 @@ fn a_ten_thousand_triangle_scene_renders_completely() {
         assert!(frame.depth.iter().all(|d| d.is_finite()));
     }
 }
+
+/// A mesh scene is one room: the teach route tours free points instead, and the chair is a goal.
+#[test]
+fn teach_runs_and_goals_work_in_a_mesh_scene() {
+    use mnav_sim::route::{route_planner, teach_route};
+    use mnav_sim::teach::{TeachConfig, drive_path, keyframes, record_teach};
+    let dir = tempfile::tempdir().unwrap();
+    let scene = load_mesh_scene(&write_yup(dir.path()), &MeshOptions::default()).unwrap();
+    assert!(scene.rooms.len() <= 1);
+    assert!(
+        scene
+            .goal_objects()
+            .iter()
+            .any(|(id, _)| *id == instance_id(&scene, "chair_1"))
+    );
+    let config = TeachConfig {
+        camera: CameraSpec {
+            width: 64,
+            height: 48,
+            ..CameraSpec::default()
+        },
+        ..TeachConfig::default()
+    };
+    let planner = route_planner(&scene, &config.robot);
+    let (start, path) = teach_route(&scene, &planner, &config.robot, 3, 3).unwrap();
+    let trajectory = drive_path(&scene, &config.robot, start, &path, config.max_steps);
+    let end = *path.last().unwrap();
+    let last = trajectory.last().unwrap().position();
+    assert!((last[0] - end[0]).hypot(last[1] - end[1]) < 0.1);
+    let recording = record_teach(&scene, &keyframes(&trajectory, &config), &config);
+    assert!(recording.run.frame_count() >= 3);
+    assert!(recording.run.validate().is_ok());
+    assert!(recording.run.pairs.iter().all(|p| !p.matches.is_empty()));
+}

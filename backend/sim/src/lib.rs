@@ -9,7 +9,10 @@
 //!   degrades them like MASt3R when asked.
 //! - [`mesh::load_mesh_scene`] imports a scene from an OBJ (with MTL) or glTF/GLB file a user has;
 //!   [`render::Renderer`] ray-casts its triangles and invisible boxes stand in for it in collisions.
-//! - [`teach::record_teach`] turns a driven route into a [`mnav_core::TeachRun`] and a goal.
+//! - [`teach::record_teach`] turns a driven route into a [`mnav_core::TeachRun`] and a goal;
+//!   [`episode`] runs the published protocol's tasks with any [`episode::Controller`].
+//! - [`geodesic::GeodesicMap`] gives exact shortest paths for the disc robot; [`mesh`] imports
+//!   OBJ/glTF scenes; [`realtime::RealTimeRobot`] runs the robot at a camera rate with a watchdog.
 //!
 //! ```
 //! use mnav_sim::{SceneSource, render::{CameraSpec, Frame, Pose2, Renderer}};
@@ -28,6 +31,7 @@ pub mod house;
 pub mod mesh;
 pub mod metrics;
 pub mod oracle;
+pub mod realtime;
 pub mod render;
 pub mod robot;
 pub mod route;

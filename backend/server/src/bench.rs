@@ -347,7 +347,7 @@ pub fn sim(args: BenchSimArgs) -> Result<()> {
     let render_seconds = clock.elapsed().as_secs_f64();
     let fps = poses.len() as f64 / render_seconds;
     // Geodesic queries between points of the route.
-    let points: Vec<[f32; 2]> = trajectory.iter().step_by(50).map(|p| p.position()).collect();
+    let points: Vec<[f32; 2]> = trajectory.iter().step_by(10).map(|p| p.position()).collect();
     let mut queries = 0usize;
     let clock = Instant::now();
     for (i, a) in points.iter().enumerate() {

@@ -1,0 +1,594 @@
+//! MASt3R backbone: patch embedding, ViT encoder with RoPE2D, and the two cross-attending decoders.
+//!
+//! Order of operations follows `shared/fixtures/mast3r-tiny/README.md` §3.1–3.5:
+//!
+//! 1. `patch_embed.proj`: Conv2d(3→E, k=s=patch) with bias, tokens row-major, integer (y, x) positions.
+//! 2. `enc_blocks.N`: `x += attn.proj(MHA(RoPE(qkv(norm1(x)))))`, `x += mlp.fc2(GELU_erf(mlp.fc1(norm2(x))))`;
+//!    then `enc_norm`. Two images of the same shape are encoded as one batch, others separately.
+//! 3. `decoder_embed` (E→Dd) on both views.
+//! 4. For each layer i, from the previous layer's tokens of both views:
+//!    view 1 ← `dec_blocks.i`(view 1, view 2), view 2 ← `dec_blocks2.i`(view 2, view 1). A block:
+//!    `x += attn(norm1(x))` (self, RoPE on own positions);
+//!    `x += cross_attn(norm2(x), norm_y(other))` (projq/projk/projv/proj, RoPE on q with own and on k
+//!    with the other view's positions); `x += mlp(norm3(x))`.
+//! 5. `dec_norm` (shared) on the last layer only.
+//!
+//! Tensor names read (all with weight and bias unless noted): `patch_embed.proj`,
+//! `enc_blocks.N.{norm1, attn.qkv, attn.proj, norm2, mlp.fc1, mlp.fc2}`, `enc_norm`, `decoder_embed`,
+//! `dec_blocks.N` and `dec_blocks2.N`.`{norm1, attn.qkv, attn.proj, norm2, norm_y,
+//! cross_attn.projq, cross_attn.projk, cross_attn.projv, cross_attn.proj, norm3, mlp.fc1, mlp.fc2}`,
+//! `dec_norm`. `mask_token` and the heads (`downstream_head{1,2}.*`) are not read here.
+//!
+//! All computation is f32.
+
+use std::collections::BTreeMap;
+
+use candle_core::{DType, Device, Tensor};
+
+use crate::config::Mast3rConfig;
+use crate::rope::{Rope2d, RopeTables, grid_positions};
+use crate::weights::{Mast3rWeights, MatcherError, Result};
+
+/// Backbone outputs of one view.
+#[derive(Debug, Clone)]
+pub struct ViewTokens {
+    /// Head input list, `dec_depth + 1` entries: `[enc_norm output [B,N,E], decoder layer 1 [B,N,Dd],
+    /// …, decoder layer D after dec_norm [B,N,Dd]]`.
+    pub hidden: Vec<Tensor>,
+    /// Token `(y, x)` patch coordinates, row-major, `[N, 2]` i64.
+    pub positions: Tensor,
+    /// Token grid `(h, w)` = `(H / patch, W / patch)`.
+    pub grid: (usize, usize),
+}
+
+/// Encoder output of one view (after `enc_norm`).
+#[derive(Debug, Clone)]
+pub struct EncodedView {
+    /// `[B, N, E]` tokens after `enc_norm`.
+    pub tokens: Tensor,
+    /// Token grid `(h, w)`.
+    pub grid: (usize, usize),
+}
+
+/// Named intermediate tensors, keyed like `intermediates_pair1_fwd12.safetensors`.
+pub type Trace = BTreeMap<String, Tensor>;
+
+#[derive(Debug, Clone)]
+struct Linear {
+    /// `[in, out]`, contiguous.
+    w_t: Tensor,
+    b: Tensor,
+}
+
+impl Linear {
+    fn load(w: &Mast3rWeights, name: &str, in_dim: usize, out_dim: usize) -> Result<Self> {
+        let weight = w.get_with_shape(&format!("{name}.weight"), &[out_dim, in_dim])?;
+        let b = w.get_with_shape(&format!("{name}.bias"), &[out_dim])?;
+        Ok(Self {
+            w_t: weight.t()?.contiguous()?,
+            b,
+        })
+    }
+
+    /// `x` is `[..., in]`.
+    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        let dims = x.dims().to_vec();
+        let in_dim = dims.last().copied().unwrap_or(0);
+        let rows = x.elem_count() / in_dim.max(1);
+        let y = x
+            .contiguous()?
+            .reshape((rows, in_dim))?
+            .matmul(&self.w_t)?
+            .broadcast_add(&self.b)?;
+        let mut out_dims = dims;
+        if let Some(l) = out_dims.last_mut() {
+            *l = self.b.dims()[0];
+        }
+        Ok(y.reshape(out_dims)?)
+    }
+}
+
+#[derive(Debug, Clone)]
+struct LayerNorm {
+    w: Tensor,
+    b: Tensor,
+    eps: f32,
+}
+
+impl LayerNorm {
+    fn load(w: &Mast3rWeights, name: &str, dim: usize, eps: f64) -> Result<Self> {
+        Ok(Self {
+            w: w.get_with_shape(&format!("{name}.weight"), &[dim])?,
+            b: w.get_with_shape(&format!("{name}.bias"), &[dim])?,
+            eps: eps as f32,
+        })
+    }
+
+    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        Ok(candle_nn::ops::layer_norm(
+            &x.contiguous()?,
+            &self.w,
+            &self.b,
+            self.eps,
+        )?)
+    }
+}
+
+#[derive(Debug, Clone)]
+struct Mlp {
+    fc1: Linear,
+    fc2: Linear,
+}
+
+impl Mlp {
+    fn load(w: &Mast3rWeights, name: &str, dim: usize, hidden: usize) -> Result<Self> {
+        Ok(Self {
+            fc1: Linear::load(w, &format!("{name}.fc1"), dim, hidden)?,
+            fc2: Linear::load(w, &format!("{name}.fc2"), hidden, dim)?,
+        })
+    }
+
+    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        self.fc2.forward(&self.fc1.forward(x)?.gelu_erf()?)
+    }
+}
+
+/// `[B, N, C]` → `[B, heads, N, d]`, contiguous.
+fn split_heads(x: &Tensor, heads: usize) -> Result<Tensor> {
+    let (b, n, c) = x.dims3()?;
+    Ok(x.reshape((b, n, heads, c / heads))?
+        .transpose(1, 2)?
+        .contiguous()?)
+}
+
+/// softmax(q·kᵀ/sqrt(d))·v over `[B, heads, N, d]`, merged back to `[B, Nq, C]`.
+fn attention(q: &Tensor, k: &Tensor, v: &Tensor) -> Result<Tensor> {
+    let (b, heads, nq, d) = q.dims4()?;
+    let scale = 1.0 / (d as f64).sqrt();
+    let logits = (q.matmul(&k.t()?.contiguous()?)? * scale)?;
+    let probs = candle_nn::ops::softmax_last_dim(&logits.contiguous()?)?;
+    let out = probs.matmul(&v.contiguous()?)?;
+    Ok(out.transpose(1, 2)?.reshape((b, nq, heads * d))?)
+}
+
+#[derive(Debug, Clone)]
+struct SelfAttention {
+    qkv: Linear,
+    proj: Linear,
+    heads: usize,
+}
+
+impl SelfAttention {
+    fn load(w: &Mast3rWeights, name: &str, dim: usize, heads: usize) -> Result<Self> {
+        Ok(Self {
+            qkv: Linear::load(w, &format!("{name}.qkv"), dim, 3 * dim)?,
+            proj: Linear::load(w, &format!("{name}.proj"), dim, dim)?,
+            heads,
+        })
+    }
+
+    fn forward(&self, x: &Tensor, rope: &Rope2d, tables: &RopeTables) -> Result<Tensor> {
+        let (b, n, c) = x.dims3()?;
+        let d = c / self.heads;
+        // [B, N, 3, heads, d] -> [3, B, heads, N, d]
+        let qkv = self
+            .qkv
+            .forward(x)?
+            .reshape((b, n, 3, self.heads, d))?
+            .permute((2, 0, 3, 1, 4))?
+            .contiguous()?;
+        let q = rope.apply(&qkv.get(0)?, tables)?;
+        let k = rope.apply(&qkv.get(1)?, tables)?;
+        let v = qkv.get(2)?;
+        self.proj.forward(&attention(&q, &k, &v)?)
+    }
+}
+
+#[derive(Debug, Clone)]
+struct CrossAttention {
+    projq: Linear,
+    projk: Linear,
+    projv: Linear,
+    proj: Linear,
+    heads: usize,
+}
+
+impl CrossAttention {
+    fn load(w: &Mast3rWeights, name: &str, dim: usize, heads: usize) -> Result<Self> {
+        Ok(Self {
+            projq: Linear::load(w, &format!("{name}.projq"), dim, dim)?,
+            projk: Linear::load(w, &format!("{name}.projk"), dim, dim)?,
+            projv: Linear::load(w, &format!("{name}.projv"), dim, dim)?,
+            proj: Linear::load(w, &format!("{name}.proj"), dim, dim)?,
+            heads,
+        })
+    }
+
+    fn forward(
+        &self,
+        query: &Tensor,
+        mem: &Tensor,
+        rope: &Rope2d,
+        q_tables: &RopeTables,
+        k_tables: &RopeTables,
+    ) -> Result<Tensor> {
+        let q = split_heads(&self.projq.forward(query)?, self.heads)?;
+        let k = split_heads(&self.projk.forward(mem)?, self.heads)?;
+        let v = split_heads(&self.projv.forward(mem)?, self.heads)?;
+        let q = rope.apply(&q, q_tables)?;
+        let k = rope.apply(&k, k_tables)?;
+        self.proj.forward(&attention(&q, &k, &v)?)
+    }
+}
+
+#[derive(Debug, Clone)]
+struct EncoderBlock {
+    norm1: LayerNorm,
+    attn: SelfAttention,
+    norm2: LayerNorm,
+    mlp: Mlp,
+}
+
+impl EncoderBlock {
+    fn load(w: &Mast3rWeights, name: &str, cfg: &Mast3rConfig) -> Result<Self> {
+        let dim = cfg.enc_embed_dim;
+        let eps = cfg.layernorm_eps;
+        Ok(Self {
+            norm1: LayerNorm::load(w, &format!("{name}.norm1"), dim, eps)?,
+            attn: SelfAttention::load(w, &format!("{name}.attn"), dim, cfg.enc_num_heads)?,
+            norm2: LayerNorm::load(w, &format!("{name}.norm2"), dim, eps)?,
+            mlp: Mlp::load(w, &format!("{name}.mlp"), dim, cfg.enc_mlp_hidden())?,
+        })
+    }
+
+    fn forward(&self, x: &Tensor, rope: &Rope2d, tables: &RopeTables) -> Result<Tensor> {
+        let x = (x + self.attn.forward(&self.norm1.forward(x)?, rope, tables)?)?;
+        let x = (&x + self.mlp.forward(&self.norm2.forward(&x)?)?)?;
+        Ok(x)
+    }
+}
+
+#[derive(Debug, Clone)]
+struct DecoderBlock {
+    norm1: LayerNorm,
+    attn: SelfAttention,
+    norm2: LayerNorm,
+    norm_y: LayerNorm,
+    cross_attn: CrossAttention,
+    norm3: LayerNorm,
+    mlp: Mlp,
+}
+
+impl DecoderBlock {
+    fn load(w: &Mast3rWeights, name: &str, cfg: &Mast3rConfig) -> Result<Self> {
+        let dim = cfg.dec_embed_dim;
+        let eps = cfg.layernorm_eps;
+        let heads = cfg.dec_num_heads;
+        Ok(Self {
+            norm1: LayerNorm::load(w, &format!("{name}.norm1"), dim, eps)?,
+            attn: SelfAttention::load(w, &format!("{name}.attn"), dim, heads)?,
+            norm2: LayerNorm::load(w, &format!("{name}.norm2"), dim, eps)?,
+            norm_y: LayerNorm::load(w, &format!("{name}.norm_y"), dim, eps)?,
+            cross_attn: CrossAttention::load(w, &format!("{name}.cross_attn"), dim, heads)?,
+            norm3: LayerNorm::load(w, &format!("{name}.norm3"), dim, eps)?,
+            mlp: Mlp::load(w, &format!("{name}.mlp"), dim, cfg.dec_mlp_hidden())?,
+        })
+    }
+
+    fn forward(
+        &self,
+        x: &Tensor,
+        y: &Tensor,
+        rope: &Rope2d,
+        x_tables: &RopeTables,
+        y_tables: &RopeTables,
+    ) -> Result<Tensor> {
+        let x = (x + self.attn.forward(&self.norm1.forward(x)?, rope, x_tables)?)?;
+        let mem = self.norm_y.forward(y)?;
+        let x = (&x
+            + self
+                .cross_attn
+                .forward(&self.norm2.forward(&x)?, &mem, rope, x_tables, y_tables)?)?;
+        let x = (&x + self.mlp.forward(&self.norm3.forward(&x)?)?)?;
+        Ok(x)
+    }
+}
+
+/// The MASt3R backbone (encoder + both decoders), weights in f32.
+#[derive(Debug, Clone)]
+pub struct Mast3rBackbone {
+    config: Mast3rConfig,
+    device: Device,
+    rope: Rope2d,
+    /// `[E, 3·p·p]`ᵀ = `[3·p·p, E]`.
+    patch_w_t: Tensor,
+    patch_b: Tensor,
+    enc_blocks: Vec<EncoderBlock>,
+    enc_norm: LayerNorm,
+    decoder_embed: Linear,
+    dec_blocks: Vec<DecoderBlock>,
+    dec_blocks2: Vec<DecoderBlock>,
+    dec_norm: LayerNorm,
+}
+
+impl Mast3rBackbone {
+    /// Builds the backbone from official tensor names, checking every shape against `config`.
+    pub fn load(config: &Mast3rConfig, weights: &Mast3rWeights) -> Result<Self> {
+        config.validate()?;
+        let e = config.enc_embed_dim;
+        let p = config.patch_size;
+        let patch_w = weights.get_with_shape("patch_embed.proj.weight", &[e, 3, p, p])?;
+        let patch_b = weights.get_with_shape("patch_embed.proj.bias", &[e])?;
+        let enc_blocks = (0..config.enc_depth)
+            .map(|i| EncoderBlock::load(weights, &format!("enc_blocks.{i}"), config))
+            .collect::<Result<Vec<_>>>()?;
+        let dec_blocks = (0..config.dec_depth)
+            .map(|i| DecoderBlock::load(weights, &format!("dec_blocks.{i}"), config))
+            .collect::<Result<Vec<_>>>()?;
+        let dec_blocks2 = (0..config.dec_depth)
+            .map(|i| DecoderBlock::load(weights, &format!("dec_blocks2.{i}"), config))
+            .collect::<Result<Vec<_>>>()?;
+        Ok(Self {
+            config: config.clone(),
+            device: weights.device().clone(),
+            rope: Rope2d::new(config.rope_base, config.rope_f0),
+            patch_w_t: patch_w.reshape((e, 3 * p * p))?.t()?.contiguous()?,
+            patch_b,
+            enc_blocks,
+            enc_norm: LayerNorm::load(weights, "enc_norm", e, config.layernorm_eps)?,
+            decoder_embed: Linear::load(weights, "decoder_embed", e, config.dec_embed_dim)?,
+            dec_blocks,
+            dec_blocks2,
+            dec_norm: LayerNorm::load(weights, "dec_norm", config.dec_embed_dim, config.layernorm_eps)?,
+        })
+    }
+
+    /// Loads a checkpoint file (`.pth` or `.safetensors`, see [`Mast3rWeights::load`]) and builds the
+    /// backbone from it.
+    pub fn from_checkpoint(
+        config: &Mast3rConfig,
+        path: impl AsRef<std::path::Path>,
+        device: &Device,
+    ) -> Result<Self> {
+        Self::load(config, &Mast3rWeights::load(path, device)?)
+    }
+
+    /// Every tensor the backbone reads, with the shape `config` implies, in load order.
+    pub fn expected_tensors(config: &Mast3rConfig) -> Vec<(String, Vec<usize>)> {
+        let e = config.enc_embed_dim;
+        let dd = config.dec_embed_dim;
+        let p = config.patch_size;
+        let mut v: Vec<(String, Vec<usize>)> = vec![
+            ("patch_embed.proj.weight".into(), vec![e, 3, p, p]),
+            ("patch_embed.proj.bias".into(), vec![e]),
+        ];
+        let lin = |v: &mut Vec<(String, Vec<usize>)>, name: String, i: usize, o: usize| {
+            v.push((format!("{name}.weight"), vec![o, i]));
+            v.push((format!("{name}.bias"), vec![o]));
+        };
+        let norm = |v: &mut Vec<(String, Vec<usize>)>, name: String, d: usize| {
+            v.push((format!("{name}.weight"), vec![d]));
+            v.push((format!("{name}.bias"), vec![d]));
+        };
+        for i in 0..config.enc_depth {
+            let b = format!("enc_blocks.{i}");
+            norm(&mut v, format!("{b}.norm1"), e);
+            lin(&mut v, format!("{b}.attn.qkv"), e, 3 * e);
+            lin(&mut v, format!("{b}.attn.proj"), e, e);
+            norm(&mut v, format!("{b}.norm2"), e);
+            lin(&mut v, format!("{b}.mlp.fc1"), e, config.enc_mlp_hidden());
+            lin(&mut v, format!("{b}.mlp.fc2"), config.enc_mlp_hidden(), e);
+        }
+        for dec in ["dec_blocks", "dec_blocks2"] {
+            for i in 0..config.dec_depth {
+                let b = format!("{dec}.{i}");
+                norm(&mut v, format!("{b}.norm1"), dd);
+                lin(&mut v, format!("{b}.attn.qkv"), dd, 3 * dd);
+                lin(&mut v, format!("{b}.attn.proj"), dd, dd);
+                norm(&mut v, format!("{b}.norm2"), dd);
+                norm(&mut v, format!("{b}.norm_y"), dd);
+                for proj in ["projq", "projk", "projv", "proj"] {
+                    lin(&mut v, format!("{b}.cross_attn.{proj}"), dd, dd);
+                }
+                norm(&mut v, format!("{b}.norm3"), dd);
+                lin(&mut v, format!("{b}.mlp.fc1"), dd, config.dec_mlp_hidden());
+                lin(&mut v, format!("{b}.mlp.fc2"), config.dec_mlp_hidden(), dd);
+            }
+        }
+        norm(&mut v, "enc_norm".into(), e);
+        lin(&mut v, "decoder_embed".into(), e, dd);
+        norm(&mut v, "dec_norm".into(), dd);
+        v
+    }
+
+    /// The configuration the backbone was built with.
+    pub fn config(&self) -> &Mast3rConfig {
+        &self.config
+    }
+
+    /// Device of the weights.
+    pub fn device(&self) -> &Device {
+        &self.device
+    }
+
+    /// Patch embedding of `[B, 3, H, W]` images (H, W multiples of the patch size):
+    /// returns `[B, N, E]` tokens (row-major) and the grid `(h, w)`.
+    pub fn patch_embed(&self, img: &Tensor) -> Result<(Tensor, (usize, usize))> {
+        let (b, c, hh, ww) = img.dims4()?;
+        let p = self.config.patch_size;
+        if c != 3 || !hh.is_multiple_of(p) || !ww.is_multiple_of(p) || hh == 0 || ww == 0 {
+            return Err(MatcherError::Config(format!(
+                "image tensor must be [B, 3, H, W] with H and W non-zero multiples of {p}, got {:?}",
+                img.dims()
+            )));
+        }
+        let (h, w) = (hh / p, ww / p);
+        let patches = img
+            .to_dtype(DType::F32)?
+            .reshape((b, 3, h, p, w, p))?
+            .permute((0, 2, 4, 1, 3, 5))?
+            .contiguous()?
+            .reshape((b * h * w, 3 * p * p))?;
+        let tokens = patches
+            .matmul(&self.patch_w_t)?
+            .broadcast_add(&self.patch_b)?
+            .reshape((b, h * w, self.config.enc_embed_dim))?;
+        Ok((tokens, (h, w)))
+    }
+
+    /// Runs the encoder (patch embed, blocks, `enc_norm`) on `[B, 3, H, W]` images.
+    pub fn encode(&self, img: &Tensor) -> Result<EncodedView> {
+        self.encode_traced(img, None)
+    }
+
+    fn encode_traced(&self, img: &Tensor, mut trace: Option<&mut Trace>) -> Result<EncodedView> {
+        let (mut x, grid) = self.patch_embed(img)?;
+        let positions = grid_positions(grid.0, grid.1);
+        let tables = self
+            .rope
+            .tables(&positions, self.config.enc_head_dim(), &self.device)?;
+        if let Some(t) = trace.as_deref_mut() {
+            t.insert("patch_embed".into(), x.clone());
+            t.insert("patch_embed.pos".into(), positions_tensor(grid, &self.device)?);
+        }
+        for (i, blk) in self.enc_blocks.iter().enumerate() {
+            x = blk.forward(&x, &self.rope, &tables)?;
+            if let Some(t) = trace.as_deref_mut() {
+                t.insert(format!("enc_blocks.{i}"), x.clone());
+            }
+        }
+        let tokens = self.enc_norm.forward(&x)?;
+        if let Some(t) = trace {
+            t.insert("enc_norm".into(), tokens.clone());
+        }
+        Ok(EncodedView { tokens, grid })
+    }
+
+    /// Runs both decoders on two encoded views (same batch size B) and returns the head input lists.
+    pub fn decode(&self, v1: &EncodedView, v2: &EncodedView) -> Result<(ViewTokens, ViewTokens)> {
+        self.decode_traced(v1, v2, None)
+    }
+
+    fn decode_traced(
+        &self,
+        v1: &EncodedView,
+        v2: &EncodedView,
+        mut trace: Option<&mut Trace>,
+    ) -> Result<(ViewTokens, ViewTokens)> {
+        let b1 = v1.tokens.dim(0)?;
+        let b2 = v2.tokens.dim(0)?;
+        if b1 != b2 {
+            return Err(MatcherError::Config(format!(
+                "both views need the same batch size, got {b1} and {b2}"
+            )));
+        }
+        let hd = self.config.dec_head_dim();
+        let t1 = self
+            .rope
+            .tables(&grid_positions(v1.grid.0, v1.grid.1), hd, &self.device)?;
+        let t2 = self
+            .rope
+            .tables(&grid_positions(v2.grid.0, v2.grid.1), hd, &self.device)?;
+        let mut f1 = self.decoder_embed.forward(&v1.tokens)?;
+        let mut f2 = self.decoder_embed.forward(&v2.tokens)?;
+        if let Some(t) = trace.as_deref_mut() {
+            t.insert("decoder_embed.view1".into(), f1.clone());
+            t.insert("decoder_embed.view2".into(), f2.clone());
+        }
+        let mut hidden1 = vec![v1.tokens.clone()];
+        let mut hidden2 = vec![v2.tokens.clone()];
+        for (i, (blk1, blk2)) in self.dec_blocks.iter().zip(&self.dec_blocks2).enumerate() {
+            let n1 = blk1.forward(&f1, &f2, &self.rope, &t1, &t2)?;
+            let n2 = blk2.forward(&f2, &f1, &self.rope, &t2, &t1)?;
+            f1 = n1;
+            f2 = n2;
+            if let Some(t) = trace.as_deref_mut() {
+                t.insert(format!("dec_blocks.{i}"), f1.clone());
+                t.insert(format!("dec_blocks2.{i}"), f2.clone());
+            }
+            hidden1.push(f1.clone());
+            hidden2.push(f2.clone());
+        }
+        let last1 = self.dec_norm.forward(&f1)?;
+        let last2 = self.dec_norm.forward(&f2)?;
+        if let Some(t) = trace {
+            t.insert("dec_norm.view1".into(), last1.clone());
+            t.insert("dec_norm.view2".into(), last2.clone());
+        }
+        // dec_depth >= 1 (validated), so the last entries are decoder layers.
+        if let (Some(l1), Some(l2)) = (hidden1.last_mut(), hidden2.last_mut()) {
+            *l1 = last1;
+            *l2 = last2;
+        }
+        Ok((
+            ViewTokens {
+                hidden: hidden1,
+                positions: positions_tensor(v1.grid, &self.device)?,
+                grid: v1.grid,
+            },
+            ViewTokens {
+                hidden: hidden2,
+                positions: positions_tensor(v2.grid, &self.device)?,
+                grid: v2.grid,
+            },
+        ))
+    }
+
+    /// Full backbone on a pair of `[B, 3, H, W]` images (the two views may differ in shape).
+    pub fn forward(&self, img1: &Tensor, img2: &Tensor) -> Result<(ViewTokens, ViewTokens)> {
+        self.forward_traced(img1, img2, None)
+    }
+
+    /// Like [`Self::forward`], also recording intermediates into `trace` under the names of
+    /// `intermediates_pair1_fwd12.safetensors` (`patch_embed`, `patch_embed.pos`,
+    /// `enc_blocks.i`, `enc_norm`, `decoder_embed.view{1,2}`, `dec_blocks.i`, `dec_blocks2.i`,
+    /// `dec_norm.view{1,2}`). When both images share a shape they are encoded as one batch and the
+    /// encoder entries are `[2B, N, E]` (view 1 first); otherwise the encoder entries get a
+    /// `.view1` / `.view2` suffix.
+    pub fn forward_traced(
+        &self,
+        img1: &Tensor,
+        img2: &Tensor,
+        mut trace: Option<&mut Trace>,
+    ) -> Result<(ViewTokens, ViewTokens)> {
+        let (e1, e2) = if img1.dims() == img2.dims() {
+            let b = img1.dim(0)?;
+            let both = Tensor::cat(&[img1, img2], 0)?;
+            let enc = self.encode_traced(&both, trace.as_deref_mut())?;
+            let e1 = EncodedView {
+                tokens: enc.tokens.narrow(0, 0, b)?,
+                grid: enc.grid,
+            };
+            let e2 = EncodedView {
+                tokens: enc.tokens.narrow(0, b, b)?,
+                grid: enc.grid,
+            };
+            (e1, e2)
+        } else {
+            let mut t1 = Trace::new();
+            let mut t2 = Trace::new();
+            let want = trace.is_some();
+            let e1 = self.encode_traced(img1, want.then_some(&mut t1))?;
+            let e2 = self.encode_traced(img2, want.then_some(&mut t2))?;
+            if let Some(t) = trace.as_deref_mut() {
+                for (k, v) in t1 {
+                    t.insert(format!("{k}.view1"), v);
+                }
+                for (k, v) in t2 {
+                    t.insert(format!("{k}.view2"), v);
+                }
+            }
+            (e1, e2)
+        };
+        self.decode_traced(&e1, &e2, trace)
+    }
+}
+
+/// `[N, 2]` i64 row-major `(y, x)` positions of a grid.
+fn positions_tensor(grid: (usize, usize), device: &Device) -> Result<Tensor> {
+    let flat: Vec<i64> = grid_positions(grid.0, grid.1)
+        .into_iter()
+        .flat_map(|(y, x)| [y as i64, x as i64])
+        .collect();
+    Ok(Tensor::from_vec(flat, (grid.0 * grid.1, 2), device)?)
+}

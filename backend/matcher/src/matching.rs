@@ -1,0 +1,551 @@
+//! Fast reciprocal nearest-neighbour matching of dense descriptor maps (MASt3R `fast_reciprocal_NNs`).
+//!
+//! Seeds on a grid at `S/2 + kS` in image 1 alternate nearest-neighbour look-ups (image 1 → 2 → 1)
+//! for at most `max_iter` rounds. A seed retires as soon as a look-up returns the same pixel as in the
+//! previous round; its pair is then a mutual nearest neighbour. Only retired seeds are kept, deduplicated
+//! and sorted by (index in image 1, index in image 2). Nearest neighbour means the maximum dot product
+//! (for unit descriptors the same as minimum L2 distance), computed brute force: a block of queries
+//! against all targets in a register-tiled loop that keeps a running argmax (first index wins ties),
+//! split across threads. Look-ups are memoised per pixel, so repeated query pixels cost nothing.
+//!
+//! [`sparse_ga_correspondences`] is the symmetric variant of MASt3R's sparse global alignment: both
+//! directions on both forward passes, merged, with `conf = sqrt(desc_conf1 · desc_conf2)`.
+
+use std::collections::HashMap;
+
+use candle_core::{Device, Tensor};
+
+/// Errors of the matcher.
+#[derive(Debug, thiserror::Error)]
+pub enum MatchError {
+    /// A descriptor map's buffer does not match its stated shape.
+    #[error("descriptor map {height}x{width}x{dim} needs {expected} values, got {got}")]
+    BadShape {
+        /// Height.
+        height: usize,
+        /// Width.
+        width: usize,
+        /// Descriptor dimension.
+        dim: usize,
+        /// Expected buffer length.
+        expected: usize,
+        /// Actual buffer length.
+        got: usize,
+    },
+    /// Two maps with different descriptor dimensions.
+    #[error("descriptor dimensions differ: {0} vs {1}")]
+    DimMismatch(usize, usize),
+    /// A candle operation of the gemm search failed.
+    #[error("candle: {0}")]
+    Candle(#[from] candle_core::Error),
+    /// Invalid option.
+    #[error("invalid option: {0}")]
+    BadOption(String),
+}
+
+/// Result alias of this module.
+pub type Result<T> = std::result::Result<T, MatchError>;
+
+/// A channels-last descriptor map `[H, W, dim]` (row-major pixels, `y` slow).
+#[derive(Debug, Clone, Copy)]
+pub struct DescMap<'a> {
+    /// Height in pixels.
+    pub height: usize,
+    /// Width in pixels.
+    pub width: usize,
+    /// Descriptor dimension.
+    pub dim: usize,
+    /// `height · width · dim` values.
+    pub data: &'a [f32],
+}
+
+impl<'a> DescMap<'a> {
+    /// Wraps a buffer, checking its length.
+    pub fn new(height: usize, width: usize, dim: usize, data: &'a [f32]) -> Result<Self> {
+        let m = Self {
+            height,
+            width,
+            dim,
+            data,
+        };
+        m.check()?;
+        Ok(m)
+    }
+
+    fn check(&self) -> Result<()> {
+        let expected = self.height * self.width * self.dim;
+        if self.data.len() != expected || self.dim == 0 {
+            return Err(MatchError::BadShape {
+                height: self.height,
+                width: self.width,
+                dim: self.dim,
+                expected,
+                got: self.data.len(),
+            });
+        }
+        Ok(())
+    }
+
+    fn len(&self) -> usize {
+        self.height * self.width
+    }
+}
+
+/// Options of [`fast_reciprocal_nns`] and [`sparse_ga_correspondences`].
+#[derive(Debug, Clone, PartialEq)]
+pub struct MatchOptions {
+    /// Seed grid step `S` (seeds at `S/2 + kS`); 8 by default.
+    pub subsample: usize,
+    /// Maximum number of alternating rounds; 10 by default.
+    pub max_iter: usize,
+    /// Drop matches within this many pixels of any border of either image (the MASt3R README
+    /// example uses 3). `None` keeps all.
+    pub border: Option<usize>,
+    /// Symmetric variant only: drop matches whose `conf` is below this.
+    pub min_conf: Option<f32>,
+    /// Worker threads of the [`NnBackend::Loop`] search; `0` means all available cores.
+    pub threads: usize,
+    /// How the brute-force similarity search is computed.
+    pub backend: NnBackend,
+}
+
+/// Brute-force search implementation (both give the maximum dot product, first index on ties).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum NnBackend {
+    /// A portable register-tiled loop with a fused running argmax (no similarity matrix is
+    /// stored), split across `threads` threads. The faster one for 24-dim descriptors.
+    #[default]
+    Loop,
+    /// Blocks of targets × blocks of queries as candle matrix products, each followed by a
+    /// running argmax (memory-bound for small descriptor dimensions).
+    Gemm,
+}
+
+impl Default for MatchOptions {
+    fn default() -> Self {
+        Self {
+            subsample: 8,
+            max_iter: 10,
+            border: None,
+            min_conf: None,
+            threads: 0,
+            backend: NnBackend::Loop,
+        }
+    }
+}
+
+/// Matches between two images: flat pixel indices and `(x, y)` coordinates, sorted by
+/// `(idx1, idx2)`.
+#[derive(Debug, Clone, PartialEq, Default)]
+pub struct Matches {
+    /// Flat indices `y · W1 + x` in image 1.
+    pub idx1: Vec<usize>,
+    /// Flat indices `y · W2 + x` in image 2.
+    pub idx2: Vec<usize>,
+    /// `(x, y)` in image 1.
+    pub xy1: Vec<[usize; 2]>,
+    /// `(x, y)` in image 2.
+    pub xy2: Vec<[usize; 2]>,
+}
+
+impl Matches {
+    /// Number of matches.
+    pub fn len(&self) -> usize {
+        self.idx1.len()
+    }
+
+    /// Whether there are none.
+    pub fn is_empty(&self) -> bool {
+        self.idx1.is_empty()
+    }
+
+    fn from_pairs(pairs: &[(usize, usize)], w1: usize, w2: usize) -> Self {
+        Self {
+            idx1: pairs.iter().map(|p| p.0).collect(),
+            idx2: pairs.iter().map(|p| p.1).collect(),
+            xy1: pairs.iter().map(|p| [p.0 % w1, p.0 / w1]).collect(),
+            xy2: pairs.iter().map(|p| [p.1 % w2, p.1 / w2]).collect(),
+        }
+    }
+
+    fn keep(&mut self, keep: &[bool]) {
+        let mut k = keep.iter();
+        self.idx1.retain(|_| k.next().copied().unwrap_or(false));
+        let mut k = keep.iter();
+        self.idx2.retain(|_| k.next().copied().unwrap_or(false));
+        let mut k = keep.iter();
+        self.xy1.retain(|_| k.next().copied().unwrap_or(false));
+        let mut k = keep.iter();
+        self.xy2.retain(|_| k.next().copied().unwrap_or(false));
+    }
+
+    fn border_mask(&self, b: usize, hw1: (usize, usize), hw2: (usize, usize)) -> Vec<bool> {
+        let inside = |xy: &[usize; 2], (h, w): (usize, usize)| {
+            xy[0] >= b && xy[0] + b < w && xy[1] >= b && xy[1] + b < h
+        };
+        self.xy1
+            .iter()
+            .zip(&self.xy2)
+            .map(|(a, c)| inside(a, hw1) && inside(c, hw2))
+            .collect()
+    }
+}
+
+/// Symmetric matches with a confidence per match.
+#[derive(Debug, Clone, PartialEq, Default)]
+pub struct SymmetricMatches {
+    /// The matches, sorted by `(idx1, idx2)`.
+    pub matches: Matches,
+    /// `sqrt(desc_conf1 · desc_conf2)` at the first occurrence of each match.
+    pub conf: Vec<f32>,
+}
+
+/// Descriptors and descriptor confidence of one image from one forward pass.
+#[derive(Debug, Clone, Copy)]
+pub struct ViewFeatures<'a> {
+    /// Descriptors.
+    pub desc: DescMap<'a>,
+    /// `[H, W]` descriptor confidence.
+    pub desc_conf: &'a [f32],
+}
+
+/// Register tile: queries per tile and targets per chunk.
+const QT: usize = 4;
+const LANES: usize = 8;
+
+/// Brute-force maximum-dot-product search over one descriptor map, with memoisation.
+struct NnIndex<'a> {
+    map: DescMap<'a>,
+    /// Full chunks of `LANES` targets, transposed: `[chunk][d][lane]`.
+    packed: Vec<f32>,
+    full_chunks: usize,
+    cache: HashMap<usize, usize>,
+    threads: usize,
+    backend: NnBackend,
+    /// `[N, dim]` targets for the gemm backend.
+    targets: Option<Tensor>,
+}
+
+/// Targets per gemm block and queries per gemm block (a block's similarities stay in cache).
+const GEMM_TB: usize = 4096;
+const GEMM_QB: usize = 128;
+
+impl<'a> NnIndex<'a> {
+    fn new(map: DescMap<'a>, threads: usize, backend: NnBackend) -> Result<Self> {
+        let d = map.dim;
+        if backend == NnBackend::Gemm {
+            let targets = Tensor::from_slice(map.data, (map.len(), d), &Device::Cpu)?;
+            return Ok(Self {
+                map,
+                packed: Vec::new(),
+                full_chunks: 0,
+                cache: HashMap::new(),
+                threads,
+                backend,
+                targets: Some(targets),
+            });
+        }
+        let full_chunks = map.len() / LANES;
+        let mut packed = vec![0f32; full_chunks * d * LANES];
+        for c in 0..full_chunks {
+            for l in 0..LANES {
+                let src = &map.data[(c * LANES + l) * d..(c * LANES + l + 1) * d];
+                for (k, v) in src.iter().enumerate() {
+                    packed[(c * d + k) * LANES + l] = *v;
+                }
+            }
+        }
+        Ok(Self {
+            map,
+            packed,
+            full_chunks,
+            cache: HashMap::new(),
+            threads,
+            backend,
+            targets: None,
+        })
+    }
+
+    /// Gemm backend: `[TB, dim] x [dim, QB]` similarity blocks with a running argmax per query.
+    fn search_gemm(&self, targets: &Tensor, queries: &[f32]) -> Result<Vec<usize>> {
+        let d = self.map.dim;
+        let nq = queries.len() / d;
+        let n = self.map.len();
+        let mut out = Vec::with_capacity(nq);
+        for qblk in queries.chunks(GEMM_QB * d) {
+            let qb = qblk.len() / d;
+            let qt = Tensor::from_slice(qblk, (qb, d), &Device::Cpu)?
+                .t()?
+                .contiguous()?;
+            let mut best_v = vec![f32::NEG_INFINITY; qb];
+            let mut best_i = vec![0usize; qb];
+            let mut start = 0;
+            while start < n {
+                let len = GEMM_TB.min(n - start);
+                let sim = targets.narrow(0, start, len)?.matmul(&qt)?; // [len, qb]
+                let sim = sim.flatten_all()?.to_vec1::<f32>()?;
+                for (r, row) in sim.chunks_exact(qb).enumerate() {
+                    for ((bv, bi), &v) in best_v.iter_mut().zip(best_i.iter_mut()).zip(row) {
+                        if v > *bv {
+                            *bv = v;
+                            *bi = start + r;
+                        }
+                    }
+                }
+                start += len;
+            }
+            out.extend(best_i);
+        }
+        Ok(out)
+    }
+
+    /// Nearest neighbours in this map of the given query vectors (`dim` each, concatenated).
+    fn search(&self, queries: &[f32]) -> Vec<usize> {
+        let d = self.map.dim;
+        let nq = queries.len() / d;
+        let mut out = vec![0usize; nq];
+        let threads = self.threads.max(1).min(nq.div_ceil(QT)).max(1);
+        if threads <= 1 {
+            self.search_block(queries, &mut out);
+            return out;
+        }
+        let per = nq.div_ceil(threads).div_ceil(QT) * QT;
+        std::thread::scope(|s| {
+            for (qchunk, ochunk) in queries.chunks(per * d).zip(out.chunks_mut(per)) {
+                s.spawn(move || self.search_block(qchunk, ochunk));
+            }
+        });
+        out
+    }
+
+    fn search_block(&self, queries: &[f32], out: &mut [usize]) {
+        let d = self.map.dim;
+        for (qt, ot) in queries.chunks(QT * d).zip(out.chunks_mut(QT)) {
+            let n = ot.len();
+            let mut q = vec![0f32; QT * d];
+            q[..n * d].copy_from_slice(&qt[..n * d]);
+            // Queries transposed to [k][query], so each step broadcasts from one small array.
+            let qk: Vec<[f32; QT]> = (0..d).map(|k| std::array::from_fn(|i| q[i * d + k])).collect();
+            let (chunks, _) = self.packed.as_chunks::<LANES>();
+            let mut best_v = [[f32::NEG_INFINITY; LANES]; QT];
+            let mut best_c = [[0u32; LANES]; QT];
+            for (c, t) in chunks.chunks_exact(d).enumerate() {
+                let mut acc = [[0f32; LANES]; QT];
+                for (tv, qv) in t.iter().zip(&qk) {
+                    for i in 0..QT {
+                        for l in 0..LANES {
+                            acc[i][l] += qv[i] * tv[l];
+                        }
+                    }
+                }
+                let c = c as u32;
+                for i in 0..QT {
+                    for l in 0..LANES {
+                        let better = acc[i][l] > best_v[i][l];
+                        best_v[i][l] = if better { acc[i][l] } else { best_v[i][l] };
+                        best_c[i][l] = if better { c } else { best_c[i][l] };
+                    }
+                }
+            }
+            for i in 0..n {
+                // Reduce lanes: max value, smallest index among equals.
+                let mut bv = f32::NEG_INFINITY;
+                let mut bi = usize::MAX;
+                for l in 0..LANES {
+                    if self.full_chunks == 0 {
+                        break;
+                    }
+                    let idx = best_c[i][l] as usize * LANES + l;
+                    let v = best_v[i][l];
+                    if v > bv || (v == bv && idx < bi) {
+                        bv = v;
+                        bi = idx;
+                    }
+                }
+                // Tail targets (after the full chunks), same accumulation order.
+                let qi = &q[i * d..(i + 1) * d];
+                for j in self.full_chunks * LANES..self.map.len() {
+                    let tv = &self.map.data[j * d..(j + 1) * d];
+                    let mut s = 0f32;
+                    for k in 0..d {
+                        s += qi[k] * tv[k];
+                    }
+                    if s > bv || bi == usize::MAX {
+                        bv = s;
+                        bi = j;
+                    }
+                }
+                ot[i] = if bi == usize::MAX { 0 } else { bi };
+            }
+        }
+    }
+
+    /// Nearest neighbours in this map of the given pixels of `other`, memoised by pixel.
+    fn query(&mut self, other: &DescMap<'_>, pixels: &[usize]) -> Result<Vec<usize>> {
+        let d = self.map.dim;
+        let mut todo: Vec<usize> = pixels
+            .iter()
+            .copied()
+            .filter(|p| !self.cache.contains_key(p))
+            .collect();
+        todo.sort_unstable();
+        todo.dedup();
+        if !todo.is_empty() {
+            let mut qs = Vec::with_capacity(todo.len() * d);
+            for &p in &todo {
+                qs.extend_from_slice(&other.data[p * d..(p + 1) * d]);
+            }
+            let nn = match (&self.backend, &self.targets) {
+                (NnBackend::Gemm, Some(t)) => self.search_gemm(t, &qs)?,
+                _ => self.search(&qs),
+            };
+            self.cache.extend(todo.iter().copied().zip(nn));
+        }
+        Ok(pixels
+            .iter()
+            .map(|p| self.cache.get(p).copied().unwrap_or(0))
+            .collect())
+    }
+}
+
+fn thread_count(opts: &MatchOptions) -> usize {
+    if opts.threads > 0 {
+        opts.threads
+    } else {
+        std::thread::available_parallelism().map_or(1, |n| n.get())
+    }
+}
+
+/// Converged reciprocal pairs `(idx1, idx2)`, deduplicated and sorted.
+fn reciprocal_pairs(d1: &DescMap<'_>, d2: &DescMap<'_>, opts: &MatchOptions) -> Result<Vec<(usize, usize)>> {
+    d1.check()?;
+    d2.check()?;
+    if d1.dim != d2.dim {
+        return Err(MatchError::DimMismatch(d1.dim, d2.dim));
+    }
+    if opts.subsample == 0 {
+        return Err(MatchError::BadOption("subsample must be positive".into()));
+    }
+    let s = opts.subsample;
+    let mut xy1: Vec<usize> = (s / 2..d1.height)
+        .step_by(s)
+        .flat_map(|y| (s / 2..d1.width).step_by(s).map(move |x| y * d1.width + x))
+        .collect();
+    xy1.sort_unstable();
+    xy1.dedup();
+    if xy1.is_empty() || d2.len() == 0 {
+        return Ok(Vec::new());
+    }
+    let threads = thread_count(opts);
+    let mut tree1 = NnIndex::new(*d1, threads, opts.backend)?;
+    let mut tree2 = NnIndex::new(*d2, threads, opts.backend)?;
+    let n = xy1.len();
+    let mut xy2 = vec![usize::MAX; n];
+    let mut old1 = xy1.clone();
+    let mut old2 = xy2.clone();
+    let mut notyet = vec![true; n];
+    let mut niter = 0;
+    while notyet.iter().any(|&b| b) {
+        let active: Vec<usize> = (0..n).filter(|&i| notyet[i]).collect();
+        let q: Vec<usize> = active.iter().map(|&i| xy1[i]).collect();
+        for (&i, nn) in active.iter().zip(tree2.query(d1, &q)?) {
+            xy2[i] = nn;
+            if old2[i] == nn {
+                notyet[i] = false;
+            }
+        }
+        let active: Vec<usize> = (0..n).filter(|&i| notyet[i]).collect();
+        let q: Vec<usize> = active.iter().map(|&i| xy2[i]).collect();
+        for (&i, nn) in active.iter().zip(tree1.query(d2, &q)?) {
+            xy1[i] = nn;
+            if old1[i] == nn {
+                notyet[i] = false;
+            }
+        }
+        niter += 1;
+        if niter >= opts.max_iter {
+            break;
+        }
+        old1.copy_from_slice(&xy1);
+        old2.copy_from_slice(&xy2);
+    }
+    let mut pairs: Vec<(usize, usize)> = (0..n).filter(|&i| !notyet[i]).map(|i| (xy1[i], xy2[i])).collect();
+    pairs.sort_unstable();
+    pairs.dedup();
+    Ok(pairs)
+}
+
+/// Fast reciprocal nearest neighbours from image 1 seeds (MASt3R README call, `dist='dot'`).
+///
+/// `opts.border` applies the border filter; `opts.min_conf` is ignored (no confidences here).
+pub fn fast_reciprocal_nns(desc1: &DescMap<'_>, desc2: &DescMap<'_>, opts: &MatchOptions) -> Result<Matches> {
+    let pairs = reciprocal_pairs(desc1, desc2, opts)?;
+    let mut m = Matches::from_pairs(&pairs, desc1.width, desc2.width);
+    if let Some(b) = opts.border {
+        let keep = m.border_mask(b, (desc1.height, desc1.width), (desc2.height, desc2.width));
+        m.keep(&keep);
+    }
+    Ok(m)
+}
+
+/// Symmetric correspondences of MASt3R's sparse global alignment (`extract_correspondences`).
+///
+/// `v11`/`v21`: images 1 and 2 from model(image1, image2) (heads 1 and 2); `v22`/`v12`: images 2
+/// and 1 from model(image2, image1) (heads 1 and 2). Matches of both directions on both passes are
+/// concatenated in the order (pass 12: 1→2, 2→1; pass 21: 1→2, 2→1), deduplicated keeping the first
+/// occurrence, sorted by `(idx1, idx2)`, and given `conf = sqrt(desc_conf1 · desc_conf2)` of that
+/// occurrence's pass. Then `opts.min_conf` and `opts.border` filter.
+pub fn sparse_ga_correspondences(
+    v11: &ViewFeatures<'_>,
+    v21: &ViewFeatures<'_>,
+    v22: &ViewFeatures<'_>,
+    v12: &ViewFeatures<'_>,
+    opts: &MatchOptions,
+) -> Result<SymmetricMatches> {
+    for v in [v11, v21, v22, v12] {
+        v.desc.check()?;
+        if v.desc_conf.len() != v.desc.len() {
+            return Err(MatchError::BadShape {
+                height: v.desc.height,
+                width: v.desc.width,
+                dim: 1,
+                expected: v.desc.len(),
+                got: v.desc_conf.len(),
+            });
+        }
+    }
+    let (h1, w1) = (v11.desc.height, v11.desc.width);
+    let (h2, w2) = (v21.desc.height, v21.desc.width);
+    if (v12.desc.height, v12.desc.width) != (h1, w1) || (v22.desc.height, v22.desc.width) != (h2, w2) {
+        return Err(MatchError::BadOption(
+            "the two passes disagree on image sizes".into(),
+        ));
+    }
+    // (idx1, idx2, conf) in concatenation order.
+    let mut all: Vec<(usize, usize, f32)> = Vec::new();
+    for (a, b) in [(v11, v21), (v12, v22)] {
+        let ab = reciprocal_pairs(&a.desc, &b.desc, opts)?;
+        let ba = reciprocal_pairs(&b.desc, &a.desc, opts)?;
+        let conf = |i1: usize, i2: usize| (a.desc_conf[i1] * b.desc_conf[i2]).sqrt();
+        all.extend(ab.iter().map(|&(i1, i2)| (i1, i2, conf(i1, i2))));
+        all.extend(ba.iter().map(|&(i2, i1)| (i1, i2, conf(i1, i2))));
+    }
+    // Stable sort keeps the first occurrence first within equal keys.
+    all.sort_by_key(|t| (t.0, t.1));
+    all.dedup_by_key(|t| (t.0, t.1));
+    if let Some(c) = opts.min_conf {
+        all.retain(|t| t.2 >= c);
+    }
+    let pairs: Vec<(usize, usize)> = all.iter().map(|t| (t.0, t.1)).collect();
+    let mut out = SymmetricMatches {
+        matches: Matches::from_pairs(&pairs, w1, w2),
+        conf: all.iter().map(|t| t.2).collect(),
+    };
+    if let Some(b) = opts.border {
+        let keep = out.matches.border_mask(b, (h1, w1), (h2, w2));
+        out.matches.keep(&keep);
+        let mut k = keep.iter();
+        out.conf.retain(|_| k.next().copied().unwrap_or(false));
+    }
+    Ok(out)
+}

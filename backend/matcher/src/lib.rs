@@ -10,7 +10,8 @@
 //! - [`fast_reciprocal_nns`] and [`sparse_ga_correspondences`] match the descriptors.
 //!
 //! Verified number by number against the official PyTorch code's outputs on the tiny random-weight
-//! fixtures in `shared/fixtures/mast3r-tiny` (see `tests/`). Still to come: image preprocessing,
+//! fixtures in `shared/fixtures/mast3r-tiny` (see `tests/`), and [`load_image`] prepares images as the
+//! official loader does (Pillow-exact resampling, crop, normalisation). Still to come:
 //! the `Matcher` trait, the `mast3r-nav match` command and the GPU feature.
 //!
 //! ```no_run
@@ -40,6 +41,9 @@ pub mod weights;
 pub mod head;
 pub mod matching;
 
+// Image preprocessing (the official load_images resize, crop and normalisation).
+pub mod preprocess;
+
 // Re-exports of the backbone (edited by the backbone work only):
 pub use backbone::{EncodedView, Mast3rBackbone, Trace, ViewTokens};
 pub use config::Mast3rConfig;
@@ -54,3 +58,6 @@ pub use matching::{
     DescMap, MatchError, MatchOptions, Matches, NnBackend, SymmetricMatches, ViewFeatures,
     fast_reciprocal_nns, sparse_ga_correspondences,
 };
+
+// Re-exports of the preprocessing (edited by the preprocessing work only):
+pub use preprocess::{PreparedImage, PreprocessError, ResampleFilter, load_image, prepare_rgb};

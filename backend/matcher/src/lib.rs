@@ -40,6 +40,7 @@ pub mod weights;
 // Heads and matching: DPT + local-feature MLP, post-processing, reciprocal nearest neighbours.
 pub mod head;
 pub mod matching;
+pub mod model;
 
 // Image preprocessing (the official load_images resize, crop and normalisation).
 pub mod preprocess;
@@ -60,4 +61,5 @@ pub use matching::{
 };
 
 // Re-exports of the preprocessing (edited by the preprocessing work only):
+pub use model::{Mast3r, PairOutput, config_from_json, infer_config};
 pub use preprocess::{PreparedImage, PreprocessError, ResampleFilter, load_image, prepare_rgb};

@@ -1,0 +1,239 @@
+//! The whole network: backbone plus the two heads, and where its sizes come from.
+//!
+//! Sizes come from a JSON file (the flat [`Mast3rConfig`] form, or the fixture's `config.json` form
+//! with `constructor_kwargs` and `head_overrides`), or are read off the checkpoint's tensor shapes.
+//! Shapes do not give the number of attention heads; those follow the released model's head width
+//! of 64 when inferred.
+
+use std::path::Path;
+
+use candle_core::{Device, Tensor};
+use serde_json::Value;
+
+use crate::head::{HeadConfig, HeadOutput, MastHead};
+use crate::weights::MatcherError;
+use crate::{Mast3rBackbone, Mast3rConfig, Mast3rWeights};
+
+/// Head width of the released model, used when the number of heads is inferred from shapes.
+const RELEASED_HEAD_DIM: usize = 64;
+
+impl HeadConfig {
+    /// The head sizes that go with a network configuration.
+    pub fn for_network(config: &Mast3rConfig) -> Self {
+        HeadConfig {
+            feature_dim: config.dpt_feature_dim,
+            last_dim: config.dpt_last_dim,
+            layer_dims: config.dpt_layer_dims,
+            hooks: config.dpt_hooks(),
+            dim_tokens: config.dim_tokens(),
+            enc_dim: config.enc_embed_dim,
+            dec_dim: config.dec_embed_dim,
+            local_feat_hidden: config.local_feat_hidden_dim(),
+            desc_dim: config.desc_dim,
+            patch_size: config.patch_size,
+        }
+    }
+}
+
+/// MASt3R: backbone and both heads.
+#[derive(Debug)]
+pub struct Mast3r {
+    config: Mast3rConfig,
+    backbone: Mast3rBackbone,
+    head1: MastHead,
+    head2: MastHead,
+}
+
+/// The network's outputs for model(image 1, image 2): view 1's points in its own frame, view 2's
+/// points in view 1's frame (`pts3d_in_other_view`), confidences and descriptors, channels last.
+#[derive(Debug, Clone)]
+pub struct PairOutput {
+    pub view1: HeadOutput,
+    pub view2: HeadOutput,
+}
+
+impl Mast3r {
+    /// Builds the network from loaded weights.
+    pub fn from_weights(config: &Mast3rConfig, weights: &Mast3rWeights) -> Result<Self, MatcherError> {
+        config.validate()?;
+        let backbone = Mast3rBackbone::load(config, weights)?;
+        let head_config = HeadConfig::for_network(config);
+        let vb = weights.var_builder();
+        let head = |k: usize| {
+            MastHead::load(&head_config, vb.pp(format!("downstream_head{k}")))
+                .map_err(|e| MatcherError::Config(e.to_string()))
+        };
+        Ok(Self {
+            config: config.clone(),
+            head1: head(1)?,
+            head2: head(2)?,
+            backbone,
+        })
+    }
+
+    /// Loads a checkpoint (`.pth` or `.safetensors`); sizes from `config` or, when `None`, from the
+    /// checkpoint's shapes.
+    pub fn load(path: &Path, config: Option<&Mast3rConfig>, device: &Device) -> Result<Self, MatcherError> {
+        let weights = Mast3rWeights::load(path, device)?;
+        let config = match config {
+            Some(c) => c.clone(),
+            None => infer_config(&weights)?,
+        };
+        Self::from_weights(&config, &weights)
+    }
+
+    pub fn config(&self) -> &Mast3rConfig {
+        &self.config
+    }
+
+    /// model(img1, img2) for `[1, 3, H, W]` normalised images.
+    pub fn infer(&self, img1: &Tensor, img2: &Tensor) -> Result<PairOutput, MatcherError> {
+        let (v1, v2) = self.backbone.forward(img1, img2)?;
+        let size = |t: &Tensor| -> Result<(usize, usize), MatcherError> {
+            let d = t.dims();
+            if d.len() != 4 {
+                return Err(MatcherError::Config(format!(
+                    "expected an image tensor [1, 3, H, W], found {d:?}"
+                )));
+            }
+            Ok((d[2], d[3]))
+        };
+        let head_error = |e: crate::head::HeadError| MatcherError::Config(e.to_string());
+        let view1 = self
+            .head1
+            .forward(&v1.hidden, v1.grid, size(img1)?)
+            .map_err(head_error)?;
+        let view2 = self
+            .head2
+            .forward(&v2.hidden, v2.grid, size(img2)?)
+            .map_err(head_error)?;
+        Ok(PairOutput { view1, view2 })
+    }
+}
+
+/// Reads sizes from JSON: the flat [`Mast3rConfig`] form, or the parity fixture's `config.json` form
+/// (`constructor_kwargs` with the CroCo / MASt3R argument names, `head_overrides` for the DPT and
+/// local-feature sizes the official head factory hard-codes).
+pub fn config_from_json(json: &str) -> Result<Mast3rConfig, MatcherError> {
+    let cleaned = python_json_to_json(json);
+    let value: Value =
+        serde_json::from_str(&cleaned).map_err(|e| MatcherError::Config(format!("config JSON: {e}")))?;
+    let Some(kwargs) = value.get("constructor_kwargs") else {
+        return Mast3rConfig::from_json(json);
+    };
+    let mut config = Mast3rConfig::default();
+    let int = |v: &Value, key: &str| v.get(key).and_then(Value::as_u64).map(|n| n as usize);
+    let set = |slot: &mut usize, v: Option<usize>| {
+        if let Some(v) = v {
+            *slot = v;
+        }
+    };
+    set(&mut config.enc_embed_dim, int(kwargs, "enc_embed_dim"));
+    set(&mut config.enc_depth, int(kwargs, "enc_depth"));
+    set(&mut config.enc_num_heads, int(kwargs, "enc_num_heads"));
+    set(&mut config.dec_embed_dim, int(kwargs, "dec_embed_dim"));
+    set(&mut config.dec_depth, int(kwargs, "dec_depth"));
+    set(&mut config.dec_num_heads, int(kwargs, "dec_num_heads"));
+    set(&mut config.patch_size, int(kwargs, "patch_size"));
+    if let Some(r) = kwargs.get("mlp_ratio").and_then(Value::as_f64) {
+        config.mlp_ratio = r;
+    }
+    if let Some(pos) = kwargs.get("pos_embed").and_then(Value::as_str) {
+        let base = pos.strip_prefix("RoPE").and_then(|b| b.parse::<f64>().ok());
+        config.rope_base = base.ok_or_else(|| {
+            MatcherError::Config(format!("pos_embed {pos:?}: only RoPE<base> is supported"))
+        })?;
+    }
+    if let Some(head) = value.get("head_overrides") {
+        set(&mut config.dpt_feature_dim, int(head, "dpt_feature_dim"));
+        set(&mut config.dpt_last_dim, int(head, "dpt_last_dim"));
+        if let Some(dims) = head.get("dpt_layer_dims").and_then(Value::as_array) {
+            let dims: Vec<usize> = dims
+                .iter()
+                .filter_map(Value::as_u64)
+                .map(|d| d as usize)
+                .collect();
+            config.dpt_layer_dims = dims.try_into().map_err(|_| {
+                MatcherError::Config("head_overrides.dpt_layer_dims must hold 4 numbers".into())
+            })?;
+        }
+        if let Some(f) = head.get("local_feat_hidden_dim_factor").and_then(Value::as_f64) {
+            config.local_feat_hidden_dim_factor = f;
+        }
+    }
+    config.validate()?;
+    Ok(config)
+}
+
+/// Python's `json.dump` writes `Infinity`, `-Infinity` and `NaN` (the fixture's depth and confidence
+/// modes hold them); they become `null` here, outside strings, so standard JSON parsing works.
+fn python_json_to_json(text: &str) -> String {
+    let mut out = String::with_capacity(text.len());
+    let mut in_string = false;
+    let mut escaped = false;
+    let mut rest = text;
+    while let Some(c) = rest.chars().next() {
+        if in_string {
+            out.push(c);
+            match (escaped, c) {
+                (true, _) => escaped = false,
+                (false, '\\') => escaped = true,
+                (false, '"') => in_string = false,
+                _ => {}
+            }
+            rest = &rest[c.len_utf8()..];
+            continue;
+        }
+        if let Some(token) = ["-Infinity", "Infinity", "NaN"]
+            .into_iter()
+            .find(|t| rest.starts_with(t))
+        {
+            out.push_str("null");
+            rest = &rest[token.len()..];
+            continue;
+        }
+        in_string = c == '"';
+        out.push(c);
+        rest = &rest[c.len_utf8()..];
+    }
+    out
+}
+
+/// Sizes read off a checkpoint's tensor shapes.
+pub fn infer_config(weights: &Mast3rWeights) -> Result<Mast3rConfig, MatcherError> {
+    let dims = |name: &str| -> Result<Vec<usize>, MatcherError> { Ok(weights.get(name)?.dims().to_vec()) };
+    let count = |prefix: &str| {
+        (0..)
+            .take_while(|i| weights.contains(&format!("{prefix}.{i}.norm1.weight")))
+            .count()
+    };
+    let patch = dims("patch_embed.proj.weight")?;
+    let enc = patch[0];
+    let dec = dims("decoder_embed.weight")?[0];
+    let fc1 = dims("enc_blocks.0.mlp.fc1.weight")?[0];
+    let head = "downstream_head1";
+    let layer_dims: Vec<usize> = (0..4)
+        .map(|i| dims(&format!("{head}.dpt.act_postprocess.{i}.0.weight")).map(|d| d[0]))
+        .collect::<Result<_, _>>()?;
+    let hidden = dims(&format!("{head}.head_local_features.fc1.weight"))?[0];
+    let out = dims(&format!("{head}.head_local_features.fc2.weight"))?[0];
+    let p = patch[2];
+    let config = Mast3rConfig {
+        enc_embed_dim: enc,
+        enc_depth: count("enc_blocks"),
+        enc_num_heads: (enc / RELEASED_HEAD_DIM).max(1),
+        dec_embed_dim: dec,
+        dec_depth: count("dec_blocks"),
+        dec_num_heads: (dec / RELEASED_HEAD_DIM).max(1),
+        mlp_ratio: fc1 as f64 / enc as f64,
+        patch_size: p,
+        dpt_feature_dim: dims(&format!("{head}.dpt.scratch.layer1_rn.weight"))?[0],
+        dpt_last_dim: dims(&format!("{head}.dpt.head.2.weight"))?[0],
+        dpt_layer_dims: [layer_dims[0], layer_dims[1], layer_dims[2], layer_dims[3]],
+        local_feat_hidden_dim_factor: hidden as f64 / (enc + dec) as f64,
+        desc_dim: (out / (p * p)).saturating_sub(1),
+        ..Mast3rConfig::default()
+    };
+    config.validate()?;
+    Ok(config)
+}

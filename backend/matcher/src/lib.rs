@@ -11,8 +11,9 @@
 //!
 //! Verified number by number against the official PyTorch code's outputs on the tiny random-weight
 //! fixtures in `shared/fixtures/mast3r-tiny` (see `tests/`), and [`load_image`] prepares images as the
-//! official loader does (Pillow-exact resampling, crop, normalisation). Still to come:
-//! the `Matcher` trait, the `mast3r-nav match` command and the GPU feature.
+//! official loader does (Pillow-exact resampling, crop, normalisation). [`Mast3r`] runs
+//! the whole network (`mast3r-nav match` uses it). Still to come: the `Matcher` trait and the GPU
+//! feature.
 //!
 //! ```no_run
 //! use candle_core::Device;

@@ -8,6 +8,7 @@ use mnav_core::IntraStrategy;
 
 mod bench;
 mod map_cmd;
+mod match_cmd;
 mod output;
 mod sim_cmd;
 
@@ -27,6 +28,8 @@ enum Command {
     /// Build, plan on and cost queries against pixel-relative maps.
     #[command(subcommand)]
     Map(MapCommand),
+    /// MASt3R on two images: pointmaps and matches as a two-frame teach bundle.
+    Match(match_cmd::MatchArgs),
     /// The built-in simulator: teach bundles from procedural houses.
     #[command(subcommand)]
     Sim(SimCommand),
@@ -164,6 +167,7 @@ fn run(cli: Cli) -> Result<()> {
         Some(Command::Map(MapCommand::Plan(a))) => map_cmd::plan(a),
         Some(Command::Map(MapCommand::Costmap(a))) => map_cmd::costmap(a),
         Some(Command::Map(MapCommand::Inspect(a))) => map_cmd::inspect(a),
+        Some(Command::Match(a)) => match_cmd::run(a),
         Some(Command::Sim(SimCommand::Bundle(a))) => sim_cmd::bundle(a),
         Some(Command::Sim(SimCommand::Episode(a))) => sim_cmd::episode(a),
         Some(Command::Bench(BenchCommand::Map(a))) => bench::map(a),

@@ -384,3 +384,85 @@ pub fn sim(args: BenchSimArgs) -> Result<()> {
     }
     Ok(())
 }
+
+#[derive(Debug, Args)]
+pub struct BenchMast3rArgs {
+    /// Image width and height (multiples of 16).
+    #[arg(long, default_value_t = 512)]
+    width: usize,
+    #[arg(long, default_value_t = 384)]
+    height: usize,
+    /// Forward passes to time (the median is reported).
+    #[arg(long, default_value_t = 1)]
+    repeats: usize,
+    /// Print one JSON line as the last line.
+    #[arg(long)]
+    json: bool,
+}
+
+/// A full-size MASt3R forward pass on one image pair, random weights in the released shapes.
+pub fn mast3r(args: BenchMast3rArgs) -> Result<()> {
+    use candle_core::{DType, Device, Tensor};
+    use mnav_matcher::{HeadConfig, Mast3rBackbone, Mast3rConfig, Mast3rWeights, MastHead};
+
+    if cfg!(debug_assertions) {
+        tracing::warn!("debug build: timings are not representative; use --release");
+    }
+    let device = Device::Cpu;
+    let config = Mast3rConfig::default();
+    let clock = Instant::now();
+    let mut tensors = std::collections::HashMap::new();
+    for (name, shape) in Mast3rBackbone::expected_tensors(&config) {
+        tensors.insert(name, Tensor::randn(0f32, 0.02, shape, &device)?);
+    }
+    let weights = Mast3rWeights::from_tensors(tensors, &device)?;
+    let backbone = Mast3rBackbone::load(&config, &weights)?;
+    let varmap = candle_nn::VarMap::new();
+    let vb = candle_nn::VarBuilder::from_varmap(&varmap, DType::F32, &device);
+    let heads = [1, 2].map(|k| MastHead::load(&HeadConfig::released(), vb.pp(format!("downstream_head{k}"))));
+    let [Ok(head1), Ok(head2)] = heads else {
+        anyhow::bail!("building the full-size heads failed");
+    };
+    let build_seconds = clock.elapsed().as_secs_f64();
+    let img1 = Tensor::randn(0f32, 0.5, (1, 3, args.height, args.width), &device)?;
+    let img2 = Tensor::randn(0f32, 0.5, (1, 3, args.height, args.width), &device)?;
+    let mut runs = Vec::new();
+    for _ in 0..args.repeats.max(1) {
+        let clock = Instant::now();
+        let (v1, v2) = backbone.forward(&img1, &img2)?;
+        let backbone_seconds = clock.elapsed().as_secs_f64();
+        let hw = (args.height, args.width);
+        let o1 = head1
+            .forward(&v1.hidden, v1.grid, hw)
+            .map_err(|e| anyhow::anyhow!("{e}"))?;
+        let o2 = head2
+            .forward(&v2.hidden, v2.grid, hw)
+            .map_err(|e| anyhow::anyhow!("{e}"))?;
+        ensure!(o1.pts3d.len() == args.height * args.width * 3 && o2.conf.len() == args.height * args.width);
+        runs.push((clock.elapsed().as_secs_f64(), backbone_seconds));
+    }
+    runs.sort_by(|a, b| a.0.total_cmp(&b.0));
+    let (total, backbone_seconds) = runs[runs.len() / 2];
+    let report = json!({
+        "bench": "mast3r",
+        "width": args.width,
+        "height": args.height,
+        "threads": std::thread::available_parallelism().map_or(1, |n| n.get()),
+        "build_seconds": build_seconds,
+        "forward_seconds": total,
+        "backbone_seconds": backbone_seconds,
+        "heads_seconds": total - backbone_seconds,
+    });
+    println!(
+        "MASt3R ViT-L/ViT-B, {}x{} pair, random weights: {:.1} s per forward ({:.1} s encoder + decoders, {:.1} s heads)",
+        args.width,
+        args.height,
+        total,
+        backbone_seconds,
+        total - backbone_seconds
+    );
+    if args.json {
+        print_json_line(&report)?;
+    }
+    Ok(())
+}

@@ -135,6 +135,8 @@ enum BenchCommand {
     Map(bench::BenchMapArgs),
     /// Simulator rendering speed and geodesic queries.
     Sim(bench::BenchSimArgs),
+    /// A full-size MASt3R forward pass (random weights in the released shapes).
+    Mast3r(bench::BenchMast3rArgs),
 }
 
 fn main() -> std::process::ExitCode {
@@ -172,5 +174,6 @@ fn run(cli: Cli) -> Result<()> {
         Some(Command::Sim(SimCommand::Episode(a))) => sim_cmd::episode(a),
         Some(Command::Bench(BenchCommand::Map(a))) => bench::map(a),
         Some(Command::Bench(BenchCommand::Sim(a))) => bench::sim(a),
+        Some(Command::Bench(BenchCommand::Mast3r(a))) => bench::mast3r(a),
     }
 }

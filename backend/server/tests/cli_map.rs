@@ -246,6 +246,7 @@ fn every_subcommand_has_help() {
         vec!["bench", "--help"],
         vec!["bench", "map", "--help"],
         vec!["bench", "sim", "--help"],
+        vec!["bench", "mast3r", "--help"],
         vec!["match", "--help"],
         vec!["sim", "--help"],
         vec!["sim", "bundle", "--help"],

@@ -2,44 +2,15 @@
 //! (`shared/fixtures/mast3r-tiny`, README §6: max-abs ≤ 1e-4 per intermediate, f32 CPU).
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 
-use std::collections::HashMap;
+mod common;
+use common::{fixture_dir, load_safetensors, max_abs};
+
 use std::path::PathBuf;
 
-use candle_core::{DType, Device, Tensor};
+use candle_core::{DType, Device};
 use mnav_matcher::{Mast3rBackbone, Mast3rConfig, Mast3rWeights, Trace};
 
 const TOL: f32 = 1e-4;
-
-fn fixture_dir() -> Option<PathBuf> {
-    let dir = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../../shared/fixtures/mast3r-tiny");
-    if dir.is_dir() {
-        Some(dir)
-    } else {
-        eprintln!("skipping: fixture folder {} is absent", dir.display());
-        None
-    }
-}
-
-fn load_st(dir: &std::path::Path, name: &str) -> HashMap<String, Tensor> {
-    let bytes = std::fs::read(dir.join(name)).unwrap();
-    candle_core::safetensors::load_buffer(&bytes, &Device::Cpu).unwrap()
-}
-
-fn max_abs(a: &Tensor, b: &Tensor) -> f32 {
-    assert_eq!(a.dims(), b.dims(), "shape mismatch");
-    let a = a.to_dtype(DType::F32).unwrap();
-    let b = b.to_dtype(DType::F32).unwrap();
-    (a - b)
-        .unwrap()
-        .abs()
-        .unwrap()
-        .flatten_all()
-        .unwrap()
-        .max(0)
-        .unwrap()
-        .to_scalar::<f32>()
-        .unwrap()
-}
 
 fn setup() -> Option<(PathBuf, Mast3rBackbone)> {
     let dir = fixture_dir()?;
@@ -53,8 +24,8 @@ fn pair1_intermediates_match_pytorch() {
     let Some((dir, backbone)) = setup() else {
         return;
     };
-    let inputs = load_st(&dir, "inputs.safetensors");
-    let expected = load_st(&dir, "intermediates_pair1_fwd12.safetensors");
+    let inputs = load_safetensors(&dir.join("inputs.safetensors"));
+    let expected = load_safetensors(&dir.join("intermediates_pair1_fwd12.safetensors"));
     let img1 = &inputs["pair1.view1.img"];
     let img2 = &inputs["pair1.view2.img"];
     let mut trace = Trace::new();
@@ -121,8 +92,8 @@ fn separate_encoding_matches_batched() {
     let Some((dir, backbone)) = setup() else {
         return;
     };
-    let inputs = load_st(&dir, "inputs.safetensors");
-    let expected = load_st(&dir, "intermediates_pair1_fwd12.safetensors");
+    let inputs = load_safetensors(&dir.join("inputs.safetensors"));
+    let expected = load_safetensors(&dir.join("intermediates_pair1_fwd12.safetensors"));
     let e1 = backbone.encode(&inputs["pair1.view1.img"]).unwrap();
     let e2 = backbone.encode(&inputs["pair1.view2.img"]).unwrap();
     let enc = &expected["enc_norm"];
@@ -142,7 +113,7 @@ fn mixed_shapes_run_with_right_sizes() {
     let Some((dir, backbone)) = setup() else {
         return;
     };
-    let inputs = load_st(&dir, "inputs.safetensors");
+    let inputs = load_safetensors(&dir.join("inputs.safetensors"));
     // pair3: 48x64 (3x4 tokens) against 64x32 (4x2 tokens).
     let img1 = &inputs["pair3.view1.img"];
     let img2 = &inputs["pair3.view2.img"];

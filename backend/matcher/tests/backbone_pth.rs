@@ -4,21 +4,13 @@
 //! `model.safetensors`.
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 
+mod common;
+use common::fixture_dir;
+
 use std::io::Write;
-use std::path::PathBuf;
 
 use candle_core::{DType, Device, Tensor};
 use mnav_matcher::{Mast3rBackbone, Mast3rConfig, Mast3rWeights, layer_rn_alias};
-
-fn fixture_dir() -> Option<PathBuf> {
-    let dir = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../../shared/fixtures/mast3r-tiny");
-    if dir.is_dir() {
-        Some(dir)
-    } else {
-        eprintln!("skipping: fixture folder {} is absent", dir.display());
-        None
-    }
-}
 
 /// Minimal pickle (protocol 2) writer for a torch state dict.
 struct Pickle(Vec<u8>);

@@ -1,6 +1,9 @@
 //! Checkpoint loading errors, the `layer_rn` alias rule, configuration and RoPE2D.
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 
+mod common;
+use common::fixture_dir;
+
 use std::collections::HashMap;
 use std::path::PathBuf;
 
@@ -9,16 +12,6 @@ use mnav_matcher::{
     Mast3rBackbone, Mast3rConfig, Mast3rWeights, MatcherError, OFFICIAL_CHECKPOINT_FILE, Rope2d,
     layer_rn_alias,
 };
-
-fn fixture_dir() -> Option<PathBuf> {
-    let dir = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../../shared/fixtures/mast3r-tiny");
-    if dir.is_dir() {
-        Some(dir)
-    } else {
-        eprintln!("skipping: fixture folder {} is absent", dir.display());
-        None
-    }
-}
 
 #[test]
 fn missing_checkpoint_names_official_file() {

@@ -3,20 +3,14 @@
 
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 
+mod common;
+use common::max_abs_vec as max_abs;
+
 use std::path::PathBuf;
 
-use candle_core::{Device, Tensor};
+use candle_core::Device;
 use mnav_matcher::head::{HeadConfig, MastHead};
 use mnav_matcher::{Mast3rBackbone, Mast3rConfig, Mast3rWeights};
-
-fn max_abs(ours: &[f32], theirs: &Tensor) -> f32 {
-    let theirs = theirs.flatten_all().unwrap().to_vec1::<f32>().unwrap();
-    assert_eq!(ours.len(), theirs.len());
-    ours.iter()
-        .zip(&theirs)
-        .map(|(a, b)| (a - b).abs())
-        .fold(0.0, f32::max)
-}
 
 #[test]
 fn backbone_and_heads_reproduce_the_official_outputs() {

@@ -1,46 +1,13 @@
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 //! Parity of the MASt3R heads against the `mast3r-tiny` fixtures (pair 1, model(view1, view2)).
 
+mod common;
+use common::{fixture_dir as fixtures, load_safetensors as load, max_abs, max_abs_vec};
+
 use std::collections::HashMap;
-use std::path::PathBuf;
 
-use candle_core::{Device, Tensor};
+use candle_core::Tensor;
 use mnav_matcher::head::{HeadConfig, HeadTrace, MastHead};
-
-fn fixtures() -> Option<PathBuf> {
-    let p = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../../shared/fixtures/mast3r-tiny");
-    if p.join("model.safetensors").exists() {
-        Some(p)
-    } else {
-        eprintln!("skipping: fixtures not found at {}", p.display());
-        None
-    }
-}
-
-fn load(p: &std::path::Path) -> HashMap<String, Tensor> {
-    let bytes = std::fs::read(p).unwrap();
-    candle_core::safetensors::load_buffer(&bytes, &Device::Cpu).unwrap()
-}
-
-fn max_abs(a: &Tensor, b: &Tensor) -> f32 {
-    assert_eq!(a.dims(), b.dims(), "shape mismatch");
-    (a - b)
-        .unwrap()
-        .abs()
-        .unwrap()
-        .flatten_all()
-        .unwrap()
-        .max(0)
-        .unwrap()
-        .to_scalar::<f32>()
-        .unwrap()
-}
-
-fn max_abs_vec(a: &[f32], b: &Tensor) -> f32 {
-    let b = b.flatten_all().unwrap().to_vec1::<f32>().unwrap();
-    assert_eq!(a.len(), b.len(), "length mismatch");
-    a.iter().zip(&b).map(|(x, y)| (x - y).abs()).fold(0.0, f32::max)
-}
 
 fn head_list(inter: &HashMap<String, Tensor>, view: usize) -> Vec<Tensor> {
     let enc = inter["enc_norm"].narrow(0, view - 1, 1).unwrap();

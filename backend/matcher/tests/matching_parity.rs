@@ -1,28 +1,15 @@
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 //! Parity of fast reciprocal NN matching against `matches.safetensors` of the `mast3r-tiny` fixtures.
 
-use std::collections::HashMap;
-use std::path::PathBuf;
+mod common;
+use common::{fixture_dir as fixtures, load_safetensors as load};
 
-use candle_core::{DType, Device, Tensor};
+use std::collections::HashMap;
+
+use candle_core::{DType, Tensor};
 use mnav_matcher::matching::{
     DescMap, MatchOptions, Matches, NnBackend, ViewFeatures, fast_reciprocal_nns, sparse_ga_correspondences,
 };
-
-fn fixtures() -> Option<PathBuf> {
-    let p = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../../shared/fixtures/mast3r-tiny");
-    if p.join("matches.safetensors").exists() {
-        Some(p)
-    } else {
-        eprintln!("skipping: fixtures not found at {}", p.display());
-        None
-    }
-}
-
-fn load(p: &std::path::Path) -> HashMap<String, Tensor> {
-    let bytes = std::fs::read(p).unwrap();
-    candle_core::safetensors::load_buffer(&bytes, &Device::Cpu).unwrap()
-}
 
 /// `(h, w, values)` of a `[1, H, W, (C)]` tensor.
 fn hw_vals(t: &Tensor) -> (usize, usize, Vec<f32>) {

@@ -3,20 +3,11 @@
 
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 
-use std::path::PathBuf;
+mod common;
+use common::fixture_dir as fixtures;
 
 use candle_core::Device;
 use mnav_matcher::{Mast3r, Mast3rConfig, Mast3rWeights, config_from_json, infer_config, load_image};
-
-fn fixtures() -> Option<PathBuf> {
-    let dir = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../../shared/fixtures/mast3r-tiny");
-    if dir.exists() {
-        Some(dir)
-    } else {
-        eprintln!("skipped: {} is not there", dir.display());
-        None
-    }
-}
 
 #[test]
 fn sizes_come_from_config_json_or_from_the_checkpoint() {

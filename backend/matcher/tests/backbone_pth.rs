@@ -166,18 +166,7 @@ fn pth_checkpoint_loads_like_safetensors() {
         .chain(&a2.hidden)
         .zip(b1.hidden.iter().chain(&b2.hidden))
     {
-        let d = (x - y)
-            .unwrap()
-            .abs()
-            .unwrap()
-            .flatten_all()
-            .unwrap()
-            .max(0)
-            .unwrap()
-            .to_dtype(DType::F32)
-            .unwrap()
-            .to_scalar::<f32>()
-            .unwrap();
+        let d = common::max_abs(x, y);
         assert_eq!(d, 0.0);
     }
 }

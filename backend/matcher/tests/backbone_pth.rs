@@ -9,7 +9,7 @@ use common::fixture_dir;
 
 use std::io::Write;
 
-use candle_core::{DType, Device, Tensor};
+use candle_core::{Device, Tensor};
 use mnav_matcher::{Mast3rBackbone, Mast3rConfig, Mast3rWeights, layer_rn_alias};
 
 /// Minimal pickle (protocol 2) writer for a torch state dict.

@@ -12,8 +12,8 @@
 //! Verified number by number against the official PyTorch code's outputs on the tiny random-weight
 //! fixtures in `shared/fixtures/mast3r-tiny` (see `tests/`), and [`load_image`] prepares images as the
 //! official loader does (Pillow-exact resampling, crop, normalisation). [`Mast3r`] runs
-//! the whole network (`mast3r-nav match` uses it). Still to come: the `Matcher` trait and the GPU
-//! feature.
+//! the whole network (`mast3r-nav match` uses it). [`Mast3rMatcher`] is its
+//! [`mnav_core::Matcher`]. Still to come: the GPU feature.
 //!
 //! ```no_run
 //! use candle_core::Device;
@@ -62,5 +62,5 @@ pub use matching::{
 };
 
 // Re-exports of the preprocessing (edited by the preprocessing work only):
-pub use model::{Mast3r, PairOutput, config_from_json, infer_config};
+pub use model::{Mast3r, Mast3rMatcher, PairOutput, config_from_json, infer_config};
 pub use preprocess::{PreparedImage, PreprocessError, ResampleFilter, load_image, prepare_rgb};

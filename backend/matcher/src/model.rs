@@ -237,3 +237,50 @@ pub fn infer_config(weights: &Mast3rWeights) -> Result<Mast3rConfig, MatcherErro
     config.validate()?;
     Ok(config)
 }
+
+/// MASt3R as a [`mnav_core::Matcher`]: images are [`crate::PreparedImage`]s (see [`crate::load_image`]).
+#[derive(Debug)]
+pub struct Mast3rMatcher {
+    pub model: Mast3r,
+    pub options: crate::MatchOptions,
+}
+
+impl mnav_core::Matcher for Mast3rMatcher {
+    type Image = crate::PreparedImage;
+    type Error = MatcherError;
+
+    /// The self-pair model(image, image): its first view's points are in the image's own frame.
+    fn geometry(&self, image: &Self::Image) -> Result<mnav_core::ImageGeometry, Self::Error> {
+        let out = self.model.infer(&image.tensor, &image.tensor)?.view1;
+        let size = mnav_core::ImageSize::new(out.width as u32, out.height as u32);
+        let points = out.pts3d.chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect();
+        let pointmap =
+            mnav_core::Pointmap::new(size, points).map_err(|e| MatcherError::Config(e.to_string()))?;
+        Ok(mnav_core::ImageGeometry {
+            pointmap,
+            confidence: out.conf,
+        })
+    }
+
+    /// Reciprocal nearest neighbours of model(first, second)'s descriptors.
+    fn correspondences(
+        &self,
+        first: &Self::Image,
+        second: &Self::Image,
+    ) -> Result<mnav_core::PairCorrespondences, Self::Error> {
+        let pair = self.model.infer(&first.tensor, &second.tensor)?;
+        let config_error = |e: crate::MatchError| MatcherError::Config(e.to_string());
+        let (v1, v2) = (&pair.view1, &pair.view2);
+        let d1 = crate::DescMap::new(v1.height, v1.width, v1.desc_dim, &v1.desc).map_err(config_error)?;
+        let d2 = crate::DescMap::new(v2.height, v2.width, v2.desc_dim, &v2.desc).map_err(config_error)?;
+        let found = crate::fast_reciprocal_nns(&d1, &d2, &self.options).map_err(config_error)?;
+        let pixel = |xy: &[usize; 2]| mnav_core::Pixel::new(xy[0] as u32, xy[1] as u32);
+        let matches = found
+            .xy1
+            .iter()
+            .zip(&found.xy2)
+            .map(|(a, b)| (pixel(a), pixel(b)))
+            .collect();
+        Ok(mnav_core::PairCorrespondences { matches })
+    }
+}

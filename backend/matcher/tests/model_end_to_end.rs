@@ -65,3 +65,46 @@ fn image_files_through_the_network_match_the_official_outputs() {
         check(&out.view2.desc_conf, "fwd12.view2.desc_conf", 5e-5);
     }
 }
+
+#[test]
+fn mast3r_is_a_matcher() {
+    use mnav_core::Matcher;
+    let Some(dir) = fixtures() else { return };
+    let json = std::fs::read_to_string(dir.join("config.json")).unwrap();
+    let config = config_from_json(&json).unwrap();
+    let model = Mast3r::load(&dir.join("model.safetensors"), Some(&config), &Device::Cpu).unwrap();
+    let matcher = mnav_matcher::Mast3rMatcher {
+        model,
+        options: mnav_matcher::MatchOptions::default(),
+    };
+    let img = |v: u32| {
+        load_image(
+            &dir.join(format!("images_model_size/pair1_view{v}.png")),
+            64,
+            &Device::Cpu,
+        )
+        .unwrap()
+    };
+    let (a, b) = (img(1), img(2));
+    let geometry = matcher.geometry(&a).unwrap();
+    assert_eq!((geometry.pointmap.width(), geometry.pointmap.height()), (64, 48));
+    assert_eq!(geometry.confidence.len(), 64 * 48);
+    assert!(geometry.confidence.iter().all(|&c| c >= 1.0));
+    let pair = matcher.correspondences(&a, &b).unwrap();
+    let official = common::load_safetensors(&dir.join("matches.safetensors"));
+    let xy1 = official["pair1.readme_dot_s8.xy_view1"].to_vec2::<i64>().unwrap();
+    let xy2 = official["pair1.readme_dot_s8.xy_view2"].to_vec2::<i64>().unwrap();
+    let theirs: std::collections::HashSet<(u32, u32, u32, u32)> = xy1
+        .iter()
+        .zip(&xy2)
+        .map(|(p, q)| (p[0] as u32, p[1] as u32, q[0] as u32, q[1] as u32))
+        .collect();
+    let ours: std::collections::HashSet<(u32, u32, u32, u32)> =
+        pair.matches.iter().map(|(p, q)| (p.x, p.y, q.x, q.y)).collect();
+    let common_count = ours.intersection(&theirs).count();
+    assert!(
+        common_count as f64 >= 0.99 * theirs.len() as f64,
+        "{common_count} of {}",
+        theirs.len()
+    );
+}

@@ -254,6 +254,62 @@ mod tests {
     }
 
     #[test]
+    fn the_oracle_is_a_matcher() {
+        use mnav_core::Matcher;
+        let scene = procedural_house(6, HouseSize::Small);
+        let cam = CameraSpec {
+            width: 64,
+            height: 48,
+            ..CameraSpec::default()
+        };
+        let pose = (0..400)
+            .map(|i| Pose2 {
+                x: 0.5 + (i % 20) as f32 * 0.35,
+                z: 0.5 + (i / 20) as f32 * 0.45,
+                yaw: 2.0,
+            })
+            .find(|p| RobotSpec::default().fits(&scene, p.position()))
+            .unwrap();
+        let moved = Pose2 {
+            yaw: pose.yaw + 0.1,
+            ..pose
+        };
+        let mut renderer = Renderer::new();
+        let (mut a, mut b) = (Frame::default(), Frame::default());
+        renderer.render(&scene, &cam, &pose, &mut a);
+        renderer.render(&scene, &cam, &moved, &mut b);
+        let matcher = OracleMatcher::new(
+            NoiseModel {
+                preset: NoisePreset::None,
+                seed: 0,
+            },
+            4,
+        );
+        let va = IndexedView {
+            view: View {
+                frame: &a,
+                pose,
+                camera: cam,
+            },
+            index: 0,
+        };
+        let vb = IndexedView {
+            view: View {
+                frame: &b,
+                pose: moved,
+                camera: cam,
+            },
+            index: 1,
+        };
+        let geometry = matcher.geometry(&va).unwrap();
+        assert_eq!(geometry.pointmap, a.pointmap(&cam));
+        assert_eq!(geometry.confidence.len(), 64 * 48);
+        let pair = matcher.correspondences(&va, &vb).unwrap();
+        assert_eq!(pair.matches, oracle_matches(&va.view, &vb.view, 4));
+        assert!(!pair.matches.is_empty());
+    }
+
+    #[test]
     fn noise_presets_are_seeded() {
         let scene = procedural_house(6, HouseSize::Small);
         let cam = CameraSpec {
@@ -302,5 +358,57 @@ mod tests {
                 .unwrap_err()
                 .contains("gaussian")
         );
+    }
+}
+
+/// The oracle as a [`mnav_core::Matcher`]: images are rendered views (borrowed for `'a`) with
+/// their poses.
+#[derive(Debug, Clone, Copy)]
+pub struct OracleMatcher<'a> {
+    pub noise: NoiseModel,
+    /// One pixel in `stride × stride` is sampled for correspondences.
+    pub stride: u32,
+    views: std::marker::PhantomData<&'a ()>,
+}
+
+impl OracleMatcher<'_> {
+    pub fn new(noise: NoiseModel, stride: u32) -> Self {
+        Self {
+            noise,
+            stride,
+            views: std::marker::PhantomData,
+        }
+    }
+}
+
+/// A view with the index the noise model seeds itself with.
+#[derive(Debug, Clone, Copy)]
+pub struct IndexedView<'a> {
+    pub view: View<'a>,
+    pub index: u64,
+}
+
+impl<'a> mnav_core::Matcher for OracleMatcher<'a> {
+    type Image = IndexedView<'a>;
+    type Error = std::convert::Infallible;
+
+    fn geometry(&self, image: &Self::Image) -> Result<mnav_core::ImageGeometry, Self::Error> {
+        let (pointmap, confidence) = self
+            .noise
+            .pointmap(image.view.frame, &image.view.camera, image.index);
+        Ok(mnav_core::ImageGeometry { pointmap, confidence })
+    }
+
+    fn correspondences(
+        &self,
+        first: &Self::Image,
+        second: &Self::Image,
+    ) -> Result<mnav_core::PairCorrespondences, Self::Error> {
+        let exact = oracle_matches(&first.view, &second.view, self.stride);
+        let (w, h) = (second.view.frame.width, second.view.frame.height);
+        let pair_index = first.index.wrapping_mul(1_000_003).wrapping_add(second.index);
+        Ok(mnav_core::PairCorrespondences {
+            matches: self.noise.matches(exact, w, h, pair_index),
+        })
     }
 }

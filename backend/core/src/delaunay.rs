@@ -444,6 +444,26 @@ fn orient_sign(a: &[f64; 3], b: &[f64; 3], c: &[f64; 3], d: &[f64; 3]) -> f64 {
     }
 }
 
+/// The 3×3 minors of the insphere determinant of four points relative to the query point:
+/// `det = |d|²·abc − |c|²·dab + |b|²·cda − |a|²·bcd`. One expansion, shared by the tests' filtered
+/// reference predicate and the per-cell conflict test, so both round identically.
+#[inline]
+fn lifted_minors(a: [f64; 3], b: [f64; 3], c: [f64; 3], d: [f64; 3]) -> [f64; 4] {
+    let ([ax, ay, az], [bx, by, bz], [cx, cy, cz], [dx, dy, dz]) = (a, b, c, d);
+    let ab = ax * by - bx * ay;
+    let bc = bx * cy - cx * by;
+    let cd = cx * dy - dx * cy;
+    let da = dx * ay - ax * dy;
+    let ac = ax * cy - cx * ay;
+    let bd = bx * dy - dx * by;
+    [
+        az * bc - bz * ac + cz * ab,
+        bz * cd - cz * bd + dz * bc,
+        cz * da + dz * ac + az * cd,
+        dz * ab + az * bd + bz * da,
+    ]
+}
+
 /// `insphere(a, b, c, d, e)` up to a positive factor (exact sign: positive iff `e` is strictly
 /// inside the sphere through the positively oriented `a, b, c, d`), filtered like [`orient_sign`].
 #[cfg(test)]
@@ -452,16 +472,7 @@ fn insphere_sign(a: &[f64; 3], b: &[f64; 3], c: &[f64; 3], d: &[f64; 3], e: &[f6
     let (bx, by, bz) = (b[0] - e[0], b[1] - e[1], b[2] - e[2]);
     let (cx, cy, cz) = (c[0] - e[0], c[1] - e[1], c[2] - e[2]);
     let (dx, dy, dz) = (d[0] - e[0], d[1] - e[1], d[2] - e[2]);
-    let ab = ax * by - bx * ay;
-    let bc = bx * cy - cx * by;
-    let cd = cx * dy - dx * cy;
-    let da = dx * ay - ax * dy;
-    let ac = ax * cy - cx * ay;
-    let bd = bx * dy - dx * by;
-    let abc = az * bc - bz * ac + cz * ab;
-    let bcd = bz * cd - cz * bd + dz * bc;
-    let cda = cz * da + dz * ac + az * cd;
-    let dab = dz * ab + az * bd + bz * da;
+    let [abc, bcd, cda, dab] = lifted_minors([ax, ay, az], [bx, by, bz], [cx, cy, cz], [dx, dy, dz]);
     let al = ax * ax + ay * ay + az * az;
     let bl = bx * bx + by * by + bz * bz;
     let cl = cx * cx + cy * cy + cz * cz;
@@ -749,20 +760,7 @@ impl Triangulation {
             return false;
         }
         let (a, b, cc, d) = (self.rel(v[0]), self.rel(v[1]), self.rel(v[2]), self.rel(v[3]));
-        let [ax, ay, az] = a.d;
-        let [bx, by, bz] = b.d;
-        let [cx, cy, cz] = cc.d;
-        let [dx, dy, dz] = d.d;
-        let ab = ax * by - bx * ay;
-        let bc = bx * cy - cx * by;
-        let cd = cx * dy - dx * cy;
-        let da = dx * ay - ax * dy;
-        let ac = ax * cy - cx * ay;
-        let bd = bx * dy - dx * by;
-        let abc = az * bc - bz * ac + cz * ab;
-        let bcd = bz * cd - cz * bd + dz * bc;
-        let cda = cz * da + dz * ac + az * cd;
-        let dab = dz * ab + az * bd + bz * da;
+        let [abc, bcd, cda, dab] = lifted_minors(a.d, b.d, cc.d, d.d);
         let det = (d.lift * abc - cc.lift * dab) + (b.lift * cda - a.lift * bcd);
         let m = a.m.max(b.m).max(cc.m).max(d.m);
         let m2 = m * m;

@@ -253,9 +253,8 @@ mod tests {
         }
     }
 
-    #[test]
-    fn the_oracle_is_a_matcher() {
-        use mnav_core::Matcher;
+    /// A small house, a 64×48 camera and the first free pose of a coarse scan, facing yaw 2.
+    fn small_scene_camera_and_free_pose() -> (crate::scene::Scene, CameraSpec, Pose2) {
         let scene = procedural_house(6, HouseSize::Small);
         let cam = CameraSpec {
             width: 64,
@@ -270,6 +269,13 @@ mod tests {
             })
             .find(|p| RobotSpec::default().fits(&scene, p.position()))
             .unwrap();
+        (scene, cam, pose)
+    }
+
+    #[test]
+    fn the_oracle_is_a_matcher() {
+        use mnav_core::Matcher;
+        let (scene, cam, pose) = small_scene_camera_and_free_pose();
         let moved = Pose2 {
             yaw: pose.yaw + 0.1,
             ..pose
@@ -311,20 +317,7 @@ mod tests {
 
     #[test]
     fn noise_presets_are_seeded() {
-        let scene = procedural_house(6, HouseSize::Small);
-        let cam = CameraSpec {
-            width: 64,
-            height: 48,
-            ..CameraSpec::default()
-        };
-        let pose = (0..400)
-            .map(|i| Pose2 {
-                x: 0.5 + (i % 20) as f32 * 0.35,
-                z: 0.5 + (i / 20) as f32 * 0.45,
-                yaw: 2.0,
-            })
-            .find(|p| RobotSpec::default().fits(&scene, p.position()))
-            .unwrap();
+        let (scene, cam, pose) = small_scene_camera_and_free_pose();
         let mut frame = Frame::default();
         Renderer::new().render(&scene, &cam, &pose, &mut frame);
         let exact = NoiseModel {

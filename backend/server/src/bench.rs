@@ -56,7 +56,8 @@ fn scene(frames: usize, matches_per_pair: usize, quick: bool) -> SyntheticScene 
     synthetic_teach_run(&spec)
 }
 
-fn map_figures(scene: &SyntheticScene, options: &BuildOptions, repeats: usize) -> Result<Value> {
+/// Figures of one build, and the map built (so callers need not build it again).
+fn map_figures(scene: &SyntheticScene, options: &BuildOptions, repeats: usize) -> Result<(Value, PixelMap)> {
     let mut stage_runs: Vec<[f64; 4]> = Vec::new();
     let mut built = None;
     let build_seconds = median_seconds(repeats, || {
@@ -81,7 +82,7 @@ fn map_figures(scene: &SyntheticScene, options: &BuildOptions, repeats: usize) -
     });
     let bytes = map.to_bytes("").len();
     let elements = map.node_count() + map.edge_count();
-    Ok(json!({
+    let figures = json!({
         "frames": map.frame_count(),
         "nodes": map.node_count(),
         "intra_edges": map.stats().intra_edges,
@@ -92,7 +93,8 @@ fn map_figures(scene: &SyntheticScene, options: &BuildOptions, repeats: usize) -
         "dijkstra_seconds": dijkstra_seconds,
         "bytes": bytes,
         "bytes_per_node_plus_edge": bytes as f64 / elements.max(1) as f64,
-    }))
+    });
+    Ok((figures, map))
 }
 
 /// Dense costmap of a query of `size` with about `matched` matched pixels costed through the map.
@@ -155,8 +157,8 @@ pub fn map(args: BenchMapArgs) -> Result<()> {
     let mut largest: Option<(SyntheticScene, PixelMap)> = None;
     for &frames in table3_frames {
         let scene = scene(frames, TABLE3_MATCHES_PER_PAIR, args.quick);
-        let plain = map_figures(&scene, &BuildOptions::default(), repeats)?;
-        let merged = map_figures(
+        let (plain, map) = map_figures(&scene, &BuildOptions::default(), repeats)?;
+        let (merged, _) = map_figures(
             &scene,
             &BuildOptions {
                 merge: true,
@@ -164,7 +166,6 @@ pub fn map(args: BenchMapArgs) -> Result<()> {
             },
             repeats,
         )?;
-        let map = PixelMap::build(&scene.run, &BuildOptions::default())?;
         let costs = map.plan(&scene.goal, Some(&scene.run.pointmaps[scene.goal.frame as usize]))?;
         let clock = Instant::now();
         for f in 0..map.frame_count() as u32 {
@@ -184,7 +185,7 @@ pub fn map(args: BenchMapArgs) -> Result<()> {
     );
     let mut table2 = serde_json::Map::new();
     for intra in IntraStrategy::ALL {
-        let figures = map_figures(
+        let (figures, _) = map_figures(
             &table2_scene,
             &BuildOptions {
                 intra,

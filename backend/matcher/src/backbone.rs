@@ -26,10 +26,10 @@
 
 use std::collections::BTreeMap;
 
-use candle_core::{DType, Device, Storage, Tensor};
+use candle_core::{DType, Device, Tensor};
 
 use crate::config::Mast3rConfig;
-use crate::kernels::{self, HeadsIn, MatMut, MatRef, Threads};
+use crate::kernels::{self, HeadsIn, MatMut, MatRef, Threads, with_floats};
 use crate::rope::{Rope2d, RopeTables, grid_positions};
 use crate::weights::{Mast3rWeights, MatcherError, Result};
 
@@ -56,22 +56,6 @@ pub struct EncodedView {
 
 /// Named intermediate tensors, keyed like `intermediates_pair1_fwd12.safetensors`.
 pub type Trace = BTreeMap<String, Tensor>;
-
-/// Runs `f` on the floats of a contiguous f32 CPU tensor (weights), without copying them.
-fn with_floats<R>(t: &Tensor, f: impl FnOnce(&[f32]) -> Result<R>) -> Result<R> {
-    let (storage, layout) = t.storage_and_layout();
-    let Storage::Cpu(cpu) = &*storage else {
-        return Err(MatcherError::Config("CPU kernels need CPU tensors".into()));
-    };
-    if !layout.is_contiguous() {
-        return Err(MatcherError::Config("CPU kernels need contiguous weights".into()));
-    }
-    let data = cpu.as_slice::<f32>()?;
-    let floats = data
-        .get(layout.start_offset()..layout.start_offset() + t.elem_count())
-        .ok_or_else(|| MatcherError::Config("tensor storage shorter than its layout".into()))?;
-    f(floats)
-}
 
 /// Token rows of one CPU forward: `batch` items of `tokens` rows each, `[batch·tokens, dim]`.
 #[derive(Debug, Clone, Copy)]

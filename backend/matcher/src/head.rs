@@ -12,7 +12,8 @@
 use candle_core::{D, DType, Device, Tensor};
 use candle_nn::{Conv2dConfig, ConvTranspose2dConfig, Linear, Module, VarBuilder};
 
-use crate::nhwc::{Conv2dNhwc, PatchUpsampleNhwc, upsample2_align_corners};
+use crate::nhwc::{Conv2dNhwc, FeatureMap, PaddedMap, PatchUpsampleNhwc, upsample2_align_corners};
+use crate::weights::MatcherError;
 
 /// Errors of the heads.
 #[derive(Debug, thiserror::Error)]
@@ -23,6 +24,9 @@ pub enum HeadError {
     /// The inputs do not match the configuration.
     #[error("bad head input: {0}")]
     BadInput(String),
+    /// A CPU kernel failed (shapes, buffers).
+    #[error(transparent)]
+    Kernel(#[from] MatcherError),
 }
 
 /// Result alias of this module.
@@ -138,6 +142,12 @@ impl ResidualUnit {
         let y = self.conv2.forward(&y.relu()?)?;
         Ok((y + x)?)
     }
+
+    /// CPU path: the ReLUs happen while padding, the residual while storing the output.
+    fn apply(&self, x: &FeatureMap) -> Result<FeatureMap> {
+        let y = self.conv1.apply(x, true, None)?;
+        Ok(self.conv2.apply(&y, true, Some(x))?)
+    }
 }
 
 /// DPT feature-fusion block.
@@ -171,6 +181,19 @@ impl FusionBlock {
         let out = self.res2.forward(&out)?;
         let out = upsample2_align_corners(&out)?;
         Ok(self.out_conv.forward(&out)?)
+    }
+
+    /// CPU path of [`Self::forward`].
+    fn apply(&self, x: &FeatureMap, skip: Option<&FeatureMap>) -> Result<FeatureMap> {
+        let out = match (&self.res1, skip) {
+            (Some(res1), Some(skip)) => {
+                let mut out = x.clone();
+                out.add_assign(&res1.apply(skip)?)?;
+                self.res2.apply(&out)?
+            }
+            _ => self.res2.apply(x)?,
+        };
+        Ok(self.out_conv.apply(&out.upsample2()?, false, None)?)
     }
 }
 
@@ -283,24 +306,10 @@ impl Dpt {
         list: &[Tensor],
         grid: (usize, usize),
     ) -> Result<(DptIntermediates, Tensor)> {
-        let (gh, gw) = grid;
         let mut act = Vec::with_capacity(4);
         let mut rn = Vec::with_capacity(4);
         for i in 0..4 {
-            let t = list.get(cfg.hooks[i]).ok_or_else(|| {
-                HeadError::BadInput(format!("hook {} beyond list of {}", cfg.hooks[i], list.len()))
-            })?;
-            let (b, n, c) = t.dims3()?;
-            if b != 1 || n != gh * gw || c != cfg.dim_tokens[i] {
-                return Err(HeadError::BadInput(format!(
-                    "layer {} has shape [{b}, {n}, {c}], expected [1, {}, {}]",
-                    cfg.hooks[i],
-                    gh * gw,
-                    cfg.dim_tokens[i]
-                )));
-            }
-            // b (nh nw) c -> nh nw c
-            let x = t.reshape((gh, gw, c))?;
+            let x = hook_grid(cfg, list, grid, i)?;
             let x = self.act_conv[i].forward(&x)?;
             let x = match &self.act_resample[i] {
                 Resample::Up(ct) => ct.forward(&x)?,
@@ -333,6 +342,83 @@ impl Dpt {
         };
         Ok((inter, head))
     }
+
+    /// [`Self::forward`] on the CPU through [`crate::kernels`]: feature maps in plain buffers, 3x3
+    /// convolutions without patch matrices, ReLUs, residuals and biases folded into the
+    /// convolutions, upsampling written straight into the next convolution's padded input.
+    fn forward_cpu(
+        &self,
+        cfg: &HeadConfig,
+        list: &[Tensor],
+        grid: (usize, usize),
+    ) -> Result<(DptIntermediates, Tensor)> {
+        let mut act = Vec::with_capacity(4);
+        let mut rn = Vec::with_capacity(4);
+        for i in 0..4 {
+            let x = FeatureMap::from_tensor(&hook_grid(cfg, list, grid, i)?)?;
+            let x = self.act_conv[i].apply(&x, false, None)?;
+            let x = match &self.act_resample[i] {
+                Resample::Up(ct) => ct.apply(&x)?,
+                Resample::None => x,
+                Resample::Down(cv) => cv.apply(&x, false, None)?,
+            };
+            rn.push(self.layer_rn[i].apply(&x, false, None)?);
+            act.push(x);
+        }
+        let p4_full = self.refinenet[3].apply(&rn[3], None)?;
+        let p4 = p4_full.crop(rn[2].h, rn[2].w)?;
+        let p3 = self.refinenet[2].apply(&p4, Some(&rn[2]))?;
+        let p2 = self.refinenet[1].apply(&p3, Some(&rn[1]))?;
+        let p1 = self.refinenet[0].apply(&p2, Some(&rn[0]))?;
+        let y = self.head0.apply(&p1, false, None)?;
+        // head.2 → ReLU → head.4 band by band: the 128-channel full-resolution map is never stored.
+        let up = PaddedMap::upsample2(&y)?;
+        let (h, w, c2) = (2 * y.h, 2 * y.w, cfg.last_dim);
+        let mut head = Vec::with_capacity(h * w * 4);
+        let mut relu_band = Vec::new();
+        self.head2.padded_bands(&up, |y0, y1, wide| {
+            relu_band.clear();
+            for row in wide.chunks_exact((w + 2) * c2).take(y1 - y0) {
+                relu_band.extend(row[..w * c2].iter().map(|v| v.max(0.0)));
+            }
+            let band = FeatureMap::new(y1 - y0, w, c2, std::mem::take(&mut relu_band))?;
+            head.extend_from_slice(&self.head4.apply(&band, false, None)?.data);
+            relu_band = band.data;
+            Ok(())
+        })?;
+        let dev = Device::Cpu;
+        let nchw =
+            |m: FeatureMap| -> Result<Tensor> { Ok(m.into_tensor(&dev)?.permute((2, 0, 1))?.unsqueeze(0)?) };
+        let head = FeatureMap::new(h, w, 4, head)?.into_tensor(&dev)?;
+        let inter = DptIntermediates {
+            act_postprocess: act.into_iter().map(nchw).collect::<Result<_>>()?,
+            layer_rn: rn.into_iter().map(nchw).collect::<Result<_>>()?,
+            refinenet4: nchw(p4_full)?,
+            refinenet3: nchw(p3)?,
+            refinenet2: nchw(p2)?,
+            refinenet1: nchw(p1)?,
+            head: head.permute((2, 0, 1))?.unsqueeze(0)?,
+        };
+        Ok((inter, head))
+    }
+}
+
+/// Head input `i` (`cfg.hooks[i]` of `list`) as the `[h, w, C]` token grid, shape-checked.
+fn hook_grid(cfg: &HeadConfig, list: &[Tensor], (gh, gw): (usize, usize), i: usize) -> Result<Tensor> {
+    let t = list
+        .get(cfg.hooks[i])
+        .ok_or_else(|| HeadError::BadInput(format!("hook {} beyond list of {}", cfg.hooks[i], list.len())))?;
+    let (b, n, c) = t.dims3()?;
+    if b != 1 || n != gh * gw || c != cfg.dim_tokens[i] {
+        return Err(HeadError::BadInput(format!(
+            "layer {} has shape [{b}, {n}, {c}], expected [1, {}, {}]",
+            cfg.hooks[i],
+            gh * gw,
+            cfg.dim_tokens[i]
+        )));
+    }
+    // b (nh nw) c -> nh nw c
+    Ok(t.reshape((gh, gw, c))?)
 }
 
 /// Everything one head computes, before and after post-processing.
@@ -374,6 +460,8 @@ pub struct MastHead {
     dpt: Dpt,
     fc1: Linear,
     fc2: Linear,
+    /// The DPT on [`crate::kernels`] when the inputs are on the CPU, rather than candle's ops.
+    cpu_kernels: bool,
 }
 
 impl MastHead {
@@ -388,6 +476,7 @@ impl MastHead {
             dpt,
             fc1,
             fc2,
+            cpu_kernels: true,
         })
     }
 
@@ -395,6 +484,13 @@ impl MastHead {
     pub fn from_safetensors_bytes(cfg: &HeadConfig, bytes: Vec<u8>, index: usize) -> Result<Self> {
         let vb = VarBuilder::from_buffered_safetensors(bytes, DType::F32, &Device::Cpu)?;
         Self::load(cfg, vb.pp(format!("downstream_head{index}")))
+    }
+
+    /// The same head computing its DPT with candle's tensor operations on every device (the path
+    /// non-CPU devices take), so tests can compare it with the CPU kernels.
+    pub fn with_candle_ops(mut self) -> Self {
+        self.cpu_kernels = false;
+        self
     }
 
     /// The configuration.
@@ -431,7 +527,11 @@ impl MastHead {
             (Some(f), Some(l)) if list.len() >= 2 => (f, l),
             _ => return Err(HeadError::BadInput("head input list too short".into())),
         };
-        let (dpt, dpt_head) = self.dpt.forward(cfg, list, grid)?;
+        let (dpt, dpt_head) = if self.cpu_kernels && matches!(first.device(), Device::Cpu) {
+            self.dpt.forward_cpu(cfg, list, grid)?
+        } else {
+            self.dpt.forward(cfg, list, grid)?
+        };
         // Local features: cat(enc, dec) -> fc1 -> GELU(erf) -> fc2.
         let x = Tensor::cat(&[first, last], D::Minus1)?;
         let local = self.fc2.forward(&gelu_erf(&self.fc1.forward(&x)?)?)?; // [1, N, 6400]

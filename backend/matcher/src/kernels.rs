@@ -13,7 +13,25 @@
 use pulp::{Simd, WithSimd};
 use rayon::prelude::*;
 
+use candle_core::{Storage, Tensor};
+
 use crate::weights::{MatcherError, Result};
+
+/// Runs `f` on the floats of a contiguous f32 CPU tensor (weights), without copying them.
+pub(crate) fn with_floats<R>(t: &Tensor, f: impl FnOnce(&[f32]) -> Result<R>) -> Result<R> {
+    let (storage, layout) = t.storage_and_layout();
+    let Storage::Cpu(cpu) = &*storage else {
+        return Err(MatcherError::Config("CPU kernels need CPU tensors".into()));
+    };
+    if !layout.is_contiguous() {
+        return Err(MatcherError::Config("CPU kernels need contiguous weights".into()));
+    }
+    let data = cpu.as_slice::<f32>()?;
+    let floats = data
+        .get(layout.start_offset()..layout.start_offset() + t.elem_count())
+        .ok_or_else(|| MatcherError::Config("tensor storage shorter than its layout".into()))?;
+    f(floats)
+}
 
 /// A read-only strided matrix view: element `(i, j)` is `data[i·row_stride + j·col_stride]`.
 #[derive(Debug, Clone, Copy)]

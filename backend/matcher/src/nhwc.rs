@@ -13,6 +13,9 @@ use candle_core::{Device, Storage, Tensor};
 use candle_nn::{Conv2d, ConvTranspose2d, Module};
 use rayon::prelude::*;
 
+use crate::kernels::{MatMut, MatRef, Threads, matmul, with_floats};
+use crate::weights::{MatcherError, Result};
+
 /// Floats of patch matrix per band: large enough for an efficient matrix product, small enough
 /// to stay out of the way (24 MiB).
 const BAND_FLOATS: usize = 6 << 20;
@@ -242,6 +245,385 @@ pub fn upsample2_align_corners(x: &Tensor) -> candle_core::Result<Tensor> {
     ah.matmul(&y.reshape((h, 2 * w * c))?)?.reshape((2 * h, 2 * w, c))
 }
 
+/// Output floats per band of the CPU 3x3 convolution: the band (about 4 MiB) stays in the cache
+/// while its three accumulating matrix products run over it.
+const BAND_OUT_FLOATS: usize = 1 << 20;
+
+/// A channels-last `[h, w, c]` feature map in one buffer (the DPT's CPU path): `y` slowest, channel
+/// fastest.
+#[derive(Debug, Clone, PartialEq)]
+pub struct FeatureMap {
+    /// Rows.
+    pub h: usize,
+    /// Columns.
+    pub w: usize,
+    /// Channels.
+    pub c: usize,
+    /// `h·w·c` floats.
+    pub data: Vec<f32>,
+}
+
+impl FeatureMap {
+    /// A map over `data`; fails if the length is not `h·w·c`.
+    pub fn new(h: usize, w: usize, c: usize, data: Vec<f32>) -> Result<Self> {
+        if data.len() != h * w * c {
+            return Err(MatcherError::Config(format!(
+                "feature map {h}x{w}x{c} needs {} floats, got {}",
+                h * w * c,
+                data.len()
+            )));
+        }
+        Ok(Self { h, w, c, data })
+    }
+
+    /// Copies a `[H, W, C]` f32 tensor.
+    pub fn from_tensor(t: &Tensor) -> Result<Self> {
+        let (h, w, c) = t.dims3()?;
+        Self::new(h, w, c, t.flatten_all()?.to_vec1::<f32>()?)
+    }
+
+    /// The `[H, W, C]` tensor owning these floats.
+    pub fn into_tensor(self, dev: &Device) -> Result<Tensor> {
+        Ok(Tensor::from_vec(self.data, (self.h, self.w, self.c), dev)?)
+    }
+
+    /// The top-left `h × w` part (refinenet4's output cropped to the next grid).
+    pub fn crop(&self, h: usize, w: usize) -> Result<Self> {
+        if h > self.h || w > self.w {
+            return Err(MatcherError::Config(format!(
+                "cannot crop {}x{} to {h}x{w}",
+                self.h, self.w
+            )));
+        }
+        let mut data = Vec::with_capacity(h * w * self.c);
+        for row in self.data.chunks_exact(self.w * self.c).take(h) {
+            data.extend_from_slice(&row[..w * self.c]);
+        }
+        Self::new(h, w, self.c, data)
+    }
+
+    /// `self ← self + other` (same shape).
+    pub fn add_assign(&mut self, other: &FeatureMap) -> Result<()> {
+        if (self.h, self.w, self.c) != (other.h, other.w, other.c) {
+            return Err(MatcherError::Config(format!(
+                "cannot add a {}x{}x{} map to a {}x{}x{} one",
+                other.h, other.w, other.c, self.h, self.w, self.c
+            )));
+        }
+        self.data
+            .par_chunks_mut(1 << 14)
+            .zip(other.data.par_chunks(1 << 14))
+            .for_each(|(a, b)| a.iter_mut().zip(b).for_each(|(a, b)| *a += b));
+        Ok(())
+    }
+
+    /// Bilinear ×2 upsampling with `align_corners=True` (PyTorch's formula and operation order).
+    pub fn upsample2(&self) -> Result<Self> {
+        let (h, w, c) = (self.h, self.w, self.c);
+        let mut out = vec![0f32; 4 * h * w * c];
+        upsample2_rows(self, &mut out, 2 * w * c, 0)?;
+        Self::new(2 * h, 2 * w, c, out)
+    }
+}
+
+/// Source index pairs and weights of 1-D align-corners ×2 resampling: `(i0, i1, λ0, λ1)`.
+fn upsample_taps(n_in: usize) -> Vec<(usize, usize, f32, f32)> {
+    let n_out = 2 * n_in;
+    let scale = if n_out > 1 {
+        (n_in as f32 - 1.0) / (n_out as f32 - 1.0)
+    } else {
+        0.0
+    };
+    (0..n_out)
+        .map(|o| {
+            let src = scale * o as f32;
+            let i0 = (src as usize).min(n_in - 1);
+            let i1 = if i0 + 1 < n_in { i0 + 1 } else { i0 };
+            let l1 = src - i0 as f32;
+            (i0, i1, 1.0 - l1, l1)
+        })
+        .collect()
+}
+
+/// Writes the ×2 upsampling of `x` into `out`, output row `oy` starting at `oy·row_stride + offset`
+/// (pixel `ox` right after pixel `ox - 1`): the padded input of a convolution is filled in place.
+fn upsample2_rows(x: &FeatureMap, out: &mut [f32], row_stride: usize, offset: usize) -> Result<()> {
+    let (h, w, c) = (x.h, x.w, x.c);
+    if h == 0 || w == 0 {
+        return Err(MatcherError::Config("cannot upsample an empty map".into()));
+    }
+    let (ty, tx) = (upsample_taps(h), upsample_taps(w));
+    let rows = out.get_mut(offset..).unwrap_or_default();
+    rows.par_chunks_mut(row_stride)
+        .zip(ty.par_iter())
+        .for_each(|(row, &(y0, y1, hy0, hy1))| {
+            let (r0, r1) = (&x.data[y0 * w * c..][..w * c], &x.data[y1 * w * c..][..w * c]);
+            for (px, &(x0, x1, lx0, lx1)) in row[..2 * w * c].chunks_exact_mut(c).zip(&tx) {
+                let (a, b) = (&r0[x0 * c..][..c], &r0[x1 * c..][..c]);
+                let (d, e) = (&r1[x0 * c..][..c], &r1[x1 * c..][..c]);
+                for (i, o) in px.iter_mut().enumerate() {
+                    *o = hy0 * (lx0 * a[i] + lx1 * b[i]) + hy1 * (lx0 * d[i] + lx1 * e[i]);
+                }
+            }
+        });
+    Ok(())
+}
+
+/// The input of a 3x3, stride-1, padding-1 convolution: the map with a one-pixel zero border and two
+/// spare zero pixels at the end. Output pixel `(y, x)` of tap row `ky` reads padded pixels
+/// `(y + ky)·(w + 2) + x + kx` for `kx = 0..3`: consecutive, so with output rows `w + 2` wide (two
+/// junk columns) each tap row is one matrix product over overlapping rows of this buffer, and no
+/// patch matrix is ever written.
+#[derive(Debug, Clone)]
+pub struct PaddedMap {
+    h: usize,
+    w: usize,
+    c: usize,
+    data: Vec<f32>,
+}
+
+impl PaddedMap {
+    fn zeros(h: usize, w: usize, c: usize) -> Self {
+        Self {
+            h,
+            w,
+            c,
+            data: vec![0f32; ((h + 2) * (w + 2) + 2) * c],
+        }
+    }
+
+    /// `x` (through a ReLU with `relu`) inside a zero border.
+    pub fn from_map(x: &FeatureMap, relu: bool) -> Self {
+        let (h, w, c) = (x.h, x.w, x.c);
+        let mut p = Self::zeros(h, w, c);
+        let stride = (w + 2) * c;
+        p.data[stride..][..h * stride]
+            .par_chunks_mut(stride)
+            .zip(x.data.par_chunks(w * c))
+            .for_each(|(dst, src)| {
+                let dst = &mut dst[c..][..w * c];
+                if relu {
+                    dst.iter_mut().zip(src).for_each(|(d, s)| *d = s.max(0.0));
+                } else {
+                    dst.copy_from_slice(src);
+                }
+            });
+        p
+    }
+
+    /// The ×2 align-corners upsampling of `x` inside a zero border, written in place.
+    pub fn upsample2(x: &FeatureMap) -> Result<Self> {
+        let mut p = Self::zeros(2 * x.h, 2 * x.w, x.c);
+        let stride = (2 * x.w + 2) * x.c;
+        upsample2_rows(x, &mut p.data, stride, stride + x.c)?;
+        Ok(p)
+    }
+}
+
+/// Fills each `c`-float pixel of `out` with `bias` (zeros without one).
+fn fill_bias(out: &mut [f32], bias: Option<&[f32]>, c: usize) {
+    match bias {
+        Some(b) => out.par_chunks_mut(c * 256).for_each(|chunk| {
+            chunk.chunks_exact_mut(c).for_each(|px| px.copy_from_slice(b));
+        }),
+        None => out.fill(0.0),
+    }
+}
+
+impl Conv2dNhwc {
+    fn bias_floats<R>(&self, f: impl FnOnce(Option<&[f32]>) -> Result<R>) -> Result<R> {
+        match &self.bias {
+            Some(b) => with_floats(b, |b| f(Some(b))),
+            None => f(None),
+        }
+    }
+
+    /// CPU path: `conv(relu?(x)) + residual?` on a feature map.
+    pub fn apply(
+        &self,
+        x: &FeatureMap,
+        relu_input: bool,
+        residual: Option<&FeatureMap>,
+    ) -> Result<FeatureMap> {
+        if x.c != self.c_in {
+            return Err(MatcherError::Config(format!(
+                "conv expects {} channels, got {}",
+                self.c_in, x.c
+            )));
+        }
+        if self.is_same_3x3() {
+            return self.apply_padded(&PaddedMap::from_map(x, relu_input), residual);
+        }
+        let (ho, wo) = self.out_hw(x.h, x.w)?;
+        if let Some(r) = residual
+            && (r.h, r.w, r.c) != (ho, wo, self.c_out)
+        {
+            return Err(MatcherError::Config(
+                "residual shape differs from the conv output".into(),
+            ));
+        }
+        let relu_copy;
+        let x = if relu_input {
+            let mut y = x.clone();
+            y.data.par_iter_mut().for_each(|v| *v = v.max(0.0));
+            relu_copy = y;
+            &relu_copy
+        } else {
+            x
+        };
+        let mut out = vec![0f32; ho * wo * self.c_out];
+        self.bias_floats(|b| {
+            fill_bias(&mut out, b, self.c_out);
+            Ok(())
+        })?;
+        if let Some(r) = residual {
+            out.par_iter_mut().zip(&r.data).for_each(|(o, r)| *o += r);
+        }
+        with_floats(&self.weight, |wt| {
+            let b = MatRef::row_major(wt, self.k * self.k * self.c_in, self.c_out)?;
+            if self.k == 1 && self.stride == 1 && self.padding == 0 {
+                let a = MatRef::row_major(&x.data, x.h * x.w, x.c)?;
+                let dst = MatMut::row_major(&mut out, ho * wo, self.c_out)?;
+                return matmul(dst, a, b, true, Threads::All);
+            }
+            let kk = self.k * self.k * self.c_in;
+            let rows_per_band = (BAND_FLOATS / (wo * kk).max(1)).clamp(1, ho);
+            for (band, out_band) in out.chunks_mut(rows_per_band * wo * self.c_out).enumerate() {
+                let y0 = band * rows_per_band;
+                let y1 = (y0 + rows_per_band).min(ho);
+                let col = self.patch_matrix(&x.data, (x.h, x.w), (y0, y1), wo);
+                let a = MatRef::row_major(&col, (y1 - y0) * wo, kk)?;
+                let dst = MatMut::row_major(out_band, (y1 - y0) * wo, self.c_out)?;
+                matmul(dst, a, b, true, Threads::All)?;
+            }
+            Ok(())
+        })?;
+        FeatureMap::new(ho, wo, self.c_out, out)
+    }
+
+    fn is_same_3x3(&self) -> bool {
+        self.k == 3 && self.stride == 1 && self.padding == 1
+    }
+
+    /// CPU 3x3 convolution of a padded map, `+ residual`.
+    pub fn apply_padded(&self, x: &PaddedMap, residual: Option<&FeatureMap>) -> Result<FeatureMap> {
+        let (h, w, co) = (x.h, x.w, self.c_out);
+        if let Some(r) = residual
+            && (r.h, r.w, r.c) != (h, w, co)
+        {
+            return Err(MatcherError::Config(
+                "residual shape differs from the conv output".into(),
+            ));
+        }
+        let mut out = vec![0f32; h * w * co];
+        self.padded_bands(x, |y0, y1, wide| {
+            for (r, src) in wide.chunks_exact((w + 2) * co).enumerate().take(y1 - y0) {
+                let at = ((y0 + r) * w) * co;
+                let dst = &mut out[at..][..w * co];
+                dst.copy_from_slice(&src[..w * co]);
+                if let Some(res) = residual {
+                    dst.iter_mut()
+                        .zip(&res.data[at..][..w * co])
+                        .for_each(|(d, r)| *d += r);
+                }
+            }
+            Ok(())
+        })?;
+        FeatureMap::new(h, w, co, out)
+    }
+
+    /// The 3x3 convolution of `x` band by band: `each(y0, y1, wide)` gets output rows `y0..y1`, each
+    /// `w + 2` pixels wide (the last two are junk), bias added.
+    pub fn padded_bands(
+        &self,
+        x: &PaddedMap,
+        each: impl FnMut(usize, usize, &[f32]) -> Result<()>,
+    ) -> Result<()> {
+        if !self.is_same_3x3() || x.c != self.c_in {
+            return Err(MatcherError::Config(format!(
+                "padded input needs a 3x3 stride-1 padding-1 conv over {} channels",
+                x.c
+            )));
+        }
+        let rows_per_band = (BAND_OUT_FLOATS / ((x.w + 2) * self.c_out)).clamp(1, x.h.max(1));
+        self.padded_bands_of(x, rows_per_band, each)
+    }
+
+    fn padded_bands_of(
+        &self,
+        x: &PaddedMap,
+        rows_per_band: usize,
+        mut each: impl FnMut(usize, usize, &[f32]) -> Result<()>,
+    ) -> Result<()> {
+        let (h, w, c, co) = (x.h, x.w, x.c, self.c_out);
+        let wp = w + 2;
+        let rows_per_band = rows_per_band.max(1);
+        let mut wide = vec![0f32; rows_per_band * wp * co];
+        with_floats(&self.weight, |wt| {
+            self.bias_floats(|bias| {
+                for y0 in (0..h).step_by(rows_per_band) {
+                    let y1 = (y0 + rows_per_band).min(h);
+                    let m = (y1 - y0) * wp;
+                    let band = &mut wide[..m * co];
+                    fill_bias(band, bias, co);
+                    for ky in 0..3 {
+                        // Rows overlap: row r covers padded pixels r, r+1, r+2 of tap row ky.
+                        let a = MatRef::new(&x.data[(y0 + ky) * wp * c..], m, 3 * c, c, 1)?;
+                        let b = MatRef::row_major(&wt[ky * 3 * c * co..][..3 * c * co], 3 * c, co)?;
+                        matmul(MatMut::row_major(band, m, co)?, a, b, true, Threads::All)?;
+                    }
+                    each(y0, y1, band)?;
+                }
+                Ok(())
+            })
+        })
+    }
+}
+
+/// CPU path of [`PatchUpsampleNhwc`].
+impl PatchUpsampleNhwc {
+    /// `[H, W, C_in]` → `[k·H, k·W, C_out]` on feature maps.
+    pub fn apply(&self, x: &FeatureMap) -> Result<FeatureMap> {
+        if x.c != self.c_in {
+            return Err(MatcherError::Config(format!(
+                "upsampler expects {} channels, got {}",
+                self.c_in, x.c
+            )));
+        }
+        let (k, co) = (self.k, self.c_out);
+        let (h, w) = (x.h, x.w);
+        // Pixel (y, x) of the input gives the k×k block of outputs at (k·y + i, k·x + j).
+        let mut blocks = vec![0f32; h * w * k * k * co];
+        with_floats(&self.weight, |wt| {
+            let a = MatRef::row_major(&x.data, h * w, x.c)?;
+            let b = MatRef::row_major(wt, x.c, k * k * co)?;
+            matmul(
+                MatMut::row_major(&mut blocks, h * w, k * k * co)?,
+                a,
+                b,
+                false,
+                Threads::All,
+            )
+        })?;
+        let mut out = vec![0f32; h * w * k * k * co];
+        let bias = match &self.bias {
+            Some(b) => Some(b.to_vec1::<f32>()?),
+            None => None,
+        };
+        out.par_chunks_mut(k * w * co).enumerate().for_each(|(oy, row)| {
+            let (y, i) = (oy / k, oy % k);
+            for (ox, px) in row.chunks_exact_mut(co).enumerate() {
+                let (xx, j) = (ox / k, ox % k);
+                px.copy_from_slice(&blocks[((y * w + xx) * k * k + i * k + j) * co..][..co]);
+                if let Some(b) = &bias {
+                    px.iter_mut().zip(b).for_each(|(p, b)| *p += b);
+                }
+            }
+        });
+        FeatureMap::new(k * h, k * w, co, out)
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -373,6 +755,148 @@ mod tests {
             assert_eq!(got.dims(), want.dims());
             assert!(max_abs_diff(&got, &want) < 1e-5, "k={k}");
         }
+    }
+
+    fn map_of(t: &Tensor) -> FeatureMap {
+        FeatureMap::from_tensor(t).unwrap()
+    }
+
+    fn map_diff(a: &FeatureMap, b: &Tensor) -> f32 {
+        assert_eq!(&[a.h, a.w, a.c], b.dims());
+        let b = b.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        a.data
+            .iter()
+            .zip(&b)
+            .map(|(x, y)| (x - y).abs())
+            .fold(0.0, f32::max)
+    }
+
+    /// The CPU path of every convolution shape, with the input ReLU and the residual, against the
+    /// tensor path (itself tested against candle's NCHW convolution above).
+    #[test]
+    fn cpu_conv_matches_the_tensor_path() {
+        let dev = Device::Cpu;
+        let varmap = VarMap::new();
+        let vb = VarBuilder::from_varmap(&varmap, DType::F32, &dev);
+        for (i, &(k, stride, padding, bias)) in [
+            (3, 1, 1, true),
+            (3, 2, 1, true),
+            (3, 1, 1, false),
+            (1, 1, 0, true),
+        ]
+        .iter()
+        .enumerate()
+        {
+            let cfg = Conv2dConfig {
+                padding,
+                stride,
+                ..Default::default()
+            };
+            let name = format!("c{i}");
+            let conv = if bias {
+                candle_nn::conv2d(5, 7, k, cfg, vb.pp(&name)).unwrap()
+            } else {
+                candle_nn::conv2d_no_bias(5, 7, k, cfg, vb.pp(&name)).unwrap()
+            };
+            let conv = Conv2dNhwc::new(conv).unwrap();
+            let x = Tensor::randn(0f32, 1.0, (11, 13, 5), &dev).unwrap();
+            let plain = conv.forward(&x).unwrap();
+            let (ho, wo, _) = plain.dims3().unwrap();
+            let res = Tensor::randn(0f32, 1.0, (ho, wo, 7), &dev).unwrap();
+            let want = (conv.forward(&x.relu().unwrap()).unwrap() + &res).unwrap();
+            let got = conv.apply(&map_of(&x), true, Some(&map_of(&res))).unwrap();
+            assert!(map_diff(&got, &want) < 1e-5, "k={k} s={stride} p={padding}");
+            let got = conv.apply(&map_of(&x), false, None).unwrap();
+            assert!(map_diff(&got, &plain) < 1e-5, "k={k} s={stride} p={padding}");
+        }
+    }
+
+    #[test]
+    fn padded_bands_of_any_height_cover_every_row() {
+        let dev = Device::Cpu;
+        let varmap = VarMap::new();
+        let vb = VarBuilder::from_varmap(&varmap, DType::F32, &dev);
+        let cfg = Conv2dConfig {
+            padding: 1,
+            ..Default::default()
+        };
+        let conv = Conv2dNhwc::new(candle_nn::conv2d(3, 4, 3, cfg, vb.pp("c")).unwrap()).unwrap();
+        let x = Tensor::randn(0f32, 1.0, (9, 5, 3), &dev).unwrap();
+        let want = conv
+            .forward(&x)
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1::<f32>()
+            .unwrap();
+        let padded = PaddedMap::from_map(&map_of(&x), false);
+        for rows in [1, 2, 4, 9, 20] {
+            let mut got = Vec::new();
+            let mut next = 0;
+            conv.padded_bands_of(&padded, rows, |y0, y1, wide| {
+                assert_eq!(y0, next);
+                next = y1;
+                for row in wide.chunks_exact(7 * 4).take(y1 - y0) {
+                    got.extend_from_slice(&row[..5 * 4]);
+                }
+                Ok(())
+            })
+            .unwrap();
+            assert_eq!(next, 9);
+            let e = got
+                .iter()
+                .zip(&want)
+                .map(|(a, b)| (a - b).abs())
+                .fold(0.0, f32::max);
+            assert_eq!(got.len(), want.len());
+            assert!(e < 1e-5, "{rows} rows per band: {e}");
+        }
+    }
+
+    #[test]
+    fn cpu_upsampling_matches_the_tensor_path() {
+        let dev = Device::Cpu;
+        for (h, w) in [(1, 1), (4, 6), (5, 3)] {
+            let x = Tensor::randn(0f32, 1.0, (h, w, 3), &dev).unwrap();
+            let want = upsample2_align_corners(&x).unwrap();
+            assert!(map_diff(&map_of(&x).upsample2().unwrap(), &want) < 1e-5);
+            // In a zero border: the convolution of it equals the convolution of the plain map.
+            let padded = PaddedMap::upsample2(&map_of(&x)).unwrap();
+            let plain = PaddedMap::from_map(&map_of(&want), false);
+            assert_eq!(padded.data.len(), plain.data.len());
+            let e = padded
+                .data
+                .iter()
+                .zip(&plain.data)
+                .map(|(a, b)| (a - b).abs())
+                .fold(0.0, f32::max);
+            assert!(e < 1e-5, "{h}x{w}: {e}");
+        }
+        let varmap = VarMap::new();
+        let vb = VarBuilder::from_varmap(&varmap, DType::F32, &dev);
+        for k in [2, 4] {
+            let cfg = ConvTranspose2dConfig {
+                stride: k,
+                ..Default::default()
+            };
+            let ct = candle_nn::conv_transpose2d(6, 3, k, cfg, vb.pp(format!("t{k}"))).unwrap();
+            let up = PatchUpsampleNhwc::new(&ct).unwrap();
+            let x = Tensor::randn(0f32, 1.0, (5, 7, 6), &dev).unwrap();
+            assert!(map_diff(&up.apply(&map_of(&x)).unwrap(), &up.forward(&x).unwrap()) < 1e-5);
+        }
+    }
+
+    #[test]
+    fn feature_maps_check_their_shapes() {
+        assert!(FeatureMap::new(2, 3, 4, vec![0.0; 23]).is_err());
+        let mut a = FeatureMap::new(2, 3, 4, vec![1.0; 24]).unwrap();
+        let b = FeatureMap::new(3, 2, 4, vec![1.0; 24]).unwrap();
+        assert!(a.add_assign(&b).is_err());
+        assert!(a.crop(3, 3).is_err());
+        let c = a.crop(1, 2).unwrap();
+        assert_eq!((c.h, c.w, c.c, c.data.len()), (1, 2, 4, 8));
+        a.add_assign(&a.clone()).unwrap();
+        assert!(a.data.iter().all(|&v| v == 2.0));
     }
 
     #[test]

@@ -29,13 +29,26 @@ fn check(name: &str, got: &Tensor, want: &Tensor, tol: f32) -> f32 {
 
 #[test]
 fn heads_match_pair1_fwd12() {
+    check_heads_pair1(false);
+}
+
+/// The candle-ops path (what non-CPU devices run) against the same numbers.
+#[test]
+fn heads_match_pair1_fwd12_on_candle_ops() {
+    check_heads_pair1(true);
+}
+
+fn check_heads_pair1(candle_ops: bool) {
     let Some(dir) = fixtures() else { return };
     let inter = load(&dir.join("intermediates_pair1_fwd12.safetensors"));
     let outs = load(&dir.join("outputs_pair1.safetensors"));
     let bytes = std::fs::read(dir.join("model.safetensors")).unwrap();
     let cfg = HeadConfig::tiny_fixture();
     for view in [1usize, 2] {
-        let head = MastHead::from_safetensors_bytes(&cfg, bytes.clone(), view).unwrap();
+        let mut head = MastHead::from_safetensors_bytes(&cfg, bytes.clone(), view).unwrap();
+        if candle_ops {
+            head = head.with_candle_ops();
+        }
         let list = head_list(&inter, view);
         let tr: HeadTrace = head.forward_trace(&list, (3, 4), (48, 64)).unwrap();
         let pre = format!("downstream_head{view}");

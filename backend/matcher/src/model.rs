@@ -86,6 +86,11 @@ impl Mast3r {
         &self.config
     }
 
+    /// The device the weights live on (inputs must be prepared there).
+    pub fn device(&self) -> &Device {
+        self.backbone.device()
+    }
+
     /// model(img1, img2) for `[1, 3, H, W]` normalised images.
     pub fn infer(&self, img1: &Tensor, img2: &Tensor) -> Result<PairOutput, MatcherError> {
         let (v1, v2) = self.backbone.forward(img1, img2)?;
@@ -282,5 +287,48 @@ impl mnav_core::Matcher for Mast3rMatcher {
             .map(|(a, b)| (pixel(a), pixel(b)))
             .collect();
         Ok(mnav_core::PairCorrespondences { matches })
+    }
+}
+
+/// The device named on a command line: `cpu`, `cuda` or `cuda:N`. CUDA needs a build with the
+/// `cuda` cargo feature (and the CUDA toolkit to compile it); without it the error says so.
+pub fn device_by_name(name: &str) -> Result<Device, MatcherError> {
+    let ordinal = match name.trim() {
+        "cpu" => return Ok(Device::Cpu),
+        "cuda" => 0,
+        other => match other.strip_prefix("cuda:").map(str::parse::<usize>) {
+            Some(Ok(n)) => n,
+            _ => {
+                return Err(MatcherError::Config(format!(
+                    "unknown device `{name}`: expected cpu, cuda or cuda:N"
+                )));
+            }
+        },
+    };
+    if !cfg!(feature = "cuda") {
+        return Err(MatcherError::Config(format!(
+            "device `{name}`: this build has no CUDA support; rebuild with `cargo build --release \
+             --features cuda` (needs the CUDA toolkit's nvcc)"
+        )));
+    }
+    Device::new_cuda(ordinal)
+        .map_err(|e| MatcherError::Config(format!("cannot open CUDA device {ordinal}: {e}")))
+}
+
+#[cfg(test)]
+mod device_tests {
+    use super::*;
+
+    #[test]
+    fn device_names() {
+        assert!(matches!(device_by_name("cpu"), Ok(Device::Cpu)));
+        for bad in ["gpu", "cuda:", "cuda:x", ""] {
+            let e = device_by_name(bad).unwrap_err().to_string();
+            assert!(e.contains("expected cpu, cuda or cuda:N"), "{bad}: {e}");
+        }
+        if !cfg!(feature = "cuda") {
+            let e = device_by_name("cuda:1").unwrap_err().to_string();
+            assert!(e.contains("--features cuda"), "{e}");
+        }
     }
 }

@@ -4,10 +4,11 @@ use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use anyhow::{Context, Result, bail};
-use candle_core::Device;
 use clap::Args;
 use mnav_core::{ImageSize, PairMatches, Pixel, Pointmap, TeachRun};
-use mnav_matcher::{DescMap, Mast3r, MatchOptions, config_from_json, fast_reciprocal_nns, load_image};
+use mnav_matcher::{
+    DescMap, Mast3r, MatchOptions, config_from_json, device_by_name, fast_reciprocal_nns, load_image,
+};
 use serde_json::json;
 
 use crate::output::{Stages, print_json_line};
@@ -25,6 +26,9 @@ pub struct MatchArgs {
     /// Long side the images are resized to (the released model works at 512).
     #[arg(long, default_value_t = 512)]
     size: u32,
+    /// Where the network runs: cpu, or cuda / cuda:N in a build with the `cuda` feature.
+    #[arg(long, default_value = "cpu")]
+    device: String,
     /// Seed spacing of the reciprocal nearest-neighbour search.
     #[arg(long, default_value_t = 8)]
     subsample: usize,
@@ -46,7 +50,7 @@ pub struct MatchArgs {
 
 pub fn run(args: MatchArgs) -> Result<()> {
     let mut stages = Stages::default();
-    let device = Device::Cpu;
+    let device = device_by_name(&args.device)?;
     let clock = Instant::now();
     let config = match &args.config {
         Some(path) => {

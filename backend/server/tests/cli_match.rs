@@ -136,3 +136,28 @@ fn a_missing_checkpoint_says_where_the_official_one_is() {
         "{err}"
     );
 }
+
+#[test]
+fn a_cuda_device_without_the_cuda_build_says_how_to_get_one() {
+    if cfg!(feature = "cuda") {
+        return;
+    }
+    let Some(dir) = fixtures() else { return };
+    let tmp = tempfile::tempdir().unwrap();
+    let img = dir.join("images_model_size/pair1_view1.png");
+    let result = Command::new(env!("CARGO_BIN_EXE_mast3r-nav"))
+        .arg("match")
+        .arg("--weights")
+        .arg(dir.join("model.safetensors"))
+        .args(["--device", "cuda"])
+        .arg(&img)
+        .arg(&img)
+        .arg("--out")
+        .arg(tmp.path().join("x"))
+        .output()
+        .unwrap();
+    assert!(!result.status.success());
+    let err = String::from_utf8_lossy(&result.stderr);
+    assert!(err.contains("--features cuda"), "{err}");
+    assert!(!tmp.path().join("x").exists(), "nothing written on a bad device");
+}

@@ -6,9 +6,10 @@
 use std::path::PathBuf;
 
 use anyhow::{Context, Result};
-use candle_core::Device;
 use mnav_core::{ImageGeometry, Matcher, PairCorrespondences};
-use mnav_matcher::{Mast3r, Mast3rMatcher, MatchOptions, PreparedImage, config_from_json, prepare_rgb};
+use mnav_matcher::{
+    Mast3r, Mast3rMatcher, MatchOptions, PreparedImage, config_from_json, device_by_name, prepare_rgb,
+};
 
 /// Where the weights are and how images are prepared.
 #[derive(Debug, Clone)]
@@ -18,6 +19,8 @@ pub struct Mast3rSettings {
     pub config: Option<PathBuf>,
     /// Long side of the model input.
     pub size: u32,
+    /// `cpu`, `cuda` or `cuda:N` ([`mnav_matcher::device_by_name`]).
+    pub device: String,
 }
 
 /// The loaded model.
@@ -37,7 +40,8 @@ impl Mast3rService {
             }
             None => None,
         };
-        let model = Mast3r::load(&settings.weights, config.as_ref(), &Device::Cpu)
+        let device = device_by_name(&settings.device)?;
+        let model = Mast3r::load(&settings.weights, config.as_ref(), &device)
             .with_context(|| format!("loading MASt3R from {}", settings.weights.display()))?;
         Ok(Self {
             matcher: Mast3rMatcher {
@@ -50,7 +54,8 @@ impl Mast3rService {
 
     /// An RGB image resized and cropped to the model's input.
     pub fn prepare(&self, rgb: &[u8], width: u32, height: u32) -> Result<PreparedImage> {
-        prepare_rgb(rgb, width, height, self.size, &Device::Cpu).context("preparing an image for MASt3R")
+        prepare_rgb(rgb, width, height, self.size, self.matcher.model.device())
+            .context("preparing an image for MASt3R")
     }
 
     pub fn geometry(&self, image: &PreparedImage) -> Result<ImageGeometry> {

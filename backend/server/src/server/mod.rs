@@ -69,6 +69,9 @@ pub struct ServeArgs {
     /// Long side of MASt3R's input images.
     #[arg(long, default_value_t = 512)]
     pub mast3r_size: u32,
+    /// Where MASt3R runs: cpu, or cuda / cuda:N in a build with the `cuda` feature.
+    #[arg(long, default_value = "cpu")]
+    pub mast3r_device: String,
     #[command(flatten)]
     pub zenoh: ZenohArgs,
 }
@@ -245,6 +248,7 @@ impl App {
                 weights: weights.clone(),
                 config: args.mast3r_config.clone(),
                 size: args.mast3r_size,
+                device: args.mast3r_device.clone(),
             })?)),
             None => None,
         };

@@ -209,11 +209,20 @@ pub struct ViewFeatures<'a> {
     pub desc_conf: &'a [f32],
 }
 
-/// Register tile: queries per tile and targets per chunk (one AVX-512 register of targets; the
-/// result does not depend on either: each dot product is summed over `k` in order, and ties go
-/// to the smallest index).
-const QT: usize = 4;
+/// Register tile: queries per tile and targets per chunk (one AVX-512 register of targets). 16
+/// queries give 16 independent fused multiply-add chains, enough to hide their latency on both FMA
+/// ports (4: 0.60 s, 8: 0.39 s, 12: 0.34 s, 16: 0.31 s, 24: 0.35 s per 512x384 pair, 2026-12-13).
+/// The result does not depend on either: each dot product is summed over `k` in order, and ties
+/// go to the smallest index.
+const QT: usize = 16;
 const LANES: usize = 16;
+
+/// `a·b + c`, fused where the instruction set has it: one rounding instead of two, and one
+/// instruction in the search's dependency chains.
+#[inline(always)]
+fn madd<S: pulp::Simd>(a: f32, b: f32, c: f32) -> f32 {
+    if S::IS_SCALAR { a * b + c } else { a.mul_add(b, c) }
+}
 
 /// One block of queries, as a `pulp` kernel (generic over the instruction set, so that the plain
 /// loops of the search vectorise with AVX-512 / AVX2; the crate is built for baseline x86-64).
@@ -226,8 +235,8 @@ struct SearchBlock<'s, 'a> {
 impl pulp::WithSimd for SearchBlock<'_, '_> {
     type Output = ();
     #[inline(always)]
-    fn with_simd<S: pulp::Simd>(self, _simd: S) {
-        self.index.search_block_body(self.queries, self.out)
+    fn with_simd<S: pulp::Simd>(self, simd: S) {
+        self.index.search_block_body(simd, self.queries, self.out)
     }
 }
 
@@ -346,32 +355,36 @@ impl<'a> NnIndex<'a> {
     }
 
     #[inline(always)]
-    fn search_block_body(&self, queries: &[f32], out: &mut [usize]) {
+    fn search_block_body<S: pulp::Simd>(&self, simd: S, queries: &[f32], out: &mut [usize]) {
         let d = self.map.dim;
+        // Vectors per chunk of LANES targets (1 with AVX-512, 2 with AVX2, LANES without SIMD).
+        let per = LANES / S::F32_LANES.clamp(1, LANES);
         for (qt, ot) in queries.chunks(QT * d).zip(out.chunks_mut(QT)) {
             let n = ot.len();
             let mut q = vec![0f32; QT * d];
             q[..n * d].copy_from_slice(&qt[..n * d]);
             // Queries transposed to [k][query], so each step broadcasts from one small array.
             let qk: Vec<[f32; QT]> = (0..d).map(|k| std::array::from_fn(|i| q[i * d + k])).collect();
-            let (chunks, _) = self.packed.as_chunks::<LANES>();
             let mut best_v = [[f32::NEG_INFINITY; LANES]; QT];
             let mut best_c = [[0u32; LANES]; QT];
-            for (c, t) in chunks.chunks_exact(d).enumerate() {
-                let mut acc = [[0f32; LANES]; QT];
-                for (tv, qv) in t.iter().zip(&qk) {
-                    for i in 0..QT {
-                        for l in 0..LANES {
-                            acc[i][l] += qv[i] * tv[l];
+            for (c, t) in self.packed.chunks_exact(d * LANES).enumerate() {
+                let c = simd.splat_u32s(c as u32);
+                for v in 0..per {
+                    // QT independent chains of fused multiply-adds over the descriptor dimension.
+                    let mut acc = [simd.splat_f32s(0.0); QT];
+                    for (k, qv) in qk.iter().enumerate() {
+                        let (tv, _) = S::as_simd_f32s(&t[k * LANES..][..LANES]);
+                        let tv = tv[v];
+                        for i in 0..QT {
+                            acc[i] = simd.mul_add_e_f32s(simd.splat_f32s(qv[i]), tv, acc[i]);
                         }
                     }
-                }
-                let c = c as u32;
-                for i in 0..QT {
-                    for l in 0..LANES {
-                        let better = acc[i][l] > best_v[i][l];
-                        best_v[i][l] = if better { acc[i][l] } else { best_v[i][l] };
-                        best_c[i][l] = if better { c } else { best_c[i][l] };
+                    for i in 0..QT {
+                        let bv = &mut S::as_mut_simd_f32s(&mut best_v[i]).0[v];
+                        let bc = &mut S::as_mut_simd_u32s(&mut best_c[i]).0[v];
+                        let better = simd.greater_than_f32s(acc[i], *bv);
+                        *bv = simd.select_f32s(better, acc[i], *bv);
+                        *bc = simd.select_u32s(better, c, *bc);
                     }
                 }
             }
@@ -396,7 +409,7 @@ impl<'a> NnIndex<'a> {
                     let tv = &self.map.data[j * d..(j + 1) * d];
                     let mut s = 0f32;
                     for k in 0..d {
-                        s += qi[k] * tv[k];
+                        s = madd::<S>(qi[k], tv[k], s);
                     }
                     if s > bv || bi == usize::MAX {
                         bv = s;
@@ -576,4 +589,89 @@ pub fn sparse_ga_correspondences(
         out.conf.retain(|_| k.next().copied().unwrap_or(false));
     }
     Ok(out)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn random_unit(n: usize, d: usize, mut seed: u64) -> Vec<f32> {
+        let mut next = move || {
+            seed ^= seed << 13;
+            seed ^= seed >> 7;
+            seed ^= seed << 17;
+            (seed >> 40) as f32 / (1u64 << 24) as f32 - 0.5
+        };
+        let mut out: Vec<f32> = (0..n * d).map(|_| next()).collect();
+        for v in out.chunks_exact_mut(d) {
+            let norm = v.iter().map(|x| x * x).sum::<f32>().sqrt();
+            v.iter_mut().for_each(|x| *x /= norm);
+        }
+        out
+    }
+
+    /// The register-tiled search on every instruction set this CPU has (and the scalar fallback)
+    /// against an f64 brute-force argmax: same answer unless the best two are within rounding.
+    #[test]
+    fn search_kernel_finds_the_brute_force_argmax_on_every_instruction_set() {
+        let d = 24;
+        // Targets: full chunks plus a tail; queries: full tiles plus a partial one.
+        let n = LANES * 37 + 5;
+        let targets = random_unit(n, d, 0x1234_5678);
+        let queries = random_unit(QT * 3 + 5, d, 0x9abc_def0);
+        let map = DescMap::new(1, n, d, &targets).unwrap();
+        let index = NnIndex::new(map, 1, NnBackend::Loop).unwrap();
+        let dots = |q: &[f32]| -> Vec<f64> {
+            targets
+                .chunks_exact(d)
+                .map(|t| t.iter().zip(q).map(|(a, b)| f64::from(*a) * f64::from(*b)).sum())
+                .collect()
+        };
+        let check = |isa: &str, got: &[usize]| {
+            for (qi, q) in queries.chunks_exact(d).enumerate() {
+                let s = dots(q);
+                let best = (0..n).fold(0, |b, j| if s[j] > s[b] { j } else { b });
+                assert!(
+                    got[qi] == best || (s[best] - s[got[qi]]).abs() < 1e-6,
+                    "{isa}: query {qi} got {} ({}) instead of {best} ({})",
+                    got[qi],
+                    s[got[qi]],
+                    s[best]
+                );
+            }
+        };
+        let nq = queries.len() / d;
+        let mut out = vec![usize::MAX; nq];
+        index.search_block_body(pulp::Scalar::new(), &queries, &mut out);
+        check("scalar", &out);
+        #[cfg(target_arch = "x86_64")]
+        {
+            if let Some(simd) = pulp::x86::V3::try_new() {
+                let mut out = vec![usize::MAX; nq];
+                let block = SearchBlock {
+                    index: &index,
+                    queries: &queries,
+                    out: &mut out,
+                };
+                simd.vectorize(|| pulp::WithSimd::with_simd(block, simd));
+                check("avx2", &out);
+            }
+            if let Some(simd) = pulp::x86::V4::try_new() {
+                let mut out = vec![usize::MAX; nq];
+                let block = SearchBlock {
+                    index: &index,
+                    queries: &queries,
+                    out: &mut out,
+                };
+                simd.vectorize(|| pulp::WithSimd::with_simd(block, simd));
+                check("avx512", &out);
+            }
+        }
+        // The dispatching entry point and the threaded search agree with the kernel.
+        assert_eq!(index.search(&queries), {
+            let mut o = vec![0; nq];
+            index.search_block(&queries, &mut o);
+            o
+        });
+    }
 }

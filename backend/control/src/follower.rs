@@ -1,6 +1,13 @@
-//! Waypoints → velocity, as the published evaluation drives the simulated robot: aim at one waypoint
-//! of the rollout, turn toward it (clipped) and move forward in proportion to how far ahead it is
+//! Waypoints → velocity, as the published evaluation drives the simulated robot: turn toward one
+//! waypoint of the rollout (clipped) and move forward in proportion to how far ahead one waypoint is
 //! (clipped), optionally smoothed by a moving average over the last few commands.
+//!
+//! The published MASt3R-Nav rule takes both from waypoint 5 (1.2 m ahead). Aiming that far cuts
+//! corners: driven by the ground-truth rollouts themselves (`eval --methods labels`), it pushes the
+//! robot head-on into wall ends and door jambs, where it stays (2026-12-13, 5 held-out houses, no
+//! noise: success 40 % Imitate, 67 % Shortcut, 60 % Reverse). Turning toward waypoint 2 (0.6 m)
+//! while keeping waypoint 5's speed reaches the goal in every episode (8 houses, all four tasks), so
+//! that is the default here; [`FollowerConfig::published`] keeps the published rule.
 //!
 //! Units: waypoints in the network's units ([`WAYPOINT_SPACING`] metres, x forward, y left); the
 //! command in metres and radians per control step, ROS sign conventions (positive angular = left).
@@ -11,12 +18,17 @@ use serde::{Deserialize, Serialize};
 
 use crate::network::{WAYPOINT_SPACING, WAYPOINTS};
 
-/// Follower settings. Defaults: the published MASt3R-Nav evaluation (waypoint 5, no smoothing,
-/// 0.05 m and 0.1 rad per step).
+/// Follower settings. Defaults: steer toward waypoint 2, speed from waypoint 5, no smoothing, 0.05 m
+/// and 0.1 rad per step (see the module notes; [`FollowerConfig::published`] is the published rule).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct FollowerConfig {
-    /// Which waypoint to aim at (0-based; the published ObjectReact uses the last, 9).
+    /// Which waypoint to turn toward (0-based; the published MASt3R-Nav uses 5, ObjectReact the
+    /// last, 9).
     pub waypoint_index: usize,
+    /// Which waypoint's forward distance sets the speed (the published rules use the same as
+    /// `waypoint_index`).
+    #[serde(default = "default_speed_waypoint")]
+    pub speed_waypoint_index: usize,
     /// Largest forward motion per step (metres).
     pub max_linear: f32,
     /// Largest turn per step (radians).
@@ -27,10 +39,25 @@ pub struct FollowerConfig {
     pub smoothing: usize,
 }
 
+fn default_speed_waypoint() -> usize {
+    5
+}
+
+impl FollowerConfig {
+    /// The published MASt3R-Nav evaluation: waypoint 5 for both the turn and the speed.
+    pub fn published() -> Self {
+        Self {
+            waypoint_index: 5,
+            ..Self::default()
+        }
+    }
+}
+
 impl Default for FollowerConfig {
     fn default() -> Self {
         Self {
-            waypoint_index: 5,
+            waypoint_index: 2,
+            speed_waypoint_index: default_speed_waypoint(),
             max_linear: 0.05,
             max_angular: 0.1,
             // The published `v = min(x / 100, 0.05)` with x in 0.2 m units.
@@ -66,22 +93,25 @@ impl WaypointFollower {
 
     /// The command for one rollout of `[x, y, cos, sin]` waypoints (network units).
     pub fn command(&mut self, waypoints: &[[f32; 4]]) -> (f32, f32) {
-        let index = self
-            .config
-            .waypoint_index
-            .min(WAYPOINTS - 1)
-            .min(waypoints.len().saturating_sub(1));
-        let Some(&[x, y, _, _]) = waypoints.get(index) else {
+        let clamp_index = |i: usize| i.min(WAYPOINTS - 1).min(waypoints.len().saturating_sub(1));
+        let (Some(&[x, y, _, _]), Some(&[ahead, ..])) = (
+            waypoints.get(clamp_index(self.config.waypoint_index)),
+            waypoints.get(clamp_index(self.config.speed_waypoint_index)),
+        ) else {
             return (0.0, 0.0);
         };
-        let (x, y) = (x * WAYPOINT_SPACING, y * WAYPOINT_SPACING);
+        let (x, y, ahead) = (
+            x * WAYPOINT_SPACING,
+            y * WAYPOINT_SPACING,
+            ahead * WAYPOINT_SPACING,
+        );
         let angular = if x == 0.0 && y == 0.0 {
             0.0
         } else {
             y.atan2(x)
                 .clamp(-self.config.max_angular, self.config.max_angular)
         };
-        let linear = (x * self.config.linear_gain).clamp(0.0, self.config.max_linear);
+        let linear = (ahead * self.config.linear_gain).clamp(0.0, self.config.max_linear);
         let window = self.config.smoothing.max(1);
         self.history.push_back((linear, angular));
         while self.history.len() > window {
@@ -108,7 +138,7 @@ mod tests {
 
     #[test]
     fn published_rule() {
-        let mut f = WaypointFollower::new(FollowerConfig::default());
+        let mut f = WaypointFollower::new(FollowerConfig::published());
         // Waypoint 5 of a straight rollout 1 unit apart: 6 units = 1.2 m ahead → min(6/100, 0.05).
         assert_eq!(f.command(&straight(1.0, 0.0)), (0.05, 0.0));
         // Slow: 0.2 units apart → x = 1.2 → 0.012 m per step.
@@ -118,6 +148,23 @@ mod tests {
         assert_eq!(f.command(&straight(0.0, 1.0)), (0.0, 0.1));
         assert_eq!(f.command(&straight(-1.0, -0.1)), (0.0, -0.1));
         assert_eq!(f.command(&[]), (0.0, 0.0));
+    }
+
+    #[test]
+    fn default_turns_toward_waypoint_2_at_waypoint_5s_speed() {
+        let mut f = WaypointFollower::new(FollowerConfig::default());
+        // A rollout that first swings right, then comes back ahead (round a wall's end): the turn
+        // follows waypoint 2 (right), the speed waypoint 5 (1.2 m ahead → the 0.05 m cap).
+        let mut rollout = straight(1.0, 0.0);
+        for (i, w) in rollout.iter_mut().enumerate().take(4) {
+            w[1] = -(i as f32 + 1.0);
+        }
+        let (v, w) = f.command(&rollout);
+        assert_eq!(v, 0.05);
+        assert!((w + 0.1).abs() < 1e-6, "turns right, clipped: {w}");
+        // Short rollouts clamp both indices to the last waypoint.
+        let (v, w) = f.command(&straight(1.0, 0.0)[..2]);
+        assert!((v - 0.02).abs() < 1e-6 && w == 0.0, "{v} {w}");
     }
 
     #[test]

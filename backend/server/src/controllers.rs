@@ -12,7 +12,8 @@ use mnav_control::{
 };
 use mnav_core::WayPixelCostmap;
 use mnav_sim::episode::{Controller, Observation};
-use mnav_sim::navigation::{NavigationMap, object_costs};
+use mnav_sim::geodesic::{DistanceField, GeodesicMap};
+use mnav_sim::navigation::{NavigationMap, object_costs, waypoint_labels};
 use mnav_sim::render::{Frame, Renderer};
 use mnav_sim::scene::Scene;
 
@@ -140,6 +141,43 @@ impl Controller for LearntController<'_> {
                 );
                 (0.0, SEARCH_TURN)
             }
+        }
+    }
+}
+
+/// The labels themselves: the ground-truth waypoints a learnt controller is trained on (the geodesic
+/// shortest path from the true pose) through the same follower. Privileged, not a method a robot
+/// can run: the ceiling of what imitating the labels can reach.
+pub struct LabelController<'a> {
+    field: Option<DistanceField<'a>>,
+    follower: WaypointFollower,
+}
+
+impl<'a> LabelController<'a> {
+    pub fn new(geodesics: &'a GeodesicMap, goal: [f32; 2]) -> Self {
+        Self {
+            field: geodesics.distance_field(goal),
+            follower: WaypointFollower::new(FollowerConfig::default()),
+        }
+    }
+}
+
+impl Controller for LabelController<'_> {
+    fn name(&self) -> &str {
+        "labels"
+    }
+
+    fn act(&mut self, observation: &Observation) -> (f32, f32) {
+        let labels = self
+            .field
+            .as_ref()
+            .and_then(|f| waypoint_labels(f, &observation.pose));
+        match labels {
+            Some((waypoints, _)) => {
+                let c = self.follower.command(&waypoints[..]);
+                c
+            }
+            None => (0.0, SEARCH_TURN),
         }
     }
 }

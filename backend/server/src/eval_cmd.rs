@@ -16,12 +16,12 @@ use mnav_sim::oracle::{NoiseModel, NoisePreset};
 use mnav_sim::teach::TeachConfig;
 use serde_json::{Value, json};
 
-use crate::controllers::{AnalyticController, ImageRelativeController, LearntController};
+use crate::controllers::{AnalyticController, ImageRelativeController, LabelController, LearntController};
 use crate::output::print_json_line;
 use crate::train_cmd::{FIRST_EVALUATION_SEED, network_config};
 
 /// Methods in the table's order.
-const METHODS: [&str; 4] = ["pixelreact", "wayobject", "analytic", "image-relative"];
+const METHODS: [&str; 5] = ["pixelreact", "wayobject", "analytic", "image-relative", "labels"];
 
 #[derive(Debug, Args)]
 pub struct EvalArgs {
@@ -180,6 +180,7 @@ pub fn eval(args: EvalArgs) -> Result<()> {
                         CostInput::WayObject,
                     )?),
                     "analytic" => Box::new(AnalyticController::new(&scene, &nav)),
+                    "labels" => Box::new(LabelController::new(&geodesics, setup.goal)),
                     _ => Box::new(ImageRelativeController::new(&scene, &nav)),
                 };
                 let (summary, _) = run_episode(&scene, &geodesics, &robot, &setup, controller.as_mut());

@@ -166,7 +166,8 @@ pub struct SimEpisodeArgs {
     /// imitate, alt-goal, shortcut or reverse.
     #[arg(long)]
     task: mnav_sim::episode::Task,
-    /// Who drives: expert (follows the geodesic shortest path), pixelreact or wayobject (learnt, need
+    /// Who drives: expert (follows the geodesic shortest path), labels (the learnt controllers'
+    /// ground-truth waypoints through their follower), pixelreact or wayobject (learnt, need
     /// --weights), analytic (steers toward the lowest costs) or image-relative (drives toward the next
     /// teach image).
     #[arg(long, default_value = "expert")]
@@ -213,7 +214,7 @@ pub fn episode(args: SimEpisodeArgs) -> Result<()> {
     let planner = mnav_sim::route::route_planner(&scene, &robot);
     let setup = setup_episode(&scene, &geodesics, &config, args.task, args.seed)?;
     let nav = match args.controller.as_str() {
-        "expert" => None,
+        "expert" | "labels" => None,
         _ => Some(
             mnav_sim::navigation::NavigationMap::build(&scene, &setup, &config)
                 .with_context(|| format!("{}: building the episode's map", scene.name))?,
@@ -224,6 +225,7 @@ pub fn episode(args: SimEpisodeArgs) -> Result<()> {
             ExpertController::new(&planner, &geodesics, setup.goal, robot)
                 .with_context(|| format!("{}: the goal cannot be reached", scene.name))?,
         ),
+        ("labels", _) => Box::new(crate::controllers::LabelController::new(&geodesics, setup.goal)),
         ("analytic", Some(nav)) => Box::new(crate::controllers::AnalyticController::new(&scene, nav)),
         ("image-relative", Some(nav)) => {
             Box::new(crate::controllers::ImageRelativeController::new(&scene, nav))
@@ -241,7 +243,7 @@ pub fn episode(args: SimEpisodeArgs) -> Result<()> {
             )?)
         }
         (other, _) => anyhow::bail!(
-            "unknown controller {other:?} (expected expert, pixelreact, wayobject, analytic or image-relative)"
+            "unknown controller {other:?} (expected expert, labels, pixelreact, wayobject, analytic or image-relative)"
         ),
     };
     let (summary, driven) = run_episode(&scene, &geodesics, &robot, &setup, controller.as_mut());

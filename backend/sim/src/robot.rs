@@ -3,7 +3,9 @@
 //! Angular commands follow ROS (REP 103): positive turns left, counter-clockwise seen from above.
 //! In this crate's floor frame yaw grows clockwise seen from above (see [`Pose2`]), so a left turn
 //! lowers the yaw. Each step turns first, then drives; the drive is split into short sub-steps and
-//! a blocked sub-step slides along whichever axis is free, as Habitat's navmesh `try_step` does.
+//! a blocked sub-step slides along the obstacle, as Habitat's navmesh `try_step` does: it moves to
+//! the free point nearest its target among the projections of the target onto directions turned up
+//! to 80° from the heading (a wall's face, its end or a corner alike).
 //! A step that moves less than commanded counts as a collision.
 
 use crate::render::Pose2;
@@ -32,6 +34,30 @@ impl Default for RobotSpec {
         }
     }
 }
+
+/// Sliding directions `(cos θ, sin θ)` for θ = 0, ±10°, …, ±80°, nearest the target first.
+const SLIDE_DIRECTIONS: [(f32, f32); 17] = {
+    let mut out = [(1.0f32, 0.0f32); 17];
+    // cos / sin of 10°..80° (const fn trigonometry is not available).
+    const COS: [f32; 8] = [
+        0.984_807_8,
+        0.939_692_6,
+        0.866_025_4,
+        0.766_044_4,
+        0.642_787_6,
+        0.5,
+        0.342_020_1,
+        0.173_648_2,
+    ];
+    let mut k = 0;
+    while k < 8 {
+        let (c, s) = (COS[k], COS[7 - k]);
+        out[1 + 2 * k] = (c, s);
+        out[2 + 2 * k] = (c, -s);
+        k += 1;
+    }
+    out
+};
 
 /// What one step did.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -67,12 +93,12 @@ impl RobotSpec {
         let delta = [f[0] * linear / pieces as f32, f[1] * linear / pieces as f32];
         let mut p = start;
         for _ in 0..pieces {
-            let candidates = [
-                [p[0] + delta[0], p[1] + delta[1]],
-                [p[0] + delta[0], p[1]],
-                [p[0], p[1] + delta[1]],
-            ];
-            match candidates.into_iter().find(|c| self.fits(scene, *c)) {
+            let slide = SLIDE_DIRECTIONS.iter().map(|&(cos, sin)| {
+                // The target projected onto the direction turned by the angle: length |δ|·cos.
+                let d = [cos * delta[0] - sin * delta[1], sin * delta[0] + cos * delta[1]];
+                [p[0] + cos * d[0], p[1] + cos * d[1]]
+            });
+            match slide.into_iter().find(|c| self.fits(scene, *c)) {
                 Some(c) => p = c,
                 None => break,
             }

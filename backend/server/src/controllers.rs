@@ -173,10 +173,7 @@ impl Controller for LabelController<'_> {
             .as_ref()
             .and_then(|f| waypoint_labels(f, &observation.pose));
         match labels {
-            Some((waypoints, _)) => {
-                let c = self.follower.command(&waypoints[..]);
-                c
-            }
+            Some((waypoints, _)) => self.follower.command(&waypoints[..]),
             None => (0.0, SEARCH_TURN),
         }
     }

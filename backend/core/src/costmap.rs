@@ -136,6 +136,11 @@ impl CostSources {
     fn point(&self, i: usize) -> Point3 {
         [self.x[i], self.y[i], self.z[i]]
     }
+
+    /// Source `i`: its point and cost (for other backends, e.g. GPU kernels).
+    pub fn source(&self, i: usize) -> (Point3, f32) {
+        (self.point(i), self.c[i])
+    }
 }
 
 /// Query pixels chosen by the caller, visited twice (count per tile, then place) rather than

@@ -60,8 +60,8 @@ pub use weights::{
 // Re-exports of the heads and matching (edited by the heads work only):
 pub use head::{HeadConfig, HeadError, HeadOutput, MastHead};
 pub use matching::{
-    DescMap, MatchError, MatchOptions, Matches, NnBackend, SymmetricMatches, ViewFeatures,
-    fast_reciprocal_nns, sparse_ga_correspondences,
+    DescMap, DescriptorSearch, MatchError, MatchOptions, Matches, NnBackend, PreparedSearch,
+    SymmetricMatches, ViewFeatures, fast_reciprocal_nns, fast_reciprocal_nns_with, sparse_ga_correspondences,
 };
 
 // Re-exports of the preprocessing (edited by the preprocessing work only):

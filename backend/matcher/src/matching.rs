@@ -41,6 +41,24 @@ pub enum MatchError {
     /// Invalid option.
     #[error("invalid option: {0}")]
     BadOption(String),
+    /// Another search implementation ([`DescriptorSearch`]) failed.
+    #[error("descriptor search: {0}")]
+    Search(String),
+}
+
+/// Another implementation of the nearest-neighbour look-ups (a GPU, say), used by
+/// [`fast_reciprocal_nns_with`]: it must give the same answers as the built-in search (largest dot
+/// product, summed over the dimensions in order with fused multiply-adds; the smallest index on
+/// ties).
+pub trait DescriptorSearch: Sync {
+    /// Readies one map's descriptors for many look-ups.
+    fn prepare<'a>(&'a self, targets: &DescMap<'a>) -> Result<Box<dyn PreparedSearch + 'a>>;
+}
+
+/// Look-ups into one prepared map ([`DescriptorSearch::prepare`]).
+pub trait PreparedSearch: Sync {
+    /// For each query (`dim` floats each, concatenated), the index of its nearest target.
+    fn nearest(&self, queries: &[f32]) -> Result<Vec<usize>>;
 }
 
 /// Result alias of this module.
@@ -251,6 +269,8 @@ struct NnIndex<'a> {
     backend: NnBackend,
     /// `[N, dim]` targets for the gemm backend.
     targets: Option<Tensor>,
+    /// Another implementation doing the look-ups instead.
+    external: Option<Box<dyn PreparedSearch + 'a>>,
 }
 
 /// Targets per gemm block and queries per gemm block (a block's similarities stay in cache).
@@ -258,6 +278,20 @@ const GEMM_TB: usize = 4096;
 const GEMM_QB: usize = 128;
 
 impl<'a> NnIndex<'a> {
+    /// Look-ups by another implementation (nothing packed here).
+    fn external(map: DescMap<'a>, threads: usize, search: &'a dyn DescriptorSearch) -> Result<Self> {
+        Ok(Self {
+            map,
+            packed: Vec::new(),
+            full_chunks: 0,
+            cache: HashMap::new(),
+            threads,
+            backend: NnBackend::Loop,
+            targets: None,
+            external: Some(search.prepare(&map)?),
+        })
+    }
+
     fn new(map: DescMap<'a>, threads: usize, backend: NnBackend) -> Result<Self> {
         let d = map.dim;
         if backend == NnBackend::Gemm {
@@ -270,6 +304,7 @@ impl<'a> NnIndex<'a> {
                 threads,
                 backend,
                 targets: Some(targets),
+                external: None,
             });
         }
         let full_chunks = map.len() / LANES;
@@ -290,6 +325,7 @@ impl<'a> NnIndex<'a> {
             threads,
             backend,
             targets: None,
+            external: None,
         })
     }
 
@@ -436,10 +472,19 @@ impl<'a> NnIndex<'a> {
             for &p in &todo {
                 qs.extend_from_slice(&other.data[p * d..(p + 1) * d]);
             }
-            let nn = match (&self.backend, &self.targets) {
-                (NnBackend::Gemm, Some(t)) => self.search_gemm(t, &qs)?,
+            let nn = match (&self.external, &self.backend, &self.targets) {
+                (Some(external), _, _) => external.nearest(&qs)?,
+                (None, NnBackend::Gemm, Some(t)) => self.search_gemm(t, &qs)?,
                 _ => self.search(&qs),
             };
+            if nn.len() != todo.len() || nn.iter().any(|&i| i >= self.map.len()) {
+                return Err(MatchError::Search(format!(
+                    "{} answers for {} queries, or an index beyond the {} targets",
+                    nn.len(),
+                    todo.len(),
+                    self.map.len()
+                )));
+            }
             self.cache.extend(todo.iter().copied().zip(nn));
         }
         Ok(pixels
@@ -458,7 +503,12 @@ fn thread_count(opts: &MatchOptions) -> usize {
 }
 
 /// Converged reciprocal pairs `(idx1, idx2)`, deduplicated and sorted.
-fn reciprocal_pairs(d1: &DescMap<'_>, d2: &DescMap<'_>, opts: &MatchOptions) -> Result<Vec<(usize, usize)>> {
+fn reciprocal_pairs(
+    d1: &DescMap<'_>,
+    d2: &DescMap<'_>,
+    opts: &MatchOptions,
+    external: Option<&dyn DescriptorSearch>,
+) -> Result<Vec<(usize, usize)>> {
     d1.check()?;
     d2.check()?;
     if d1.dim != d2.dim {
@@ -478,8 +528,16 @@ fn reciprocal_pairs(d1: &DescMap<'_>, d2: &DescMap<'_>, opts: &MatchOptions) -> 
         return Ok(Vec::new());
     }
     let threads = thread_count(opts);
-    let mut tree1 = NnIndex::new(*d1, threads, opts.backend)?;
-    let mut tree2 = NnIndex::new(*d2, threads, opts.backend)?;
+    let (mut tree1, mut tree2) = match external {
+        Some(search) => (
+            NnIndex::external(*d1, threads, search)?,
+            NnIndex::external(*d2, threads, search)?,
+        ),
+        None => (
+            NnIndex::new(*d1, threads, opts.backend)?,
+            NnIndex::new(*d2, threads, opts.backend)?,
+        ),
+    };
     let n = xy1.len();
     let mut xy2 = vec![usize::MAX; n];
     let mut old1 = xy1.clone();
@@ -520,7 +578,26 @@ fn reciprocal_pairs(d1: &DescMap<'_>, d2: &DescMap<'_>, opts: &MatchOptions) -> 
 ///
 /// `opts.border` applies the border filter; `opts.min_conf` is ignored (no confidences here).
 pub fn fast_reciprocal_nns(desc1: &DescMap<'_>, desc2: &DescMap<'_>, opts: &MatchOptions) -> Result<Matches> {
-    let pairs = reciprocal_pairs(desc1, desc2, opts)?;
+    fast_reciprocal_nns_on(desc1, desc2, opts, None)
+}
+
+/// [`fast_reciprocal_nns`] with the look-ups done by `search` (e.g. on a GPU).
+pub fn fast_reciprocal_nns_with(
+    desc1: &DescMap<'_>,
+    desc2: &DescMap<'_>,
+    opts: &MatchOptions,
+    search: &dyn DescriptorSearch,
+) -> Result<Matches> {
+    fast_reciprocal_nns_on(desc1, desc2, opts, Some(search))
+}
+
+fn fast_reciprocal_nns_on(
+    desc1: &DescMap<'_>,
+    desc2: &DescMap<'_>,
+    opts: &MatchOptions,
+    search: Option<&dyn DescriptorSearch>,
+) -> Result<Matches> {
+    let pairs = reciprocal_pairs(desc1, desc2, opts, search)?;
     let mut m = Matches::from_pairs(&pairs, desc1.width, desc2.width);
     if let Some(b) = opts.border {
         let keep = m.border_mask(b, (desc1.height, desc1.width), (desc2.height, desc2.width));
@@ -565,8 +642,8 @@ pub fn sparse_ga_correspondences(
     // (idx1, idx2, conf) in concatenation order.
     let mut all: Vec<(usize, usize, f32)> = Vec::new();
     for (a, b) in [(v11, v21), (v12, v22)] {
-        let ab = reciprocal_pairs(&a.desc, &b.desc, opts)?;
-        let ba = reciprocal_pairs(&b.desc, &a.desc, opts)?;
+        let ab = reciprocal_pairs(&a.desc, &b.desc, opts, None)?;
+        let ba = reciprocal_pairs(&b.desc, &a.desc, opts, None)?;
         let conf = |i1: usize, i2: usize| (a.desc_conf[i1] * b.desc_conf[i2]).sqrt();
         all.extend(ab.iter().map(|&(i1, i2)| (i1, i2, conf(i1, i2))));
         all.extend(ba.iter().map(|&(i2, i1)| (i1, i2, conf(i1, i2))));

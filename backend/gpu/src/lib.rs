@@ -1,0 +1,608 @@
+//! The per-frame arithmetic of MASt3R-Nav as WGSL compute shaders on `wgpu`, with the CPU code of the
+//! other crates as the reference and the fallback.
+//!
+//! - [`GpuCompute`]: one device and its pipelines. [`GpuCompute::new`] takes an [`AdapterChoice`]:
+//!   `Auto` accepts only a real GPU (a software rasteriser such as lavapipe is slower than our CPU
+//!   code), `Software` asks for exactly such an adapter (how CI tests the shaders).
+//! - [`GpuCompute::min_plus`]: `min_m (‖u − m‖ + c_m)` for query points, the operation behind the dense
+//!   WayPixel costmap (Eq. 5, [`GpuCompute::dense_costmap`]) and the bridging costs (Eq. 3,
+//!   [`GpuCompute::min_plus_distance_at`]); same answers as `mnav_core::costmap` within float
+//!   rounding.
+//! - [`GpuCompute::nearest_by_dot`]: the maximum-dot-product look-ups of fast reciprocal nearest
+//!   neighbours, also as a [`mnav_matcher::matching::DescriptorSearch`] so that
+//!   `fast_reciprocal_nns_with` runs its rounds on the GPU with identical matches.
+//! - [`ComputeBackend`]: the start-up choice `auto | gpu | cpu` and [`ComputeBackend::resolve`], which
+//!   says what was picked and why.
+//!
+//! A lost device (driver reset, unplugged GPU) or any wgpu error makes every later call return
+//! [`GpuError::Lost`] / [`GpuError::Wgpu`]; callers switch to the CPU path ([`GpuCompute::is_lost`]).
+//!
+//! ```no_run
+//! use mnav_gpu::{AdapterChoice, GpuCompute};
+//! # fn main() -> Result<(), mnav_gpu::GpuError> {
+//! let gpu = GpuCompute::new(AdapterChoice::Auto)?;
+//! let costs = gpu.min_plus(&[[0.0, 0.0, 1.0, 1.0]], &[[0.0, 0.0, 3.0, 0.5]])?;
+//! assert_eq!(costs, vec![2.5]);
+//! # Ok(())
+//! # }
+//! ```
+
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::{Arc, Mutex};
+
+use mnav_core::costmap::{CostSources, WayPixelCostmap};
+use mnav_core::{Pixel, Pointmap};
+use wgpu::util::DeviceExt;
+
+mod search;
+
+pub use search::GpuDescriptorSearch;
+
+/// Errors of the GPU backend.
+#[derive(Debug, thiserror::Error)]
+pub enum GpuError {
+    /// No adapter of the requested kind.
+    #[error("no {wanted} adapter found (adapters present: {present})")]
+    NoAdapter {
+        /// What was asked for.
+        wanted: &'static str,
+        /// Every adapter wgpu reported, `name (type, backend)`.
+        present: String,
+    },
+    /// The adapter refused a device.
+    #[error("cannot open the GPU device: {0}")]
+    Device(String),
+    /// The device was lost; use the CPU path.
+    #[error("the GPU device was lost: {0}")]
+    Lost(String),
+    /// A wgpu validation or out-of-memory error.
+    #[error("GPU error: {0}")]
+    Wgpu(String),
+    /// Inputs that do not fit the kernels.
+    #[error("{0}")]
+    Input(String),
+}
+
+/// Result alias of this crate.
+pub type Result<T> = std::result::Result<T, GpuError>;
+
+/// Which adapter [`GpuCompute::new`] opens.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum AdapterChoice {
+    /// A real GPU (discrete, integrated or virtual), the first wgpu lists; never a software one.
+    Auto,
+    /// A software adapter (Mesa's lavapipe or llvmpipe): correct and slow, for tests.
+    Software,
+}
+
+impl std::str::FromStr for AdapterChoice {
+    type Err = String;
+    fn from_str(s: &str) -> std::result::Result<Self, String> {
+        match s {
+            "auto" => Ok(Self::Auto),
+            "software" => Ok(Self::Software),
+            _ => Err(format!("unknown adapter {s:?} (expected auto or software)")),
+        }
+    }
+}
+
+/// The start-up choice of where per-frame compute runs.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum ComputeBackend {
+    /// A real GPU if there is one, else the CPU.
+    #[default]
+    Auto,
+    /// A real GPU, or an error.
+    Gpu,
+    /// The CPU.
+    Cpu,
+}
+
+impl std::str::FromStr for ComputeBackend {
+    type Err = String;
+    fn from_str(s: &str) -> std::result::Result<Self, String> {
+        match s {
+            "auto" => Ok(Self::Auto),
+            "gpu" => Ok(Self::Gpu),
+            "cpu" => Ok(Self::Cpu),
+            _ => Err(format!(
+                "unknown compute backend {s:?} (expected auto, gpu or cpu)"
+            )),
+        }
+    }
+}
+
+/// What [`ComputeBackend::resolve`] picked.
+#[derive(Debug)]
+pub struct ResolvedCompute {
+    /// The GPU, when one is used.
+    pub gpu: Option<Arc<GpuCompute>>,
+    /// One line for logs and the dashboard: the adapter, or why the CPU.
+    pub description: String,
+}
+
+impl ComputeBackend {
+    /// Opens the GPU this choice asks for. `Auto` falls back to the CPU (saying why); `Gpu` fails
+    /// without a real GPU.
+    pub fn resolve(self) -> Result<ResolvedCompute> {
+        match self {
+            Self::Cpu => Ok(ResolvedCompute {
+                gpu: None,
+                description: "cpu (chosen)".into(),
+            }),
+            Self::Gpu => {
+                let gpu = GpuCompute::new(AdapterChoice::Auto)?;
+                Ok(ResolvedCompute {
+                    description: format!("gpu: {}", gpu.adapter()),
+                    gpu: Some(Arc::new(gpu)),
+                })
+            }
+            Self::Auto => match GpuCompute::new(AdapterChoice::Auto) {
+                Ok(gpu) => Ok(ResolvedCompute {
+                    description: format!("gpu: {}", gpu.adapter()),
+                    gpu: Some(Arc::new(gpu)),
+                }),
+                Err(e) => Ok(ResolvedCompute {
+                    gpu: None,
+                    description: format!("cpu ({e})"),
+                }),
+            },
+        }
+    }
+}
+
+/// The adapter a [`GpuCompute`] runs on.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct AdapterSummary {
+    /// The driver's name for it.
+    pub name: String,
+    /// `DiscreteGpu`, `IntegratedGpu`, `Cpu`, …
+    pub device_type: String,
+    /// `Vulkan`, `Gl`, …
+    pub backend: String,
+    /// A software rasteriser (no GPU).
+    pub software: bool,
+}
+
+impl std::fmt::Display for AdapterSummary {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "{} ({}, {})", self.name, self.device_type, self.backend)
+    }
+}
+
+fn summary(info: &wgpu::AdapterInfo) -> AdapterSummary {
+    AdapterSummary {
+        name: info.name.clone(),
+        device_type: format!("{:?}", info.device_type),
+        backend: format!("{:?}", info.backend),
+        software: info.device_type == wgpu::DeviceType::Cpu,
+    }
+}
+
+/// One GPU device with the MASt3R-Nav kernels.
+pub struct GpuCompute {
+    device: wgpu::Device,
+    queue: wgpu::Queue,
+    adapter: AdapterSummary,
+    min_plus: wgpu::ComputePipeline,
+    nearest: wgpu::ComputePipeline,
+    lost: Arc<AtomicBool>,
+    error: Arc<Mutex<Option<String>>>,
+    max_binding: u64,
+}
+
+impl std::fmt::Debug for GpuCompute {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("GpuCompute")
+            .field("adapter", &self.adapter)
+            .finish_non_exhaustive()
+    }
+}
+
+/// Workgroup sizes of the two shaders.
+const MIN_PLUS_GROUP: u32 = 256;
+const NEAREST_GROUP: u32 = 64;
+/// Largest descriptor dimension the search shader holds per invocation.
+pub const MAX_DIM: usize = 32;
+/// Workgroups per dispatch row (the WebGPU minimum of the per-dimension limit).
+const MAX_GROUPS_X: u32 = 65_535;
+/// Sources or targets per dispatch: Mesa's software rasterisers (lavapipe, llvmpipe) end any shader
+/// loop after 65,535 iterations, silently, so each dispatch folds one chunk into a running result.
+const CHUNK: usize = 16_384;
+/// Floats per descriptor as the search shader reads them (zero-padded).
+const PADDED_DIM: usize = MAX_DIM;
+
+impl GpuCompute {
+    /// Opens an adapter of the given kind and builds the pipelines.
+    pub fn new(choice: AdapterChoice) -> Result<Self> {
+        let instance = wgpu::Instance::new(wgpu::InstanceDescriptor {
+            backends: wgpu::Backends::VULKAN
+                | wgpu::Backends::GL
+                | wgpu::Backends::METAL
+                | wgpu::Backends::DX12,
+            ..wgpu::InstanceDescriptor::new_without_display_handle()
+        });
+        let adapters = pollster::block_on(instance.enumerate_adapters(wgpu::Backends::all()));
+        let present = adapters
+            .iter()
+            .map(|a| summary(&a.get_info()).to_string())
+            .collect::<Vec<_>>();
+        let rank = |a: &wgpu::Adapter| -> Option<u8> {
+            let info = a.get_info();
+            // Vulkan before GL for the same kind of device.
+            let api = u8::from(info.backend != wgpu::Backend::Vulkan);
+            match (choice, info.device_type) {
+                (AdapterChoice::Auto, wgpu::DeviceType::DiscreteGpu) => Some(api),
+                (AdapterChoice::Auto, wgpu::DeviceType::IntegratedGpu) => Some(2 + api),
+                (AdapterChoice::Auto, wgpu::DeviceType::VirtualGpu) => Some(4 + api),
+                (AdapterChoice::Software, wgpu::DeviceType::Cpu) => Some(api),
+                _ => None,
+            }
+        };
+        let adapter = adapters
+            .into_iter()
+            .filter_map(|a| rank(&a).map(|r| (r, a)))
+            .min_by_key(|(r, _)| *r)
+            .map(|(_, a)| a)
+            .ok_or_else(|| GpuError::NoAdapter {
+                wanted: match choice {
+                    AdapterChoice::Auto => "real GPU",
+                    AdapterChoice::Software => "software",
+                },
+                present: if present.is_empty() {
+                    "none".into()
+                } else {
+                    present.join("; ")
+                },
+            })?;
+        let info = summary(&adapter.get_info());
+        let limits = adapter.limits();
+        let (device, queue) = pollster::block_on(adapter.request_device(&wgpu::DeviceDescriptor {
+            label: Some("mnav-gpu"),
+            required_limits: wgpu::Limits {
+                max_storage_buffer_binding_size: limits.max_storage_buffer_binding_size,
+                max_buffer_size: limits.max_buffer_size,
+                ..wgpu::Limits::downlevel_defaults()
+            },
+            ..Default::default()
+        }))
+        .map_err(|e| GpuError::Device(e.to_string()))?;
+        let lost = Arc::new(AtomicBool::new(false));
+        let error = Arc::new(Mutex::new(None::<String>));
+        {
+            let lost = lost.clone();
+            let error = error.clone();
+            device.set_device_lost_callback(move |reason, message| {
+                lost.store(true, Ordering::SeqCst);
+                if let Ok(mut e) = error.lock() {
+                    e.get_or_insert(format!("{reason:?}: {message}"));
+                }
+            });
+        }
+        {
+            let error = error.clone();
+            device.on_uncaptured_error(Arc::new(move |e: wgpu::Error| {
+                if let Ok(mut slot) = error.lock() {
+                    slot.get_or_insert(e.to_string());
+                }
+            }));
+        }
+        let pipeline = |label: &str, source: &str| {
+            let module = device.create_shader_module(wgpu::ShaderModuleDescriptor {
+                label: Some(label),
+                source: wgpu::ShaderSource::Wgsl(source.into()),
+            });
+            device.create_compute_pipeline(&wgpu::ComputePipelineDescriptor {
+                label: Some(label),
+                layout: None,
+                module: &module,
+                entry_point: Some("main"),
+                compilation_options: Default::default(),
+                cache: None,
+            })
+        };
+        let min_plus = pipeline("min_plus", include_str!("shaders/min_plus.wgsl"));
+        let nearest = pipeline("nearest_dot", include_str!("shaders/nearest_dot.wgsl"));
+        tracing::info!("GPU compute on {info}");
+        let gpu = Self {
+            device,
+            queue,
+            adapter: info,
+            min_plus,
+            nearest,
+            lost,
+            error,
+            max_binding: limits.max_storage_buffer_binding_size,
+        };
+        gpu.check()?;
+        Ok(gpu)
+    }
+
+    /// The adapter in use.
+    pub fn adapter(&self) -> &AdapterSummary {
+        &self.adapter
+    }
+
+    /// The device was lost (or failed): every call errs from now on; use the CPU path.
+    pub fn is_lost(&self) -> bool {
+        self.lost.load(Ordering::SeqCst) || self.error.lock().map(|e| e.is_some()).unwrap_or(true)
+    }
+
+    fn check(&self) -> Result<()> {
+        if self.lost.load(Ordering::SeqCst) {
+            let why = self.error.lock().ok().and_then(|e| e.clone()).unwrap_or_default();
+            return Err(GpuError::Lost(why));
+        }
+        match self.error.lock() {
+            Ok(e) => match e.as_ref() {
+                Some(msg) => Err(GpuError::Wgpu(msg.clone())),
+                None => Ok(()),
+            },
+            Err(_) => Err(GpuError::Wgpu("error state poisoned".into())),
+        }
+    }
+
+    fn storage(&self, label: &str, bytes: &[u8]) -> Result<wgpu::Buffer> {
+        if bytes.len() as u64 > self.max_binding {
+            return Err(GpuError::Input(format!(
+                "{label}: {} bytes exceed the adapter's {} byte storage binding limit",
+                bytes.len(),
+                self.max_binding
+            )));
+        }
+        // Zero-length bindings are invalid: keep at least one element.
+        let data: &[u8] = if bytes.is_empty() { &[0u8; 16] } else { bytes };
+        Ok(self.device.create_buffer_init(&wgpu::util::BufferInitDescriptor {
+            label: Some(label),
+            contents: data,
+            usage: wgpu::BufferUsages::STORAGE,
+        }))
+    }
+
+    /// Dispatch grid for `n` invocations in groups of `group`: (x groups, y groups, invocations per
+    /// row).
+    fn grid(n: usize, group: u32) -> Result<(u32, u32, u32)> {
+        let groups = u32::try_from(n.div_ceil(group as usize))
+            .map_err(|_| GpuError::Input(format!("{n} invocations are too many for one dispatch")))?;
+        let x = groups.clamp(1, MAX_GROUPS_X);
+        let y = groups.div_ceil(x).max(1);
+        Ok((x, y, x * group))
+    }
+
+    /// Runs `pipeline` for `queries` invocations once per chunk of `items` sources / targets, with
+    /// bindings 0..=3 (uniform `[queries, first, count, row]`, two inputs, a state buffer of
+    /// `out_bytes` that each dispatch folds its chunk into), and reads the state back.
+    fn run(
+        &self,
+        pipeline: &wgpu::ComputePipeline,
+        (queries, items): (usize, usize),
+        group: u32,
+        inputs: [&wgpu::Buffer; 2],
+        out_bytes: u64,
+    ) -> Result<Vec<u8>> {
+        self.check()?;
+        let (gx, gy, row) = Self::grid(queries, group)?;
+        let count = |n: usize| u32::try_from(n).map_err(|_| GpuError::Input(format!("too many items: {n}")));
+        let queries = count(queries)?;
+        // At least one dispatch, so that an empty source set still writes its +inf answers.
+        let chunks: Vec<[u32; 4]> = (0..items.max(1))
+            .step_by(CHUNK)
+            .map(|first| {
+                Ok([
+                    queries,
+                    count(first)?,
+                    count(CHUNK.min(items - first.min(items)))?,
+                    row,
+                ])
+            })
+            .collect::<Result<_>>()?;
+        let size = out_bytes.max(4);
+        let output = self.device.create_buffer(&wgpu::BufferDescriptor {
+            label: Some("output"),
+            size,
+            usage: wgpu::BufferUsages::STORAGE | wgpu::BufferUsages::COPY_SRC,
+            mapped_at_creation: false,
+        });
+        let readback = self.device.create_buffer(&wgpu::BufferDescriptor {
+            label: Some("readback"),
+            size,
+            usage: wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST,
+            mapped_at_creation: false,
+        });
+        let layout = pipeline.get_bind_group_layout(0);
+        let binds: Vec<wgpu::BindGroup> = chunks
+            .iter()
+            .map(|params| {
+                let uniform = self.device.create_buffer_init(&wgpu::util::BufferInitDescriptor {
+                    label: Some("params"),
+                    contents: bytemuck::cast_slice(params),
+                    usage: wgpu::BufferUsages::UNIFORM,
+                });
+                self.device.create_bind_group(&wgpu::BindGroupDescriptor {
+                    label: None,
+                    layout: &layout,
+                    entries: &[
+                        wgpu::BindGroupEntry {
+                            binding: 0,
+                            resource: uniform.as_entire_binding(),
+                        },
+                        wgpu::BindGroupEntry {
+                            binding: 1,
+                            resource: inputs[0].as_entire_binding(),
+                        },
+                        wgpu::BindGroupEntry {
+                            binding: 2,
+                            resource: inputs[1].as_entire_binding(),
+                        },
+                        wgpu::BindGroupEntry {
+                            binding: 3,
+                            resource: output.as_entire_binding(),
+                        },
+                    ],
+                })
+            })
+            .collect();
+        let mut encoder = self.device.create_command_encoder(&Default::default());
+        {
+            // Dispatches in one pass run in order, each seeing the state the previous one wrote.
+            let mut pass = encoder.begin_compute_pass(&Default::default());
+            pass.set_pipeline(pipeline);
+            for bind in &binds {
+                pass.set_bind_group(0, bind, &[]);
+                pass.dispatch_workgroups(gx, gy, 1);
+            }
+        }
+        encoder.copy_buffer_to_buffer(&output, 0, &readback, 0, size);
+        self.queue.submit([encoder.finish()]);
+        let (tx, rx) = std::sync::mpsc::channel();
+        readback.map_async(wgpu::MapMode::Read, .., move |r| {
+            // The receiver waits below; a send can only fail if it gave up.
+            let _ = tx.send(r);
+        });
+        self.device
+            .poll(wgpu::PollType::Wait {
+                submission_index: None,
+                timeout: None,
+            })
+            .map_err(|e| GpuError::Lost(e.to_string()))?;
+        rx.recv()
+            .map_err(|_| GpuError::Lost("the read-back never completed".into()))?
+            .map_err(|e| GpuError::Wgpu(e.to_string()))?;
+        self.check()?;
+        let bytes = readback
+            .get_mapped_range(..)
+            .map_err(|e| GpuError::Wgpu(e.to_string()))?
+            .to_vec();
+        readback.unmap();
+        Ok(bytes[..out_bytes as usize].to_vec())
+    }
+
+    /// `min over sources (‖q.xyz − s.xyz‖ + s.w)` for each query with `q.w = 1` (`+inf` for
+    /// `q.w = 0` and when there are no sources).
+    pub fn min_plus(&self, queries: &[[f32; 4]], sources: &[[f32; 4]]) -> Result<Vec<f32>> {
+        if queries.is_empty() {
+            return Ok(Vec::new());
+        }
+        let q = self.storage("queries", bytemuck::cast_slice(queries))?;
+        let s = self.storage("sources", bytemuck::cast_slice(sources))?;
+        let out = self.run(
+            &self.min_plus,
+            (queries.len(), sources.len()),
+            MIN_PLUS_GROUP,
+            [&q, &s],
+            4 * queries.len() as u64,
+        )?;
+        Ok(bytemuck::cast_slice::<u8, f32>(&out).to_vec())
+    }
+
+    /// The dense WayPixel costmap of `pointmap` from `sources` (Eq. 5), as
+    /// [`mnav_core::costmap::dense_costmap`] computes it.
+    pub fn dense_costmap(&self, pointmap: &Pointmap, sources: &CostSources) -> Result<WayPixelCostmap> {
+        let queries: Vec<[f32; 4]> = pointmap.points().iter().map(|p| query_point(Some(p))).collect();
+        Ok(WayPixelCostmap {
+            size: pointmap.size(),
+            costs: self.min_plus(&queries, &source_points(sources))?,
+        })
+    }
+
+    /// `min_m (D3D(u, m) + c_m)` at chosen pixels (Eq. 3), as
+    /// [`mnav_core::costmap::min_plus_distance_at`] computes it.
+    pub fn min_plus_distance_at(
+        &self,
+        pointmap: &Pointmap,
+        pixels: &[Pixel],
+        sources: &CostSources,
+    ) -> Result<Vec<f32>> {
+        let queries: Vec<[f32; 4]> = pixels
+            .iter()
+            .map(|&px| query_point(pointmap.get(px).as_ref()))
+            .collect();
+        self.min_plus(&queries, &source_points(sources))
+    }
+
+    /// For each query (`dim` floats each), the index of the target row with the largest dot product,
+    /// the smallest index on ties.
+    pub fn nearest_by_dot(&self, targets: &[f32], queries: &[f32], dim: usize) -> Result<Vec<usize>> {
+        let targets = self.upload_targets(targets, dim)?;
+        self.nearest_in(&targets, queries)
+    }
+
+    /// Targets kept on the device for many look-ups.
+    pub fn upload_targets(&self, targets: &[f32], dim: usize) -> Result<UploadedTargets> {
+        if dim == 0 || dim > MAX_DIM || !targets.len().is_multiple_of(dim) {
+            return Err(GpuError::Input(format!(
+                "descriptor dimension {dim} (at most {MAX_DIM}) does not divide {} floats",
+                targets.len()
+            )));
+        }
+        if targets.is_empty() {
+            return Err(GpuError::Input("no targets to search".into()));
+        }
+        Ok(UploadedTargets {
+            buffer: self.storage("targets", bytemuck::cast_slice(&padded(targets, dim)))?,
+            count: targets.len() / dim,
+            dim,
+        })
+    }
+
+    /// [`Self::nearest_by_dot`] against uploaded targets.
+    pub fn nearest_in(&self, targets: &UploadedTargets, queries: &[f32]) -> Result<Vec<usize>> {
+        let dim = targets.dim;
+        if !queries.len().is_multiple_of(dim) {
+            return Err(GpuError::Input(format!(
+                "{} query floats are not a multiple of the dimension {dim}",
+                queries.len()
+            )));
+        }
+        let nq = queries.len() / dim;
+        if nq == 0 {
+            return Ok(Vec::new());
+        }
+        let q = self.storage("queries", bytemuck::cast_slice(&padded(queries, dim)))?;
+        let out = self.run(
+            &self.nearest,
+            (nq, targets.count),
+            NEAREST_GROUP,
+            [&q, &targets.buffer],
+            8 * nq as u64,
+        )?;
+        // State per query: (value bits, index).
+        Ok(bytemuck::cast_slice::<u8, u32>(&out)
+            .chunks_exact(2)
+            .map(|s| s[1] as usize)
+            .collect())
+    }
+}
+
+/// Descriptor targets resident on the device ([`GpuCompute::upload_targets`]).
+#[derive(Debug)]
+pub struct UploadedTargets {
+    buffer: wgpu::Buffer,
+    count: usize,
+    dim: usize,
+}
+
+/// Rows of `dim` floats zero-padded to [`PADDED_DIM`].
+fn padded(rows: &[f32], dim: usize) -> Vec<f32> {
+    let mut out = vec![0f32; rows.len() / dim * PADDED_DIM];
+    for (dst, src) in out.chunks_exact_mut(PADDED_DIM).zip(rows.chunks_exact(dim)) {
+        dst[..dim].copy_from_slice(src);
+    }
+    out
+}
+
+fn query_point(p: Option<&[f32; 3]>) -> [f32; 4] {
+    match p {
+        Some(p) if mnav_core::geometry::is_valid_point(p) => [p[0], p[1], p[2], 1.0],
+        _ => [0.0, 0.0, 0.0, 0.0],
+    }
+}
+
+fn source_points(sources: &CostSources) -> Vec<[f32; 4]> {
+    (0..sources.len())
+        .map(|i| {
+            let (p, c) = sources.source(i);
+            [p[0], p[1], p[2], c]
+        })
+        .collect()
+}

@@ -23,6 +23,7 @@ use clap::{Args, Parser, Subcommand};
 use mnav_core::IntraStrategy;
 
 mod bench;
+mod bench_gpu;
 mod bench_link;
 mod controllers;
 mod eval_cmd;
@@ -194,6 +195,8 @@ enum BenchCommand {
     Link(bench_link::BenchLinkArgs),
     /// The navigation loop per camera frame (frame → cmd_vel) with the oracle matcher.
     Nav(bench::BenchNavArgs),
+    /// GPU kernels (wgpu) beside the CPU code per stage: dense costmap, bridging costs, reciprocal NN.
+    Gpu(bench_gpu::BenchGpuArgs),
 }
 
 /// The whole program: parses the command line, sets up logging, runs the command.
@@ -233,6 +236,7 @@ fn run(cli: Cli) -> Result<()> {
         Some(Command::Bench(BenchCommand::Mast3r(a))) => bench::mast3r(a),
         Some(Command::Bench(BenchCommand::Link(a))) => bench_link::link(a),
         Some(Command::Bench(BenchCommand::Nav(a))) => bench::nav(a),
+        Some(Command::Bench(BenchCommand::Gpu(a))) => bench_gpu::gpu(a),
         Some(Command::SimRobot(a)) => robot_cmd::sim_robot(a),
         Some(Command::Robot(RobotCommand::List(a))) => robot_cmd::list(a),
         Some(Command::Robot(RobotCommand::Echo(a))) => robot_cmd::echo(a),

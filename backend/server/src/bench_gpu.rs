@@ -1,0 +1,193 @@
+//! `mast3r-nav bench gpu`: each GPU kernel beside the CPU code it replaces, on the adapter asked
+//! for, with the largest difference between the two answers.
+
+use std::time::Instant;
+
+use anyhow::{Context, Result};
+use clap::Args;
+use mnav_core::costmap::{CostSources, dense_costmap, min_plus_distance_at};
+use mnav_core::synthetic::{SceneSpec, SplitMix64, loop_pose, render_pointmap};
+use mnav_core::{ImageSize, Pixel};
+use mnav_gpu::{AdapterChoice, GpuCompute, GpuDescriptorSearch};
+use mnav_matcher::matching::{DescMap, MatchOptions, fast_reciprocal_nns, fast_reciprocal_nns_with};
+use serde_json::{Value, json};
+
+use crate::output::print_json_line;
+
+#[derive(Debug, Args)]
+pub struct BenchGpuArgs {
+    /// Adapter: auto (a real GPU; fails without one) or software (Mesa's lavapipe / llvmpipe).
+    #[arg(long, default_value = "auto")]
+    adapter: AdapterChoice,
+    /// Image width and height of the costmap stages.
+    #[arg(long, default_value_t = 512)]
+    width: u32,
+    #[arg(long, default_value_t = 384)]
+    height: u32,
+    /// Matched pixels (sources) of the dense costmap.
+    #[arg(long, default_value_t = 5000)]
+    sources: usize,
+    /// Pixels costed by the bridging stage.
+    #[arg(long, default_value_t = 2000)]
+    bridging_pixels: usize,
+    /// Descriptor-map width and height of the reciprocal-NN stage (smaller sizes keep a software
+    /// adapter's run short).
+    #[arg(long, default_value_t = 512)]
+    nn_width: usize,
+    #[arg(long, default_value_t = 384)]
+    nn_height: usize,
+    /// Timed runs per stage and backend after one untimed warm-up (the median is reported).
+    #[arg(long, default_value_t = 3)]
+    repeats: usize,
+    /// Print one JSON line as the last line.
+    #[arg(long)]
+    json: bool,
+}
+
+/// Median seconds of `repeats` runs after a warm-up, and the last answer.
+fn timed<T>(repeats: usize, mut f: impl FnMut() -> Result<T>) -> Result<(f64, T)> {
+    let mut out = f()?;
+    let mut times = Vec::new();
+    for _ in 0..repeats.max(1) {
+        let clock = Instant::now();
+        out = f()?;
+        times.push(clock.elapsed().as_secs_f64());
+    }
+    times.sort_by(f64::total_cmp);
+    Ok((times[times.len() / 2], out))
+}
+
+/// Largest |gpu − cpu| over the entries finite on both sides; `inf` if they disagree on which are
+/// finite.
+fn max_abs_diff(gpu: &[f32], cpu: &[f32]) -> f64 {
+    gpu.iter()
+        .zip(cpu)
+        .fold(0.0, |m, (g, c)| match (g.is_finite(), c.is_finite()) {
+            (true, true) => m.max(f64::from((g - c).abs())),
+            (false, false) => m,
+            _ => f64::INFINITY,
+        })
+}
+
+/// Smooth unit descriptors (a sum of sinusoids plus a little noise), as the matcher benchmark uses.
+fn descriptors(h: usize, w: usize, dim: usize, shift: f32, rng: &mut SplitMix64) -> Vec<f32> {
+    let mut out = Vec::with_capacity(h * w * dim);
+    for y in 0..h {
+        for x in 0..w {
+            let start = out.len();
+            for k in 0..dim {
+                let fx = 0.013 * (k as f32 + 1.0);
+                let fy = 0.017 * ((k * 7 % dim) as f32 + 1.0);
+                let noise = 0.05 * (rng.unit() - 0.5);
+                out.push(((x as f32 + shift) * fx + k as f32).sin() + (y as f32 * fy).cos() + noise);
+            }
+            let n = out[start..].iter().map(|v| v * v).sum::<f32>().sqrt();
+            out[start..].iter_mut().for_each(|v| *v /= n);
+        }
+    }
+    out
+}
+
+pub fn gpu(args: BenchGpuArgs) -> Result<()> {
+    if cfg!(debug_assertions) {
+        tracing::warn!("debug build: timings are not representative; use --release");
+    }
+    let gpu = GpuCompute::new(args.adapter).context("opening the GPU adapter")?;
+    let adapter = gpu.adapter().clone();
+    let mut rng = SplitMix64::new(7);
+    // A rendered pointmap of the synthetic teach loop, and sources on its valid points.
+    let spec = SceneSpec {
+        size: ImageSize::new(args.width, args.height),
+        ..SceneSpec::paper_scale(1)
+    };
+    let pointmap = render_pointmap(&spec, &loop_pose(1.0));
+    let valid: Vec<[f32; 3]> = pointmap
+        .points()
+        .iter()
+        .copied()
+        .filter(mnav_core::geometry::is_valid_point)
+        .collect();
+    anyhow::ensure!(!valid.is_empty(), "the synthetic view has no valid points");
+    let points: Vec<[f32; 3]> = (0..args.sources).map(|_| valid[rng.below(valid.len())]).collect();
+    let costs: Vec<f32> = (0..args.sources).map(|_| 30.0 * rng.unit()).collect();
+    let sources = CostSources::new(&points, &costs);
+    let pixels: Vec<Pixel> = (0..args.bridging_pixels)
+        .map(|_| Pixel {
+            x: rng.below(args.width as usize) as u32,
+            y: rng.below(args.height as usize) as u32,
+        })
+        .collect();
+    let mut stages = serde_json::Map::new();
+    let mut stage = |name: &str, cpu_seconds: f64, gpu_seconds: f64, diff: f64| {
+        stages.insert(
+            name.to_string(),
+            json!({"cpu_seconds": cpu_seconds, "gpu_seconds": gpu_seconds, "max_abs_diff": diff}),
+        );
+    };
+
+    let (cpu_s, cpu) = timed(args.repeats, || Ok(dense_costmap(&pointmap, &sources)))?;
+    let (gpu_s, on_gpu) = timed(args.repeats, || Ok(gpu.dense_costmap(&pointmap, &sources)?))?;
+    stage(
+        "dense_costmap",
+        cpu_s,
+        gpu_s,
+        max_abs_diff(&on_gpu.costs, &cpu.costs),
+    );
+
+    let (cpu_s, cpu) = timed(args.repeats, || {
+        Ok(min_plus_distance_at(&pointmap, &pixels, &sources))
+    })?;
+    let (gpu_s, on_gpu) = timed(args.repeats, || {
+        Ok(gpu.min_plus_distance_at(&pointmap, &pixels, &sources)?)
+    })?;
+    stage("bridging_costs", cpu_s, gpu_s, max_abs_diff(&on_gpu, &cpu));
+
+    let (h, w, d) = (args.nn_height, args.nn_width, 24);
+    let a = descriptors(h, w, d, 0.0, &mut rng);
+    let b = descriptors(h, w, d, 5.0, &mut rng);
+    let (m1, m2) = (DescMap::new(h, w, d, &a)?, DescMap::new(h, w, d, &b)?);
+    let options = MatchOptions::default();
+    let search = GpuDescriptorSearch { gpu: &gpu };
+    let (cpu_s, cpu) = timed(args.repeats, || Ok(fast_reciprocal_nns(&m1, &m2, &options)?))?;
+    let (gpu_s, on_gpu) = timed(args.repeats, || {
+        Ok(fast_reciprocal_nns_with(&m1, &m2, &options, &search)?)
+    })?;
+    // Matches as pixel pairs: 0 when identical, else the number of pairs only one side found.
+    let pairs = |m: &mnav_matcher::Matches| -> std::collections::BTreeSet<(usize, usize)> {
+        m.idx1.iter().copied().zip(m.idx2.iter().copied()).collect()
+    };
+    let differing = pairs(&cpu).symmetric_difference(&pairs(&on_gpu)).count();
+    stage("reciprocal_nn", cpu_s, gpu_s, differing as f64);
+
+    let label = if adapter.software {
+        "software adapter: a correctness backend, not a GPU"
+    } else {
+        "GPU"
+    };
+    println!("adapter: {adapter} — {label}");
+    println!(
+        "costmap stages {}x{}, {} sources, {} bridged pixels; reciprocal NN {}x{} pair, 24-dim; GPU times include upload and read-back",
+        args.width, args.height, args.sources, args.bridging_pixels, w, h
+    );
+    println!("| stage | CPU (s) | GPU (s) | GPU/CPU | max abs diff |");
+    println!("|---|---:|---:|---:|---:|");
+    for (name, v) in &stages {
+        let (c, g) = (
+            v["cpu_seconds"].as_f64().unwrap_or(f64::NAN),
+            v["gpu_seconds"].as_f64().unwrap_or(f64::NAN),
+        );
+        println!(
+            "| {name} | {c:.4} | {g:.4} | {:.2} | {} |",
+            g / c,
+            v["max_abs_diff"]
+        );
+    }
+    if args.json {
+        print_json_line(&json!({
+            "adapter": adapter.to_string(),
+            "software": adapter.software,
+            "stages": Value::Object(stages),
+        }))?;
+    }
+    Ok(())
+}

@@ -24,12 +24,15 @@ app.connection.subscribe((c) => {
   connection.textContent = c === "open" ? "connected" : c === "connecting" ? "connecting…" : "reconnecting…";
 });
 const robotState = el("robot-state");
+const compute = el("compute");
 const mode = el("mode");
 const estop = el<HTMLButtonElement>("estop");
 app.state.subscribe((s) => {
   if (!s) return;
   robotState.textContent = `robot: ${s.robot.id} ${s.robot.connected ? "live" : "silent"}`;
   robotState.dataset.state = s.robot.connected ? "open" : "closed";
+  compute.textContent = `compute: ${s.compute.backend}`;
+  compute.title = `Where costmaps are computed: ${s.compute.description}`;
   const holder = s.control.lease_holder;
   mode.textContent = s.control.mode + (holder ? ` · ${holder === app.client ? "you drive" : `${holder} drives`}` : "");
   mode.dataset.mode = s.control.mode;

@@ -18,7 +18,7 @@ const artifacts = process.env.MNAV_ARTIFACTS ?? join(root, "target/browser-artif
 
 function startServer(data) {
   return new Promise((resolveStart, reject) => {
-    const child = spawn(binary, ["serve", "--port", "0", "--zenoh-port", "0", "--data", data], {
+    const child = spawn(binary, ["serve", "--port", "0", "--zenoh-port", "0", "--compute", "cpu", "--data", data], {
       stdio: ["ignore", "pipe", "inherit"],
     });
     let out = "";
@@ -75,6 +75,10 @@ test("an operator teaches, maps, clicks a goal and navigates from the dashboard"
     await page.goto(url);
     await page.waitForSelector('#connection[data-state="open"]', { timeout: 20_000 });
     await page.waitForSelector('#robot-state[data-state="open"]', { timeout: 20_000 });
+    // The server was started with --compute cpu: the header says so.
+    await until("the compute backend in the header", 5_000, () =>
+      page.evaluate(() => document.getElementById("compute").textContent === "compute: cpu"),
+    );
     // The camera streams into the Drive view.
     await until("a camera frame on the canvas", 10_000, () =>
       page.evaluate(() => {

@@ -367,6 +367,17 @@ pub struct LiveState {
     pub recording: Option<Recording>,
     pub robot: RobotInfo,
     pub sim: Option<SimPose>,
+    /// Where the per-frame costmaps are computed.
+    pub compute: ComputeStatus,
+}
+
+/// The compute backend in use (`--compute`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, JsonSchema)]
+pub struct ComputeStatus {
+    /// `gpu` or `cpu`.
+    pub backend: String,
+    /// The GPU adapter, or why the CPU (not chosen, no GPU, or the GPU failed).
+    pub description: String,
 }
 
 /// Messages a client sends on `/api/v1/ws` (JSON text).

@@ -1158,6 +1158,29 @@ pub fn median_cost(costs: &[f32]) -> f32 {
     *m
 }
 
+/// Where the min-plus distances of Eqs. 3 and 5 are computed: [`CpuMinPlus`] (this module), or
+/// another implementation with the same answers within float rounding (a GPU, in `mnav-gpu`).
+pub trait MinPlusBackend {
+    /// [`dense_costmap`].
+    fn dense_costmap(&self, pointmap: &Pointmap, sources: &CostSources) -> WayPixelCostmap;
+    /// [`min_plus_distance_at`].
+    fn min_plus_distance_at(&self, pointmap: &Pointmap, pixels: &[Pixel], sources: &CostSources) -> Vec<f32>;
+}
+
+/// The CPU implementation of [`MinPlusBackend`].
+#[derive(Debug, Clone, Copy, Default)]
+pub struct CpuMinPlus;
+
+impl MinPlusBackend for CpuMinPlus {
+    fn dense_costmap(&self, pointmap: &Pointmap, sources: &CostSources) -> WayPixelCostmap {
+        dense_costmap(pointmap, sources)
+    }
+
+    fn min_plus_distance_at(&self, pointmap: &Pointmap, pixels: &[Pixel], sources: &CostSources) -> Vec<f32> {
+        min_plus_distance_at(pointmap, pixels, sources)
+    }
+}
+
 impl PixelMap {
     /// Sources of one map frame: its members' points and their nodes' costs.
     pub fn frame_sources(&self, frame: u32, costs: &NodeCosts) -> CostSources {
@@ -1190,6 +1213,17 @@ impl PixelMap {
         reference_pointmaps: &[&Pointmap],
         costs: &NodeCosts,
     ) -> Result<QueryCostmap, CoreError> {
+        self.query_costmap_with(query, reference_pointmaps, costs, &CpuMinPlus)
+    }
+
+    /// [`Self::query_costmap`] with the min-plus distances computed by `backend`.
+    pub fn query_costmap_with(
+        &self,
+        query: &Query,
+        reference_pointmaps: &[&Pointmap],
+        costs: &NodeCosts,
+        backend: &dyn MinPlusBackend,
+    ) -> Result<QueryCostmap, CoreError> {
         let size = self.image_size;
         if costs.0.len() != self.node_count() {
             return Err(CoreError::CostCount {
@@ -1216,7 +1250,11 @@ impl PixelMap {
                 });
             }
             let map_pixels: Vec<Pixel> = reference.matches.iter().map(|m| m.1).collect();
-            let c = self.bridging_costs(reference.frame, pointmap, &map_pixels, costs);
+            let c = backend.min_plus_distance_at(
+                pointmap,
+                &map_pixels,
+                &self.frame_sources(reference.frame, costs),
+            );
             medians.push((reference.frame, median_cost(&c)));
             bridged.push(c);
         }
@@ -1242,7 +1280,7 @@ impl PixelMap {
             reference_frame: reference.frame,
             medians,
             sparse_pixels: sources.len(),
-            costmap: dense_costmap(&query.pointmap, &sources),
+            costmap: backend.dense_costmap(&query.pointmap, &sources),
         })
     }
 }

@@ -119,6 +119,17 @@ impl NavigationMap {
 
     /// The WayPixel costmap of `frame`, rendered at `pose`; `index` seeds the noise of this view.
     pub fn costmap(&self, frame: &Frame, pose: &Pose2, index: u64) -> Result<CostedView, CoreError> {
+        self.costmap_with(frame, pose, index, &mnav_core::CpuMinPlus)
+    }
+
+    /// [`Self::costmap`] with the min-plus distances computed by `backend` (a GPU, say).
+    pub fn costmap_with(
+        &self,
+        frame: &Frame,
+        pose: &Pose2,
+        index: u64,
+        backend: &dyn mnav_core::MinPlusBackend,
+    ) -> Result<CostedView, CoreError> {
         let camera = self.config.camera;
         let (pointmap, _) = self.config.noise.pointmap(frame, &camera, index);
         let candidates = self.candidates(pose);
@@ -152,7 +163,9 @@ impl NavigationMap {
             .map(|&c| &self.recording.run.pointmaps[c as usize])
             .collect();
         let query = Query { pointmap, references };
-        let result = self.map.query_costmap(&query, &pointmaps, &self.costs)?;
+        let result = self
+            .map
+            .query_costmap_with(&query, &pointmaps, &self.costs, backend)?;
         Ok(CostedView {
             costmap: result.costmap,
             reference_frame: result.reference_frame,

@@ -1867,6 +1867,13 @@ export interface components {
             /** @enum {string} */
             type: "release";
         };
+        /** @description The compute backend in use (`--compute`). */
+        ComputeStatus: {
+            /** @description `gpu` or `cpu`. */
+            backend: string;
+            /** @description The GPU adapter, or why the CPU (not chosen, no GPU, or the GPU failed). */
+            description: string;
+        };
         /** @description Who moves the robot right now. */
         ControlMode: ("teleop" | "autonomy") | "idle" | "estop";
         /** @description `GET /api/v1/control`. */
@@ -1985,6 +1992,8 @@ export interface components {
         };
         /** @description Everything a dashboard shows that changes continuously. */
         LiveState: {
+            /** @description Where the per-frame costmaps are computed. */
+            compute: components["schemas"]["ComputeStatus"];
             control: components["schemas"]["ControlStatus"];
             navigation: components["schemas"]["NavigationStatus"];
             /** @description The running recording, if any. */

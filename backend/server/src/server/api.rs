@@ -792,6 +792,7 @@ async fn start_navigation(
         robot: app.robot.clone(),
         control: app.control.clone(),
         mast3r: app.mast3r.clone(),
+        compute: app.compute.clone(),
         publish_frame: Box::new(move |frame: NavFrame| {
             if hub.costmap.receiver_count() == 0 {
                 return;

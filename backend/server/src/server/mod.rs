@@ -7,6 +7,7 @@
 //! - [`api`], [`ws`], [`openapi`]: REST, WebSocket, the OpenAPI document.
 
 pub mod api;
+pub mod compute;
 pub mod control;
 pub mod maps;
 pub mod mast3r;
@@ -72,6 +73,10 @@ pub struct ServeArgs {
     /// Where MASt3R runs: cpu, or cuda / cuda:N in a build with the `cuda` feature.
     #[arg(long, default_value = "cpu")]
     pub mast3r_device: String,
+    /// Where per-frame costmaps are computed: auto (a real GPU through wgpu if there is one, else
+    /// the CPU), gpu (fail without one) or cpu.
+    #[arg(long, env = "MNAV_COMPUTE", default_value = "auto")]
+    pub compute: mnav_gpu::ComputeBackend,
     #[command(flatten)]
     pub zenoh: ZenohArgs,
 }
@@ -171,6 +176,8 @@ pub struct App {
     pub scenes: maps::SceneCache,
     /// MASt3R, when weights were given.
     pub mast3r: Option<Arc<mast3r::Mast3rService>>,
+    /// GPU or CPU for the per-frame costmaps.
+    pub compute: Arc<compute::Compute>,
     pub navigator: nav::Navigator,
     pub hub: Arc<Hub>,
     /// Required for control actions when set.
@@ -252,7 +259,9 @@ impl App {
             })?)),
             None => None,
         };
+        let compute = Arc::new(compute::Compute::start(args.compute)?);
         Ok(Arc::new(Self {
+            compute,
             store,
             robot,
             control,

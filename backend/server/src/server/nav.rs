@@ -14,7 +14,7 @@ use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result, anyhow};
 use mnav_control::{CostInput, FollowerConfig, PixelReactConfig, WaypointFollower, waypixel_goalness};
-use mnav_core::{Goal, Pointmap, WayPixelCostmap};
+use mnav_core::{CpuMinPlus, Goal, MinPlusBackend, Pointmap, WayPixelCostmap};
 use mnav_protocol::StageSeconds;
 use mnav_protocol::api::{NavigationState, NavigationStatus, Settings, Velocity};
 use mnav_robot::link::{CameraFrame, RobotLink};
@@ -104,6 +104,8 @@ pub struct NavRun {
     pub control: Arc<Control>,
     /// MASt3R (maps of real robots localise with it).
     pub mast3r: Option<Arc<Mast3rService>>,
+    /// GPU or CPU for the costmaps.
+    pub compute: Arc<super::compute::Compute>,
     pub publish_frame: FrameSink,
     pub events: EventSink,
 }
@@ -188,7 +190,7 @@ impl Navigator {
         }
         *lock(&self.goal_world) = goal_world;
         let controller = lock_read(&run.settings).controller.clone();
-        let pipeline = Pipeline::new(localiser, &controller)?;
+        let pipeline = Pipeline::new(localiser, &controller)?.with_compute(run.compute.clone());
         {
             let mut status = lock(&self.status);
             *status = idle_status();
@@ -357,7 +359,11 @@ impl Mast3rLocaliser {
     }
 
     /// The costmap of a camera frame and its pointmap (model size).
-    fn costmap(&mut self, camera: &CameraFrame) -> Result<(mnav_core::QueryCostmap, Pointmap)> {
+    fn costmap(
+        &mut self,
+        camera: &CameraFrame,
+        compute: &dyn MinPlusBackend,
+    ) -> Result<(mnav_core::QueryCostmap, Pointmap)> {
         let image = self.service.prepare(&camera.rgb, camera.width, camera.height)?;
         let geometry = self.service.geometry(&image)?;
         let mut references = Vec::new();
@@ -382,7 +388,9 @@ impl Mast3rLocaliser {
             pointmap: geometry.pointmap.clone(),
             references,
         };
-        let result = self.map.query_costmap(&query, &pointmaps, &self.costs)?;
+        let result = self
+            .map
+            .query_costmap_with(&query, &pointmaps, &self.costs, compute)?;
         Ok((result, geometry.pointmap))
     }
 }
@@ -400,6 +408,7 @@ pub enum Sight<'a> {
 /// then the controller.
 pub struct Pipeline {
     localiser: Localiser,
+    compute: Arc<dyn MinPlusBackend + Send + Sync>,
     predictor: Option<WaypointPredictor>,
     follower: WaypointFollower,
     steering: BearingSteering,
@@ -449,10 +458,17 @@ impl Pipeline {
         };
         Ok(Self {
             localiser,
+            compute: Arc::new(CpuMinPlus),
             predictor,
             follower: WaypointFollower::new(FollowerConfig::default()),
             steering: BearingSteering::default(),
         })
+    }
+
+    /// Costmaps computed by `compute` (the CPU by default).
+    pub fn with_compute(mut self, compute: Arc<dyn MinPlusBackend + Send + Sync>) -> Self {
+        self.compute = compute;
+        self
     }
 
     /// The simulator's pipeline: oracle localisation on `nav`.
@@ -497,7 +513,7 @@ impl Pipeline {
                 timings.insert("view".into(), t.elapsed().as_secs_f64());
                 let t = Instant::now();
                 *index += 1;
-                let view = nav.costmap(frame, &pose, *index);
+                let view = nav.costmap_with(frame, &pose, *index, self.compute.as_ref());
                 timings.insert("localise_and_costmap".into(), t.elapsed().as_secs_f64());
                 let costed = view.map_err(anyhow::Error::from).map(|v| {
                     let pointmap = frame.pointmap(&camera);
@@ -508,7 +524,7 @@ impl Pipeline {
             (Localiser::Mast3r(m), Sight::Camera(camera)) => {
                 let t = Instant::now();
                 let costed = m
-                    .costmap(camera)
+                    .costmap(camera, self.compute.as_ref())
                     .map(|(q, pointmap)| (q.costmap, q.reference_frame, pointmap));
                 timings.insert("localise_and_costmap".into(), t.elapsed().as_secs_f64());
                 let hfov = camera.intrinsics.map_or(90f64.to_radians(), |k| {

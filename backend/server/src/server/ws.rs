@@ -80,6 +80,10 @@ pub fn state_message(app: &App) -> ServerMessage {
         recording,
         robot: app.robot.info(),
         sim: super::api::sim_pose(app),
+        compute: mnav_protocol::api::ComputeStatus {
+            backend: app.compute.backend().into(),
+            description: app.compute.description(),
+        },
     }))
 }
 

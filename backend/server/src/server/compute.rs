@@ -1,0 +1,140 @@
+//! Where the per-frame costmaps are computed (`--compute auto|gpu|cpu`): the GPU kernels of
+//! `mnav-gpu` when a real GPU was opened, the CPU code otherwise. A GPU that fails or is lost mid-run
+//! hands over to the CPU for good, so navigation carries on; the dashboard and the log say so.
+
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+
+use mnav_core::costmap::{CostSources, CpuMinPlus, MinPlusBackend, WayPixelCostmap};
+use mnav_core::{Pixel, Pointmap};
+use mnav_gpu::{ComputeBackend, GpuCompute};
+
+/// The compute backend chosen at start-up, with the CPU as the fallback.
+#[derive(Debug)]
+pub struct Compute {
+    gpu: Option<Arc<GpuCompute>>,
+    description: String,
+    fell_back: AtomicBool,
+}
+
+impl Compute {
+    /// Resolves `choice` (`Gpu` fails without a real GPU; `Auto` takes the CPU then).
+    pub fn start(choice: ComputeBackend) -> anyhow::Result<Self> {
+        let resolved = choice.resolve()?;
+        tracing::info!("compute: {}", resolved.description);
+        Ok(Self {
+            gpu: resolved.gpu,
+            description: resolved.description,
+            fell_back: AtomicBool::new(false),
+        })
+    }
+
+    /// The CPU only.
+    pub fn cpu() -> Self {
+        Self {
+            gpu: None,
+            description: "cpu (chosen)".into(),
+            fell_back: AtomicBool::new(false),
+        }
+    }
+
+    /// The GPU while it works.
+    fn live_gpu(&self) -> Option<&GpuCompute> {
+        self.gpu
+            .as_deref()
+            .filter(|_| !self.fell_back.load(Ordering::Relaxed))
+    }
+
+    /// `gpu` or `cpu`, as the dashboard shows it.
+    pub fn backend(&self) -> &'static str {
+        if self.live_gpu().is_some() { "gpu" } else { "cpu" }
+    }
+
+    /// One line: the adapter, why the CPU, or that the GPU failed.
+    pub fn description(&self) -> String {
+        if self.gpu.is_some() && self.fell_back.load(Ordering::Relaxed) {
+            format!("cpu (the GPU failed; was {})", self.description)
+        } else {
+            self.description.clone()
+        }
+    }
+
+    /// Runs `on_gpu`, or `on_cpu` when there is no (working) GPU; the first GPU failure switches to
+    /// the CPU for good.
+    fn run<T>(
+        &self,
+        on_gpu: impl FnOnce(&GpuCompute) -> mnav_gpu::Result<T>,
+        on_cpu: impl FnOnce() -> T,
+    ) -> T {
+        if let Some(gpu) = self.live_gpu() {
+            match on_gpu(gpu) {
+                Ok(v) => return v,
+                Err(e) => {
+                    if !self.fell_back.swap(true, Ordering::Relaxed) {
+                        tracing::warn!("GPU compute failed ({e}); continuing on the CPU");
+                    }
+                }
+            }
+        }
+        on_cpu()
+    }
+}
+
+impl MinPlusBackend for Compute {
+    fn dense_costmap(&self, pointmap: &Pointmap, sources: &CostSources) -> WayPixelCostmap {
+        self.run(
+            |g| g.dense_costmap(pointmap, sources),
+            || CpuMinPlus.dense_costmap(pointmap, sources),
+        )
+    }
+
+    fn min_plus_distance_at(&self, pointmap: &Pointmap, pixels: &[Pixel], sources: &CostSources) -> Vec<f32> {
+        self.run(
+            |g| g.min_plus_distance_at(pointmap, pixels, sources),
+            || CpuMinPlus.min_plus_distance_at(pointmap, pixels, sources),
+        )
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use mnav_core::ImageSize;
+
+    #[test]
+    fn the_cpu_choice_computes_on_the_cpu() {
+        let compute = Compute::start(ComputeBackend::Cpu).unwrap();
+        assert_eq!(compute.backend(), "cpu");
+        let pm = Pointmap::new(ImageSize::new(2, 1), vec![[0.0, 0.0, 1.0], [0.0, 0.0, 2.0]]).unwrap();
+        let sources = CostSources::new(&[[0.0, 0.0, 3.0]], &[0.5]);
+        let costmap = compute.dense_costmap(&pm, &sources);
+        assert_eq!(costmap.costs, vec![2.5, 1.5]);
+    }
+
+    #[test]
+    fn a_failing_gpu_hands_over_to_the_cpu_for_good() {
+        let compute = Compute::cpu();
+        let calls = std::cell::Cell::new(0);
+        let v = compute.run(|_| Ok(1), || 2);
+        assert_eq!(v, 2, "no GPU: the CPU answers");
+        // With a GPU that errs: the CPU answers, and the GPU is not tried again.
+        let Ok(gpu) = GpuCompute::new(mnav_gpu::AdapterChoice::Software) else {
+            return;
+        };
+        let with_gpu = Compute {
+            gpu: Some(Arc::new(gpu)),
+            description: "gpu: software".into(),
+            fell_back: AtomicBool::new(false),
+        };
+        assert_eq!(with_gpu.backend(), "gpu");
+        let failing = |_: &GpuCompute| -> mnav_gpu::Result<i32> {
+            calls.set(calls.get() + 1);
+            Err(mnav_gpu::GpuError::Lost("test".into()))
+        };
+        assert_eq!(with_gpu.run(failing, || 7), 7);
+        assert_eq!(with_gpu.run(failing, || 8), 8);
+        assert_eq!(calls.get(), 1);
+        assert_eq!(with_gpu.backend(), "cpu");
+        assert!(with_gpu.description().contains("the GPU failed"));
+    }
+}

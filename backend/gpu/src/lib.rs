@@ -222,7 +222,8 @@ impl GpuCompute {
                 | wgpu::Backends::DX12,
             ..wgpu::InstanceDescriptor::new_without_display_handle()
         });
-        let adapters = pollster::block_on(instance.enumerate_adapters(wgpu::Backends::all()));
+        let adapters =
+            pollster::block_on(instance.enumerate_adapters(wgpu::Backends::VULKAN | wgpu::Backends::GL));
         let present = adapters
             .iter()
             .map(|a| summary(&a.get_info()).to_string())

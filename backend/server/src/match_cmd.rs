@@ -7,7 +7,8 @@ use anyhow::{Context, Result, bail};
 use clap::Args;
 use mnav_core::{ImageSize, PairMatches, Pixel, Pointmap, TeachRun};
 use mnav_matcher::{
-    DescMap, Mast3r, MatchOptions, config_from_json, device_by_name, fast_reciprocal_nns, load_image,
+    DescMap, Mast3r, MatchOptions, config_from_json, device_by_name, fast_reciprocal_nns,
+    fast_reciprocal_nns_with, load_image,
 };
 use serde_json::json;
 
@@ -29,6 +30,10 @@ pub struct MatchArgs {
     /// Where the network runs: cpu, or cuda / cuda:N in a build with the `cuda` feature.
     #[arg(long, default_value = "cpu")]
     device: String,
+    /// Where the reciprocal nearest-neighbour search runs: auto (a real GPU through wgpu if there
+    /// is one, else the CPU), gpu or cpu. Both give the same matches.
+    #[arg(long, default_value = "cpu")]
+    compute: mnav_gpu::ComputeBackend,
     /// Seed spacing of the reciprocal nearest-neighbour search.
     #[arg(long, default_value_t = 8)]
     subsample: usize,
@@ -106,7 +111,15 @@ pub fn run(args: MatchArgs) -> Result<()> {
         pair.view2.desc_dim,
         &pair.view2.desc,
     )?;
-    let matches = fast_reciprocal_nns(&d1, &d2, &options)?;
+    let compute = args.compute.resolve()?;
+    tracing::info!("matching on {}", compute.description);
+    let matches = match &compute.gpu {
+        Some(gpu) => {
+            let search = mnav_gpu::GpuDescriptorSearch { gpu };
+            fast_reciprocal_nns_with(&d1, &d2, &options, &search)?
+        }
+        None => fast_reciprocal_nns(&d1, &d2, &options)?,
+    };
     stages.insert("matching", clock.elapsed().as_secs_f64());
     let size = ImageSize::new(a.width, a.height);
     let pointmap = |pts: &[f32]| -> Result<Pointmap> {

@@ -29,7 +29,16 @@ fn match_writes_a_bundle_raw_outputs_and_the_official_matches() {
         .arg(dir.join("model.safetensors"))
         .arg("--config")
         .arg(dir.join("config.json"))
-        .args(["--size", "64", "--dump-raw", "--json", "--out"])
+        // auto: a real GPU does the search if there is one (the same matches), else the CPU.
+        .args([
+            "--size",
+            "64",
+            "--dump-raw",
+            "--json",
+            "--compute",
+            "auto",
+            "--out",
+        ])
         .arg(&out)
         .arg(img(1))
         .arg(img(2))

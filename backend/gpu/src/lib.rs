@@ -326,7 +326,7 @@ impl GpuCompute {
 
     /// The device was lost (or failed): every call errs from now on; use the CPU path.
     pub fn is_lost(&self) -> bool {
-        self.lost.load(Ordering::SeqCst) || self.error.lock().map(|e| e.is_some()).unwrap_or(true)
+        self.check().is_err()
     }
 
     fn check(&self) -> Result<()> {

@@ -12,7 +12,9 @@ use std::sync::OnceLock;
 use mnav_core::costmap::{CostSources, dense_costmap, min_plus_distance_at};
 use mnav_core::{ImageSize, Pixel, Pointmap};
 use mnav_gpu::{AdapterChoice, GpuCompute, GpuDescriptorSearch};
-use mnav_matcher::matching::{DescMap, MatchOptions, fast_reciprocal_nns, fast_reciprocal_nns_with};
+use mnav_matcher::matching::{
+    DescMap, MatchOptions, fast_reciprocal_nns, fast_reciprocal_nns_with, synthetic_descriptors,
+};
 use proptest::prelude::*;
 
 fn gpu() -> &'static GpuCompute {
@@ -150,32 +152,11 @@ proptest! {
     }
 }
 
-/// Smooth unit descriptors (as the matcher's benchmark makes them), so reciprocal matches exist.
-fn descriptors(h: usize, w: usize, dim: usize, shift: f32, seed: u64) -> Vec<f32> {
-    let mut rng = Rng(seed | 1);
-    let mut out = Vec::with_capacity(h * w * dim);
-    for y in 0..h {
-        for x in 0..w {
-            let start = out.len();
-            for k in 0..dim {
-                let fx = 0.05 * (k as f32 + 1.0);
-                let fy = 0.07 * ((k * 7 % dim) as f32 + 1.0);
-                out.push(
-                    ((x as f32 + shift) * fx + k as f32).sin() + (y as f32 * fy).cos() + 0.05 * rng.next(),
-                );
-            }
-            let n = out[start..].iter().map(|v| v * v).sum::<f32>().sqrt();
-            out[start..].iter_mut().for_each(|v| *v /= n);
-        }
-    }
-    out
-}
-
 #[test]
 fn reciprocal_matches_are_identical_on_the_gpu() {
     let (h, w, d) = (48, 64, 24);
-    let a = descriptors(h, w, d, 0.0, 11);
-    let b = descriptors(h, w, d, 3.0, 12);
+    let a = synthetic_descriptors(h, w, d, 0.0, 11);
+    let b = synthetic_descriptors(h, w, d, 3.0, 12);
     let (m1, m2) = (
         DescMap::new(h, w, d, &a).unwrap(),
         DescMap::new(h, w, d, &b).unwrap(),
@@ -193,8 +174,8 @@ fn reciprocal_matches_are_identical_on_the_gpu() {
 #[test]
 fn nearest_by_dot_is_the_first_largest_dot_product() {
     let (n, d) = (1000, 24);
-    let targets = descriptors(1, n, d, 0.0, 21);
-    let mut queries = descriptors(1, 70, d, 0.5, 22);
+    let targets = synthetic_descriptors(1, n, d, 0.0, 21);
+    let mut queries = synthetic_descriptors(1, 70, d, 0.5, 22);
     // A query equal to a target that appears twice: the first copy wins.
     let mut targets_dup = targets.clone();
     targets_dup[900 * d..901 * d].copy_from_slice(&targets[100 * d..101 * d]);
@@ -238,8 +219,8 @@ fn bad_search_inputs_are_refused() {
 fn searches_longer_than_a_software_loop_limit_reach_the_end() {
     let d = 24;
     let n = 70_000;
-    let mut targets = descriptors(1, n, d, 0.0, 31);
-    let query = descriptors(1, 1, d, 100.0, 32);
+    let mut targets = synthetic_descriptors(1, n, d, 0.0, 31);
+    let query = synthetic_descriptors(1, 1, d, 100.0, 32);
     targets[(n - 1) * d..].copy_from_slice(&query);
     assert_eq!(gpu().nearest_by_dot(&targets, &query, d).unwrap(), vec![n - 1]);
     let mut srcs = vec![[0.0, 0.0, 10.0, 100.0]; n];

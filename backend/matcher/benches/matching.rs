@@ -3,38 +3,12 @@
 //! size. `cargo bench -p mnav-matcher`.
 
 use criterion::{Criterion, criterion_group, criterion_main};
-use mnav_matcher::matching::{DescMap, MatchOptions, NnBackend, fast_reciprocal_nns};
-
-/// Smooth unit descriptors: a sum of sinusoids of (x + shift, y) plus small hashed noise.
-fn synthetic(h: usize, w: usize, dim: usize, shift: f32, seed: u64) -> Vec<f32> {
-    let mut s = seed;
-    let mut rnd = move || {
-        s ^= s << 13;
-        s ^= s >> 7;
-        s ^= s << 17;
-        (s >> 40) as f32 / (1u64 << 24) as f32 - 0.5
-    };
-    let mut out = Vec::with_capacity(h * w * dim);
-    for y in 0..h {
-        for x in 0..w {
-            let start = out.len();
-            for k in 0..dim {
-                let fx = 0.013 * (k as f32 + 1.0);
-                let fy = 0.017 * ((k * 7 % dim) as f32 + 1.0);
-                let v = ((x as f32 + shift) * fx + k as f32).sin() + (y as f32 * fy).cos() + 0.05 * rnd();
-                out.push(v);
-            }
-            let n = out[start..].iter().map(|v| v * v).sum::<f32>().sqrt();
-            out[start..].iter_mut().for_each(|v| *v /= n);
-        }
-    }
-    out
-}
+use mnav_matcher::matching::{DescMap, MatchOptions, NnBackend, fast_reciprocal_nns, synthetic_descriptors};
 
 fn matching(c: &mut Criterion) {
     let (h, w, d) = (384, 512, 24);
-    let a = synthetic(h, w, d, 0.0, 0x9e37_79b9_7f4a_7c15);
-    let b = synthetic(h, w, d, 5.0, 0x2545_f491_4f6c_dd1d);
+    let a = synthetic_descriptors(h, w, d, 0.0, 0x9e37_79b9_7f4a_7c15);
+    let b = synthetic_descriptors(h, w, d, 5.0, 0x2545_f491_4f6c_dd1d);
     let (Ok(m1), Ok(m2)) = (DescMap::new(h, w, d, &a), DescMap::new(h, w, d, &b)) else {
         return;
     };
@@ -57,11 +31,11 @@ fn matching(c: &mut Criterion) {
 /// softmax over 16 heads' 768×768 logits, GELU over the 4096-wide MLP.
 fn kernels(c: &mut Criterion) {
     use mnav_matcher::kernels::{gelu_erf_in_place, softmax_rows_in_place};
-    let logits: Vec<f32> = synthetic(1, 768 * 16, 768, 0.0, 7)
+    let logits: Vec<f32> = synthetic_descriptors(1, 768 * 16, 768, 0.0, 7)
         .iter()
         .map(|v| v * 20.0)
         .collect();
-    let hidden: Vec<f32> = synthetic(1, 1536, 4096, 0.0, 9)
+    let hidden: Vec<f32> = synthetic_descriptors(1, 1536, 4096, 0.0, 9)
         .iter()
         .map(|v| v * 60.0)
         .collect();

@@ -668,6 +668,32 @@ pub fn sparse_ga_correspondences(
     Ok(out)
 }
 
+/// Smooth unit descriptors for benchmarks and tests: a sum of sinusoids of (x + shift, y) plus small hashed noise.
+pub fn synthetic_descriptors(h: usize, w: usize, dim: usize, shift: f32, seed: u64) -> Vec<f32> {
+    let mut s = seed;
+    let mut rnd = move || {
+        s ^= s << 13;
+        s ^= s >> 7;
+        s ^= s << 17;
+        (s >> 40) as f32 / (1u64 << 24) as f32 - 0.5
+    };
+    let mut out = Vec::with_capacity(h * w * dim);
+    for y in 0..h {
+        for x in 0..w {
+            let start = out.len();
+            for k in 0..dim {
+                let fx = 0.013 * (k as f32 + 1.0);
+                let fy = 0.017 * ((k * 7 % dim) as f32 + 1.0);
+                let v = ((x as f32 + shift) * fx + k as f32).sin() + (y as f32 * fy).cos() + 0.05 * rnd();
+                out.push(v);
+            }
+            let n = out[start..].iter().map(|v| v * v).sum::<f32>().sqrt();
+            out[start..].iter_mut().for_each(|v| *v /= n);
+        }
+    }
+    out
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -721,28 +747,25 @@ mod tests {
         let mut out = vec![usize::MAX; nq];
         index.search_block_body(pulp::Scalar::new(), &queries, &mut out);
         check("scalar", &out);
+        // The kernel under one instruction set's token (each token type has its own `vectorize`).
+        macro_rules! on_isa {
+            ($token:expr, $name:literal) => {
+                if let Some(simd) = $token {
+                    let mut out = vec![usize::MAX; nq];
+                    let block = SearchBlock {
+                        index: &index,
+                        queries: &queries,
+                        out: &mut out,
+                    };
+                    simd.vectorize(|| pulp::WithSimd::with_simd(block, simd));
+                    check($name, &out);
+                }
+            };
+        }
         #[cfg(target_arch = "x86_64")]
         {
-            if let Some(simd) = pulp::x86::V3::try_new() {
-                let mut out = vec![usize::MAX; nq];
-                let block = SearchBlock {
-                    index: &index,
-                    queries: &queries,
-                    out: &mut out,
-                };
-                simd.vectorize(|| pulp::WithSimd::with_simd(block, simd));
-                check("avx2", &out);
-            }
-            if let Some(simd) = pulp::x86::V4::try_new() {
-                let mut out = vec![usize::MAX; nq];
-                let block = SearchBlock {
-                    index: &index,
-                    queries: &queries,
-                    out: &mut out,
-                };
-                simd.vectorize(|| pulp::WithSimd::with_simd(block, simd));
-                check("avx512", &out);
-            }
+            on_isa!(pulp::x86::V3::try_new(), "avx2");
+            on_isa!(pulp::x86::V4::try_new(), "avx512");
         }
         // The dispatching entry point and the threaded search agree with the kernel.
         assert_eq!(index.search(&queries), {

@@ -213,34 +213,26 @@ impl PatchUpsampleNhwc {
     }
 }
 
-/// Interpolation matrix `[n_out, n_in]` of 1-D linear resampling with `align_corners=True`.
-fn interp_matrix(n_in: usize, n_out: usize, dev: &Device) -> candle_core::Result<Tensor> {
+/// Interpolation matrix `[2·n_in, n_in]` of 1-D ×2 resampling with `align_corners=True` (the
+/// taps of [`upsample_taps`] as rows).
+fn interp_matrix(n_in: usize, dev: &Device) -> candle_core::Result<Tensor> {
     if n_in == 0 {
         candle_core::bail!("cannot upsample an empty axis");
     }
-    let mut m = vec![0f32; n_out * n_in];
-    let scale = if n_out > 1 {
-        (n_in as f32 - 1.0) / (n_out as f32 - 1.0)
-    } else {
-        0.0
-    };
-    for o in 0..n_out {
-        let src = scale * o as f32;
-        let i0 = (src.floor() as usize).min(n_in - 1);
-        let i1 = (i0 + 1).min(n_in - 1);
-        let l1 = src - i0 as f32;
-        m[o * n_in + i0] += 1.0 - l1;
-        m[o * n_in + i1] += l1;
+    let mut m = vec![0f32; 2 * n_in * n_in];
+    for (row, (i0, i1, l0, l1)) in m.chunks_exact_mut(n_in).zip(upsample_taps(n_in)) {
+        row[i0] += l0;
+        row[i1] += l1;
     }
-    Tensor::from_vec(m, (n_out, n_in), dev)
+    Tensor::from_vec(m, (2 * n_in, n_in), dev)
 }
 
 /// Bilinear ×2 upsampling of `[H, W, C]` with `align_corners=True`, as two matrix products.
 pub fn upsample2_align_corners(x: &Tensor) -> candle_core::Result<Tensor> {
     let (h, w, c) = x.dims3()?;
     let dev = x.device();
-    let aw = interp_matrix(w, 2 * w, dev)?; // [2W, W]
-    let ah = interp_matrix(h, 2 * h, dev)?; // [2H, H]
+    let aw = interp_matrix(w, dev)?; // [2W, W]
+    let ah = interp_matrix(h, dev)?; // [2H, H]
     let y = aw.broadcast_matmul(&x.contiguous()?)?; // [H, 2W, C]
     ah.matmul(&y.reshape((h, 2 * w * c))?)?.reshape((2 * h, 2 * w, c))
 }
@@ -652,6 +644,25 @@ mod tests {
             .unwrap()
     }
 
+    /// A 5 → 7 channel convolution `c{i}` with `(kernel, stride, padding, bias)`.
+    fn test_conv(
+        vb: &VarBuilder,
+        i: usize,
+        (k, stride, padding, bias): (usize, usize, usize, bool),
+    ) -> Conv2d {
+        let cfg = Conv2dConfig {
+            padding,
+            stride,
+            ..Default::default()
+        };
+        let name = format!("c{i}");
+        if bias {
+            candle_nn::conv2d(5, 7, k, cfg, vb.pp(&name)).unwrap()
+        } else {
+            candle_nn::conv2d_no_bias(5, 7, k, cfg, vb.pp(&name)).unwrap()
+        }
+    }
+
     /// Every kernel/stride/padding the DPT uses, on odd sizes, against candle's NCHW convolution.
     #[test]
     fn conv_matches_candle_nchw() {
@@ -668,17 +679,7 @@ mod tests {
         .iter()
         .enumerate()
         {
-            let cfg = Conv2dConfig {
-                padding,
-                stride,
-                ..Default::default()
-            };
-            let name = format!("c{i}");
-            let conv = if bias {
-                candle_nn::conv2d(5, 7, k, cfg, vb.pp(&name)).unwrap()
-            } else {
-                candle_nn::conv2d_no_bias(5, 7, k, cfg, vb.pp(&name)).unwrap()
-            };
+            let conv = test_conv(&vb, i, (k, stride, padding, bias));
             let x = Tensor::randn(0f32, 1.0, (1, 5, 11, 13), &dev).unwrap();
             let want = to_nhwc(&conv.forward(&x).unwrap());
             let got = Conv2dNhwc::new(conv).unwrap().forward(&to_nhwc(&x)).unwrap();
@@ -787,17 +788,7 @@ mod tests {
         .iter()
         .enumerate()
         {
-            let cfg = Conv2dConfig {
-                padding,
-                stride,
-                ..Default::default()
-            };
-            let name = format!("c{i}");
-            let conv = if bias {
-                candle_nn::conv2d(5, 7, k, cfg, vb.pp(&name)).unwrap()
-            } else {
-                candle_nn::conv2d_no_bias(5, 7, k, cfg, vb.pp(&name)).unwrap()
-            };
+            let conv = test_conv(&vb, i, (k, stride, padding, bias));
             let conv = Conv2dNhwc::new(conv).unwrap();
             let x = Tensor::randn(0f32, 1.0, (11, 13, 5), &dev).unwrap();
             let plain = conv.forward(&x).unwrap();

@@ -9,7 +9,9 @@ use mnav_core::costmap::{CostSources, dense_costmap, min_plus_distance_at};
 use mnav_core::synthetic::{SceneSpec, SplitMix64, loop_pose, render_pointmap};
 use mnav_core::{ImageSize, Pixel};
 use mnav_gpu::{AdapterChoice, GpuCompute, GpuDescriptorSearch};
-use mnav_matcher::matching::{DescMap, MatchOptions, fast_reciprocal_nns, fast_reciprocal_nns_with};
+use mnav_matcher::matching::{
+    DescMap, MatchOptions, fast_reciprocal_nns, fast_reciprocal_nns_with, synthetic_descriptors,
+};
 use serde_json::{Value, json};
 
 use crate::output::print_json_line;
@@ -69,25 +71,6 @@ fn max_abs_diff(gpu: &[f32], cpu: &[f32]) -> f64 {
         })
 }
 
-/// Smooth unit descriptors (a sum of sinusoids plus a little noise), as the matcher benchmark uses.
-fn descriptors(h: usize, w: usize, dim: usize, shift: f32, rng: &mut SplitMix64) -> Vec<f32> {
-    let mut out = Vec::with_capacity(h * w * dim);
-    for y in 0..h {
-        for x in 0..w {
-            let start = out.len();
-            for k in 0..dim {
-                let fx = 0.013 * (k as f32 + 1.0);
-                let fy = 0.017 * ((k * 7 % dim) as f32 + 1.0);
-                let noise = 0.05 * (rng.unit() - 0.5);
-                out.push(((x as f32 + shift) * fx + k as f32).sin() + (y as f32 * fy).cos() + noise);
-            }
-            let n = out[start..].iter().map(|v| v * v).sum::<f32>().sqrt();
-            out[start..].iter_mut().for_each(|v| *v /= n);
-        }
-    }
-    out
-}
-
 pub fn gpu(args: BenchGpuArgs) -> Result<()> {
     if cfg!(debug_assertions) {
         tracing::warn!("debug build: timings are not representative; use --release");
@@ -143,8 +126,8 @@ pub fn gpu(args: BenchGpuArgs) -> Result<()> {
     stage("bridging_costs", cpu_s, gpu_s, max_abs_diff(&on_gpu, &cpu));
 
     let (h, w, d) = (args.nn_height, args.nn_width, 24);
-    let a = descriptors(h, w, d, 0.0, &mut rng);
-    let b = descriptors(h, w, d, 5.0, &mut rng);
+    let a = synthetic_descriptors(h, w, d, 0.0, 0x9e37_79b9_7f4a_7c15);
+    let b = synthetic_descriptors(h, w, d, 5.0, 0x2545_f491_4f6c_dd1d);
     let (m1, m2) = (DescMap::new(h, w, d, &a)?, DescMap::new(h, w, d, &b)?);
     let options = MatchOptions::default();
     let search = GpuDescriptorSearch { gpu: &gpu };

@@ -29,15 +29,6 @@ impl Compute {
         })
     }
 
-    /// The CPU only.
-    pub fn cpu() -> Self {
-        Self {
-            gpu: None,
-            description: "cpu (chosen)".into(),
-            fell_back: AtomicBool::new(false),
-        }
-    }
-
     /// The GPU while it works.
     fn live_gpu(&self) -> Option<&GpuCompute> {
         self.gpu
@@ -113,7 +104,7 @@ mod tests {
 
     #[test]
     fn a_failing_gpu_hands_over_to_the_cpu_for_good() {
-        let compute = Compute::cpu();
+        let compute = Compute::start(ComputeBackend::Cpu).unwrap();
         let calls = std::cell::Cell::new(0);
         let v = compute.run(|_| Ok(1), || 2);
         assert_eq!(v, 2, "no GPU: the CPU answers");

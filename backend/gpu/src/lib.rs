@@ -11,6 +11,9 @@
 //! - [`GpuCompute::nearest_by_dot`]: the maximum-dot-product look-ups of fast reciprocal nearest
 //!   neighbours, also as a [`mnav_matcher::matching::DescriptorSearch`] so that
 //!   `fast_reciprocal_nns_with` runs its rounds on the GPU with identical matches.
+//! - [`GpuSceneRenderer`]: the simulator's camera (RGB, metric depth, instance ids) as an offscreen
+//!   render pipeline over the same scene data as `mnav_sim::render::Renderer`; depth within float
+//!   rounding of the CPU ray caster and the same instance ids.
 //! - [`ComputeBackend`]: the start-up choice `auto | gpu | cpu` and [`ComputeBackend::resolve`], which
 //!   says what was picked and why.
 //!
@@ -34,8 +37,10 @@ use mnav_core::costmap::{CostSources, WayPixelCostmap};
 use mnav_core::{Pixel, Pointmap};
 use wgpu::util::DeviceExt;
 
+mod render;
 mod search;
 
+pub use render::{GpuFrameRenderer, GpuSceneRenderer};
 pub use search::GpuDescriptorSearch;
 
 /// Errors of the GPU backend.
@@ -454,6 +459,13 @@ impl GpuCompute {
             }
         }
         encoder.copy_buffer_to_buffer(&output, 0, &readback, 0, size);
+        let bytes = self.submit_and_read(encoder, &readback)?;
+        Ok(bytes[..out_bytes as usize].to_vec())
+    }
+
+    /// Submits `encoder`, waits for it, and returns the bytes of `readback` (a `MAP_READ` buffer the
+    /// commands copied into).
+    fn submit_and_read(&self, encoder: wgpu::CommandEncoder, readback: &wgpu::Buffer) -> Result<Vec<u8>> {
         self.queue.submit([encoder.finish()]);
         let (tx, rx) = std::sync::mpsc::channel();
         readback.map_async(wgpu::MapMode::Read, .., move |r| {
@@ -475,7 +487,7 @@ impl GpuCompute {
             .map_err(|e| GpuError::Wgpu(e.to_string()))?
             .to_vec();
         readback.unmap();
-        Ok(bytes[..out_bytes as usize].to_vec())
+        Ok(bytes)
     }
 
     /// `min over sources (‖q.xyz − s.xyz‖ + s.w)` for each query with `q.w = 1` (`+inf` for

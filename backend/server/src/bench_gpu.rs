@@ -1,5 +1,6 @@
 //! `mast3r-nav bench gpu`: each GPU kernel beside the CPU code it replaces, on the adapter asked
-//! for, with the largest difference between the two answers.
+//! for, with the largest difference between the two answers (for the render stage: the largest
+//! depth difference in metres, +inf if any instance id differs).
 
 use std::time::Instant;
 
@@ -12,6 +13,7 @@ use mnav_gpu::{AdapterChoice, GpuCompute, GpuDescriptorSearch};
 use mnav_matcher::matching::{
     DescMap, MatchOptions, fast_reciprocal_nns, fast_reciprocal_nns_with, synthetic_descriptors,
 };
+use mnav_sim::render::{CameraSpec, Frame, Renderer};
 use serde_json::{Value, json};
 
 use crate::output::print_json_line;
@@ -38,6 +40,9 @@ pub struct BenchGpuArgs {
     nn_width: usize,
     #[arg(long, default_value_t = 384)]
     nn_height: usize,
+    /// Procedural house whose camera view the render stage draws (320x240, the simulator's camera).
+    #[arg(long, default_value = "procedural:3:medium")]
+    render_scene: String,
     /// Timed runs per stage and backend after one untimed warm-up (the median is reported).
     #[arg(long, default_value_t = 3)]
     repeats: usize,
@@ -142,6 +147,35 @@ pub fn gpu(args: BenchGpuArgs) -> Result<()> {
     let differing = pairs(&cpu).symmetric_difference(&pairs(&on_gpu)).count();
     stage("reciprocal_nn", cpu_s, gpu_s, differing as f64);
 
+    // The simulator camera: CPU ray caster against the render pipeline, on the house's default
+    // start pose; the difference is the largest depth difference (metres), or +inf if any instance
+    // id differs.
+    let scene = args
+        .render_scene
+        .parse::<mnav_sim::SceneSource>()?
+        .build()
+        .with_context(|| format!("building {}", args.render_scene))?;
+    let pose = mnav_sim::route::default_start(&scene, &mnav_sim::robot::RobotSpec::default())
+        .context("the render scene has no free start pose")?;
+    let camera = CameraSpec::default();
+    let gpu = std::sync::Arc::new(gpu);
+    let mut cpu_renderer = Renderer::new();
+    let mut gpu_renderer = mnav_gpu::GpuSceneRenderer::new(gpu.clone(), &scene)?;
+    let (mut cpu_frame, mut gpu_frame) = (Frame::default(), Frame::default());
+    let (cpu_s, ()) = timed(args.repeats, || {
+        cpu_renderer.render(&scene, &camera, &pose, &mut cpu_frame);
+        Ok(())
+    })?;
+    let (gpu_s, ()) = timed(args.repeats, || {
+        Ok(gpu_renderer.render(&camera, &pose, &mut gpu_frame)?)
+    })?;
+    let diff = if cpu_frame.instance == gpu_frame.instance {
+        max_abs_diff(&gpu_frame.depth, &cpu_frame.depth)
+    } else {
+        f64::INFINITY
+    };
+    stage("render", cpu_s, gpu_s, diff);
+
     let label = if adapter.software {
         "software adapter: a correctness backend, not a GPU"
     } else {
@@ -149,8 +183,16 @@ pub fn gpu(args: BenchGpuArgs) -> Result<()> {
     };
     println!("adapter: {adapter} — {label}");
     println!(
-        "costmap stages {}x{}, {} sources, {} bridged pixels; reciprocal NN {}x{} pair, 24-dim; GPU times include upload and read-back",
-        args.width, args.height, args.sources, args.bridging_pixels, w, h
+        "costmap stages {}x{}, {} sources, {} bridged pixels; reciprocal NN {}x{} pair, 24-dim; render {}x{} view of {}; GPU times include upload and read-back",
+        args.width,
+        args.height,
+        args.sources,
+        args.bridging_pixels,
+        w,
+        h,
+        camera.width,
+        camera.height,
+        args.render_scene
     );
     println!("| stage | CPU (s) | GPU (s) | GPU/CPU | max abs diff |");
     println!("|---|---:|---:|---:|---:|");

@@ -17,7 +17,7 @@ use mnav_core::atomic_write::write_atomic;
 use mnav_sim::SceneSource;
 use mnav_sim::episode::{Task, setup_episode};
 use mnav_sim::geodesic::GeodesicMap;
-use mnav_sim::navigation::{NavigationMap, object_costs, waypoint_labels};
+use mnav_sim::navigation::{NavigationMap, object_costs, path_length, point_along, waypoint_labels};
 use mnav_sim::oracle::{NoiseModel, NoisePreset};
 use mnav_sim::render::{Frame, Pose2, Renderer};
 use mnav_sim::robot::wrap_angle;
@@ -53,9 +53,14 @@ pub struct TrainDataArgs {
         default_value = "imitate,alt-goal,shortcut,reverse"
     )]
     tasks: Vec<Task>,
-    /// States per episode: along the teach route, displaced sideways and turned.
+    /// States per episode along the teach route, displaced sideways and turned.
     #[arg(long, default_value_t = 48)]
     states: usize,
+    /// States per episode along the shortest path from the episode's start to its goal, displaced
+    /// and turned: where a controller drives off the teach route (Alt Goal's last leg, Shortcut's
+    /// shortcut, Reverse), which teach-route states never show it.
+    #[arg(long, default_value_t = 32)]
+    path_states: usize,
     /// Print one JSON line as the last line.
     #[arg(long)]
     json: bool,
@@ -173,21 +178,40 @@ fn scene_samples(seed: u64, args: &TrainDataArgs) -> Result<(Vec<Sample>, usize)
             continue;
         };
         let trajectory = &setup.teach_trajectory;
-        for k in 0..args.states {
-            // A teach pose, pushed up to 0.4 m sideways and turned up to ±35°; Reverse also trains on
-            // states facing back along the route, as its episodes start.
-            let base = trajectory[rng.below(trajectory.len())];
+        let expert_path = field.path_from(setup.start.position()).unwrap_or_default();
+        let expert_length = path_length(&expert_path);
+        for k in 0..args.states + args.path_states {
+            let on_teach_route = k < args.states || expert_path.len() < 2;
+            let (base, turn) = if on_teach_route {
+                // A teach pose; Reverse also trains on states facing back along the route, as its
+                // episodes start.
+                let flip = task == Task::Reverse && rng.next_f32() < 0.5;
+                let turn = if flip { std::f32::consts::PI } else { 0.0 };
+                (trajectory[rng.below(trajectory.len())], turn)
+            } else {
+                // A pose on the shortest path to the goal, facing along it; one in five is turned
+                // far off so that the network also learns to recover from large heading errors.
+                let (p, tangent) = point_along(&expert_path, rng.next_f32() * expert_length);
+                let t = tangent.unwrap_or(setup.start.forward());
+                let turn = if rng.next_f32() < 0.2 {
+                    rng.symmetric(std::f32::consts::FRAC_PI_2)
+                } else {
+                    0.0
+                };
+                let base = Pose2 {
+                    x: p[0],
+                    z: p[1],
+                    yaw: t[1].atan2(t[0]),
+                };
+                (base, turn)
+            };
+            // Pushed up to 0.4 m sideways and turned up to ±35° (plus the turn above).
             let side = rng.symmetric(0.4);
             let right = base.right();
-            let flip = task == Task::Reverse && rng.next_f32() < 0.5;
             let pose = Pose2 {
                 x: base.x + right[0] * side,
                 z: base.z + right[1] * side,
-                yaw: wrap_angle(
-                    base.yaw
-                        + rng.symmetric(35f32.to_radians())
-                        + if flip { std::f32::consts::PI } else { 0.0 },
-                ),
+                yaw: wrap_angle(base.yaw + rng.symmetric(35f32.to_radians()) + turn),
             };
             if !geodesics.is_free(pose.position()) {
                 continue;

@@ -235,6 +235,13 @@ pub fn goal_region(
 /// per waypoint (x forward, y left, in [`WAYPOINT_SPACING`] units; heading of the path relative to
 /// the robot, positive to the left), and the remaining geodesic distance in metres. Waypoints past the
 /// goal stay at the goal with the last heading.
+/// Length of a polyline in metres.
+pub fn path_length(path: &[[f32; 2]]) -> f32 {
+    path.windows(2)
+        .map(|w| (w[1][0] - w[0][0]).hypot(w[1][1] - w[0][1]))
+        .sum()
+}
+
 pub fn waypoint_labels(field: &DistanceField, pose: &Pose2) -> Option<([[f32; 4]; WAYPOINTS], f32)> {
     let path = field.path_from(pose.position())?;
     let distance = field.distance_from(pose.position())?;
@@ -263,7 +270,7 @@ pub fn waypoint_labels(field: &DistanceField, pose: &Pose2) -> Option<([[f32; 4]
 
 /// The point `s` metres along a polyline (clamped to its end) and the unit direction of the segment
 /// it lies on (`None` for a path of one point).
-fn point_along(path: &[[f32; 2]], s: f32) -> ([f32; 2], Option<[f32; 2]>) {
+pub fn point_along(path: &[[f32; 2]], s: f32) -> ([f32; 2], Option<[f32; 2]>) {
     let mut remaining = s;
     let mut direction = None;
     for w in path.windows(2) {

@@ -8,7 +8,7 @@
 //! that fell due while nobody asked are not queued: [`RealTimeRobot::advance`] catches the robot's
 //! motion up step by step but renders only the newest frame.
 
-use crate::render::{CameraSpec, Frame, Pose2, Renderer};
+use crate::render::{CameraSpec, Frame, FrameRenderer, Pose2, Renderer};
 use crate::robot::{RobotSpec, StepOutcome};
 use crate::scene::Scene;
 
@@ -70,7 +70,7 @@ pub struct RealTimeRobot {
     command: Option<Command>,
     started: f64,
     steps_done: u64,
-    renderer: Renderer,
+    renderer: Box<dyn FrameRenderer>,
     frame: Frame,
 }
 
@@ -93,9 +93,21 @@ impl RealTimeRobot {
             command: None,
             started: now,
             steps_done: 0,
-            renderer: Renderer::new(),
+            renderer: Box::new(Renderer::new()),
             frame: Frame::default(),
         }
+    }
+
+    /// Draws the camera frames with `renderer` (made for this robot's scene) instead of the CPU
+    /// ray caster.
+    pub fn with_renderer(mut self, renderer: Box<dyn FrameRenderer>) -> Self {
+        self.renderer = renderer;
+        self
+    }
+
+    /// `cpu` or `gpu`: where the camera frames are drawn.
+    pub fn render_backend(&self) -> &'static str {
+        self.renderer.backend()
     }
 
     pub fn pose(&self) -> Pose2 {
@@ -185,7 +197,7 @@ impl RealTimeRobot {
         }
         self.steps_done = due;
         self.renderer
-            .render(&self.scene, &self.camera, &self.pose, &mut self.frame);
+            .render_frame(&self.scene, &self.camera, &self.pose, &mut self.frame);
         Some(Tick {
             sequence: due,
             stamp: self.started + due as f64 * period,
@@ -294,5 +306,38 @@ mod tests {
             turned <= 0.1 + 1e-6 && turned > 0.0,
             "turn clamped to 1 rad/s: {turned}"
         );
+    }
+
+    /// Counts its frames and draws them with the CPU ray caster.
+    #[derive(Debug, Default)]
+    struct CountingRenderer {
+        frames: std::sync::Arc<std::sync::atomic::AtomicUsize>,
+        cpu: Renderer,
+    }
+
+    impl FrameRenderer for CountingRenderer {
+        fn render_frame(&mut self, scene: &Scene, camera: &CameraSpec, pose: &Pose2, frame: &mut Frame) {
+            self.frames.fetch_add(1, std::sync::atomic::Ordering::SeqCst);
+            self.cpu.render(scene, camera, pose, frame);
+        }
+
+        fn backend(&self) -> &'static str {
+            "gpu"
+        }
+    }
+
+    #[test]
+    fn frames_are_drawn_by_the_renderer_given() {
+        let plain = robot_in_room();
+        assert_eq!(plain.render_backend(), "cpu");
+        let renderer = CountingRenderer::default();
+        let frames = renderer.frames.clone();
+        let mut r = robot_in_room().with_renderer(Box::new(renderer));
+        assert_eq!(r.render_backend(), "gpu");
+        r.advance(100.2 + 1e-9).unwrap();
+        assert_eq!(frames.load(std::sync::atomic::Ordering::SeqCst), 1);
+        let mut want = Frame::default();
+        Renderer::new().render(r.scene(), r.camera(), &r.pose(), &mut want);
+        assert_eq!(r.frame(), &want);
     }
 }

@@ -142,6 +142,27 @@ struct Surface {
     uv: [f32; 2],
 }
 
+/// Draws the frames of one scene: the CPU [`Renderer`], or a GPU one (`mnav_gpu`) that uploaded the
+/// scene once. Callers pass the scene the renderer was made for; a GPU renderer that fails draws
+/// with the CPU from then on, which is why it is passed each time.
+pub trait FrameRenderer: Send + std::fmt::Debug {
+    /// Renders `scene` from a camera at `pose` into `frame` (resized as needed).
+    fn render_frame(&mut self, scene: &Scene, camera: &CameraSpec, pose: &Pose2, frame: &mut Frame);
+
+    /// `cpu` or `gpu`: where the last frame was drawn.
+    fn backend(&self) -> &'static str;
+}
+
+impl FrameRenderer for Renderer {
+    fn render_frame(&mut self, scene: &Scene, camera: &CameraSpec, pose: &Pose2, frame: &mut Frame) {
+        self.render(scene, camera, pose, frame);
+    }
+
+    fn backend(&self) -> &'static str {
+        "cpu"
+    }
+}
+
 /// Renders scenes; keeps per-column scratch space between frames.
 #[derive(Debug, Default)]
 pub struct Renderer {

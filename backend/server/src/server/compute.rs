@@ -1,13 +1,16 @@
 //! Where the per-frame costmaps are computed (`--compute auto|gpu|cpu`): the GPU kernels of
 //! `mnav-gpu` when a real GPU was opened, the CPU code otherwise. A GPU that fails or is lost mid-run
-//! hands over to the CPU for good, so navigation carries on; the dashboard and the log say so.
+//! hands over to the CPU for good, so navigation carries on; the dashboard and the log say so. The
+//! built-in simulator's camera is rendered on the same GPU ([`Compute::frame_renderer`]).
 
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 
 use mnav_core::costmap::{CostSources, CpuMinPlus, MinPlusBackend, WayPixelCostmap};
 use mnav_core::{Pixel, Pointmap};
-use mnav_gpu::{ComputeBackend, GpuCompute};
+use mnav_gpu::{ComputeBackend, GpuCompute, GpuFrameRenderer};
+use mnav_sim::render::FrameRenderer;
+use mnav_sim::scene::Scene;
 
 /// The compute backend chosen at start-up, with the CPU as the fallback.
 #[derive(Debug)]
@@ -68,6 +71,24 @@ impl Compute {
             }
         }
         on_cpu()
+    }
+}
+
+impl Compute {
+    /// A renderer for the simulator's camera on the GPU, when there is a working one (`None`: the
+    /// CPU ray caster). The renderer itself falls back to the CPU if the GPU fails later.
+    pub fn frame_renderer(&self, scene: &Scene) -> Option<Box<dyn FrameRenderer>> {
+        let gpu = self.gpu.as_ref().filter(|_| self.live_gpu().is_some())?;
+        match GpuFrameRenderer::new(gpu.clone(), scene) {
+            Ok(renderer) => {
+                tracing::info!("simulator camera rendered on the GPU");
+                Some(Box::new(renderer))
+            }
+            Err(e) => {
+                tracing::warn!("cannot render the simulator on the GPU ({e}); rendering on the CPU");
+                None
+            }
+        }
     }
 }
 

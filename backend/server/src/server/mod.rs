@@ -221,6 +221,7 @@ impl App {
         );
         let settings = store.settings(&default_settings())?;
         let scenes = maps::SceneCache::default();
+        let compute = Arc::new(compute::Compute::start(args.compute)?);
         let sim = match args.robot {
             RobotKind::Sim => {
                 let world = robot::SimWorld::spawn(
@@ -228,6 +229,7 @@ impl App {
                     &args.scene,
                     CameraSpec::default(),
                     RealTimeConfig::default(),
+                    compute.clone(),
                 )?;
                 scenes.insert(&world.source, world.scene.clone());
                 Some(world)
@@ -259,7 +261,6 @@ impl App {
             })?)),
             None => None,
         };
-        let compute = Arc::new(compute::Compute::start(args.compute)?);
         Ok(Arc::new(Self {
             compute,
             store,

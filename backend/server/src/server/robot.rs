@@ -27,6 +27,8 @@ pub struct SimWorld {
     pub spec: RobotSpec,
     pub rate: RealTimeConfig,
     session: zenoh::Session,
+    /// Where the camera frames are rendered (the GPU when there is one).
+    compute: Arc<super::compute::Compute>,
     running: Mutex<Running>,
     floorplan: std::sync::OnceLock<(FloorPlanInfo, Arc<Vec<u8>>)>,
 }
@@ -52,6 +54,7 @@ impl SimWorld {
         source: &str,
         camera: CameraSpec,
         rate: RealTimeConfig,
+        compute: Arc<super::compute::Compute>,
     ) -> Result<Self> {
         let scene = source
             .parse::<SceneSource>()
@@ -68,6 +71,7 @@ impl SimWorld {
             spec,
             rate,
             session: session.clone(),
+            compute,
             running: Mutex::new(Running {
                 node: None,
                 start: home,
@@ -97,7 +101,7 @@ impl SimWorld {
         if let Some(node) = running.node.take() {
             node.shutdown().context("stopping the simulated robot")?;
         }
-        let robot = RealTimeRobot::new(
+        let mut robot = RealTimeRobot::new(
             (*self.scene).clone(),
             self.spec,
             self.camera,
@@ -105,6 +109,9 @@ impl SimWorld {
             pose,
             0.0,
         );
+        if let Some(renderer) = self.compute.frame_renderer(&self.scene) {
+            robot = robot.with_renderer(renderer);
+        }
         running.node = Some(
             SimRobotNode::spawn(&self.session, robot, SimRobotOptions::default())
                 .context("starting the simulated robot")?,

@@ -18,12 +18,18 @@ struct Prepared<'g> {
 
 impl DescriptorSearch for GpuDescriptorSearch<'_> {
     fn prepare<'a>(&'a self, targets: &DescMap<'a>) -> Result<Box<dyn PreparedSearch + 'a>, MatchError> {
+        self.gpu.prepare(targets)
+    }
+}
+
+/// The device itself as a search (what an owner of a `GpuCompute`, such as a server, hands out).
+impl DescriptorSearch for GpuCompute {
+    fn prepare<'a>(&'a self, targets: &DescMap<'a>) -> Result<Box<dyn PreparedSearch + 'a>, MatchError> {
         let uploaded = self
-            .gpu
             .upload_targets(targets.data, targets.dim)
             .map_err(|e| MatchError::Search(e.to_string()))?;
         Ok(Box::new(Prepared {
-            gpu: self.gpu,
+            gpu: self,
             targets: uploaded,
         }))
     }

@@ -248,6 +248,16 @@ pub fn infer_config(weights: &Mast3rWeights) -> Result<Mast3rConfig, MatcherErro
 pub struct Mast3rMatcher {
     pub model: Mast3r,
     pub options: crate::MatchOptions,
+    /// Where the reciprocal-NN look-ups run (e.g. a GPU); `None`: the CPU search. A search that
+    /// fails hands the pair to the CPU search (same matches); reporting the failure is the
+    /// search's owner's job.
+    pub search: Option<std::sync::Arc<dyn crate::DescriptorSearch + Send + Sync>>,
+}
+
+impl std::fmt::Debug for dyn crate::DescriptorSearch + Send + Sync {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str("DescriptorSearch")
+    }
 }
 
 impl mnav_core::Matcher for Mast3rMatcher {
@@ -278,7 +288,14 @@ impl mnav_core::Matcher for Mast3rMatcher {
         let (v1, v2) = (&pair.view1, &pair.view2);
         let d1 = crate::DescMap::new(v1.height, v1.width, v1.desc_dim, &v1.desc).map_err(config_error)?;
         let d2 = crate::DescMap::new(v2.height, v2.width, v2.desc_dim, &v2.desc).map_err(config_error)?;
-        let found = crate::fast_reciprocal_nns(&d1, &d2, &self.options).map_err(config_error)?;
+        let found = match self.search.as_deref() {
+            Some(search) => crate::fast_reciprocal_nns_with(&d1, &d2, &self.options, search).or_else(|e| {
+                tracing::debug!("descriptor search failed ({e}); matching this pair on the CPU");
+                crate::fast_reciprocal_nns(&d1, &d2, &self.options)
+            }),
+            None => crate::fast_reciprocal_nns(&d1, &d2, &self.options),
+        }
+        .map_err(config_error)?;
         let pixel = |xy: &[usize; 2]| mnav_core::Pixel::new(xy[0] as u32, xy[1] as u32);
         let matches = found
             .xy1

@@ -73,9 +73,10 @@ fn mast3r_is_a_matcher() {
     let json = std::fs::read_to_string(dir.join("config.json")).unwrap();
     let config = config_from_json(&json).unwrap();
     let model = Mast3r::load(&dir.join("model.safetensors"), Some(&config), &Device::Cpu).unwrap();
-    let matcher = mnav_matcher::Mast3rMatcher {
+    let mut matcher = mnav_matcher::Mast3rMatcher {
         model,
         options: mnav_matcher::MatchOptions::default(),
+        search: None,
     };
     let img = |v: u32| {
         load_image(
@@ -107,4 +108,18 @@ fn mast3r_is_a_matcher() {
         "{common_count} of {}",
         theirs.len()
     );
+
+    // A search that fails (a GPU lost mid-run) hands the pair to the CPU search: same matches.
+    struct BrokenSearch;
+    impl mnav_matcher::DescriptorSearch for BrokenSearch {
+        fn prepare<'a>(
+            &'a self,
+            _targets: &mnav_matcher::DescMap<'a>,
+        ) -> Result<Box<dyn mnav_matcher::PreparedSearch + 'a>, mnav_matcher::MatchError> {
+            Err(mnav_matcher::MatchError::Search("device lost".into()))
+        }
+    }
+    matcher.search = Some(std::sync::Arc::new(BrokenSearch));
+    let again = matcher.correspondences(&a, &b).unwrap();
+    assert_eq!(again.matches, pair.matches);
 }

@@ -9,6 +9,7 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use mnav_core::costmap::{CostSources, CpuMinPlus, MinPlusBackend, WayPixelCostmap};
 use mnav_core::{Pixel, Pointmap};
 use mnav_gpu::{ComputeBackend, GpuCompute, GpuFrameRenderer};
+use mnav_matcher::matching::{DescMap, DescriptorSearch, MatchError, PreparedSearch};
 use mnav_sim::render::FrameRenderer;
 use mnav_sim::scene::Scene;
 
@@ -63,14 +64,23 @@ impl Compute {
         if let Some(gpu) = self.live_gpu() {
             match on_gpu(gpu) {
                 Ok(v) => return v,
-                Err(e) => {
-                    if !self.fell_back.swap(true, Ordering::Relaxed) {
-                        tracing::warn!("GPU compute failed ({e}); continuing on the CPU");
-                    }
-                }
+                Err(e) => self.fail(&e),
             }
         }
         on_cpu()
+    }
+
+    /// Switches to the CPU for good, saying why once.
+    fn fail(&self, e: &dyn std::fmt::Display) {
+        if !self.fell_back.swap(true, Ordering::Relaxed) {
+            tracing::warn!("GPU compute failed ({e}); continuing on the CPU");
+        }
+    }
+
+    /// The reciprocal-NN search for MASt3R matching: the GPU's while it works (`None` without a GPU).
+    pub fn descriptor_search(self: &Arc<Self>) -> Option<Arc<dyn DescriptorSearch + Send + Sync>> {
+        self.live_gpu()?;
+        Some(self.clone())
     }
 }
 
@@ -89,6 +99,17 @@ impl Compute {
                 None
             }
         }
+    }
+}
+
+/// The GPU's look-ups while it works; once it has failed every call errs, and the matcher searches
+/// on the CPU (same matches).
+impl DescriptorSearch for Compute {
+    fn prepare<'a>(&'a self, targets: &DescMap<'a>) -> Result<Box<dyn PreparedSearch + 'a>, MatchError> {
+        let gpu = self
+            .live_gpu()
+            .ok_or_else(|| MatchError::Search("the GPU is no longer in use".into()))?;
+        gpu.prepare(targets).inspect_err(|e| self.fail(e))
     }
 }
 
@@ -148,5 +169,56 @@ mod tests {
         assert_eq!(calls.get(), 1);
         assert_eq!(with_gpu.backend(), "cpu");
         assert!(with_gpu.description().contains("the GPU failed"));
+    }
+
+    #[test]
+    fn a_gpu_serves_matching_and_the_simulator_camera_until_it_fails() {
+        use mnav_matcher::matching::{
+            MatchOptions, fast_reciprocal_nns, fast_reciprocal_nns_with, synthetic_descriptors,
+        };
+        let cpu = Arc::new(Compute::start(ComputeBackend::Cpu).unwrap());
+        let scene = "procedural:4:small"
+            .parse::<mnav_sim::SceneSource>()
+            .unwrap()
+            .build()
+            .unwrap();
+        assert!(cpu.descriptor_search().is_none());
+        assert!(cpu.frame_renderer(&scene).is_none());
+        // CI has a software adapter (.ci/run installs Mesa's); the server itself never picks one.
+        let Ok(gpu) = GpuCompute::new(mnav_gpu::AdapterChoice::Software) else {
+            return;
+        };
+        let compute = Arc::new(Compute {
+            gpu: Some(Arc::new(gpu)),
+            description: "gpu: software".into(),
+            fell_back: AtomicBool::new(false),
+        });
+        let (h, w, d) = (12, 16, 24);
+        let a = synthetic_descriptors(h, w, d, 0.0, 1);
+        let b = synthetic_descriptors(h, w, d, 2.0, 2);
+        let (m1, m2) = (
+            DescMap::new(h, w, d, &a).unwrap(),
+            DescMap::new(h, w, d, &b).unwrap(),
+        );
+        let options = MatchOptions::default();
+        let want = fast_reciprocal_nns(&m1, &m2, &options).unwrap();
+        let search = compute.descriptor_search().expect("a search while the GPU works");
+        let got = fast_reciprocal_nns_with(&m1, &m2, &options, search.as_ref()).unwrap();
+        assert_eq!((got.idx1, got.idx2), (want.idx1, want.idx2));
+        let mut renderer = compute.frame_renderer(&scene).expect("a GPU renderer");
+        assert_eq!(renderer.backend(), "gpu");
+        let pose = mnav_sim::route::default_start(&scene, &mnav_sim::robot::RobotSpec::default()).unwrap();
+        let camera = mnav_sim::render::CameraSpec::default();
+        let (mut on_gpu, mut on_cpu) = (Default::default(), Default::default());
+        renderer.render_frame(&scene, &camera, &pose, &mut on_gpu);
+        mnav_sim::render::Renderer::new().render(&scene, &camera, &pose, &mut on_cpu);
+        assert_eq!(on_gpu.instance, on_cpu.instance);
+
+        // After a failure: no GPU search or renderer is handed out, and the old search errs, so the
+        // matcher uses the CPU.
+        compute.fail(&"test");
+        assert!(compute.descriptor_search().is_none());
+        assert!(compute.frame_renderer(&scene).is_none());
+        assert!(fast_reciprocal_nns_with(&m1, &m2, &options, search.as_ref()).is_err());
     }
 }

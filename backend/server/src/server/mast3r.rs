@@ -31,7 +31,11 @@ pub struct Mast3rService {
 }
 
 impl Mast3rService {
-    pub fn load(settings: &Mast3rSettings) -> Result<Self> {
+    /// Loads the model; its descriptor search runs on `compute`'s GPU when there is one.
+    pub fn load(
+        settings: &Mast3rSettings,
+        compute: &std::sync::Arc<super::compute::Compute>,
+    ) -> Result<Self> {
         let config = match &settings.config {
             Some(path) => {
                 let text =
@@ -47,6 +51,7 @@ impl Mast3rService {
             matcher: Mast3rMatcher {
                 model,
                 options: MatchOptions::default(),
+                search: compute.descriptor_search(),
             },
             size: settings.size,
         })

@@ -253,12 +253,15 @@ impl App {
         };
         let control = Arc::new(control::Control::new(settings.max_linear, settings.max_angular));
         let mast3r = match &args.mast3r_weights {
-            Some(weights) => Some(Arc::new(mast3r::Mast3rService::load(&mast3r::Mast3rSettings {
-                weights: weights.clone(),
-                config: args.mast3r_config.clone(),
-                size: args.mast3r_size,
-                device: args.mast3r_device.clone(),
-            })?)),
+            Some(weights) => Some(Arc::new(mast3r::Mast3rService::load(
+                &mast3r::Mast3rSettings {
+                    weights: weights.clone(),
+                    config: args.mast3r_config.clone(),
+                    size: args.mast3r_size,
+                    device: args.mast3r_device.clone(),
+                },
+                &compute,
+            )?)),
             None => None,
         };
         Ok(Arc::new(Self {

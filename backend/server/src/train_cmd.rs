@@ -15,7 +15,7 @@ use mnav_control::{
 };
 use mnav_core::atomic_write::write_atomic;
 use mnav_sim::SceneSource;
-use mnav_sim::episode::{Task, setup_episode};
+use mnav_sim::episode::{Task, run_episode, setup_episode};
 use mnav_sim::geodesic::GeodesicMap;
 use mnav_sim::navigation::{NavigationMap, object_costs, path_length, point_along, waypoint_labels};
 use mnav_sim::oracle::{NoiseModel, NoisePreset};
@@ -24,6 +24,7 @@ use mnav_sim::robot::wrap_angle;
 use mnav_sim::teach::TeachConfig;
 use serde_json::json;
 
+use crate::controllers::LearntController;
 use crate::output::print_json_line;
 
 /// Procedural seeds at or above this are held out for evaluation.
@@ -61,6 +62,20 @@ pub struct TrainDataArgs {
     /// shortcut, Reverse), which teach-route states never show it.
     #[arg(long, default_value_t = 32)]
     path_states: usize,
+    /// Weights (from `train fit`) of a learnt controller that drives each episode first; states
+    /// along its drive, labelled with the shortest path from there, become samples too (DAgger:
+    /// the states a learnt controller gets itself into are where it needs labels).
+    #[arg(long)]
+    policy: Option<PathBuf>,
+    /// Costmap the --policy network reads: waypixel or wayobject.
+    #[arg(long, default_value = "waypixel")]
+    policy_input: CostInput,
+    /// Network size of the --policy weights: small or published.
+    #[arg(long, default_value = "small")]
+    policy_network: String,
+    /// States per episode along the --policy drive.
+    #[arg(long, default_value_t = 48)]
+    policy_states: usize,
     /// Print one JSON line as the last line.
     #[arg(long)]
     json: bool,
@@ -141,8 +156,9 @@ impl Progress {
     }
 }
 
-/// The samples of one procedural house.
-fn scene_samples(seed: u64, args: &TrainDataArgs) -> Result<(Vec<Sample>, usize)> {
+/// The samples of one procedural house; `policy`: weights of the controller whose drives are
+/// sampled too.
+fn scene_samples(seed: u64, args: &TrainDataArgs, policy: Option<&[u8]>) -> Result<(Vec<Sample>, usize)> {
     let scene = format!("procedural:{seed}:{}", args.size)
         .parse::<SceneSource>()?
         .build()?;
@@ -180,9 +196,24 @@ fn scene_samples(seed: u64, args: &TrainDataArgs) -> Result<(Vec<Sample>, usize)
         let trajectory = &setup.teach_trajectory;
         let expert_path = field.path_from(setup.start.position()).unwrap_or_default();
         let expert_length = path_length(&expert_path);
-        for k in 0..args.states + args.path_states {
-            let on_teach_route = k < args.states || expert_path.len() < 2;
-            let (base, turn) = if on_teach_route {
+        let driven = match policy {
+            Some(weights) => {
+                let network = network_config(&args.policy_network)?;
+                let mut controller =
+                    LearntController::new("policy", &scene, &nav, weights, &network, args.policy_input)?;
+                run_episode(&scene, &geodesics, &robot, &setup, &mut controller).1
+            }
+            None => Vec::new(),
+        };
+        let policy_states = if driven.is_empty() { 0 } else { args.policy_states };
+        for k in 0..args.states + args.path_states + policy_states {
+            let on_teach_route =
+                k < args.states || (k < args.states + args.path_states && expert_path.len() < 2);
+            let on_drive = k >= args.states + args.path_states;
+            let (base, turn) = if on_drive {
+                // A pose the policy drove through, as it was (small perturbations below).
+                (driven[rng.below(driven.len())], 0.0)
+            } else if on_teach_route {
                 // A teach pose; Reverse also trains on states facing back along the route, as its
                 // episodes start.
                 let flip = task == Task::Reverse && rng.next_f32() < 0.5;
@@ -250,6 +281,10 @@ pub fn data(args: TrainDataArgs) -> Result<()> {
         );
     }
     std::fs::create_dir_all(&args.out).with_context(|| format!("creating {}", args.out.display()))?;
+    let policy = match &args.policy {
+        Some(path) => Some(std::fs::read(path).with_context(|| format!("reading {}", path.display()))?),
+        None => None,
+    };
     let clock = Instant::now();
     let mut progress = Progress::new("train data", args.scenes as usize);
     let (mut written, mut kept, mut samples_total, mut skipped_total) = (0usize, 0usize, 0usize, 0usize);
@@ -265,7 +300,7 @@ pub fn data(args: TrainDataArgs) -> Result<()> {
             }
             tracing::warn!("{}: unreadable, generating it again", path.display());
         }
-        let (samples, skipped) = scene_samples(seed, &args)?;
+        let (samples, skipped) = scene_samples(seed, &args, policy.as_deref())?;
         write_atomic(&path, &encode_shard(&samples))
             .with_context(|| format!("writing {}", path.display()))?;
         samples_total += samples.len();

@@ -138,6 +138,46 @@ fn train_data_fit_episode_and_eval() {
     assert_eq!(summary["controller"], "pixelreact");
     assert!(summary["steps"].as_u64().unwrap() >= 1);
 
+    // DAgger: states along the trained controller's own drives, labelled, and nothing else.
+    let dagger = tmp.path().join("dagger");
+    let report = ok(&[
+        "train",
+        "data",
+        "--out",
+        dagger.to_str().unwrap(),
+        "--scenes",
+        "1",
+        "--first-seed",
+        "3",
+        "--tasks",
+        "imitate",
+        "--states",
+        "0",
+        "--path-states",
+        "0",
+        "--policy",
+        w,
+        "--policy-states",
+        "6",
+        "--json",
+    ]);
+    let driven = report["samples"].as_u64().unwrap();
+    assert!((1..=6).contains(&driven), "{report}");
+    let shard = std::fs::read(dagger.join("scene-00003.mnds")).unwrap();
+    assert_eq!(mnav_control::decode_shard(&shard).unwrap().len() as u64, driven);
+    let out = run(&[
+        "train",
+        "data",
+        "--out",
+        tmp.path().join("bad").to_str().unwrap(),
+        "--scenes",
+        "1",
+        "--policy",
+        tmp.path().join("missing.safetensors").to_str().unwrap(),
+    ]);
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("missing.safetensors"));
+
     let table = ok(&[
         "eval",
         "--scenes",

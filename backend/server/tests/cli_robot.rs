@@ -3,7 +3,9 @@
 
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 
-use std::process::{Child, Command, Stdio};
+mod common;
+
+use std::process::{Command, Stdio};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
@@ -15,44 +17,6 @@ use mnav_robot::node::{RosNode, TopicSubscription};
 use mnav_robot::rmw::Qos;
 
 const EXE: &str = env!("CARGO_BIN_EXE_mast3r-nav");
-
-fn free_port() -> u16 {
-    std::net::TcpListener::bind("127.0.0.1:0")
-        .unwrap()
-        .local_addr()
-        .unwrap()
-        .port()
-}
-
-/// A child process that is killed when the test ends, however it ends.
-struct Process(Child);
-
-impl Drop for Process {
-    fn drop(&mut self) {
-        let _ = self.0.kill();
-        let _ = self.0.wait();
-    }
-}
-
-fn sim_robot(endpoint: &str, extra: &[&str]) -> Process {
-    let child = Command::new(EXE)
-        .args([
-            "sim-robot",
-            "--scene",
-            "procedural:3:small",
-            "--width",
-            "96",
-            "--height",
-            "72",
-        ])
-        .args(["--listen", endpoint])
-        .args(extra)
-        .stdin(Stdio::null())
-        .stdout(Stdio::null())
-        .spawn()
-        .expect("start sim-robot");
-    Process(child)
-}
 
 fn mast3r_nav(args: &[&str]) -> String {
     let out = Command::new(EXE).args(args).output().expect("run mast3r-nav");
@@ -125,8 +89,8 @@ fn assert_stopped_after(log: &OdometryLog, last_command_ns: i64) {
 
 #[test]
 fn sim_robot_moves_when_driven_and_stops_when_the_driver_vanishes() {
-    let endpoint = format!("tcp/127.0.0.1:{}", free_port());
-    let _robot = sim_robot(&endpoint, &[]);
+    let endpoint = format!("tcp/127.0.0.1:{}", common::free_port());
+    let _robot = common::sim_robot(&endpoint, &[]);
     let (session, _) = mnav_robot::open_session(&ZenohOptions::connecting(endpoint)).unwrap();
     let observer = RosNode::new(&session, KeyStyle::Bridge, "", "observer").unwrap();
     let (log, _subscription) = record_odometry(&observer, "");
@@ -188,8 +152,8 @@ fn sim_robot_moves_when_driven_and_stops_when_the_driver_vanishes() {
 
 #[test]
 fn robot_commands_list_echo_and_drive_an_rmw_robot() {
-    let endpoint = format!("tcp/127.0.0.1:{}", free_port());
-    let _robot = sim_robot(
+    let endpoint = format!("tcp/127.0.0.1:{}", common::free_port());
+    let _robot = common::sim_robot(
         &endpoint,
         &["--style", "rmw", "--namespace", "robot1", "--rate", "20"],
     );

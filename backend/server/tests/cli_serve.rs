@@ -4,6 +4,8 @@
 
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 
+mod common;
+
 use std::io::{BufRead, BufReader};
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
@@ -183,43 +185,11 @@ fn fixtures() -> Option<std::path::PathBuf> {
     }
 }
 
-/// A robot process that is killed when the test ends.
-struct Robot(Child);
-
-impl Drop for Robot {
-    fn drop(&mut self) {
-        let _ = self.0.kill();
-        let _ = self.0.wait();
-    }
-}
-
 #[test]
 fn a_zenoh_robot_is_mapped_and_localised_with_mast3r() {
     let Some(fixtures) = fixtures() else { return };
-    let port = std::net::TcpListener::bind("127.0.0.1:0")
-        .unwrap()
-        .local_addr()
-        .unwrap()
-        .port();
-    let endpoint = format!("tcp/127.0.0.1:{port}");
-    let _robot = Robot(
-        Command::new(env!("CARGO_BIN_EXE_mast3r-nav"))
-            .args([
-                "sim-robot",
-                "--scene",
-                "procedural:3:small",
-                "--width",
-                "96",
-                "--height",
-                "72",
-                "--listen",
-                &endpoint,
-            ])
-            .stdin(Stdio::null())
-            .stdout(Stdio::null())
-            .spawn()
-            .unwrap(),
-    );
+    let endpoint = format!("tcp/127.0.0.1:{}", common::free_port());
+    let _robot = common::sim_robot(&endpoint, &[]);
     let data = tempfile::tempdir().unwrap();
     let weights = fixtures.join("model.safetensors");
     let config = fixtures.join("config.json");

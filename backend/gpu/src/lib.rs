@@ -349,7 +349,12 @@ impl GpuCompute {
     }
 
     fn storage(&self, label: &str, bytes: &[u8]) -> Result<wgpu::Buffer> {
-        if bytes.len() as u64 > self.max_binding {
+        self.buffer(label, bytes, wgpu::BufferUsages::STORAGE)
+    }
+
+    /// A buffer holding `bytes`; storage buffers are checked against the adapter's binding limit.
+    fn buffer(&self, label: &str, bytes: &[u8], usage: wgpu::BufferUsages) -> Result<wgpu::Buffer> {
+        if usage.contains(wgpu::BufferUsages::STORAGE) && bytes.len() as u64 > self.max_binding {
             return Err(GpuError::Input(format!(
                 "{label}: {} bytes exceed the adapter's {} byte storage binding limit",
                 bytes.len(),
@@ -361,7 +366,7 @@ impl GpuCompute {
         Ok(self.device.create_buffer_init(&wgpu::util::BufferInitDescriptor {
             label: Some(label),
             contents: data,
-            usage: wgpu::BufferUsages::STORAGE,
+            usage,
         }))
     }
 

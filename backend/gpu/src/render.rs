@@ -2,17 +2,18 @@
 //! metric depth and instance ids as `mnav_sim::render::Renderer`, from the same scene data.
 //!
 //! A procedural scene becomes triangles (six faces per box, the floor and the ceiling as large
-//! quads), each tagged with its instance, its procedural texture seed and its plane; a mesh scene
-//! keeps its triangles, vertex colours and textures (one storage buffer of texels). The fragment
-//! shader intersects its pixel's camera ray with the triangle's plane, so depth is the ray-cast
-//! depth rather than an interpolated one, and that depth drives the depth test.
+//! quads), a mesh scene keeps its triangles (with their vertex colours and textures, one storage
+//! buffer of texels). Every triangle is drawn [`COVER_MARGIN`] larger than its surface and stands
+//! for a [`Surface`] (a box, a mesh triangle, the floor or the ceiling); each fragment runs the CPU
+//! renderer's own test for its pixel's ray against that surface and discards misses, so coverage,
+//! depth, texture coordinates and colours follow the ray caster, and that depth drives the depth
+//! test.
 
 use std::sync::Arc;
 
 use mnav_sim::mesh::MeshGeometry;
 use mnav_sim::render::{CameraSpec, Frame, FrameRenderer, Pose2, Renderer};
 use mnav_sim::scene::{CEILING_INSTANCE, FLOOR_INSTANCE, Scene};
-use wgpu::util::DeviceExt;
 
 use crate::{GpuCompute, GpuError, Result};
 
@@ -80,14 +81,14 @@ struct TextureSlot {
     pad: u32,
 }
 
-/// Render targets of one image size.
+/// Render targets of one image size (the textures read back, and a view of each attachment).
 struct Targets {
     width: u32,
     height: u32,
     rgb: wgpu::Texture,
     depth: wgpu::Texture,
     instance: wgpu::Texture,
-    order: wgpu::Texture,
+    views: [wgpu::TextureView; 4],
     readback: wgpu::Buffer,
     /// Bytes per row in `readback` (256-aligned).
     row_bytes: u32,
@@ -136,42 +137,15 @@ impl GpuSceneRenderer {
         } = geometry;
         let vertex_count = u32::try_from(vertices.len())
             .map_err(|_| GpuError::Input(format!("{} vertices are too many", vertices.len())))?;
-        let device = &gpu.device;
-        let bytes = |label: &str, contents: &[u8], usage: wgpu::BufferUsages| -> Result<wgpu::Buffer> {
-            if contents.len() as u64 > gpu.max_binding && usage.contains(wgpu::BufferUsages::STORAGE) {
-                return Err(GpuError::Input(format!(
-                    "{label}: {} bytes exceed the adapter's {} byte storage binding limit",
-                    contents.len(),
-                    gpu.max_binding
-                )));
-            }
-            let data: &[u8] = if contents.is_empty() { &[0u8; 16] } else { contents };
-            Ok(device.create_buffer_init(&wgpu::util::BufferInitDescriptor {
-                label: Some(label),
-                contents: data,
-                usage,
-            }))
-        };
-        let vertex_buffer = bytes(
+        let vertex_buffer = gpu.buffer(
             "vertices",
             bytemuck::cast_slice(&vertices),
             wgpu::BufferUsages::VERTEX,
         )?;
-        let texels = bytes(
-            "texels",
-            bytemuck::cast_slice(&texels),
-            wgpu::BufferUsages::STORAGE,
-        )?;
-        let slots = bytes(
-            "texture slots",
-            bytemuck::cast_slice(&slots),
-            wgpu::BufferUsages::STORAGE,
-        )?;
-        let surfaces = bytes(
-            "surfaces",
-            bytemuck::cast_slice(&surfaces),
-            wgpu::BufferUsages::STORAGE,
-        )?;
+        let texels = gpu.storage("texels", bytemuck::cast_slice(&texels))?;
+        let slots = gpu.storage("texture slots", bytemuck::cast_slice(&slots))?;
+        let surfaces = gpu.storage("surfaces", bytemuck::cast_slice(&surfaces))?;
+        let device = &gpu.device;
         let camera = device.create_buffer(&wgpu::BufferDescriptor {
             label: Some("camera"),
             size: std::mem::size_of::<CameraUniform>() as u64,
@@ -265,7 +239,8 @@ impl GpuSceneRenderer {
         &self.gpu
     }
 
-    fn targets(&mut self, width: u32, height: u32) -> Result<&Targets> {
+    /// Makes the targets for a `width`×`height` image unless they are there already.
+    fn ensure_targets(&mut self, width: u32, height: u32) -> Result<()> {
         let fits = self
             .targets
             .as_ref()
@@ -296,13 +271,20 @@ impl GpuSceneRenderer {
             };
             let colour = wgpu::TextureUsages::RENDER_ATTACHMENT | wgpu::TextureUsages::COPY_SRC;
             let row_bytes = (4 * width).next_multiple_of(wgpu::COPY_BYTES_PER_ROW_ALIGNMENT);
+            let (rgb, depth, instance, order) = (
+                texture("rgb", RGB_FORMAT, colour),
+                texture("depth", DEPTH_FORMAT, colour),
+                texture("instance", INSTANCE_FORMAT, colour),
+                texture("order", ORDER_FORMAT, wgpu::TextureUsages::RENDER_ATTACHMENT),
+            );
+            let views = [&rgb, &depth, &instance, &order].map(|t| t.create_view(&Default::default()));
             self.targets = Some(Targets {
                 width,
                 height,
-                rgb: texture("rgb", RGB_FORMAT, colour),
-                depth: texture("depth", DEPTH_FORMAT, colour),
-                instance: texture("instance", INSTANCE_FORMAT, colour),
-                order: texture("order", ORDER_FORMAT, wgpu::TextureUsages::RENDER_ATTACHMENT),
+                rgb,
+                depth,
+                instance,
+                views,
                 readback: device.create_buffer(&wgpu::BufferDescriptor {
                     label: Some("frame readback"),
                     size: 3 * u64::from(row_bytes) * u64::from(height),
@@ -312,9 +294,7 @@ impl GpuSceneRenderer {
                 row_bytes,
             });
         }
-        self.targets
-            .as_ref()
-            .ok_or_else(|| GpuError::Wgpu("render targets missing".into()))
+        Ok(())
     }
 
     /// Renders the scene from a camera at `pose` into `frame` (resized as needed): what
@@ -333,54 +313,40 @@ impl GpuSceneRenderer {
             near: NEAR,
             pad: [0.0; 3],
         };
-        self.targets(width, height)?;
+        self.ensure_targets(width, height)?;
         let Some(targets) = self.targets.as_ref() else {
             return Err(GpuError::Wgpu("render targets missing".into()));
         };
         let (gpu, queue) = (&self.gpu, &self.gpu.queue);
         queue.write_buffer(&self.camera, 0, bytemuck::bytes_of(&uniform));
-        let view = |t: &wgpu::Texture| t.create_view(&Default::default());
-        let (rgb, depth, instance, order) = (
-            view(&targets.rgb),
-            view(&targets.depth),
-            view(&targets.instance),
-            view(&targets.order),
-        );
-        let attachment = |view| {
+        let [rgb, depth, instance, order] = &targets.views;
+        let cleared_to = |view, clear| {
             Some(wgpu::RenderPassColorAttachment {
                 view,
                 depth_slice: None,
                 resolve_target: None,
-                // Depth −1 marks pixels that saw nothing (read back as +inf).
                 ops: wgpu::Operations {
-                    load: wgpu::LoadOp::Clear(wgpu::Color {
-                        r: -1.0,
-                        g: 0.0,
-                        b: 0.0,
-                        a: 0.0,
-                    }),
+                    load: wgpu::LoadOp::Clear(clear),
                     store: wgpu::StoreOp::Store,
                 },
             })
         };
-        let zero = |view| {
-            Some(wgpu::RenderPassColorAttachment {
-                view,
-                depth_slice: None,
-                resolve_target: None,
-                ops: wgpu::Operations {
-                    load: wgpu::LoadOp::Clear(wgpu::Color::TRANSPARENT),
-                    store: wgpu::StoreOp::Store,
-                },
-            })
+        // Depth −1 marks pixels that saw nothing (read back as +inf).
+        let nothing_seen = wgpu::Color {
+            r: -1.0,
+            ..wgpu::Color::TRANSPARENT
         };
         let mut encoder = gpu.device.create_command_encoder(&Default::default());
         {
             let mut pass = encoder.begin_render_pass(&wgpu::RenderPassDescriptor {
                 label: Some("render"),
-                color_attachments: &[zero(&rgb), attachment(&depth), zero(&instance)],
+                color_attachments: &[
+                    cleared_to(rgb, wgpu::Color::TRANSPARENT),
+                    cleared_to(depth, nothing_seen),
+                    cleared_to(instance, wgpu::Color::TRANSPARENT),
+                ],
                 depth_stencil_attachment: Some(wgpu::RenderPassDepthStencilAttachment {
-                    view: &order,
+                    view: order,
                     depth_ops: Some(wgpu::Operations {
                         load: wgpu::LoadOp::Clear(1.0),
                         store: wgpu::StoreOp::Discard,

@@ -156,9 +156,23 @@ impl Progress {
     }
 }
 
-/// The samples of one procedural house; `policy`: weights of the controller whose drives are
-/// sampled too.
-fn scene_samples(seed: u64, args: &TrainDataArgs, policy: Option<&[u8]>) -> Result<(Vec<Sample>, usize)> {
+/// Where a training state's base pose comes from.
+#[derive(Clone, Copy)]
+enum StateSource {
+    TeachRoute,
+    ShortestPath,
+    PolicyDrive,
+}
+
+/// The controller whose drives are sampled too (`--policy`): its weights and network size.
+struct Policy {
+    weights: Vec<u8>,
+    network: PixelReactConfig,
+    input: CostInput,
+}
+
+/// The samples of one procedural house.
+fn scene_samples(seed: u64, args: &TrainDataArgs, policy: Option<&Policy>) -> Result<(Vec<Sample>, usize)> {
     let scene = format!("procedural:{seed}:{}", args.size)
         .parse::<SceneSource>()?
         .build()?;
@@ -197,44 +211,53 @@ fn scene_samples(seed: u64, args: &TrainDataArgs, policy: Option<&[u8]>) -> Resu
         let expert_path = field.path_from(setup.start.position()).unwrap_or_default();
         let expert_length = path_length(&expert_path);
         let driven = match policy {
-            Some(weights) => {
-                let network = network_config(&args.policy_network)?;
+            Some(p) => {
                 let mut controller =
-                    LearntController::new("policy", &scene, &nav, weights, &network, args.policy_input)?;
+                    LearntController::new("policy", &scene, &nav, &p.weights, &p.network, p.input)?;
                 run_episode(&scene, &geodesics, &robot, &setup, &mut controller).1
             }
             None => Vec::new(),
         };
         let policy_states = if driven.is_empty() { 0 } else { args.policy_states };
         for k in 0..args.states + args.path_states + policy_states {
-            let on_teach_route =
-                k < args.states || (k < args.states + args.path_states && expert_path.len() < 2);
-            let on_drive = k >= args.states + args.path_states;
-            let (base, turn) = if on_drive {
-                // A pose the policy drove through, as it was (small perturbations below).
-                (driven[rng.below(driven.len())], 0.0)
-            } else if on_teach_route {
-                // A teach pose; Reverse also trains on states facing back along the route, as its
-                // episodes start.
-                let flip = task == Task::Reverse && rng.next_f32() < 0.5;
-                let turn = if flip { std::f32::consts::PI } else { 0.0 };
-                (trajectory[rng.below(trajectory.len())], turn)
-            } else {
-                // A pose on the shortest path to the goal, facing along it; one in five is turned
-                // far off so that the network also learns to recover from large heading errors.
-                let (p, tangent) = point_along(&expert_path, rng.next_f32() * expert_length);
-                let t = tangent.unwrap_or(setup.start.forward());
-                let turn = if rng.next_f32() < 0.2 {
-                    rng.symmetric(std::f32::consts::FRAC_PI_2)
+            let source = if k < args.states {
+                StateSource::TeachRoute
+            } else if k < args.states + args.path_states {
+                if expert_path.len() < 2 {
+                    StateSource::TeachRoute
                 } else {
-                    0.0
-                };
-                let base = Pose2 {
-                    x: p[0],
-                    z: p[1],
-                    yaw: t[1].atan2(t[0]),
-                };
-                (base, turn)
+                    StateSource::ShortestPath
+                }
+            } else {
+                StateSource::PolicyDrive
+            };
+            let (base, turn) = match source {
+                // A pose the policy drove through, as it was (displaced and turned below).
+                StateSource::PolicyDrive => (driven[rng.below(driven.len())], 0.0),
+                StateSource::TeachRoute => {
+                    // A teach pose; Reverse also trains on states facing back along the route, as its
+                    // episodes start.
+                    let flip = task == Task::Reverse && rng.next_f32() < 0.5;
+                    let turn = if flip { std::f32::consts::PI } else { 0.0 };
+                    (trajectory[rng.below(trajectory.len())], turn)
+                }
+                StateSource::ShortestPath => {
+                    // A pose on the shortest path to the goal, facing along it; one in five is turned
+                    // far off so that the network also learns to recover from large heading errors.
+                    let (p, tangent) = point_along(&expert_path, rng.next_f32() * expert_length);
+                    let t = tangent.unwrap_or(setup.start.forward());
+                    let turn = if rng.next_f32() < 0.2 {
+                        rng.symmetric(std::f32::consts::FRAC_PI_2)
+                    } else {
+                        0.0
+                    };
+                    let base = Pose2 {
+                        x: p[0],
+                        z: p[1],
+                        yaw: t[1].atan2(t[0]),
+                    };
+                    (base, turn)
+                }
             };
             // Pushed up to 0.4 m sideways and turned up to ±35° (plus the turn above).
             let side = rng.symmetric(0.4);
@@ -282,7 +305,11 @@ pub fn data(args: TrainDataArgs) -> Result<()> {
     }
     std::fs::create_dir_all(&args.out).with_context(|| format!("creating {}", args.out.display()))?;
     let policy = match &args.policy {
-        Some(path) => Some(std::fs::read(path).with_context(|| format!("reading {}", path.display()))?),
+        Some(path) => Some(Policy {
+            weights: std::fs::read(path).with_context(|| format!("reading {}", path.display()))?,
+            network: network_config(&args.policy_network)?,
+            input: args.policy_input,
+        }),
         None => None,
     };
     let clock = Instant::now();
@@ -300,7 +327,7 @@ pub fn data(args: TrainDataArgs) -> Result<()> {
             }
             tracing::warn!("{}: unreadable, generating it again", path.display());
         }
-        let (samples, skipped) = scene_samples(seed, &args, policy.as_deref())?;
+        let (samples, skipped) = scene_samples(seed, &args, policy.as_ref())?;
         write_atomic(&path, &encode_shard(&samples))
             .with_context(|| format!("writing {}", path.display()))?;
         samples_total += samples.len();

@@ -100,6 +100,27 @@ impl Sample {
         EncodedCostmap { height, width, data }
     }
 
+    /// The sample of the mirror-image world (left and right swapped): both planes flipped
+    /// horizontally, the rollout's sideways offsets and headings negated, the distance kept. The
+    /// camera's image is symmetric about its centre column and a mirrored shortest path is the
+    /// shortest path of the mirrored house, so this is as valid a sample as the original; training
+    /// on both halves the turns the network must learn and removes any left/right bias of the data.
+    pub fn mirrored(&self) -> Self {
+        let (_, width) = INPUT_HW;
+        let flip = |plane: &[u8]| -> Vec<u8> {
+            plane
+                .chunks_exact(width)
+                .flat_map(|row| row.iter().rev().copied())
+                .collect()
+        };
+        Self {
+            waypixel: flip(&self.waypixel),
+            wayobject: flip(&self.wayobject),
+            waypoints: self.waypoints.map(|[x, y, c, s]| [x, -y, c, -s]),
+            distance: self.distance,
+        }
+    }
+
     fn write(&self, out: &mut Vec<u8>) {
         out.extend_from_slice(&self.waypixel);
         out.extend_from_slice(&self.wayobject);
@@ -194,6 +215,30 @@ mod tests {
             waypoints: std::array::from_fn(|i| [i as f32, -(i as f32) * 0.5, 1.0, 0.0]),
             distance: 4.25 + f32::from(seed),
         }
+    }
+
+    #[test]
+    fn mirroring_flips_the_planes_and_the_sideways_labels() {
+        let s = sample(3);
+        let m = s.mirrored();
+        let (h, w) = INPUT_HW;
+        for y in [0, h / 2, h - 1] {
+            for x in [0, 1, w / 2, w - 1] {
+                assert_eq!(m.waypixel[y * w + x], s.waypixel[y * w + (w - 1 - x)]);
+                assert_eq!(m.wayobject[y * w + x], s.wayobject[y * w + (w - 1 - x)]);
+            }
+        }
+        for (a, b) in m.waypoints.iter().zip(&s.waypoints) {
+            assert_eq!(*a, [b[0], -b[1], b[2], -b[3]]);
+        }
+        assert_eq!(m.distance, s.distance);
+        assert_eq!(m.mirrored(), s, "mirroring twice is the identity");
+        // The encoding of the mirror is the mirror of the encoding (channels stay together).
+        let (e, em) = (s.encode(CostInput::WayPixel), m.encode(CostInput::WayPixel));
+        let px = |enc: &EncodedCostmap, y: usize, x: usize| {
+            enc.data[(y * w + x) * CHANNELS..][..CHANNELS].to_vec()
+        };
+        assert_eq!(px(&em, 7, 2), px(&e, 7, w - 3));
     }
 
     #[test]

@@ -37,6 +37,10 @@ pub struct FollowerConfig {
     pub linear_gain: f32,
     /// Commands averaged (1 = none; the published ObjectReact uses 5).
     pub smoothing: usize,
+    /// While the steering waypoint is behind the robot, keep turning the way the turn began instead
+    /// of following the sign of its sideways offset (see [`WaypointFollower::command`]).
+    #[serde(default)]
+    pub commit_turn_around: bool,
 }
 
 fn default_speed_waypoint() -> usize {
@@ -48,6 +52,7 @@ impl FollowerConfig {
     pub fn published() -> Self {
         Self {
             waypoint_index: 5,
+            commit_turn_around: false,
             ..Self::default()
         }
     }
@@ -63,6 +68,7 @@ impl Default for FollowerConfig {
             // The published `v = min(x / 100, 0.05)` with x in 0.2 m units.
             linear_gain: 1.0 / (100.0 * WAYPOINT_SPACING),
             smoothing: 1,
+            commit_turn_around: true,
         }
     }
 }
@@ -72,6 +78,8 @@ impl Default for FollowerConfig {
 pub struct WaypointFollower {
     config: FollowerConfig,
     history: VecDeque<(f32, f32)>,
+    /// The sign of the turn in progress while the steering waypoint is behind.
+    turning_around: Option<f32>,
 }
 
 impl WaypointFollower {
@@ -79,6 +87,7 @@ impl WaypointFollower {
         Self {
             config,
             history: VecDeque::new(),
+            turning_around: None,
         }
     }
 
@@ -89,6 +98,7 @@ impl WaypointFollower {
     /// Forgets the smoothing history (a new episode).
     pub fn reset(&mut self) {
         self.history.clear();
+        self.turning_around = None;
     }
 
     /// The command for one rollout of `[x, y, cos, sin]` waypoints (network units).
@@ -105,7 +115,20 @@ impl WaypointFollower {
             y * WAYPOINT_SPACING,
             ahead * WAYPOINT_SPACING,
         );
-        let angular = if x == 0.0 && y == 0.0 {
+        // A goal behind the robot is reached by turning either way; a learnt rollout there averages
+        // the two and flips the sign of its small sideways offset from step to step, which left the
+        // robot dithering on the spot. Committing to the first side until the waypoint is ahead
+        // again turns it round.
+        let behind = x < 0.0 && self.config.commit_turn_around;
+        if !behind {
+            self.turning_around = None;
+        }
+        let angular = if behind {
+            let side = *self
+                .turning_around
+                .get_or_insert(if y < 0.0 { -1.0 } else { 1.0 });
+            side * self.config.max_angular
+        } else if x == 0.0 && y == 0.0 {
             0.0
         } else {
             y.atan2(x)
@@ -178,5 +201,23 @@ mod tests {
         assert_eq!((v, w), (0.0, 0.0));
         f.reset();
         assert_eq!(f.command(&straight(0.0, -1.0)), (0.0, -0.1));
+    }
+
+    #[test]
+    fn a_turn_around_keeps_its_side_until_the_waypoint_is_ahead() {
+        let mut f = WaypointFollower::new(FollowerConfig::default());
+        // Behind and slightly right: turn right, and keep turning right while the sideways offset
+        // flips, as long as the waypoint stays behind.
+        assert_eq!(f.command(&straight(-0.5, -0.05)), (0.0, -0.1));
+        assert_eq!(f.command(&straight(-0.5, 0.05)), (0.0, -0.1));
+        assert_eq!(f.command(&straight(-0.5, 0.3)), (0.0, -0.1));
+        // Ahead again: the ordinary rule, and the next turn-around chooses afresh.
+        let (_, w) = f.command(&straight(1.0, 0.2));
+        assert!(w > 0.0, "{w}");
+        assert_eq!(f.command(&straight(-0.5, 0.05)), (0.0, 0.1));
+        // The published rule follows the sign.
+        let mut published = WaypointFollower::new(FollowerConfig::published());
+        assert_eq!(published.command(&straight(-0.5, -0.05)), (0.0, -0.1));
+        assert_eq!(published.command(&straight(-0.5, 0.05)), (0.0, 0.1));
     }
 }

@@ -8,6 +8,8 @@
 //!   ([`PixelReactConfig::published`], and a smaller variant for CPU training).
 //! - [`follower`]: [`WaypointFollower`], rollout → (linear, angular) per step with limits and
 //!   smoothing.
+//! - [`recovery`]: [`StallRecovery`], backing up and turning away when odometry shows the robot
+//!   pushing against something it was steered into.
 //! - [`dataset`]: training [`Sample`]s and their checksummed shard format; [`train`]: the published
 //!   loss, Adam with resumable state, safetensors weights ([`Trainer`], [`load_network`]).
 //!
@@ -33,6 +35,7 @@ pub mod encoding;
 pub mod follower;
 pub mod network;
 pub mod ops;
+pub mod recovery;
 pub mod train;
 
 pub use dataset::{CostInput, DatasetError, Sample, decode_shard, encode_shard};
@@ -42,4 +45,5 @@ pub use encoding::{
 };
 pub use follower::{FollowerConfig, WaypointFollower};
 pub use network::{PixelReactConfig, PixelReactNet, Rollout, WAYPOINT_SPACING, WAYPOINTS};
+pub use recovery::{RecoveryConfig, StallRecovery};
 pub use train::{AdamConfig, TrainError, Trainer, load_network};

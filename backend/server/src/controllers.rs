@@ -7,8 +7,8 @@ use candle_core::{Device, Tensor};
 use mnav_control::dataset::{NO_OBJECT, PLANE};
 use mnav_control::encoding::INPUT_HW;
 use mnav_control::{
-    CostInput, FollowerConfig, PixelReactConfig, PixelReactNet, Sample, WaypointFollower, load_network,
-    wayobject_goalness, waypixel_goalness,
+    CostInput, FollowerConfig, PixelReactConfig, PixelReactNet, RecoveryConfig, Sample, StallRecovery,
+    WaypointFollower, load_network, wayobject_goalness, waypixel_goalness,
 };
 use mnav_core::WayPixelCostmap;
 use mnav_sim::episode::{Controller, Observation};
@@ -142,6 +142,52 @@ impl Controller for LearntController<'_> {
                 (0.0, SEARCH_TURN)
             }
         }
+    }
+}
+
+/// Any controller with [`StallRecovery`] on top: odometry (the pose change since the last step)
+/// tells when the robot is pushing against something, and the recovery backs it out. The inner
+/// controller still sees every step, so its own state stays current.
+pub struct Recovering<'a> {
+    inner: Box<dyn Controller + 'a>,
+    recovery: StallRecovery,
+    last_pose: Option<mnav_sim::render::Pose2>,
+}
+
+impl<'a> Recovering<'a> {
+    pub fn new(inner: Box<dyn Controller + 'a>, config: RecoveryConfig) -> Self {
+        Self {
+            inner,
+            recovery: StallRecovery::new(config),
+            last_pose: None,
+        }
+    }
+}
+
+impl Controller for Recovering<'_> {
+    fn name(&self) -> &str {
+        self.inner.name()
+    }
+
+    fn act(&mut self, observation: &Observation) -> (f32, f32) {
+        let pose = observation.pose;
+        let moved = self.last_pose.map_or(0.0, |p| (pose.x - p.x).hypot(pose.z - p.z));
+        self.last_pose = Some(pose);
+        let proposed = self.inner.act(observation);
+        let command = self.recovery.command(moved, proposed);
+        if self.recovery.recovering() && command != proposed {
+            tracing::debug!("step {}: stalled; recovering", observation.step);
+        }
+        command
+    }
+}
+
+/// Wraps `controller` in [`Recovering`] unless `off`.
+pub fn with_recovery<'a>(controller: Box<dyn Controller + 'a>, off: bool) -> Box<dyn Controller + 'a> {
+    if off {
+        controller
+    } else {
+        Box::new(Recovering::new(controller, RecoveryConfig::default()))
     }
 }
 

@@ -16,7 +16,9 @@ use mnav_sim::oracle::{NoiseModel, NoisePreset};
 use mnav_sim::teach::TeachConfig;
 use serde_json::{Value, json};
 
-use crate::controllers::{AnalyticController, ImageRelativeController, LabelController, LearntController};
+use crate::controllers::{
+    AnalyticController, ImageRelativeController, LabelController, LearntController, with_recovery,
+};
 use crate::output::print_json_line;
 use crate::train_cmd::{FIRST_EVALUATION_SEED, network_config};
 
@@ -61,6 +63,10 @@ pub struct EvalArgs {
     /// Network size of both weight files: small or published.
     #[arg(long, default_value = "small")]
     network: String,
+    /// Drive without the stall recovery (backing out when odometry shows the robot pushing against
+    /// something) that every method otherwise gets.
+    #[arg(long)]
+    no_recovery: bool,
     /// Print one JSON line as the last line.
     #[arg(long)]
     json: bool,
@@ -162,7 +168,7 @@ pub fn eval(args: EvalArgs) -> Result<()> {
                 continue;
             };
             for method in &args.methods {
-                let mut controller: Box<dyn Controller + '_> = match method.as_str() {
+                let controller: Box<dyn Controller + '_> = match method.as_str() {
                     "pixelreact" => Box::new(LearntController::new(
                         "pixelreact",
                         &scene,
@@ -183,6 +189,7 @@ pub fn eval(args: EvalArgs) -> Result<()> {
                     "labels" => Box::new(LabelController::new(&geodesics, setup.goal)),
                     _ => Box::new(ImageRelativeController::new(&scene, &nav)),
                 };
+                let mut controller = with_recovery(controller, args.no_recovery);
                 let (summary, _) = run_episode(&scene, &geodesics, &robot, &setup, controller.as_mut());
                 tracing::info!("{} {task} {}: {:?}", scene.name, method, summary);
                 cells

@@ -191,6 +191,10 @@ pub struct SimEpisodeArgs {
     /// Print the summary as one JSON line as the last line.
     #[arg(long)]
     json: bool,
+    /// Drive without the stall recovery (backing out when odometry shows the robot pushing against
+    /// something) that every controller but the expert otherwise gets, as in `eval`.
+    #[arg(long)]
+    no_recovery: bool,
 }
 
 pub fn episode(args: SimEpisodeArgs) -> Result<()> {
@@ -220,7 +224,7 @@ pub fn episode(args: SimEpisodeArgs) -> Result<()> {
                 .with_context(|| format!("{}: building the episode's map", scene.name))?,
         ),
     };
-    let mut controller: Box<dyn mnav_sim::episode::Controller> = match (args.controller.as_str(), &nav) {
+    let controller: Box<dyn mnav_sim::episode::Controller> = match (args.controller.as_str(), &nav) {
         ("expert", _) => Box::new(
             ExpertController::new(&planner, &geodesics, setup.goal, robot)
                 .with_context(|| format!("{}: the goal cannot be reached", scene.name))?,
@@ -245,6 +249,12 @@ pub fn episode(args: SimEpisodeArgs) -> Result<()> {
         (other, _) => anyhow::bail!(
             "unknown controller {other:?} (expected expert, labels, pixelreact, wayobject, analytic or image-relative)"
         ),
+    };
+    // The expert is the reference path; everything else drives as in `eval`.
+    let mut controller = if args.controller == "expert" {
+        controller
+    } else {
+        crate::controllers::with_recovery(controller, args.no_recovery)
     };
     let (summary, driven) = run_episode(&scene, &geodesics, &robot, &setup, controller.as_mut());
 

@@ -387,6 +387,10 @@ pub struct TrainFitArgs {
     /// Fraction of samples held out to report validation loss.
     #[arg(long, default_value_t = 0.05)]
     validation: f64,
+    /// Probability that a training sample is used as its mirror image (left and right swapped, see
+    /// `Sample::mirrored`) in an epoch; 0 disables the augmentation.
+    #[arg(long, default_value_t = 0.5)]
+    mirror: f32,
     /// Continue from OUT/checkpoint.safetensors if it exists.
     #[arg(long)]
     resume: bool,
@@ -437,6 +441,11 @@ pub fn fit(args: TrainFitArgs) -> Result<()> {
         args.batch >= 2,
         "--batch must be at least 2 (batch norm needs statistics)"
     );
+    ensure!(
+        (0.0..=1.0).contains(&args.mirror),
+        "--mirror is a probability (0 to 1), got {}",
+        args.mirror
+    );
     let samples = load_samples(&args.data)?;
     let mut order: Vec<usize> = (0..samples.len()).collect();
     let mut rng = Rng(args.seed ^ 0x7E57);
@@ -483,9 +492,18 @@ pub fn fit(args: TrainFitArgs) -> Result<()> {
         let mut epoch_order = training.to_vec();
         let mut epoch_rng = Rng(args.seed ^ (epoch as u64 + 1).wrapping_mul(0x9E37));
         shuffle(&mut epoch_order, &mut epoch_rng);
+        let mut mirror_rng = Rng(args.seed ^ (epoch as u64 + 1).wrapping_mul(0xA24B_AED4));
         let mut sum = 0f64;
         for (b, chunk) in epoch_order.chunks_exact(args.batch).enumerate() {
-            let batch: Vec<&Sample> = chunk.iter().map(|&i| &samples[i]).collect();
+            let mirrored: Vec<Option<Sample>> = chunk
+                .iter()
+                .map(|&i| (mirror_rng.next_f32() < args.mirror).then(|| samples[i].mirrored()))
+                .collect();
+            let batch: Vec<&Sample> = chunk
+                .iter()
+                .zip(&mirrored)
+                .map(|(&i, m)| m.as_ref().unwrap_or(&samples[i]))
+                .collect();
             let loss = trainer.train_step(&batch, args.input)?;
             sum += f64::from(loss);
             progress.advance(&format!("epoch {} loss {:.4}", epoch + 1, sum / (b + 1) as f64));

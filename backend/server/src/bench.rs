@@ -563,7 +563,7 @@ pub fn nav(args: BenchNavArgs) -> Result<()> {
             let decoded = image::load_from_memory_with_format(&jpeg, image::ImageFormat::Jpeg)?;
             std::hint::black_box(decoded);
             let decode = t.elapsed().as_secs_f64();
-            let step = pipeline.step(crate::server::nav::Sight::Pose(*pose), 10.0, 0.0);
+            let step = pipeline.step(crate::server::nav::Sight::Pose(*pose), None, 10.0, 0.0);
             totals.push(t.elapsed().as_secs_f64());
             stages.entry("decode".into()).or_default().push(decode);
             for (stage, seconds) in step.timings {

@@ -486,6 +486,63 @@ mod tests {
     }
 
     #[test]
+    fn recovery_backs_a_robot_out_of_the_corner_it_drove_into() {
+        use mnav_sim::episode::{Task, setup_episode};
+        use mnav_sim::house::{HouseSize, procedural_house};
+        use mnav_sim::teach::TeachConfig;
+
+        /// Full speed ahead, whatever it sees.
+        struct Forward;
+        impl Controller for Forward {
+            fn name(&self) -> &str {
+                "forward"
+            }
+            fn act(&mut self, _: &Observation) -> (f32, f32) {
+                (0.05, 0.0)
+            }
+        }
+
+        let scene = procedural_house(3, HouseSize::Medium);
+        let config = TeachConfig::default();
+        let robot = config.robot;
+        let geodesics = GeodesicMap::new(
+            scene.bounds,
+            &scene.obstacle_footprints(robot.height),
+            robot.radius,
+        );
+        let setup = setup_episode(&scene, &geodesics, &config, Task::Imitate, 0).unwrap();
+        let drive = |controller: &mut dyn Controller| {
+            let mut pose = setup.start;
+            let mut moves = Vec::new();
+            let mut backed_up = false;
+            for step in 0..600 {
+                let (v, w) = controller.act(&Observation {
+                    pose,
+                    step,
+                    setup: &setup,
+                });
+                backed_up |= v < 0.0;
+                moves.push(robot.step(&scene, &mut pose, v, w).moved);
+            }
+            (moves, backed_up)
+        };
+        // Alone, the controller ends pressed into something for good.
+        let (moves, backed_up) = drive(&mut Forward);
+        assert!(!backed_up);
+        assert!(
+            moves[500..].iter().all(|&m| m < 1e-3),
+            "the straight drive should end stuck"
+        );
+        // With the recovery it backs out, and keeps moving.
+        let mut recovering = Recovering::new(Box::new(Forward), RecoveryConfig::default());
+        let (moves, backed_up) = drive(&mut recovering);
+        assert!(backed_up);
+        assert!(recovering.recovery.recoveries() >= 1);
+        let late: f32 = moves[500..].iter().sum();
+        assert!(late > 0.5, "moved {late} m in the last 100 steps");
+    }
+
+    #[test]
     fn bearing_points_at_the_best_columns() {
         let (h, w) = INPUT_HW;
         let mut plane = vec![0u8; h * w];

@@ -212,9 +212,12 @@ fn scene_samples(seed: u64, args: &TrainDataArgs, policy: Option<&Policy>) -> Re
         let expert_length = path_length(&expert_path);
         let driven = match policy {
             Some(p) => {
-                let mut controller =
+                // Driven as `eval` drives it, stall recovery included, so the states are the ones
+                // the evaluated controller meets.
+                let controller =
                     LearntController::new("policy", &scene, &nav, &p.weights, &p.network, p.input)?;
-                run_episode(&scene, &geodesics, &robot, &setup, &mut controller).1
+                let mut controller = crate::controllers::with_recovery(Box::new(controller), false);
+                run_episode(&scene, &geodesics, &robot, &setup, controller.as_mut()).1
             }
             None => Vec::new(),
         };

@@ -13,7 +13,10 @@ use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result, anyhow};
-use mnav_control::{CostInput, FollowerConfig, PixelReactConfig, WaypointFollower, waypixel_goalness};
+use mnav_control::{
+    CostInput, FollowerConfig, PixelReactConfig, RecoveryConfig, StallRecovery, WaypointFollower,
+    waypixel_goalness,
+};
 use mnav_core::{CpuMinPlus, Goal, MinPlusBackend, Pointmap, WayPixelCostmap};
 use mnav_protocol::StageSeconds;
 use mnav_protocol::api::{NavigationState, NavigationStatus, Settings, Velocity};
@@ -412,6 +415,7 @@ pub struct Pipeline {
     predictor: Option<WaypointPredictor>,
     follower: WaypointFollower,
     steering: BearingSteering,
+    recovery: StallRecovery,
 }
 
 impl std::fmt::Debug for Pipeline {
@@ -462,6 +466,7 @@ impl Pipeline {
             predictor,
             follower: WaypointFollower::new(FollowerConfig::default()),
             steering: BearingSteering::default(),
+            recovery: StallRecovery::new(RecoveryConfig::default()),
         })
     }
 
@@ -480,8 +485,31 @@ impl Pipeline {
         Self::new(Localiser::oracle(nav, scene), controller)
     }
 
-    /// The command for what the robot sees, for a robot stepping `rate` times a second.
-    pub fn step(&mut self, sight: Sight, rate: f64, goal_tolerance: f64) -> Step {
+    /// The command for what the robot sees, for a robot stepping `rate` times a second. `moved` is
+    /// the distance odometry saw since the previous frame, when the robot reports odometry: with it
+    /// a robot pushing against something it was steered into backs out ([`StallRecovery`]).
+    pub fn step(&mut self, sight: Sight, moved: Option<f64>, rate: f64, goal_tolerance: f64) -> Step {
+        let mut step = self.step_controller(sight, rate, goal_tolerance);
+        if let Some(moved) = moved
+            && !step.reached
+            && rate > 0.0
+        {
+            let proposed = (
+                (step.command.linear / rate) as f32,
+                (step.command.angular / rate) as f32,
+            );
+            let (linear, angular) = self.recovery.command(moved as f32, proposed);
+            if self.recovery.recovering() {
+                step.command = Velocity {
+                    linear: f64::from(linear) * rate,
+                    angular: f64::from(angular) * rate,
+                };
+            }
+        }
+        step
+    }
+
+    fn step_controller(&mut self, sight: Sight, rate: f64, goal_tolerance: f64) -> Step {
         let mut timings = StageSeconds::new();
         let mut step = Step {
             // Nothing matched: turn in place to look around.
@@ -632,6 +660,7 @@ impl Worker {
         let mut recent: std::collections::VecDeque<Instant> = Default::default();
         let mut best = f64::INFINITY;
         let mut improved_at = Instant::now();
+        let mut last_odometry: Option<[f64; 3]> = None;
         while !self.stop.load(Ordering::Relaxed) {
             let frame = match self
                 .robot
@@ -654,16 +683,22 @@ impl Worker {
                 continue;
             }
             let settings = lock_read(&self.settings);
+            let odometry = self.robot.link.odometry().map(|o| o.pose());
+            let moved = match (odometry, last_odometry) {
+                (Some(now), Some(before)) => Some((now[0] - before[0]).hypot(now[1] - before[1])),
+                _ => None,
+            };
+            last_odometry = odometry;
             let sight = match &robot.sim {
                 Some(sim) => {
-                    let Some(odometry) = self.robot.link.odometry() else {
+                    let Some(pose) = odometry else {
                         continue;
                     };
-                    Sight::Pose(sim.world_pose(odometry.pose()))
+                    Sight::Pose(sim.world_pose(pose))
                 }
                 None => Sight::Camera(&frame),
             };
-            let step = self.pipeline.step(sight, rate, settings.goal_tolerance);
+            let step = self.pipeline.step(sight, moved, rate, settings.goal_tolerance);
             if step.reached {
                 let estimate = step.estimate.unwrap_or(0.0);
                 self.publish(frame.sequence, step, &recent);

@@ -287,7 +287,7 @@ pub struct Settings {
     pub max_angular: f64,
     /// Navigation stops when the estimated cost to go is below this (metres).
     pub goal_tolerance: f64,
-    /// `analytic` (steer toward the lowest costs; the default) or `pixelreact` (the shipped network).
+    /// `pixelreact` (the shipped network; the default) or `analytic` (steer toward the lowest costs).
     pub controller: String,
 }
 

@@ -2156,7 +2156,7 @@ export interface components {
         };
         /** @description `GET|PUT /api/v1/settings`. A `PUT` may send any subset of the fields. */
         Settings: {
-            /** @description `analytic` (steer toward the lowest costs; the default) or `pixelreact` (the shipped network). */
+            /** @description `pixelreact` (the shipped network; the default) or `analytic` (steer toward the lowest costs). */
             controller: string;
             /**
              * Format: double

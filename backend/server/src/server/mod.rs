@@ -117,10 +117,9 @@ pub fn default_settings() -> Settings {
         max_linear: 0.5,
         max_angular: 1.0,
         goal_tolerance: f64::from(mnav_sim::episode::SUCCESS_DISTANCE),
-        // The shipped PixelReact weights are under-trained (weights/README.md): on the end-to-end
-        // test's straight 2.5 m route they circle 1.1 m short of the goal, where the analytic
-        // baseline arrives. PixelReact becomes the default when its evaluation beats the baseline.
-        controller: "analytic".into(),
+        // The shipped PixelReact weights beat the analytic baseline on every task of the held-out
+        // evaluation (weights/README.md).
+        controller: "pixelreact".into(),
     }
 }
 

@@ -499,7 +499,8 @@ impl Pipeline {
                 (step.command.angular / rate) as f32,
             );
             let (linear, angular) = self.recovery.command(moved as f32, proposed);
-            if self.recovery.recovering() {
+            // Replaced only when the recovery overrides it (no f32 round trip otherwise).
+            if (linear, angular) != proposed {
                 step.command = Velocity {
                     linear: f64::from(linear) * rate,
                     angular: f64::from(angular) * rate,
@@ -783,5 +784,36 @@ mod tests {
         let got = cost_to_go(&costmap(vec![0.0, f32::INFINITY, 0.0]), &pointmap).unwrap();
         assert!((got - 1.0).abs() < 1e-6, "{got}");
         assert_eq!(cost_to_go(&costmap(vec![f32::INFINITY; 3]), &pointmap), None);
+    }
+
+    #[test]
+    fn a_robot_that_does_not_move_when_told_to_is_backed_out() {
+        use mnav_sim::episode::{Task, setup_episode};
+        use mnav_sim::teach::TeachConfig;
+
+        let scene = Arc::new(mnav_sim::house::procedural_house(
+            3,
+            mnav_sim::house::HouseSize::Medium,
+        ));
+        let config = TeachConfig::default();
+        let geodesics = mnav_sim::route::route_planner(&scene, &config.robot);
+        let setup = setup_episode(&scene, &geodesics, &config, Task::Imitate, 0).unwrap();
+        let nav = NavigationMap::build(&scene, &setup, &config).unwrap();
+        let mut pipeline = Pipeline::simulated(nav, scene.clone(), "analytic").unwrap();
+        let pose = setup.start;
+        let rate = 10.0;
+        // Moving as told: the controller's commands pass; the start of an episode steers forward.
+        let first = pipeline.step(Sight::Pose(pose), None, rate, 0.0);
+        assert!(first.command.linear / rate >= 0.02, "{:?}", first.command);
+        let mut passed = pipeline.step(Sight::Pose(pose), Some(0.05), rate, 0.0);
+        assert!(passed.command.linear > 0.0, "{:?}", passed.command);
+        // Odometry reports no motion while the controller keeps driving ahead: after a few frames
+        // the command backs the robot up.
+        let mut backed_up = false;
+        for _ in 0..6 {
+            passed = pipeline.step(Sight::Pose(pose), Some(0.0), rate, 0.0);
+            backed_up |= passed.command.linear < 0.0;
+        }
+        assert!(backed_up, "never backed up: {:?}", passed.command);
     }
 }

@@ -114,8 +114,7 @@ impl StallRecovery {
                 left: c.turn_steps,
                 side,
             },
-            Phase::BackingUp { left, side } => Phase::BackingUp { left, side },
-            Phase::Turning { left, side } => Phase::Turning { left, side },
+            phase => phase,
         };
         let (command, next) = match self.phase {
             Phase::Driving { .. } => (proposed, self.phase),

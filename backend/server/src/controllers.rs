@@ -175,7 +175,7 @@ impl Controller for Recovering<'_> {
         self.last_pose = Some(pose);
         let proposed = self.inner.act(observation);
         let command = self.recovery.command(moved, proposed);
-        if self.recovery.recovering() && command != proposed {
+        if command != proposed {
             tracing::debug!("step {}: stalled; recovering", observation.step);
         }
         command
@@ -505,11 +505,7 @@ mod tests {
         let scene = procedural_house(3, HouseSize::Medium);
         let config = TeachConfig::default();
         let robot = config.robot;
-        let geodesics = GeodesicMap::new(
-            scene.bounds,
-            &scene.obstacle_footprints(robot.height),
-            robot.radius,
-        );
+        let geodesics = mnav_sim::route::robot_geodesics(&scene, &robot);
         let setup = setup_episode(&scene, &geodesics, &config, Task::Imitate, 0).unwrap();
         let drive = |controller: &mut dyn Controller| {
             let mut pose = setup.start;

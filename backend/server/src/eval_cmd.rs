@@ -10,9 +10,9 @@ use clap::Args;
 use mnav_control::CostInput;
 use mnav_sim::SceneSource;
 use mnav_sim::episode::{Controller, EpisodeSummary, Task, run_episode, setup_episode};
-use mnav_sim::geodesic::GeodesicMap;
 use mnav_sim::navigation::NavigationMap;
 use mnav_sim::oracle::{NoiseModel, NoisePreset};
+use mnav_sim::route::robot_geodesics;
 use mnav_sim::teach::TeachConfig;
 use serde_json::{Value, json};
 
@@ -153,11 +153,7 @@ pub fn eval(args: EvalArgs) -> Result<()> {
             ..TeachConfig::default()
         };
         let robot = config.robot;
-        let geodesics = GeodesicMap::new(
-            scene.bounds,
-            &scene.obstacle_footprints(robot.height),
-            robot.radius,
-        );
+        let geodesics = robot_geodesics(&scene, &robot);
         for &task in &args.tasks {
             let Ok(setup) = setup_episode(&scene, &geodesics, &config, task, route_seed) else {
                 skipped += 1;

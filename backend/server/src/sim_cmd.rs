@@ -7,7 +7,6 @@ use anyhow::{Context, Result};
 use clap::Args;
 use mnav_bundle::Intrinsics;
 use mnav_sim::SceneSource;
-use mnav_sim::geodesic::GeodesicMap;
 use mnav_sim::oracle::{NoiseModel, NoisePreset};
 use mnav_sim::render::CameraSpec;
 use mnav_sim::robot::RobotSpec;
@@ -210,11 +209,7 @@ pub fn episode(args: SimEpisodeArgs) -> Result<()> {
         ..TeachConfig::default()
     };
     let robot = config.robot;
-    let geodesics = GeodesicMap::new(
-        scene.bounds,
-        &scene.obstacle_footprints(robot.height),
-        robot.radius,
-    );
+    let geodesics = mnav_sim::route::robot_geodesics(&scene, &robot);
     let planner = mnav_sim::route::route_planner(&scene, &robot);
     let setup = setup_episode(&scene, &geodesics, &config, args.task, args.seed)?;
     let nav = match args.controller.as_str() {

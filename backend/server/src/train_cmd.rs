@@ -16,11 +16,11 @@ use mnav_control::{
 use mnav_core::atomic_write::write_atomic;
 use mnav_sim::SceneSource;
 use mnav_sim::episode::{Task, run_episode, setup_episode};
-use mnav_sim::geodesic::GeodesicMap;
 use mnav_sim::navigation::{NavigationMap, object_costs, path_length, point_along, waypoint_labels};
 use mnav_sim::oracle::{NoiseModel, NoisePreset};
 use mnav_sim::render::{Frame, Pose2, Renderer};
 use mnav_sim::robot::wrap_angle;
+use mnav_sim::route::robot_geodesics;
 use mnav_sim::teach::TeachConfig;
 use serde_json::json;
 
@@ -184,11 +184,7 @@ fn scene_samples(seed: u64, args: &TrainDataArgs, policy: Option<&Policy>) -> Re
         ..TeachConfig::default()
     };
     let robot = config.robot;
-    let geodesics = GeodesicMap::new(
-        scene.bounds,
-        &scene.obstacle_footprints(robot.height),
-        robot.radius,
-    );
+    let geodesics = robot_geodesics(&scene, &robot);
     let mut renderer = Renderer::new();
     let mut frame = Frame::default();
     let mut samples = Vec::new();

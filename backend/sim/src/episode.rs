@@ -401,11 +401,7 @@ mod tests {
         let mut solved = 0;
         for seed in 0..3u64 {
             let scene = procedural_house(seed + 10, HouseSize::Medium);
-            let geodesics = GeodesicMap::new(
-                scene.bounds,
-                &scene.obstacle_footprints(robot.height),
-                robot.radius,
-            );
+            let geodesics = crate::route::robot_geodesics(&scene, &robot);
             let planner = route_planner(&scene, &robot);
             for task in Task::ALL {
                 let Ok(setup) = setup_episode(&scene, &geodesics, &config, task, seed) else {

@@ -316,11 +316,7 @@ mod tests {
         let config = TeachConfig::default();
         let scene = procedural_house(21, HouseSize::Medium);
         let robot = config.robot;
-        let geodesics = GeodesicMap::new(
-            scene.bounds,
-            &scene.obstacle_footprints(robot.height),
-            robot.radius,
-        );
+        let geodesics = crate::route::robot_geodesics(&scene, &robot);
         let setup = setup_episode(&scene, &geodesics, &config, Task::Imitate, 0).unwrap();
         (config, scene, geodesics, setup)
     }

@@ -13,11 +13,17 @@ pub const ROUTE_CLEARANCE: f32 = 0.1;
 
 /// The geodesic map routes are planned on: obstacles inflated by the radius plus [`ROUTE_CLEARANCE`].
 pub fn route_planner(scene: &Scene, robot: &RobotSpec) -> GeodesicMap {
-    GeodesicMap::new(
-        scene.bounds,
-        &scene.obstacle_footprints(robot.height),
-        robot.radius + ROUTE_CLEARANCE,
-    )
+    inflated_map(scene, robot, robot.radius + ROUTE_CLEARANCE)
+}
+
+/// The exact geodesic map of where the robot fits: obstacles it cannot pass under, inflated by its
+/// radius (what episode distances, success and labels are measured on).
+pub fn robot_geodesics(scene: &Scene, robot: &RobotSpec) -> GeodesicMap {
+    inflated_map(scene, robot, robot.radius)
+}
+
+fn inflated_map(scene: &Scene, robot: &RobotSpec, radius: f32) -> GeodesicMap {
+    GeodesicMap::new(scene.bounds, &scene.obstacle_footprints(robot.height), radius)
 }
 
 /// A free point near `target` for the robot (searching outwards on rings), if any within 2 m.

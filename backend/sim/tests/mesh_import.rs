@@ -7,7 +7,6 @@ use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
 
 use mnav_sim::SimError;
-use mnav_sim::geodesic::GeodesicMap;
 use mnav_sim::mesh::{MeshOptions, UpAxis, load_mesh_scene};
 use mnav_sim::render::{CameraSpec, Frame, Pose2, Renderer};
 use mnav_sim::robot::RobotSpec;
@@ -274,11 +273,7 @@ fn collision_proxies_block_the_robot_at_the_chair_and_geodesics_go_round() {
         .fold(0.0f32, f32::max);
     assert!((chair_top - 0.8).abs() < 1e-4, "{chair_top}");
 
-    let map = GeodesicMap::new(
-        scene.bounds,
-        &scene.obstacle_footprints(robot.height),
-        robot.radius,
-    );
+    let map = mnav_sim::route::robot_geodesics(&scene, &robot);
     let (a, b) = ([3.0, 2.0], [5.5, 2.0]);
     let d = map.distance(a, b).unwrap();
     assert!(d > 2.5 + 0.3, "around the chair, not through it: {d}");

@@ -44,6 +44,8 @@ pub use encoding::{
     waypixel_goalness,
 };
 pub use follower::{FollowerConfig, WaypointFollower};
-pub use network::{PixelReactConfig, PixelReactNet, Rollout, WAYPOINT_SPACING, WAYPOINTS};
+pub use network::{
+    EmbeddingContext, PixelReactConfig, PixelReactNet, Rollout, WAYPOINT_SPACING, WAYPOINTS, context_means,
+};
 pub use recovery::{RecoveryConfig, StallRecovery};
-pub use train::{AdamConfig, TrainError, Trainer, load_network};
+pub use train::{AdamConfig, CONTEXT_METADATA, TrainError, Trainer, load_network, weights_context};

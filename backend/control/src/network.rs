@@ -219,6 +219,12 @@ impl PixelReactNet {
     /// `x` is `[B, H, W, in_channels]` (channels last, as [`EncodedCostmap`] stores it); `train` selects batch statistics (and updates the running
     /// ones) in the batch norms.
     pub fn forward_t(&self, x: &Tensor, train: bool) -> Result<Rollout> {
+        self.heads(&self.embed_t(x, train)?)
+    }
+
+    /// The costmap embedding `[B, embed]` (after its ReLU): what the published `goal_uses_context`
+    /// averages over the current and previous costmaps before [`Self::heads`].
+    pub fn embed_t(&self, x: &Tensor, train: bool) -> Result<Tensor> {
         let y = self.stem.forward_t(x, train)?.relu()?;
         // Max-pool 3×3, stride 2, padding 1.
         let mut y = ops::max_pool(&y, 3, 2, 1)?;
@@ -226,8 +232,12 @@ impl PixelReactNet {
             y = block.forward_t(&y, train)?;
         }
         let pooled = y.mean(2)?.mean(1)?; // [B, C]
-        let e = self.embed.forward(&pooled)?.relu()?;
-        let h = self.mlp[0].forward(&e)?.relu()?;
+        self.embed.forward(&pooled)?.relu()
+    }
+
+    /// The MLP and the two heads on embeddings `[B, embed]`.
+    pub fn heads(&self, e: &Tensor) -> Result<Rollout> {
+        let h = self.mlp[0].forward(e)?.relu()?;
         let h = self.mlp[1].forward(&h)?.relu()?;
         let distance = self.distance.forward(&h)?.squeeze(D::Minus1)?;
         let b = h.dim(0)?;
@@ -241,6 +251,71 @@ impl PixelReactNet {
             waypoints: Tensor::cat(&[&xy, &angle], 2)?,
         })
     }
+}
+
+/// The published `goal_uses_context` at inference: the embeddings of the last `previous` costmaps
+/// are kept and averaged with the current one before the heads, so that one badly matched view
+/// moves the rollout by a sixth (with 5 previous) instead of all the way.
+#[derive(Debug, Clone)]
+pub struct EmbeddingContext {
+    previous: usize,
+    embeddings: std::collections::VecDeque<Tensor>,
+}
+
+impl EmbeddingContext {
+    /// Averages over the current and up to `previous` earlier embeddings (0: the current only).
+    pub fn new(previous: usize) -> Self {
+        Self {
+            previous,
+            embeddings: std::collections::VecDeque::with_capacity(previous + 1),
+        }
+    }
+
+    /// Earlier embeddings averaged with the current one.
+    pub fn previous(&self) -> usize {
+        self.previous
+    }
+
+    /// Forgets the history (a new goal or episode).
+    pub fn clear(&mut self) {
+        self.embeddings.clear();
+    }
+
+    /// Adds the current embedding `[B, embed]` and returns the mean over it and the kept history.
+    pub fn push_and_mean(&mut self, current: Tensor) -> Result<Tensor> {
+        if self.previous == 0 {
+            return Ok(current);
+        }
+        if self.embeddings.len() > self.previous {
+            self.embeddings.pop_front();
+        }
+        self.embeddings.push_back(current);
+        let stacked = Tensor::stack(&self.embeddings.iter().collect::<Vec<_>>(), 0)?;
+        stacked.mean(0)
+    }
+}
+
+/// For a sequence of embeddings `[T, embed]` (one per step of a drive, in order), the mean that
+/// [`EmbeddingContext`] gives at each step: row `t` averages rows `t - previous ..= t` (fewer at the
+/// start). Training the heads on these is training them for what the controller feeds them.
+pub fn context_means(embeddings: &Tensor, previous: usize) -> Result<Tensor> {
+    let (steps, width) = embeddings.dims2()?;
+    let rows = embeddings.to_vec2::<f32>()?;
+    let mut means = Vec::with_capacity(steps * width);
+    let mut sum = vec![0f64; width];
+    for t in 0..steps {
+        for (s, v) in sum.iter_mut().zip(&rows[t]) {
+            *s += f64::from(*v);
+        }
+        if t > previous {
+            for (s, v) in sum.iter_mut().zip(&rows[t - previous - 1]) {
+                *s -= f64::from(*v);
+            }
+        }
+        let n = (t.min(previous) + 1) as f64;
+        means.extend(sum.iter().map(|s| (s / n) as f32));
+    }
+    Tensor::from_vec(means, (steps, width), embeddings.device())
 }
 
 #[cfg(test)]
@@ -369,5 +444,43 @@ mod tests {
             .to_vec3::<f32>()
             .unwrap();
         assert_eq!(w, again);
+    }
+
+    #[test]
+    fn context_means_match_the_running_context() {
+        let steps = 9;
+        let e = Tensor::randn(0f32, 1.0, (steps, 5), &Device::Cpu).unwrap();
+        for previous in [0, 1, 5, 12] {
+            let means = context_means(&e, previous).unwrap().to_vec2::<f32>().unwrap();
+            let mut running = EmbeddingContext::new(previous);
+            for (t, mean) in means.iter().enumerate() {
+                let got = running
+                    .push_and_mean(e.narrow(0, t, 1).unwrap())
+                    .unwrap()
+                    .squeeze(0)
+                    .unwrap()
+                    .to_vec1::<f32>()
+                    .unwrap();
+                // Brute force: the plain mean of the window.
+                let first = t.saturating_sub(previous);
+                let window = e.narrow(0, first, t - first + 1).unwrap().mean(0).unwrap();
+                let want = window.to_vec1::<f32>().unwrap();
+                for k in 0..5 {
+                    assert!((mean[k] - want[k]).abs() < 1e-5, "t {t} previous {previous}");
+                    assert!((got[k] - want[k]).abs() < 1e-5, "t {t} previous {previous}");
+                }
+            }
+        }
+        let mut reset = EmbeddingContext::new(2);
+        reset.push_and_mean(e.narrow(0, 0, 1).unwrap()).unwrap();
+        reset.clear();
+        let alone = reset.push_and_mean(e.narrow(0, 3, 1).unwrap()).unwrap();
+        let diff = (alone - e.narrow(0, 3, 1).unwrap())
+            .unwrap()
+            .abs()
+            .unwrap()
+            .sum_all()
+            .unwrap();
+        assert!(diff.to_scalar::<f32>().unwrap() < 1e-6);
     }
 }

@@ -70,6 +70,13 @@ pub fn batch_tensors(
     ))
 }
 
+/// The published loss of network outputs against targets.
+fn rollout_loss(out: crate::network::Rollout, y: &Tensor, d: &Tensor) -> Result<Tensor, TrainError> {
+    let action = (out.waypoints - y)?.sqr()?.mean_all()?;
+    let distance = (out.distance - d)?.sqr()?.mean_all()?;
+    Ok(((distance * 0.005)? + (action * 0.5)?)?)
+}
+
 /// A network under training with its Adam state.
 pub struct Trainer {
     pub net: PixelReactNet,
@@ -116,16 +123,64 @@ impl Trainer {
 
     /// The published loss of a batch (training mode: batch statistics).
     pub fn loss(&self, x: &Tensor, y: &Tensor, d: &Tensor) -> Result<Tensor, TrainError> {
-        let out = self.net.forward_t(x, true)?;
-        let action = (out.waypoints - y)?.sqr()?.mean_all()?;
-        let distance = (out.distance - d)?.sqr()?.mean_all()?;
-        Ok(((distance * 0.005)? + (action * 0.5)?)?)
+        rollout_loss(self.net.forward_t(x, true)?, y, d)
     }
 
     /// One Adam step on a batch; returns the loss before the step.
     pub fn train_step(&mut self, samples: &[&Sample], input: CostInput) -> Result<f32, TrainError> {
         let (x, y, d) = batch_tensors(samples, input, &self.device)?;
         let loss = self.loss(&x, &y, &d)?;
+        self.adam_step(&loss)
+    }
+
+    /// One Adam step of the MLP and heads alone on given embeddings `[B, embed]` (the encoder's
+    /// variables get no gradient): fitting the heads to context-averaged embeddings.
+    pub fn heads_step(&mut self, embeddings: &Tensor, y: &Tensor, d: &Tensor) -> Result<f32, TrainError> {
+        let loss = rollout_loss(self.net.heads(&embeddings.detach())?, y, d)?;
+        self.adam_step(&loss)
+    }
+
+    /// [`Self::heads_step`]'s loss without a step.
+    pub fn evaluate_heads(&self, embeddings: &Tensor, y: &Tensor, d: &Tensor) -> Result<f32, TrainError> {
+        Ok(rollout_loss(self.net.heads(embeddings)?, y, d)?.to_scalar::<f32>()?)
+    }
+
+    /// The embeddings `[N, embed]` of samples in evaluation mode (running statistics), detached.
+    pub fn embed(&self, samples: &[&Sample], input: CostInput) -> Result<Tensor, TrainError> {
+        let (x, _, _) = batch_tensors(samples, input, &self.device)?;
+        Ok(self.net.embed_t(&x, false)?.detach())
+    }
+
+    /// Starts from trained weights (from [`Self::weights_bytes`] or a checkpoint) with fresh Adam
+    /// moments: fine-tuning.
+    pub fn from_weights(
+        config: &PixelReactConfig,
+        adam: AdamConfig,
+        bytes: &[u8],
+    ) -> Result<Self, TrainError> {
+        let trainer = Self::new(config, adam, 0)?;
+        let loaded = candle_core::safetensors::load_buffer(bytes, &trainer.device)?;
+        {
+            let vars = trainer.varmap.data().lock().map_err(|_| poisoned())?;
+            for (name, var) in vars.iter() {
+                let t = loaded
+                    .get(name)
+                    .ok_or_else(|| TrainError::Checkpoint(format!("missing tensor {name}")))?;
+                if t.dims() != var.dims() {
+                    return Err(TrainError::Checkpoint(format!(
+                        "{name} has shape {:?}, the network expects {:?}",
+                        t.dims(),
+                        var.dims()
+                    )));
+                }
+                var.set(t)?;
+            }
+        }
+        Ok(trainer)
+    }
+
+    /// Adam on every variable `loss` has a gradient for; returns the loss.
+    fn adam_step(&mut self, loss: &Tensor) -> Result<f32, TrainError> {
         let grads = loss.backward()?;
         self.step += 1;
         let t = self.step as i32;
@@ -140,7 +195,7 @@ impl Trainer {
         let vars = self.varmap.data().lock().map_err(|_| poisoned())?;
         for (name, var) in vars.iter() {
             let Some(g) = grads.get(var.as_tensor()) else {
-                continue; // batch-norm running statistics have no gradient
+                continue; // batch-norm running statistics (and frozen parts) have no gradient
             };
             let Some((m, v)) = self.moments.get(name) else {
                 continue;
@@ -158,20 +213,25 @@ impl Trainer {
     /// Loss on samples in evaluation mode (running statistics), without a step.
     pub fn evaluate(&self, samples: &[&Sample], input: CostInput) -> Result<f32, TrainError> {
         let (x, y, d) = batch_tensors(samples, input, &self.device)?;
-        let out = self.net.forward_t(&x, false)?;
-        let action = (out.waypoints - y)?.sqr()?.mean_all()?;
-        let distance = (out.distance - d)?.sqr()?.mean_all()?;
-        Ok((((distance * 0.005)? + (action * 0.5)?)?).to_scalar::<f32>()?)
+        Ok(rollout_loss(self.net.forward_t(&x, false)?, &y, &d)?.to_scalar::<f32>()?)
     }
 
     /// The weights alone (what the controller loads), as safetensors bytes.
     pub fn weights_bytes(&self) -> Result<Vec<u8>, TrainError> {
+        self.weights_bytes_with(None)
+    }
+
+    /// The weights with string metadata (say [`CONTEXT_METADATA`]).
+    pub fn weights_bytes_with(
+        &self,
+        metadata: Option<BTreeMap<String, String>>,
+    ) -> Result<Vec<u8>, TrainError> {
         let vars = self.varmap.data().lock().map_err(|_| poisoned())?;
         let tensors: Vec<(String, Tensor)> = vars
             .iter()
             .map(|(k, v)| (k.clone(), v.as_tensor().clone()))
             .collect();
-        serialize(&tensors, None)
+        serialize(&tensors, metadata)
     }
 
     /// Weights, Adam moments and the step count, as safetensors bytes.
@@ -299,6 +359,20 @@ pub fn read_metadata(bytes: &[u8]) -> Result<BTreeMap<String, String>, TrainErro
         .unwrap_or_default())
 }
 
+/// Metadata key of a weights file: how many earlier views' embeddings its heads were trained to
+/// average with the current one ([`crate::EmbeddingContext`]); absent means 0.
+pub const CONTEXT_METADATA: &str = "context";
+
+/// The context a weights file was trained for (its [`CONTEXT_METADATA`], 0 when absent).
+pub fn weights_context(bytes: &[u8]) -> Result<usize, TrainError> {
+    match read_metadata(bytes)?.get(CONTEXT_METADATA) {
+        None => Ok(0),
+        Some(v) => v
+            .parse()
+            .map_err(|_| TrainError::Checkpoint(format!("{CONTEXT_METADATA} metadata {v:?} is not a count"))),
+    }
+}
+
 /// Loads trained weights (from [`Trainer::weights_bytes`] or a checkpoint) for inference.
 pub fn load_network(
     config: &PixelReactConfig,
@@ -409,6 +483,37 @@ mod tests {
                 &Device::Cpu
             )
             .is_err()
+        );
+    }
+
+    #[test]
+    fn heads_training_leaves_the_encoder_and_keeps_its_metadata() {
+        let samples = toy_samples(16);
+        let batch: Vec<&Sample> = samples.iter().collect();
+        let base = Trainer::new(&PixelReactConfig::small(), AdamConfig::default(), 3).unwrap();
+        let mut meta = BTreeMap::new();
+        meta.insert(CONTEXT_METADATA.to_string(), "5".to_string());
+        let bytes = base.weights_bytes_with(Some(meta)).unwrap();
+        assert_eq!(weights_context(&bytes).unwrap(), 5);
+        assert_eq!(weights_context(&base.weights_bytes().unwrap()).unwrap(), 0);
+
+        let mut tuned =
+            Trainer::from_weights(&PixelReactConfig::small(), AdamConfig::default(), &bytes).unwrap();
+        assert_eq!(tuned.weights_bytes().unwrap(), base.weights_bytes().unwrap());
+        let e = tuned.embed(&batch, CostInput::WayPixel).unwrap();
+        let (_, y, d) = batch_tensors(&batch, CostInput::WayPixel, &Device::Cpu).unwrap();
+        let first = tuned.evaluate_heads(&e, &y, &d).unwrap();
+        for _ in 0..40 {
+            tuned.heads_step(&e, &y, &d).unwrap();
+        }
+        let later = tuned.evaluate_heads(&e, &y, &d).unwrap();
+        assert!(later < 0.5 * first, "loss {first} -> {later}");
+        // The encoder is untouched: the same embeddings.
+        let again = tuned.embed(&batch, CostInput::WayPixel).unwrap();
+        let diff = (again - &e).unwrap().abs().unwrap().max_all().unwrap();
+        assert_eq!(diff.to_scalar::<f32>().unwrap(), 0.0);
+        assert!(
+            Trainer::from_weights(&PixelReactConfig::published(), AdamConfig::default(), &bytes).is_err()
         );
     }
 }

@@ -7,8 +7,8 @@ use candle_core::{Device, Tensor};
 use mnav_control::dataset::{NO_OBJECT, PLANE};
 use mnav_control::encoding::INPUT_HW;
 use mnav_control::{
-    CostInput, FollowerConfig, PixelReactConfig, PixelReactNet, RecoveryConfig, Sample, StallRecovery,
-    WaypointFollower, load_network, wayobject_goalness, waypixel_goalness,
+    CostInput, EmbeddingContext, FollowerConfig, PixelReactConfig, PixelReactNet, RecoveryConfig, Sample,
+    StallRecovery, WaypointFollower, load_network, wayobject_goalness, waypixel_goalness, weights_context,
 };
 use mnav_core::WayPixelCostmap;
 use mnav_sim::episode::{Controller, Observation};
@@ -25,46 +25,58 @@ pub const SEARCH_TURN: f32 = 0.1;
 pub struct WaypointPredictor {
     net: PixelReactNet,
     input: CostInput,
+    context: EmbeddingContext,
 }
 
 impl WaypointPredictor {
-    /// Loads the weights (from `train fit`) for `config`; the network reads `input` costmaps.
+    /// Loads the weights (from `train fit` or `train context`) for `config`; the network reads
+    /// `input` costmaps and averages as many earlier views as the weights were trained for.
     pub fn load(weights: &[u8], config: &PixelReactConfig, input: CostInput) -> Result<Self> {
         let net = load_network(config, weights, &Device::Cpu).context("loading the controller weights")?;
-        Ok(Self { net, input })
+        let previous = weights_context(weights).context("reading the controller weights' metadata")?;
+        Ok(Self {
+            net,
+            input,
+            context: EmbeddingContext::new(previous),
+        })
+    }
+
+    /// Averages the embeddings of the current and `previous` earlier costmaps (the published
+    /// `goal_uses_context`; 0 reads the current costmap alone), whatever the weights say.
+    pub fn with_context(mut self, previous: usize) -> Self {
+        self.context = EmbeddingContext::new(previous);
+        self
+    }
+
+    /// The earlier views averaged with the current one.
+    pub fn context(&self) -> usize {
+        self.context.previous()
     }
 
     /// The rollout `[x forward, y left, cos, sin]` (0.2 m units) for a costed `frame`.
-    pub fn predict(&self, frame: &Frame, costmap: &WayPixelCostmap) -> Result<Vec<[f32; 4]>> {
-        let (h, w) = (frame.height as usize, frame.width as usize);
-        let wayobject = match self.input {
-            CostInput::WayObject => {
-                wayobject_goalness(&frame.instance, (h, w), &object_costs(frame, costmap), NO_OBJECT)
-            }
-            CostInput::WayPixel => vec![NO_OBJECT; PLANE],
+    pub fn predict(&mut self, frame: &Frame, costmap: &WayPixelCostmap) -> Result<Vec<[f32; 4]>> {
+        let sample = match self.input {
+            CostInput::WayObject => view_sample(frame, costmap, [[0.0; 4]; mnav_control::WAYPOINTS], 0.0),
+            CostInput::WayPixel => waypixel_sample(costmap),
         };
-        self.run(costmap, wayobject)
+        self.predict_sample(&sample)
     }
 
     /// [`Self::predict`] for a WayPixel network, which needs no object instances (real cameras).
-    pub fn predict_waypixel(&self, costmap: &WayPixelCostmap) -> Result<Vec<[f32; 4]>> {
+    pub fn predict_waypixel(&mut self, costmap: &WayPixelCostmap) -> Result<Vec<[f32; 4]>> {
         anyhow::ensure!(
             self.input == CostInput::WayPixel,
             "a WayObject network needs the view's object instances"
         );
-        self.run(costmap, vec![NO_OBJECT; PLANE])
+        self.predict_sample(&waypixel_sample(costmap))
     }
 
-    fn run(&self, costmap: &WayPixelCostmap, wayobject: Vec<u8>) -> Result<Vec<[f32; 4]>> {
-        let sample = Sample {
-            waypixel: waypixel_goalness(costmap),
-            wayobject,
-            waypoints: [[0.0; 4]; mnav_control::WAYPOINTS],
-            distance: 0.0,
-        };
+    /// The rollout for a view's goal-ness planes (a [`Sample`]'s labels are not read).
+    pub fn predict_sample(&mut self, sample: &Sample) -> Result<Vec<[f32; 4]>> {
         let (oh, ow) = INPUT_HW;
         let x = Tensor::from_vec(sample.encode(self.input).data, (1, oh, ow, 8), &Device::Cpu)?;
-        let out = self.net.forward_t(&x, false)?;
+        let embedding = self.net.embed_t(&x, false)?;
+        let out = self.net.heads(&self.context.push_and_mean(embedding)?)?;
         Ok(out
             .waypoints
             .squeeze(0)?
@@ -74,6 +86,37 @@ impl WaypointPredictor {
             .collect())
     }
 }
+
+/// A costed view as a training sample: both goal-ness planes (WayPixel, and WayObject from the
+/// view's object instances) with the given labels.
+pub fn view_sample(
+    frame: &Frame,
+    costmap: &WayPixelCostmap,
+    waypoints: [[f32; 4]; mnav_control::WAYPOINTS],
+    distance: f32,
+) -> Sample {
+    let (h, w) = (frame.height as usize, frame.width as usize);
+    Sample {
+        waypixel: waypixel_goalness(costmap),
+        wayobject: wayobject_goalness(&frame.instance, (h, w), &object_costs(frame, costmap), NO_OBJECT),
+        waypoints,
+        distance,
+    }
+}
+
+/// The WayPixel plane alone (a real camera has no object instances).
+fn waypixel_sample(costmap: &WayPixelCostmap) -> Sample {
+    Sample {
+        waypixel: waypixel_goalness(costmap),
+        wayobject: vec![NO_OBJECT; PLANE],
+        waypoints: [[0.0; 4]; mnav_control::WAYPOINTS],
+        distance: 0.0,
+    }
+}
+
+/// Every costed view a [`LearntController`] drove on, in order, with the pose it was seen from:
+/// shared with whoever reads it after the episode (`train data --drives`).
+pub type DriveRecord = std::rc::Rc<std::cell::RefCell<Vec<(mnav_sim::render::Pose2, Sample)>>>;
 
 /// The learnt controller: costmap → encoding → network → waypoints → follower.
 pub struct LearntController<'a> {
@@ -86,6 +129,7 @@ pub struct LearntController<'a> {
     frame: Frame,
     /// The last rollout predicted (for display and tests).
     pub last_waypoints: Vec<[f32; 4]>,
+    record: Option<DriveRecord>,
 }
 
 impl<'a> LearntController<'a> {
@@ -107,7 +151,29 @@ impl<'a> LearntController<'a> {
             renderer: Renderer::new(),
             frame: Frame::default(),
             last_waypoints: Vec::new(),
+            record: None,
         })
+    }
+
+    /// Keeps every costed view (both planes, labels zero) and its pose in `record`.
+    pub fn recording(mut self, record: DriveRecord) -> Self {
+        self.record = Some(record);
+        self
+    }
+
+    /// Averages the network's embeddings over the current and `previous` earlier views
+    /// ([`WaypointPredictor::with_context`]).
+    pub fn with_context(mut self, previous: usize) -> Self {
+        self.predictor = self.predictor.with_context(previous);
+        self
+    }
+
+    /// [`Self::with_context`] when `previous` is given; otherwise what the weights were trained for.
+    pub fn with_context_override(self, previous: Option<usize>) -> Self {
+        match previous {
+            Some(p) => self.with_context(p),
+            None => self,
+        }
     }
 
     fn rollout(&mut self, observation: &Observation) -> Result<Vec<[f32; 4]>> {
@@ -118,7 +184,20 @@ impl<'a> LearntController<'a> {
             &observation.pose,
             observation.step as u64 + 1_000_000,
         )?;
-        self.predictor.predict(&self.frame, &view.costmap)
+        match &self.record {
+            Some(record) => {
+                let sample = view_sample(
+                    &self.frame,
+                    &view.costmap,
+                    [[0.0; 4]; mnav_control::WAYPOINTS],
+                    0.0,
+                );
+                let waypoints = self.predictor.predict_sample(&sample)?;
+                record.borrow_mut().push((observation.pose, sample));
+                Ok(waypoints)
+            }
+            None => self.predictor.predict(&self.frame, &view.costmap),
+        }
     }
 }
 

@@ -67,6 +67,11 @@ pub struct EvalArgs {
     /// something) that every method otherwise gets.
     #[arg(long)]
     no_recovery: bool,
+    /// Earlier views whose network embeddings the learnt methods average with the current one (the
+    /// published `goal_uses_context` uses 5; 0 reads the current view alone); default: what each
+    /// weights file was trained for.
+    #[arg(long)]
+    context: Option<usize>,
     /// Print one JSON line as the last line.
     #[arg(long)]
     json: bool,
@@ -165,22 +170,28 @@ pub fn eval(args: EvalArgs) -> Result<()> {
             };
             for method in &args.methods {
                 let controller: Box<dyn Controller + '_> = match method.as_str() {
-                    "pixelreact" => Box::new(LearntController::new(
-                        "pixelreact",
-                        &scene,
-                        &nav,
-                        pixelreact_weights.as_deref().unwrap_or_default(),
-                        &network,
-                        CostInput::WayPixel,
-                    )?),
-                    "wayobject" => Box::new(LearntController::new(
-                        "wayobject",
-                        &scene,
-                        &nav,
-                        wayobject_weights.as_deref().unwrap_or_default(),
-                        &network,
-                        CostInput::WayObject,
-                    )?),
+                    "pixelreact" => Box::new(
+                        LearntController::new(
+                            "pixelreact",
+                            &scene,
+                            &nav,
+                            pixelreact_weights.as_deref().unwrap_or_default(),
+                            &network,
+                            CostInput::WayPixel,
+                        )?
+                        .with_context_override(args.context),
+                    ),
+                    "wayobject" => Box::new(
+                        LearntController::new(
+                            "wayobject",
+                            &scene,
+                            &nav,
+                            wayobject_weights.as_deref().unwrap_or_default(),
+                            &network,
+                            CostInput::WayObject,
+                        )?
+                        .with_context_override(args.context),
+                    ),
                     "analytic" => Box::new(AnalyticController::new(&scene, &nav)),
                     "labels" => Box::new(LabelController::new(&geodesics, setup.goal)),
                     _ => Box::new(ImageRelativeController::new(&scene, &nav)),

@@ -181,6 +181,9 @@ enum TrainCommand {
     Data(train_cmd::TrainDataArgs),
     /// Fit the controller (Adam, L2 loss) on samples from `train data`; checkpoints and a loss curve.
     Fit(train_cmd::TrainFitArgs),
+    /// Fit a trained controller's heads to the mean embedding of the current and earlier views
+    /// (the published goal_uses_context) on drives from `train data --drives`.
+    Context(train_cmd::TrainContextArgs),
 }
 
 #[derive(Debug, Subcommand)]
@@ -231,6 +234,7 @@ fn run(cli: Cli) -> Result<()> {
         Some(Command::Eval(a)) => eval_cmd::eval(a),
         Some(Command::Train(TrainCommand::Data(a))) => train_cmd::data(a),
         Some(Command::Train(TrainCommand::Fit(a))) => train_cmd::fit(a),
+        Some(Command::Train(TrainCommand::Context(a))) => train_cmd::context(a),
         Some(Command::Bench(BenchCommand::Map(a))) => bench::map(a),
         Some(Command::Bench(BenchCommand::Sim(a))) => bench::sim(a),
         Some(Command::Bench(BenchCommand::Mast3r(a))) => bench::mast3r(a),

@@ -194,6 +194,10 @@ pub struct SimEpisodeArgs {
     /// something) that every controller but the expert otherwise gets, as in `eval`.
     #[arg(long)]
     no_recovery: bool,
+    /// Earlier views whose embeddings a learnt controller averages with the current one (default:
+    /// what its weights were trained for).
+    #[arg(long)]
+    context: Option<usize>,
 }
 
 pub fn episode(args: SimEpisodeArgs) -> Result<()> {
@@ -237,9 +241,10 @@ pub fn episode(args: SimEpisodeArgs) -> Result<()> {
                 mnav_control::CostInput::WayObject
             };
             let network = crate::train_cmd::network_config(&args.network)?;
-            Box::new(crate::controllers::LearntController::new(
-                name, &scene, nav, &bytes, &network, input,
-            )?)
+            Box::new(
+                crate::controllers::LearntController::new(name, &scene, nav, &bytes, &network, input)?
+                    .with_context_override(args.context),
+            )
         }
         (other, _) => anyhow::bail!(
             "unknown controller {other:?} (expected expert, labels, pixelreact, wayobject, analytic or image-relative)"

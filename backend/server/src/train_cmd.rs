@@ -7,16 +7,16 @@ use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use anyhow::{Context, Result, bail, ensure};
+use candle_core::Tensor;
 use clap::Args;
-use mnav_control::dataset::NO_OBJECT;
 use mnav_control::{
-    AdamConfig, CostInput, PixelReactConfig, Sample, Trainer, decode_shard, encode_shard, wayobject_goalness,
-    waypixel_goalness,
+    AdamConfig, CONTEXT_METADATA, CostInput, PixelReactConfig, Sample, Trainer, context_means, decode_shard,
+    encode_shard,
 };
 use mnav_core::atomic_write::write_atomic;
 use mnav_sim::SceneSource;
 use mnav_sim::episode::{Task, run_episode, setup_episode};
-use mnav_sim::navigation::{NavigationMap, object_costs, path_length, point_along, waypoint_labels};
+use mnav_sim::navigation::{NavigationMap, path_length, point_along, waypoint_labels};
 use mnav_sim::oracle::{NoiseModel, NoisePreset};
 use mnav_sim::render::{Frame, Pose2, Renderer};
 use mnav_sim::robot::wrap_angle;
@@ -24,7 +24,7 @@ use mnav_sim::route::robot_geodesics;
 use mnav_sim::teach::TeachConfig;
 use serde_json::json;
 
-use crate::controllers::LearntController;
+use crate::controllers::{DriveRecord, LearntController, view_sample};
 use crate::output::print_json_line;
 
 /// Procedural seeds at or above this are held out for evaluation.
@@ -76,6 +76,15 @@ pub struct TrainDataArgs {
     /// States per episode along the --policy drive.
     #[arg(long, default_value_t = 48)]
     policy_states: usize,
+    /// Earlier views the --policy averages with the current one (default: what its weights were
+    /// trained for).
+    #[arg(long)]
+    policy_context: Option<usize>,
+    /// Instead of states, keep each --policy drive whole: every costed step, in order, labelled with
+    /// the shortest path from where the robot was, one shard per house and task
+    /// (`drive-SEED-TASK.mnds`), for `train context`.
+    #[arg(long, requires = "policy")]
+    drives: bool,
     /// Print one JSON line as the last line.
     #[arg(long)]
     json: bool,
@@ -169,6 +178,92 @@ struct Policy {
     weights: Vec<u8>,
     network: PixelReactConfig,
     input: CostInput,
+    context: Option<usize>,
+}
+
+impl Policy {
+    /// The policy as `eval` drives it: stall recovery included, so the states are the ones the
+    /// evaluated controller meets.
+    fn controller<'a>(
+        &self,
+        scene: &'a mnav_sim::scene::Scene,
+        nav: &'a NavigationMap,
+        record: Option<DriveRecord>,
+    ) -> Result<Box<dyn mnav_sim::episode::Controller + 'a>> {
+        let mut controller =
+            LearntController::new("policy", scene, nav, &self.weights, &self.network, self.input)?;
+        controller = controller.with_context_override(self.context);
+        if let Some(record) = record {
+            controller = controller.recording(record);
+        }
+        Ok(crate::controllers::with_recovery(Box::new(controller), false))
+    }
+}
+
+fn drive_path(dir: &Path, seed: u64, task: Task) -> PathBuf {
+    dir.join(format!("drive-{seed:05}-{task}.mnds"))
+}
+
+/// `--drives`: each task's --policy drive in house `seed`, every costed step labelled, written to
+/// its shard (tasks whose shard exists are kept). Returns (samples written, samples kept, skipped).
+fn scene_drives(seed: u64, args: &TrainDataArgs, policy: &Policy) -> Result<(usize, usize, usize)> {
+    let (mut written, mut kept, mut skipped) = (0, 0, 0);
+    let mut todo = Vec::new();
+    for &task in &args.tasks {
+        let path = drive_path(&args.out, seed, task);
+        match std::fs::read(&path).ok().map(|b| decode_shard(&b)) {
+            Some(Ok(existing)) => kept += existing.len(),
+            _ => todo.push((task, path)),
+        }
+    }
+    if todo.is_empty() {
+        return Ok((written, kept, skipped));
+    }
+    let scene = format!("procedural:{seed}:{}", args.size)
+        .parse::<SceneSource>()?
+        .build()?;
+    let config = TeachConfig {
+        noise: NoiseModel {
+            preset: args.noise,
+            seed,
+        },
+        ..TeachConfig::default()
+    };
+    let robot = config.robot;
+    let geodesics = robot_geodesics(&scene, &robot);
+    for (task, path) in todo {
+        let Ok(setup) = setup_episode(&scene, &geodesics, &config, task, seed) else {
+            skipped += 1;
+            continue;
+        };
+        let (Ok(nav), Some(field)) = (
+            NavigationMap::build(&scene, &setup, &config),
+            geodesics.distance_field(setup.goal),
+        ) else {
+            skipped += 1;
+            continue;
+        };
+        let record = DriveRecord::default();
+        let mut controller = policy.controller(&scene, &nav, Some(record.clone()))?;
+        run_episode(&scene, &geodesics, &robot, &setup, controller.as_mut());
+        drop(controller);
+        let samples: Vec<Sample> = record
+            .take()
+            .into_iter()
+            .filter_map(|(pose, sample)| {
+                let (waypoints, distance) = waypoint_labels(&field, &pose)?;
+                Some(Sample {
+                    waypoints,
+                    distance,
+                    ..sample
+                })
+            })
+            .collect();
+        write_atomic(&path, &encode_shard(&samples))
+            .with_context(|| format!("writing {}", path.display()))?;
+        written += samples.len();
+    }
+    Ok((written, kept, skipped))
 }
 
 /// The samples of one procedural house.
@@ -208,11 +303,7 @@ fn scene_samples(seed: u64, args: &TrainDataArgs, policy: Option<&Policy>) -> Re
         let expert_length = path_length(&expert_path);
         let driven = match policy {
             Some(p) => {
-                // Driven as `eval` drives it, stall recovery included, so the states are the ones
-                // the evaluated controller meets.
-                let controller =
-                    LearntController::new("policy", &scene, &nav, &p.weights, &p.network, p.input)?;
-                let mut controller = crate::controllers::with_recovery(Box::new(controller), false);
+                let mut controller = p.controller(&scene, &nav, None)?;
                 run_episode(&scene, &geodesics, &robot, &setup, controller.as_mut()).1
             }
             None => Vec::new(),
@@ -276,14 +367,7 @@ fn scene_samples(seed: u64, args: &TrainDataArgs, policy: Option<&Policy>) -> Re
             let Ok(view) = nav.observe(&scene, &mut renderer, &mut frame, &pose, index) else {
                 continue;
             };
-            let objects = object_costs(&frame, &view.costmap);
-            let (h, w) = (frame.height as usize, frame.width as usize);
-            samples.push(Sample {
-                waypixel: waypixel_goalness(&view.costmap),
-                wayobject: wayobject_goalness(&frame.instance, (h, w), &objects, NO_OBJECT),
-                waypoints,
-                distance,
-            });
+            samples.push(view_sample(&frame, &view.costmap, waypoints, distance));
         }
     }
     Ok((samples, skipped))
@@ -308,6 +392,7 @@ pub fn data(args: TrainDataArgs) -> Result<()> {
             weights: std::fs::read(path).with_context(|| format!("reading {}", path.display()))?,
             network: network_config(&args.policy_network)?,
             input: args.policy_input,
+            context: args.policy_context,
         }),
         None => None,
     };
@@ -315,6 +400,18 @@ pub fn data(args: TrainDataArgs) -> Result<()> {
     let mut progress = Progress::new("train data", args.scenes as usize);
     let (mut written, mut kept, mut samples_total, mut skipped_total) = (0usize, 0usize, 0usize, 0usize);
     for seed in args.first_seed..=last {
+        if let (true, Some(policy)) = (args.drives, policy.as_ref()) {
+            let (new, old, skipped) = scene_drives(seed, &args, policy)?;
+            samples_total += new + old;
+            skipped_total += skipped;
+            if new > 0 {
+                written += 1
+            } else {
+                kept += 1
+            }
+            progress.advance(&format!("({new} new drive samples in scene {seed})"));
+            continue;
+        }
         let path = shard_path(&args.out, seed);
         if path.exists() {
             let bytes = std::fs::read(&path).with_context(|| format!("reading {}", path.display()))?;
@@ -408,6 +505,16 @@ pub fn network_config(name: &str) -> Result<PixelReactConfig> {
 
 /// Every sample of every shard in `dir`, in file-name order.
 fn load_samples(dir: &Path) -> Result<Vec<Sample>> {
+    let mut samples = Vec::new();
+    for p in &shard_paths(dir)? {
+        let bytes = std::fs::read(p).with_context(|| format!("reading {}", p.display()))?;
+        samples.extend(decode_shard(&bytes).with_context(|| format!("{}", p.display()))?);
+    }
+    Ok(samples)
+}
+
+/// The `.mnds` shards in `dir`, in file-name order (at least one).
+fn shard_paths(dir: &Path) -> Result<Vec<PathBuf>> {
     let mut paths: Vec<PathBuf> = std::fs::read_dir(dir)
         .with_context(|| format!("reading {}", dir.display()))?
         .filter_map(|e| e.ok().map(|e| e.path()))
@@ -419,12 +526,7 @@ fn load_samples(dir: &Path) -> Result<Vec<Sample>> {
         "{}: no .mnds shards (make them with `mast3r-nav train data`)",
         dir.display()
     );
-    let mut samples = Vec::new();
-    for p in &paths {
-        let bytes = std::fs::read(p).with_context(|| format!("reading {}", p.display()))?;
-        samples.extend(decode_shard(&bytes).with_context(|| format!("{}", p.display()))?);
-    }
-    Ok(samples)
+    Ok(paths)
 }
 
 /// Fisher–Yates with the data generator's SplitMix64.
@@ -574,6 +676,255 @@ pub fn fit(args: TrainFitArgs) -> Result<()> {
             last.and_then(|l| l.2)
                 .map_or("-".to_string(), |v| format!("{v:.4}")),
             weights.display()
+        );
+        Ok(())
+    }
+}
+
+#[derive(Debug, Args)]
+pub struct TrainContextArgs {
+    /// Trained weights (from `train fit`) whose encoder is kept and whose MLP and heads are fitted.
+    #[arg(long)]
+    weights: PathBuf,
+    /// Folder of drive shards from `train data --drives` (each shard one drive, steps in order).
+    #[arg(long)]
+    drives: PathBuf,
+    /// Folder of single-state shards from `train data` too: each state counts as a view with no
+    /// history (what the controller sees at its first step), so the heads keep working alone.
+    #[arg(long)]
+    data: Option<PathBuf>,
+    /// At most this many single states from --data (a seeded random subset).
+    #[arg(long, default_value_t = 40_000)]
+    states: usize,
+    /// Folder for weights.safetensors (the epoch with the least validation loss; its metadata
+    /// records --context, which the controller then uses), loss.csv and loss.png.
+    #[arg(long)]
+    out: PathBuf,
+    /// Costmap the controller reads: waypixel (PixelReact) or wayobject (ObjectReact).
+    #[arg(long, default_value = "waypixel")]
+    input: CostInput,
+    /// Network size of --weights: small or published.
+    #[arg(long, default_value = "small")]
+    network: String,
+    /// Earlier views averaged with the current one (the published 5).
+    #[arg(long, default_value_t = 5)]
+    context: usize,
+    #[arg(long, default_value_t = 20)]
+    epochs: usize,
+    #[arg(long, default_value_t = 128)]
+    batch: usize,
+    #[arg(long, default_value_t = 3e-4)]
+    learning_rate: f64,
+    /// Seed of the shuffles, the mirror choices and the validation split.
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Fraction of drives (and of single states) held out for the validation loss.
+    #[arg(long, default_value_t = 0.05)]
+    validation: f64,
+    /// Probability that a training row is taken from the mirrored drive (see `Sample::mirrored`).
+    #[arg(long, default_value_t = 0.5)]
+    mirror: f32,
+    /// Print one JSON line as the last line.
+    #[arg(long)]
+    json: bool,
+}
+
+/// Rows for the heads: the context-averaged embedding of each step (as seen and mirrored), its
+/// targets, and whether the row is held out.
+#[derive(Default)]
+struct ContextRows {
+    embeddings: Vec<Tensor>,
+    mirrored: Vec<Tensor>,
+    waypoints: Vec<f32>,
+    mirrored_waypoints: Vec<f32>,
+    distances: Vec<f32>,
+    held_out: Vec<bool>,
+}
+
+impl ContextRows {
+    /// Adds the steps of one drive (`previous` earlier views averaged), or independent states
+    /// (`previous` 0: each row its own view); `held_out` per step.
+    fn add(
+        &mut self,
+        trainer: &Trainer,
+        steps: &[Sample],
+        input: CostInput,
+        previous: usize,
+        held_out: &[bool],
+    ) -> Result<()> {
+        let mirrored: Vec<Sample> = steps.iter().map(Sample::mirrored).collect();
+        for (source, out) in [(steps, &mut self.embeddings), (&mirrored[..], &mut self.mirrored)] {
+            let mut parts = Vec::new();
+            for chunk in source.chunks(256) {
+                parts.push(trainer.embed(&chunk.iter().collect::<Vec<_>>(), input)?);
+            }
+            out.push(context_means(&Tensor::cat(&parts, 0)?, previous)?);
+        }
+        for ((s, m), &held) in steps.iter().zip(&mirrored).zip(held_out) {
+            self.waypoints.extend(s.waypoints.iter().flatten());
+            self.mirrored_waypoints.extend(m.waypoints.iter().flatten());
+            self.distances.push(s.distance);
+            self.held_out.push(held);
+        }
+        Ok(())
+    }
+}
+
+pub fn context(args: TrainContextArgs) -> Result<()> {
+    let config = network_config(&args.network)?;
+    ensure!(args.batch >= 1, "--batch must be at least 1");
+    ensure!(
+        (0.0..=1.0).contains(&args.mirror),
+        "--mirror is a probability (0 to 1), got {}",
+        args.mirror
+    );
+    let bytes =
+        std::fs::read(&args.weights).with_context(|| format!("reading {}", args.weights.display()))?;
+    let adam = AdamConfig {
+        learning_rate: args.learning_rate,
+        ..AdamConfig::default()
+    };
+    let mut trainer = Trainer::from_weights(&config, adam, &bytes)
+        .with_context(|| format!("{}", args.weights.display()))?;
+    let clock = Instant::now();
+    let drives = shard_paths(&args.drives)?;
+    let mut rng = Rng(args.seed ^ 0xC0_47E7);
+    let mut rows = ContextRows::default();
+    let mut progress = Progress::new("embedding drives", drives.len());
+    let mut drive_count = 0;
+    for path in &drives {
+        let bytes = std::fs::read(path).with_context(|| format!("reading {}", path.display()))?;
+        let steps = decode_shard(&bytes).with_context(|| format!("{}", path.display()))?;
+        if !steps.is_empty() {
+            let held = f64::from(rng.next_f32()) < args.validation;
+            rows.add(
+                &trainer,
+                &steps,
+                args.input,
+                args.context,
+                &vec![held; steps.len()],
+            )?;
+            drive_count += 1;
+        }
+        progress.advance("");
+    }
+    ensure!(drive_count > 0, "{}: no drive has a step", args.drives.display());
+    let drive_rows = rows.distances.len();
+    if let Some(dir) = &args.data {
+        let mut states = load_samples(dir)?;
+        shuffle(&mut states, &mut rng);
+        states.truncate(args.states);
+        let mut progress = Progress::new("embedding states", states.len().div_ceil(256));
+        for chunk in states.chunks(256) {
+            let held: Vec<bool> = chunk
+                .iter()
+                .map(|_| f64::from(rng.next_f32()) < args.validation)
+                .collect();
+            rows.add(&trainer, chunk, args.input, 0, &held)?;
+            progress.advance("");
+        }
+    }
+    let n = rows.distances.len();
+    let device = candle_core::Device::Cpu;
+    // Rows 0..n as seen, n..2n mirrored.
+    let embeddings = Tensor::cat(
+        &[Tensor::cat(&rows.embeddings, 0)?, Tensor::cat(&rows.mirrored, 0)?],
+        0,
+    )?;
+    let waypoints = Tensor::from_vec(
+        [rows.waypoints, rows.mirrored_waypoints].concat(),
+        (2 * n, mnav_control::WAYPOINTS, 4),
+        &device,
+    )?;
+    let distances = Tensor::from_vec([rows.distances.clone(), rows.distances].concat(), 2 * n, &device)?;
+    let (validation, training): (Vec<u32>, Vec<u32>) =
+        (0..n as u32).partition(|&i| rows.held_out[i as usize]);
+    ensure!(!training.is_empty(), "every row is held out; lower --validation");
+    let select = |indices: &[u32]| -> Result<(Tensor, Tensor, Tensor)> {
+        let idx = Tensor::from_vec(indices.to_vec(), indices.len(), &device)?;
+        Ok((
+            embeddings.index_select(&idx, 0)?,
+            waypoints.index_select(&idx, 0)?,
+            distances.index_select(&idx, 0)?,
+        ))
+    };
+    let held = if validation.is_empty() {
+        None
+    } else {
+        Some(select(&validation)?)
+    };
+    std::fs::create_dir_all(&args.out).with_context(|| format!("creating {}", args.out.display()))?;
+    let mut meta = BTreeMap::new();
+    meta.insert(CONTEXT_METADATA.to_string(), args.context.to_string());
+    let weights_path = args.out.join("weights.safetensors");
+    let mut history: Vec<(usize, f32, Option<f32>)> = Vec::new();
+    let batches = training.len().div_ceil(args.batch);
+    let mut progress = Progress::new("train context", batches * args.epochs);
+    for epoch in 0..args.epochs {
+        let mut order = training.clone();
+        shuffle(&mut order, &mut rng);
+        let mut sum = 0f64;
+        for (b, chunk) in order.chunks(args.batch).enumerate() {
+            let picked: Vec<u32> = chunk
+                .iter()
+                .map(|&i| {
+                    if rng.next_f32() < args.mirror {
+                        i + n as u32
+                    } else {
+                        i
+                    }
+                })
+                .collect();
+            let (e, y, d) = select(&picked)?;
+            sum += f64::from(trainer.heads_step(&e, &y, &d)?);
+            progress.advance(&format!("epoch {} loss {:.4}", epoch + 1, sum / (b + 1) as f64));
+        }
+        let train_loss = (sum / batches as f64) as f32;
+        let validation_loss = match &held {
+            Some((e, y, d)) => Some(trainer.evaluate_heads(e, y, d)?),
+            None => None,
+        };
+        let score = |h: &(usize, f32, Option<f32>)| h.2.unwrap_or(h.1);
+        let best_so_far = history.iter().map(score).fold(f32::INFINITY, f32::min);
+        history.push((epoch + 1, train_loss, validation_loss));
+        if score(&(epoch + 1, train_loss, validation_loss)) < best_so_far {
+            write_atomic(&weights_path, &trainer.weights_bytes_with(Some(meta.clone()))?)
+                .with_context(|| format!("writing {}", weights_path.display()))?;
+        }
+        write_loss_files(&args.out, &history)?;
+    }
+    let best = history
+        .iter()
+        .min_by(|a, b| a.2.unwrap_or(a.1).total_cmp(&b.2.unwrap_or(b.1)))
+        .copied();
+    let report = json!({
+        "out": args.out,
+        "input": args.input.name(),
+        "network": args.network,
+        "context": args.context,
+        "drives": drive_count,
+        "drive_steps": drive_rows,
+        "states": n - drive_rows,
+        "training_rows": training.len(),
+        "validation_rows": validation.len(),
+        "epochs": args.epochs,
+        "best_epoch": best.map(|h| h.0),
+        "first_validation_loss": history.first().and_then(|h| h.2),
+        "validation_loss": best.and_then(|h| h.2),
+        "seconds": clock.elapsed().as_secs_f64(),
+    });
+    if args.json {
+        print_json_line(&report)
+    } else {
+        println!(
+            "{}: heads fitted to {}-view context on {} drive steps and {} states, best validation {} -> {}",
+            args.input.name(),
+            args.context + 1,
+            drive_rows,
+            n - drive_rows,
+            best.and_then(|h| h.2)
+                .map_or("-".to_string(), |v| format!("{v:.4}")),
+            weights_path.display()
         );
         Ok(())
     }

@@ -165,6 +165,83 @@ fn train_data_fit_episode_and_eval() {
     assert!((1..=6).contains(&driven), "{report}");
     let shard = std::fs::read(dagger.join("scene-00003.mnds")).unwrap();
     assert_eq!(mnav_control::decode_shard(&shard).unwrap().len() as u64, driven);
+    // Whole drives, every costed step in order, for `train context`.
+    let drives = tmp.path().join("drives");
+    let dr = drives.to_str().unwrap();
+    let drive_args = [
+        "train",
+        "data",
+        "--out",
+        dr,
+        "--scenes",
+        "1",
+        "--first-seed",
+        "3",
+        "--tasks",
+        "imitate",
+        "--policy",
+        w,
+        "--drives",
+        "--json",
+    ];
+    let report = ok(&drive_args);
+    let steps = report["samples"].as_u64().unwrap();
+    assert!(steps >= 1, "{report}");
+    let shard = std::fs::read(drives.join("drive-00003-imitate.mnds")).unwrap();
+    let drive = mnav_control::decode_shard(&shard).unwrap();
+    assert_eq!(drive.len() as u64, steps);
+    // The first step is the episode's start, about 5 m (geodesic) from the goal.
+    assert!((drive[0].distance - 5.0).abs() < 0.5, "{}", drive[0].distance);
+    let again = ok(&drive_args);
+    assert_eq!(
+        (again["samples"].as_u64(), again["shards_kept"].as_u64()),
+        (Some(steps), Some(1))
+    );
+
+    let context = tmp.path().join("context");
+    let report = ok(&[
+        "train",
+        "context",
+        "--weights",
+        w,
+        "--drives",
+        dr,
+        "--data",
+        d,
+        "--states",
+        "5",
+        "--context",
+        "3",
+        "--epochs",
+        "2",
+        "--validation",
+        "0",
+        "--out",
+        context.to_str().unwrap(),
+        "--json",
+    ]);
+    assert_eq!(report["drive_steps"].as_u64(), Some(steps));
+    assert_eq!(report["states"].as_u64(), Some(5));
+    let tuned = std::fs::read(context.join("weights.safetensors")).unwrap();
+    assert_eq!(mnav_control::weights_context(&tuned).unwrap(), 3);
+    assert!(context.join("loss.png").exists());
+    let summary = ok(&[
+        "sim",
+        "episode",
+        "--scene",
+        "procedural:10004",
+        "--task",
+        "imitate",
+        "--controller",
+        "pixelreact",
+        "--weights",
+        context.join("weights.safetensors").to_str().unwrap(),
+        "--out",
+        tmp.path().join("ep-context").to_str().unwrap(),
+        "--json",
+    ]);
+    assert!(summary["steps"].as_u64().unwrap() >= 1);
+
     let out = run(&[
         "train",
         "data",
@@ -217,6 +294,10 @@ fn the_seed_split_and_bad_input_are_enforced() {
     ]);
     assert!(!out.status.success());
     assert!(String::from_utf8_lossy(&out.stderr).contains("10000"));
+    // Drives need a policy to drive.
+    let out = run(&["train", "data", "--out", d.to_str().unwrap(), "--drives"]);
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("--policy"));
     let out = run(&["eval", "--seed", "5", "--methods", "analytic"]);
     assert!(!out.status.success());
     assert!(String::from_utf8_lossy(&out.stderr).contains("held-out"));

@@ -460,6 +460,12 @@ impl Pipeline {
             "analytic" => None,
             other => anyhow::bail!("unknown controller {other:?}"),
         };
+        if let Some(p) = &predictor {
+            tracing::debug!(
+                "pixelreact averages the current and {} earlier views",
+                p.context()
+            );
+        }
         Ok(Self {
             localiser,
             compute: Arc::new(CpuMinPlus),
@@ -598,7 +604,7 @@ impl Pipeline {
 
     /// One step of the controller: `((forward m, turn rad) per step, waypoints)`.
     fn steer(&mut self, costmap: &WayPixelCostmap, hfov: f32) -> ((f32, f32), Vec<[f32; 4]>) {
-        match &self.predictor {
+        match &mut self.predictor {
             Some(predictor) => match predictor.predict_waypixel(costmap) {
                 Ok(waypoints) => (self.follower.command(&waypoints), waypoints),
                 Err(e) => {

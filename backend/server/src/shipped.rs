@@ -44,6 +44,8 @@ mod tests {
                 &candle_core::Device::Cpu,
             );
             assert!(net.is_ok(), "{name}: {:?}", net.err());
+            // They drive with the published goal_uses_context: 5 earlier views averaged.
+            assert_eq!(mnav_control::weights_context(bytes).unwrap(), 5, "{name}");
         }
         assert!(weights("pixelreact", "published").is_none());
         assert!(

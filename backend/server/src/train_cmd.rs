@@ -724,6 +724,11 @@ pub struct TrainContextArgs {
     /// Probability that a training row is taken from the mirrored drive (see `Sample::mirrored`).
     #[arg(long, default_value_t = 0.5)]
     mirror: f32,
+    /// At most this many steps of each drive per epoch (drawn afresh each epoch; their context is
+    /// still every earlier step), so that long drives (300 steps of a failing episode) weigh no
+    /// more than short ones; default: every step.
+    #[arg(long)]
+    steps_per_drive: Option<usize>,
     /// Print one JSON line as the last line.
     #[arg(long)]
     json: bool,
@@ -770,6 +775,157 @@ impl ContextRows {
     }
 }
 
+/// Every row `train context` fits on, embedded: rows `0..n` as seen and `n..2n` mirrored.
+struct ContextTable {
+    embeddings: Tensor,
+    waypoints: Tensor,
+    distances: Tensor,
+    /// Per row (of `n`): held out for validation, and its drive (`u32::MAX` for a single state).
+    held_out: Vec<bool>,
+    drive: Vec<u32>,
+}
+
+const NO_DRIVE: u32 = u32::MAX;
+
+impl ContextTable {
+    fn rows(&self) -> usize {
+        self.held_out.len()
+    }
+
+    fn save(&self, path: &Path) -> Result<()> {
+        let device = candle_core::Device::Cpu;
+        let n = self.rows();
+        let held: Vec<u8> = self.held_out.iter().map(|&h| u8::from(h)).collect();
+        let tensors: std::collections::HashMap<String, Tensor> = [
+            ("embeddings", self.embeddings.clone()),
+            ("waypoints", self.waypoints.clone()),
+            ("distances", self.distances.clone()),
+            ("held_out", Tensor::from_vec(held, n, &device)?),
+            ("drive", Tensor::from_vec(self.drive.clone(), n, &device)?),
+        ]
+        .into_iter()
+        .map(|(k, v)| (k.to_string(), v))
+        .collect();
+        let partial = path.with_extension("partial");
+        candle_core::safetensors::save(&tensors, &partial)?;
+        std::fs::rename(&partial, path).with_context(|| format!("writing {}", path.display()))?;
+        Ok(())
+    }
+
+    fn load(path: &Path) -> Result<Self> {
+        let mut t = candle_core::safetensors::load(path, &candle_core::Device::Cpu)?;
+        let mut take = |name: &str| {
+            t.remove(name)
+                .ok_or_else(|| anyhow::anyhow!("{}: no {name} tensor", path.display()))
+        };
+        Ok(Self {
+            embeddings: take("embeddings")?,
+            waypoints: take("waypoints")?,
+            distances: take("distances")?,
+            held_out: take("held_out")?
+                .to_vec1::<u8>()?
+                .into_iter()
+                .map(|h| h == 1)
+                .collect(),
+            drive: take("drive")?.to_vec1::<u32>()?,
+        })
+    }
+
+    /// Embeds the drives and states `args` names with `trainer`'s (frozen) encoder.
+    fn build(args: &TrainContextArgs, trainer: &Trainer, drives: &[PathBuf]) -> Result<Self> {
+        let mut rng = Rng(args.seed ^ 0x00C0_47E7);
+        let mut rows = ContextRows::default();
+        let mut drive_of = Vec::new();
+        let mut progress = Progress::new("embedding drives", drives.len());
+        for (k, path) in drives.iter().enumerate() {
+            let bytes = std::fs::read(path).with_context(|| format!("reading {}", path.display()))?;
+            let steps = decode_shard(&bytes).with_context(|| format!("{}", path.display()))?;
+            if !steps.is_empty() {
+                let held = f64::from(rng.next_f32()) < args.validation;
+                rows.add(
+                    trainer,
+                    &steps,
+                    args.input,
+                    args.context,
+                    &vec![held; steps.len()],
+                )?;
+                drive_of.extend(std::iter::repeat_n(k as u32, steps.len()));
+            }
+            progress.advance("");
+        }
+        if let Some(dir) = &args.data {
+            let mut states = load_samples(dir)?;
+            shuffle(&mut states, &mut rng);
+            states.truncate(args.states);
+            let mut progress = Progress::new("embedding states", states.len().div_ceil(256));
+            for chunk in states.chunks(256) {
+                let held: Vec<bool> = chunk
+                    .iter()
+                    .map(|_| f64::from(rng.next_f32()) < args.validation)
+                    .collect();
+                rows.add(trainer, chunk, args.input, 0, &held)?;
+                drive_of.extend(std::iter::repeat_n(NO_DRIVE, chunk.len()));
+                progress.advance("");
+            }
+        }
+        let n = rows.distances.len();
+        ensure!(
+            n > 0,
+            "nothing to fit: the drives have no step and no states were given"
+        );
+        let device = candle_core::Device::Cpu;
+        Ok(Self {
+            embeddings: Tensor::cat(
+                &[Tensor::cat(&rows.embeddings, 0)?, Tensor::cat(&rows.mirrored, 0)?],
+                0,
+            )?,
+            waypoints: Tensor::from_vec(
+                [rows.waypoints, rows.mirrored_waypoints].concat(),
+                (2 * n, mnav_control::WAYPOINTS, 4),
+                &device,
+            )?,
+            distances: Tensor::from_vec([rows.distances.clone(), rows.distances].concat(), 2 * n, &device)?,
+            held_out: rows.held_out,
+            drive: drive_of,
+        })
+    }
+}
+
+/// FNV-1a over what decides a [`ContextTable`]: the weights, the inputs' names and sizes, and the
+/// options that pick and embed rows; the cache file is named by it.
+fn context_table_key(args: &TrainContextArgs, weights: &[u8], drives: &[PathBuf]) -> Result<u64> {
+    let mut hash = 0xcbf2_9ce4_8422_2325u64;
+    let mut feed = |bytes: &[u8]| {
+        for &b in bytes {
+            hash = (hash ^ u64::from(b)).wrapping_mul(0x0100_0000_01b3);
+        }
+    };
+    feed(weights);
+    let mut files = drives.to_vec();
+    if let Some(dir) = &args.data {
+        files.extend(shard_paths(dir)?);
+    }
+    for f in &files {
+        let len = std::fs::metadata(f)
+            .with_context(|| format!("reading {}", f.display()))?
+            .len();
+        feed(format!("{}:{len};", f.display()).as_bytes());
+    }
+    feed(
+        format!(
+            "{}|{}|{}|{}|{}|{}",
+            args.input.name(),
+            args.network,
+            args.context,
+            args.states,
+            args.seed,
+            args.validation
+        )
+        .as_bytes(),
+    );
+    Ok(hash)
+}
+
 pub fn context(args: TrainContextArgs) -> Result<()> {
     let config = network_config(&args.network)?;
     ensure!(args.batch >= 1, "--batch must be at least 1");
@@ -788,64 +944,62 @@ pub fn context(args: TrainContextArgs) -> Result<()> {
         .with_context(|| format!("{}", args.weights.display()))?;
     let clock = Instant::now();
     let drives = shard_paths(&args.drives)?;
-    let mut rng = Rng(args.seed ^ 0xC0_47E7);
-    let mut rows = ContextRows::default();
-    let mut progress = Progress::new("embedding drives", drives.len());
-    let mut drive_count = 0;
-    for path in &drives {
-        let bytes = std::fs::read(path).with_context(|| format!("reading {}", path.display()))?;
-        let steps = decode_shard(&bytes).with_context(|| format!("{}", path.display()))?;
-        if !steps.is_empty() {
-            let held = f64::from(rng.next_f32()) < args.validation;
-            rows.add(
-                &trainer,
-                &steps,
-                args.input,
-                args.context,
-                &vec![held; steps.len()],
-            )?;
-            drive_count += 1;
+    // The embeddings take most of the time and depend only on the inputs: kept beside the output
+    // and reused by a later run with other training settings.
+    std::fs::create_dir_all(&args.out).with_context(|| format!("creating {}", args.out.display()))?;
+    let cache = args.out.join(format!(
+        "embeddings-{:016x}.safetensors",
+        context_table_key(&args, &bytes, &drives)?
+    ));
+    let table = match cache.exists().then(|| ContextTable::load(&cache)) {
+        Some(Ok(table)) => table,
+        other => {
+            if let Some(Err(e)) = other {
+                tracing::warn!("{}: {e:#}; embedding again", cache.display());
+            }
+            let table = ContextTable::build(&args, &trainer, &drives)?;
+            table.save(&cache)?;
+            table
         }
-        progress.advance("");
-    }
-    ensure!(drive_count > 0, "{}: no drive has a step", args.drives.display());
-    let drive_rows = rows.distances.len();
-    if let Some(dir) = &args.data {
-        let mut states = load_samples(dir)?;
-        shuffle(&mut states, &mut rng);
-        states.truncate(args.states);
-        let mut progress = Progress::new("embedding states", states.len().div_ceil(256));
-        for chunk in states.chunks(256) {
-            let held: Vec<bool> = chunk
-                .iter()
-                .map(|_| f64::from(rng.next_f32()) < args.validation)
-                .collect();
-            rows.add(&trainer, chunk, args.input, 0, &held)?;
-            progress.advance("");
-        }
-    }
-    let n = rows.distances.len();
+    };
+    let n = table.rows();
+    let drive_rows = table.drive.iter().filter(|&&d| d != NO_DRIVE).count();
+    let drive_count = {
+        let mut ids: Vec<u32> = table.drive.iter().copied().filter(|&d| d != NO_DRIVE).collect();
+        ids.dedup();
+        ids.len()
+    };
+    let mut rng = Rng(args.seed ^ 0x005E_EDC7);
     let device = candle_core::Device::Cpu;
-    // Rows 0..n as seen, n..2n mirrored.
-    let embeddings = Tensor::cat(
-        &[Tensor::cat(&rows.embeddings, 0)?, Tensor::cat(&rows.mirrored, 0)?],
-        0,
-    )?;
-    let waypoints = Tensor::from_vec(
-        [rows.waypoints, rows.mirrored_waypoints].concat(),
-        (2 * n, mnav_control::WAYPOINTS, 4),
-        &device,
-    )?;
-    let distances = Tensor::from_vec([rows.distances.clone(), rows.distances].concat(), 2 * n, &device)?;
     let (validation, training): (Vec<u32>, Vec<u32>) =
-        (0..n as u32).partition(|&i| rows.held_out[i as usize]);
+        (0..n as u32).partition(|&i| table.held_out[i as usize]);
     ensure!(!training.is_empty(), "every row is held out; lower --validation");
+    // Training rows grouped by drive, for --steps-per-drive.
+    let mut by_drive: BTreeMap<u32, Vec<u32>> = BTreeMap::new();
+    for &i in &training {
+        by_drive.entry(table.drive[i as usize]).or_default().push(i);
+    }
+    let epoch_rows = |rng: &mut Rng| -> Vec<u32> {
+        let mut rows = Vec::with_capacity(training.len());
+        for (&drive, members) in &by_drive {
+            match args.steps_per_drive {
+                Some(cap) if drive != NO_DRIVE && members.len() > cap => {
+                    let mut m = members.clone();
+                    shuffle(&mut m, rng);
+                    rows.extend_from_slice(&m[..cap]);
+                }
+                _ => rows.extend_from_slice(members),
+            }
+        }
+        shuffle(&mut rows, rng);
+        rows
+    };
     let select = |indices: &[u32]| -> Result<(Tensor, Tensor, Tensor)> {
         let idx = Tensor::from_vec(indices.to_vec(), indices.len(), &device)?;
         Ok((
-            embeddings.index_select(&idx, 0)?,
-            waypoints.index_select(&idx, 0)?,
-            distances.index_select(&idx, 0)?,
+            table.embeddings.index_select(&idx, 0)?,
+            table.waypoints.index_select(&idx, 0)?,
+            table.distances.index_select(&idx, 0)?,
         ))
     };
     let held = if validation.is_empty() {
@@ -853,16 +1007,15 @@ pub fn context(args: TrainContextArgs) -> Result<()> {
     } else {
         Some(select(&validation)?)
     };
-    std::fs::create_dir_all(&args.out).with_context(|| format!("creating {}", args.out.display()))?;
     let mut meta = BTreeMap::new();
     meta.insert(CONTEXT_METADATA.to_string(), args.context.to_string());
     let weights_path = args.out.join("weights.safetensors");
     let mut history: Vec<(usize, f32, Option<f32>)> = Vec::new();
-    let batches = training.len().div_ceil(args.batch);
+    let per_epoch = epoch_rows(&mut Rng(args.seed)).len();
+    let batches = per_epoch.div_ceil(args.batch);
     let mut progress = Progress::new("train context", batches * args.epochs);
     for epoch in 0..args.epochs {
-        let mut order = training.clone();
-        shuffle(&mut order, &mut rng);
+        let order = epoch_rows(&mut rng);
         let mut sum = 0f64;
         for (b, chunk) in order.chunks(args.batch).enumerate() {
             let picked: Vec<u32> = chunk
@@ -905,7 +1058,7 @@ pub fn context(args: TrainContextArgs) -> Result<()> {
         "drives": drive_count,
         "drive_steps": drive_rows,
         "states": n - drive_rows,
-        "training_rows": training.len(),
+        "training_rows": per_epoch,
         "validation_rows": validation.len(),
         "epochs": args.epochs,
         "best_epoch": best.map(|h| h.0),

@@ -225,6 +225,38 @@ fn train_data_fit_episode_and_eval() {
     let tuned = std::fs::read(context.join("weights.safetensors")).unwrap();
     assert_eq!(mnav_control::weights_context(&tuned).unwrap(), 3);
     assert!(context.join("loss.png").exists());
+    // The embeddings are kept and reused; one step per drive and epoch: 1 drive + 5 states.
+    let caches: Vec<_> = std::fs::read_dir(&context)
+        .unwrap()
+        .filter_map(|e| e.ok())
+        .filter(|e| e.file_name().to_string_lossy().starts_with("embeddings-"))
+        .collect();
+    assert_eq!(caches.len(), 1);
+    let capped = ok(&[
+        "train",
+        "context",
+        "--weights",
+        w,
+        "--drives",
+        dr,
+        "--data",
+        d,
+        "--states",
+        "5",
+        "--context",
+        "3",
+        "--epochs",
+        "1",
+        "--validation",
+        "0",
+        "--steps-per-drive",
+        "1",
+        "--out",
+        context.to_str().unwrap(),
+        "--json",
+    ]);
+    assert_eq!(capped["drive_steps"].as_u64(), Some(steps));
+    assert_eq!(capped["training_rows"].as_u64(), Some(6));
     let summary = ok(&[
         "sim",
         "episode",

@@ -163,17 +163,7 @@ impl Trainer {
         {
             let vars = trainer.varmap.data().lock().map_err(|_| poisoned())?;
             for (name, var) in vars.iter() {
-                let t = loaded
-                    .get(name)
-                    .ok_or_else(|| TrainError::Checkpoint(format!("missing tensor {name}")))?;
-                if t.dims() != var.dims() {
-                    return Err(TrainError::Checkpoint(format!(
-                        "{name} has shape {:?}, the network expects {:?}",
-                        t.dims(),
-                        var.dims()
-                    )));
-                }
-                var.set(t)?;
+                var.set(&checked_tensor(&loaded, name, var)?)?;
             }
         }
         Ok(trainer)
@@ -254,19 +244,7 @@ impl Trainer {
     pub fn restore(&mut self, bytes: &[u8]) -> Result<BTreeMap<String, String>, TrainError> {
         let loaded = candle_core::safetensors::load_buffer(bytes, &self.device)?;
         let vars = self.varmap.data().lock().map_err(|_| poisoned())?;
-        let fetch = |name: &str, like: &Var| -> Result<Tensor, TrainError> {
-            let t = loaded
-                .get(name)
-                .ok_or_else(|| TrainError::Checkpoint(format!("missing tensor {name}")))?;
-            if t.dims() != like.dims() {
-                return Err(TrainError::Checkpoint(format!(
-                    "{name} has shape {:?}, the network expects {:?}",
-                    t.dims(),
-                    like.dims()
-                )));
-            }
-            Ok(t.clone())
-        };
+        let fetch = |name: &str, like: &Var| checked_tensor(&loaded, name, like);
         for (name, var) in vars.iter() {
             var.set(&fetch(name, var)?)?;
             if let Some((m, v)) = self.moments.get(name) {
@@ -320,6 +298,25 @@ fn seeded_init(varmap: &VarMap, seed: u64) -> Result<(), TrainError> {
         var.set(&Tensor::from_vec(values, dims, var.device())?)?;
     }
     Ok(())
+}
+
+/// Tensor `name` of a loaded file, refused when missing or not shaped like `like`.
+fn checked_tensor(
+    loaded: &std::collections::HashMap<String, Tensor>,
+    name: &str,
+    like: &Var,
+) -> Result<Tensor, TrainError> {
+    let t = loaded
+        .get(name)
+        .ok_or_else(|| TrainError::Checkpoint(format!("missing tensor {name}")))?;
+    if t.dims() != like.dims() {
+        return Err(TrainError::Checkpoint(format!(
+            "{name} has shape {:?}, the network expects {:?}",
+            t.dims(),
+            like.dims()
+        )));
+    }
+    Ok(t.clone())
 }
 
 fn poisoned() -> TrainError {

@@ -697,7 +697,8 @@ pub struct TrainContextArgs {
     #[arg(long, default_value_t = 40_000)]
     states: usize,
     /// Folder for weights.safetensors (the epoch with the least validation loss; its metadata
-    /// records --context, which the controller then uses), loss.csv and loss.png.
+    /// records --context, which the controller then uses), loss.csv, loss.png and the embeddings
+    /// (embeddings-HASH.safetensors, reused by a later run on the same weights, inputs and options).
     #[arg(long)]
     out: PathBuf,
     /// Costmap the controller reads: waypixel (PixelReact) or wayobject (ObjectReact).
@@ -709,10 +710,13 @@ pub struct TrainContextArgs {
     /// Earlier views averaged with the current one (the published 5).
     #[arg(long, default_value_t = 5)]
     context: usize,
+    /// Passes over the rows (the heads are small: seconds each).
     #[arg(long, default_value_t = 20)]
     epochs: usize,
+    /// Rows per Adam step.
     #[arg(long, default_value_t = 128)]
     batch: usize,
+    /// Adam's learning rate (fresh moments).
     #[arg(long, default_value_t = 3e-4)]
     learning_rate: f64,
     /// Seed of the shuffles, the mirror choices and the validation split.

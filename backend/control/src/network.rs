@@ -276,11 +276,6 @@ impl EmbeddingContext {
         self.previous
     }
 
-    /// Forgets the history (a new goal or episode).
-    pub fn clear(&mut self) {
-        self.embeddings.clear();
-    }
-
     /// Adds the current embedding `[B, embed]` and returns the mean over it and the kept history.
     pub fn push_and_mean(&mut self, current: Tensor) -> Result<Tensor> {
         if self.previous == 0 {
@@ -471,16 +466,5 @@ mod tests {
                 }
             }
         }
-        let mut reset = EmbeddingContext::new(2);
-        reset.push_and_mean(e.narrow(0, 0, 1).unwrap()).unwrap();
-        reset.clear();
-        let alone = reset.push_and_mean(e.narrow(0, 3, 1).unwrap()).unwrap();
-        let diff = (alone - e.narrow(0, 3, 1).unwrap())
-            .unwrap()
-            .abs()
-            .unwrap()
-            .sum_all()
-            .unwrap();
-        assert!(diff.to_scalar::<f32>().unwrap() < 1e-6);
     }
 }

@@ -56,7 +56,7 @@ impl WaypointPredictor {
     /// The rollout `[x forward, y left, cos, sin]` (0.2 m units) for a costed `frame`.
     pub fn predict(&mut self, frame: &Frame, costmap: &WayPixelCostmap) -> Result<Vec<[f32; 4]>> {
         let sample = match self.input {
-            CostInput::WayObject => view_sample(frame, costmap, [[0.0; 4]; mnav_control::WAYPOINTS], 0.0),
+            CostInput::WayObject => view_sample(frame, costmap),
             CostInput::WayPixel => waypixel_sample(costmap),
         };
         self.predict_sample(&sample)
@@ -87,24 +87,17 @@ impl WaypointPredictor {
     }
 }
 
-/// A costed view as a training sample: both goal-ness planes (WayPixel, and WayObject from the
-/// view's object instances) with the given labels.
-pub fn view_sample(
-    frame: &Frame,
-    costmap: &WayPixelCostmap,
-    waypoints: [[f32; 4]; mnav_control::WAYPOINTS],
-    distance: f32,
-) -> Sample {
+/// A costed view as an unlabelled sample: both goal-ness planes (WayPixel, and WayObject from the
+/// view's object instances); training sets the labels.
+pub fn view_sample(frame: &Frame, costmap: &WayPixelCostmap) -> Sample {
     let (h, w) = (frame.height as usize, frame.width as usize);
     Sample {
-        waypixel: waypixel_goalness(costmap),
         wayobject: wayobject_goalness(&frame.instance, (h, w), &object_costs(frame, costmap), NO_OBJECT),
-        waypoints,
-        distance,
+        ..waypixel_sample(costmap)
     }
 }
 
-/// The WayPixel plane alone (a real camera has no object instances).
+/// The WayPixel plane alone, unlabelled (a real camera has no object instances).
 fn waypixel_sample(costmap: &WayPixelCostmap) -> Sample {
     Sample {
         waypixel: waypixel_goalness(costmap),
@@ -186,12 +179,7 @@ impl<'a> LearntController<'a> {
         )?;
         match &self.record {
             Some(record) => {
-                let sample = view_sample(
-                    &self.frame,
-                    &view.costmap,
-                    [[0.0; 4]; mnav_control::WAYPOINTS],
-                    0.0,
-                );
+                let sample = view_sample(&self.frame, &view.costmap);
                 let waypoints = self.predictor.predict_sample(&sample)?;
                 record.borrow_mut().push((observation.pose, sample));
                 Ok(waypoints)

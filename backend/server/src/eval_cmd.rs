@@ -170,28 +170,24 @@ pub fn eval(args: EvalArgs) -> Result<()> {
             };
             for method in &args.methods {
                 let controller: Box<dyn Controller + '_> = match method.as_str() {
-                    "pixelreact" => Box::new(
-                        LearntController::new(
-                            "pixelreact",
-                            &scene,
-                            &nav,
-                            pixelreact_weights.as_deref().unwrap_or_default(),
-                            &network,
-                            CostInput::WayPixel,
-                        )?
-                        .with_context_override(args.context),
-                    ),
-                    "wayobject" => Box::new(
-                        LearntController::new(
-                            "wayobject",
-                            &scene,
-                            &nav,
-                            wayobject_weights.as_deref().unwrap_or_default(),
-                            &network,
-                            CostInput::WayObject,
-                        )?
-                        .with_context_override(args.context),
-                    ),
+                    name @ ("pixelreact" | "wayobject") => {
+                        let (weights, input) = if name == "pixelreact" {
+                            (&pixelreact_weights, CostInput::WayPixel)
+                        } else {
+                            (&wayobject_weights, CostInput::WayObject)
+                        };
+                        Box::new(
+                            LearntController::new(
+                                name,
+                                &scene,
+                                &nav,
+                                weights.as_deref().unwrap_or_default(),
+                                &network,
+                                input,
+                            )?
+                            .with_context_override(args.context),
+                        )
+                    }
                     "analytic" => Box::new(AnalyticController::new(&scene, &nav)),
                     "labels" => Box::new(LabelController::new(&geodesics, setup.goal)),
                     _ => Box::new(ImageRelativeController::new(&scene, &nav)),

@@ -191,8 +191,8 @@ impl Policy {
         record: Option<DriveRecord>,
     ) -> Result<Box<dyn mnav_sim::episode::Controller + 'a>> {
         let mut controller =
-            LearntController::new("policy", scene, nav, &self.weights, &self.network, self.input)?;
-        controller = controller.with_context_override(self.context);
+            LearntController::new("policy", scene, nav, &self.weights, &self.network, self.input)?
+                .with_context_override(self.context);
         if let Some(record) = record {
             controller = controller.recording(record);
         }
@@ -219,18 +219,8 @@ fn scene_drives(seed: u64, args: &TrainDataArgs, policy: &Policy) -> Result<(usi
     if todo.is_empty() {
         return Ok((written, kept, skipped));
     }
-    let scene = format!("procedural:{seed}:{}", args.size)
-        .parse::<SceneSource>()?
-        .build()?;
-    let config = TeachConfig {
-        noise: NoiseModel {
-            preset: args.noise,
-            seed,
-        },
-        ..TeachConfig::default()
-    };
+    let (scene, config, geodesics) = training_house(seed, args)?;
     let robot = config.robot;
-    let geodesics = robot_geodesics(&scene, &robot);
     for (task, path) in todo {
         let Ok(setup) = setup_episode(&scene, &geodesics, &config, task, seed) else {
             skipped += 1;
@@ -266,8 +256,16 @@ fn scene_drives(seed: u64, args: &TrainDataArgs, policy: &Policy) -> Result<(usi
     Ok((written, kept, skipped))
 }
 
-/// The samples of one procedural house.
-fn scene_samples(seed: u64, args: &TrainDataArgs, policy: Option<&Policy>) -> Result<(Vec<Sample>, usize)> {
+/// Procedural house `seed` at `--size`, its teach configuration (`--noise`, seeded by the house)
+/// and the robot's exact geodesic map.
+fn training_house(
+    seed: u64,
+    args: &TrainDataArgs,
+) -> Result<(
+    mnav_sim::scene::Scene,
+    TeachConfig,
+    mnav_sim::geodesic::GeodesicMap,
+)> {
     let scene = format!("procedural:{seed}:{}", args.size)
         .parse::<SceneSource>()?
         .build()?;
@@ -278,8 +276,14 @@ fn scene_samples(seed: u64, args: &TrainDataArgs, policy: Option<&Policy>) -> Re
         },
         ..TeachConfig::default()
     };
+    let geodesics = robot_geodesics(&scene, &config.robot);
+    Ok((scene, config, geodesics))
+}
+
+/// The samples of one procedural house.
+fn scene_samples(seed: u64, args: &TrainDataArgs, policy: Option<&Policy>) -> Result<(Vec<Sample>, usize)> {
+    let (scene, config, geodesics) = training_house(seed, args)?;
     let robot = config.robot;
-    let geodesics = robot_geodesics(&scene, &robot);
     let mut renderer = Renderer::new();
     let mut frame = Frame::default();
     let mut samples = Vec::new();
@@ -367,7 +371,11 @@ fn scene_samples(seed: u64, args: &TrainDataArgs, policy: Option<&Policy>) -> Re
             let Ok(view) = nav.observe(&scene, &mut renderer, &mut frame, &pose, index) else {
                 continue;
             };
-            samples.push(view_sample(&frame, &view.costmap, waypoints, distance));
+            samples.push(Sample {
+                waypoints,
+                distance,
+                ..view_sample(&frame, &view.costmap)
+            });
         }
     }
     Ok((samples, skipped))
@@ -748,17 +756,19 @@ struct ContextRows {
     mirrored_waypoints: Vec<f32>,
     distances: Vec<f32>,
     held_out: Vec<bool>,
+    drive: Vec<u32>,
 }
 
 impl ContextRows {
-    /// Adds the steps of one drive (`previous` earlier views averaged), or independent states
-    /// (`previous` 0: each row its own view); `held_out` per step.
+    /// Adds the steps of drive `drive` (`previous` earlier views averaged), or independent states
+    /// (`drive` [`NO_DRIVE`], `previous` 0: each row its own view); `held_out` per step.
     fn add(
         &mut self,
         trainer: &Trainer,
         steps: &[Sample],
         input: CostInput,
         previous: usize,
+        drive: u32,
         held_out: &[bool],
     ) -> Result<()> {
         let mirrored: Vec<Sample> = steps.iter().map(Sample::mirrored).collect();
@@ -774,6 +784,7 @@ impl ContextRows {
             self.mirrored_waypoints.extend(m.waypoints.iter().flatten());
             self.distances.push(s.distance);
             self.held_out.push(held);
+            self.drive.push(drive);
         }
         Ok(())
     }
@@ -839,7 +850,6 @@ impl ContextTable {
     fn build(args: &TrainContextArgs, trainer: &Trainer, drives: &[PathBuf]) -> Result<Self> {
         let mut rng = Rng(args.seed ^ 0x00C0_47E7);
         let mut rows = ContextRows::default();
-        let mut drive_of = Vec::new();
         let mut progress = Progress::new("embedding drives", drives.len());
         for (k, path) in drives.iter().enumerate() {
             let bytes = std::fs::read(path).with_context(|| format!("reading {}", path.display()))?;
@@ -851,9 +861,9 @@ impl ContextTable {
                     &steps,
                     args.input,
                     args.context,
+                    k as u32,
                     &vec![held; steps.len()],
                 )?;
-                drive_of.extend(std::iter::repeat_n(k as u32, steps.len()));
             }
             progress.advance("");
         }
@@ -867,8 +877,7 @@ impl ContextTable {
                     .iter()
                     .map(|_| f64::from(rng.next_f32()) < args.validation)
                     .collect();
-                rows.add(trainer, chunk, args.input, 0, &held)?;
-                drive_of.extend(std::iter::repeat_n(NO_DRIVE, chunk.len()));
+                rows.add(trainer, chunk, args.input, 0, NO_DRIVE, &held)?;
                 progress.advance("");
             }
         }
@@ -890,7 +899,7 @@ impl ContextTable {
             )?,
             distances: Tensor::from_vec([rows.distances.clone(), rows.distances].concat(), 2 * n, &device)?,
             held_out: rows.held_out,
-            drive: drive_of,
+            drive: rows.drive,
         })
     }
 }

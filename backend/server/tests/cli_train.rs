@@ -199,7 +199,8 @@ fn train_data_fit_episode_and_eval() {
     );
 
     let context = tmp.path().join("context");
-    let report = ok(&[
+    let c = context.to_str().unwrap();
+    let context_args = [
         "train",
         "context",
         "--weights",
@@ -212,49 +213,30 @@ fn train_data_fit_episode_and_eval() {
         "5",
         "--context",
         "3",
-        "--epochs",
-        "2",
         "--validation",
         "0",
         "--out",
-        context.to_str().unwrap(),
+        c,
         "--json",
-    ]);
+    ];
+    let report = ok(&[&context_args[..], &["--epochs", "2"]].concat());
     assert_eq!(report["drive_steps"].as_u64(), Some(steps));
     assert_eq!(report["states"].as_u64(), Some(5));
     let tuned = std::fs::read(context.join("weights.safetensors")).unwrap();
     assert_eq!(mnav_control::weights_context(&tuned).unwrap(), 3);
     assert!(context.join("loss.png").exists());
-    // The embeddings are kept and reused; one step per drive and epoch: 1 drive + 5 states.
-    let caches: Vec<_> = std::fs::read_dir(&context)
-        .unwrap()
-        .filter_map(|e| e.ok())
-        .filter(|e| e.file_name().to_string_lossy().starts_with("embeddings-"))
-        .collect();
-    assert_eq!(caches.len(), 1);
-    let capped = ok(&[
-        "train",
-        "context",
-        "--weights",
-        w,
-        "--drives",
-        dr,
-        "--data",
-        d,
-        "--states",
-        "5",
-        "--context",
-        "3",
-        "--epochs",
-        "1",
-        "--validation",
-        "0",
-        "--steps-per-drive",
-        "1",
-        "--out",
-        context.to_str().unwrap(),
-        "--json",
-    ]);
+    // The embeddings are kept and reused (still one cache file after a second run); one step per
+    // drive and epoch: 1 drive + 5 states.
+    let caches = || {
+        std::fs::read_dir(&context)
+            .unwrap()
+            .filter_map(|e| e.ok())
+            .filter(|e| e.file_name().to_string_lossy().starts_with("embeddings-"))
+            .count()
+    };
+    assert_eq!(caches(), 1);
+    let capped = ok(&[&context_args[..], &["--epochs", "1", "--steps-per-drive", "1"]].concat());
+    assert_eq!(caches(), 1);
     assert_eq!(capped["drive_steps"].as_u64(), Some(steps));
     assert_eq!(capped["training_rows"].as_u64(), Some(6));
     let summary = ok(&[

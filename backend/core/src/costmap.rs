@@ -1285,22 +1285,36 @@ impl PixelMap {
     }
 }
 
-/// Index of the reference with the least median bridging cost (first on ties). When every median is
+/// A submap frame is a candidate for r* only with at least this share of the best-matched
+/// frame's reachable matches. A frame that shares a handful of pixels with the view (seen through a
+/// door, or a few outliers) can otherwise have the least median and steer the robot at a wall; the
+/// published code gets the same protection from its homography-inlier check.
+pub const REFERENCE_MATCH_SHARE: f32 = 0.25;
+
+/// Index of the reference with the least median bridging cost (first on ties) among those with at
+/// least [`REFERENCE_MATCH_SHARE`] of the most reachable matches. When every such median is
 /// infinite, the frame with the most finite bridged costs; `None` when no cost is finite at all.
 fn choose_reference(medians: &[(u32, f32)], bridged: &[Vec<f32>]) -> Option<usize> {
+    let reachable: Vec<usize> = bridged
+        .iter()
+        .map(|c| c.iter().filter(|v| v.is_finite()).count())
+        .collect();
+    let most = reachable.iter().copied().max().unwrap_or(0);
+    if most == 0 {
+        return None;
+    }
+    let enough = (REFERENCE_MATCH_SHARE * most as f32).ceil().max(1.0) as usize;
     let best = medians
         .iter()
         .enumerate()
-        .filter(|(_, m)| m.1.is_finite())
+        .filter(|(i, m)| m.1.is_finite() && reachable[*i] >= enough)
         .min_by(|a, b| a.1.1.total_cmp(&b.1.1).then(a.0.cmp(&b.0)))
         .map(|(i, _)| i);
     best.or_else(|| {
-        bridged
+        reachable
             .iter()
             .enumerate()
-            .map(|(i, c)| (i, c.iter().filter(|v| v.is_finite()).count()))
-            .filter(|&(_, n)| n > 0)
-            .max_by(|a, b| a.1.cmp(&b.1).then(b.0.cmp(&a.0)))
+            .max_by(|a, b| a.1.cmp(b.1).then(b.0.cmp(&a.0)))
             .map(|(i, _)| i)
     })
 }
@@ -1443,20 +1457,31 @@ mod tests {
         // Eq. 3 and 4 by brute force: every matched map pixel against every node of its frame.
         let mut best = (f32::INFINITY, u32::MAX);
         let mut chosen_costs = Vec::new();
-        for (r, pm) in query.references.iter().zip(&refs) {
-            let nodes = map.frame_points(r.frame);
-            let node_costs = map.frame_member_costs(r.frame, &costs);
-            let bridged: Vec<f32> = r
-                .matches
-                .iter()
-                .map(|(_, p)| match pm.get(*p) {
-                    Some(q) => nodes
-                        .iter()
-                        .zip(&node_costs)
-                        .fold(f32::INFINITY, |b, (n, c)| b.min(distance(&q, n) + c)),
-                    None => f32::INFINITY,
-                })
-                .collect();
+        let bridged_all: Vec<Vec<f32>> = query
+            .references
+            .iter()
+            .zip(&refs)
+            .map(|(r, pm)| {
+                let nodes = map.frame_points(r.frame);
+                let node_costs = map.frame_member_costs(r.frame, &costs);
+                r.matches
+                    .iter()
+                    .map(|(_, p)| match pm.get(*p) {
+                        Some(q) => nodes
+                            .iter()
+                            .zip(&node_costs)
+                            .fold(f32::INFINITY, |b, (n, c)| b.min(distance(&q, n) + c)),
+                        None => f32::INFINITY,
+                    })
+                    .collect()
+            })
+            .collect();
+        let reachable = |b: &[f32]| b.iter().filter(|c| c.is_finite()).count();
+        let most = bridged_all.iter().map(|b| reachable(b)).max().unwrap();
+        for (r, bridged) in query.references.iter().zip(bridged_all) {
+            if (reachable(&bridged) as f32) < REFERENCE_MATCH_SHARE * most as f32 {
+                continue;
+            }
             let median = median_cost(&bridged);
             if median < best.0 {
                 best = (median, r.frame);
@@ -1477,6 +1502,24 @@ mod tests {
         let expected = dense_costmap_brute_force(&query.pointmap, &CostSources::new(&pts, &cs));
         assert_eq!(result.costmap, expected);
         assert!(result.costmap.costs.iter().filter(|c| c.is_finite()).count() > 64 * 48 / 2);
+    }
+
+    #[test]
+    fn a_reference_with_few_matches_is_not_chosen() {
+        let costs = |n: usize, c: f32| vec![c; n];
+        // The second frame has the least median but a tenth of the first's matches.
+        let medians = [(3, 4.0), (7, 1.0), (9, 2.5)];
+        let bridged = [costs(100, 4.0), costs(10, 1.0), costs(40, 2.5)];
+        assert_eq!(choose_reference(&medians, &bridged), Some(2));
+        // Unreachable matches do not count toward a frame's share.
+        let bridged = [costs(100, 4.0), costs(10, 1.0), costs(40, f32::INFINITY)];
+        let medians = [(3, 4.0), (7, 1.0), (9, f32::INFINITY)];
+        assert_eq!(choose_reference(&medians, &bridged), Some(0));
+        // With enough matches the least median wins, as published.
+        let bridged = [costs(100, 4.0), costs(30, 1.0), costs(40, 2.5)];
+        let medians = [(3, 4.0), (7, 1.0), (9, 2.5)];
+        assert_eq!(choose_reference(&medians, &bridged), Some(1));
+        assert_eq!(choose_reference(&medians, &[vec![], vec![], vec![]]), None);
     }
 
     #[test]

@@ -38,7 +38,10 @@ pub mod query;
 pub mod synthetic;
 pub mod union_find;
 
-pub use costmap::{CostSources, CpuMinPlus, MinPlusBackend, QueryCostmap, WayPixelCostmap, dense_costmap};
+pub use costmap::{
+    CostSources, CpuMinPlus, MinPlusBackend, QueryCostmap, REFERENCE_MATCH_SHARE, WayPixelCostmap,
+    dense_costmap,
+};
 pub use error::CoreError;
 pub use geometry::{ImageSize, PairMatches, Pixel, Point3, Pointmap, TeachRun};
 pub use goal::Goal;

@@ -8,9 +8,10 @@
 //! - Goal region: the goal object's pixels in the last map frame when the task names an object (Alt
 //!   Goal); otherwise the floor pixels within [`GOAL_REGION_RADIUS`] of the goal point, in the map
 //!   frame that sees most of them.
-//! - Localisation (as the published evaluation's oracle): the [`CANDIDATE_FRAMES`] map frames nearest
-//!   the robot's position are matched with the current view; the planner keeps the one with the
-//!   least median bridged cost (Eq. 4).
+//! - Localisation (the published evaluation's oracle, with a larger submap): the
+//!   [`CANDIDATE_FRAMES`] map frames nearest the robot's position are matched with the current view;
+//!   the planner keeps the one with the least median bridged cost (Eq. 4) among those sharing
+//!   enough of the view ([`mnav_core::REFERENCE_MATCH_SHARE`]).
 //! - Labels: [`WAYPOINTS`] points every [`WAYPOINT_SPACING`] metres along the shortest path, in the
 //!   robot's frame (x forward, y left, in spacing units) with the path's relative heading.
 
@@ -25,8 +26,11 @@ use crate::render::{Frame, Pose2, Renderer, camera_to_world};
 use crate::scene::Scene;
 use crate::teach::{TeachConfig, TeachRecording, record_teach};
 
-/// Map frames matched against the current view (the published oracle: 2 × radius 4).
-pub const CANDIDATE_FRAMES: usize = 8;
+/// Map frames matched against the current view. The published oracle takes 8 (2 × radius 4); twice
+/// that lets a robot driving the route backwards (Reverse) find the map frames a few metres toward
+/// the goal, which look back at what it sees (Reverse SPL about doubles; the trade-offs on the other
+/// tasks are measured in `weights/README.md`).
+pub const CANDIDATE_FRAMES: usize = 16;
 /// Floor points this close to the goal point (metres, horizontally) form the goal region.
 pub const GOAL_REGION_RADIUS: f32 = 0.5;
 /// Waypoints of a label rollout.

@@ -1,5 +1,5 @@
 //! Teach runs in the simulator: drive a route, keep keyframes, and turn them into a teach run
-//! (pointmaps and windowed matches from the oracle matcher) plus a goal object in the last frame.
+//! (pointmaps, windowed and loop-closure matches from the oracle matcher) plus a goal object in the last frame.
 
 use mnav_core::{Goal, PairMatches, Pixel, TeachRun};
 
@@ -24,6 +24,74 @@ pub struct TeachConfig {
     pub noise: NoiseModel,
     /// Give up driving after this many steps.
     pub max_steps: usize,
+    /// Keyframes that pass a place again are matched too.
+    pub loop_closure: LoopClosure,
+}
+
+/// Loop closure: keyframes far apart along the route but near each other in space are matched
+/// too, so a route that passes a place twice is one place in the map and costs to the goal do not
+/// go the long way round. Candidates come from keyframe positions (the simulator's oracle
+/// retriever, as its localisation is; a real robot's recorded odometry plays that part) and are
+/// kept only when the matcher finds enough matches, as any other pair.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct LoopClosure {
+    /// Keyframes at most this far apart (metres) are candidates; 0 turns loop closure off.
+    pub max_distance: f32,
+    /// ... when the route between them is at least this much longer (metres) than the straight
+    /// line, so neighbours in the sequence (already matched through the window) are left alone.
+    pub min_detour: f32,
+    /// A candidate pair is kept with at least this many matches.
+    pub min_matches: usize,
+    /// Each keyframe is matched with at most this many later loop partners, nearest first.
+    pub per_frame: usize,
+}
+
+impl LoopClosure {
+    pub const OFF: LoopClosure = LoopClosure {
+        max_distance: 0.0,
+        min_detour: 0.0,
+        min_matches: 0,
+        per_frame: 0,
+    };
+
+    /// The candidate pairs `(a, b)`, `a < b`, for keyframes at `poses` (see the type's notes).
+    pub fn candidates(&self, poses: &[Pose2], window: usize) -> Vec<(usize, usize)> {
+        if self.max_distance <= 0.0 || self.per_frame == 0 {
+            return Vec::new();
+        }
+        // Route length from the first keyframe to each keyframe.
+        let mut along = Vec::with_capacity(poses.len());
+        let mut total = 0.0f32;
+        for (i, pose) in poses.iter().enumerate() {
+            if i > 0 {
+                total += dist(poses[i - 1].position(), pose.position());
+            }
+            along.push(total);
+        }
+        let mut out = Vec::new();
+        for a in 0..poses.len() {
+            let mut partners: Vec<(f32, usize)> = (a + 1 + window..poses.len())
+                .filter_map(|b| {
+                    let d = dist(poses[a].position(), poses[b].position());
+                    (d <= self.max_distance && along[b] - along[a] - d >= self.min_detour).then_some((d, b))
+                })
+                .collect();
+            partners.sort_by(|x, y| x.0.total_cmp(&y.0).then(x.1.cmp(&y.1)));
+            out.extend(partners.into_iter().take(self.per_frame).map(|(_, b)| (a, b)));
+        }
+        out
+    }
+}
+
+impl Default for LoopClosure {
+    fn default() -> Self {
+        Self {
+            max_distance: 1.5,
+            min_detour: 3.0,
+            min_matches: 40,
+            per_frame: 2,
+        }
+    }
 }
 
 impl Default for TeachConfig {
@@ -40,6 +108,7 @@ impl Default for TeachConfig {
                 seed: 0,
             },
             max_steps: 40_000,
+            loop_closure: LoopClosure::default(),
         }
     }
 }
@@ -234,9 +303,15 @@ pub fn record_teach_with_progress(
     teach_from_frames(scene, keyframe_poses, frames, config, progress)
 }
 
-/// Number of frame pairs a window of `window` gives `frames` keyframes.
-fn pair_count(frames: usize, window: usize) -> usize {
-    (0..frames).map(|a| window.min(frames - a - 1)).sum()
+/// Number of frame pairs matched for `keyframe_poses`: the window's and the loop candidates.
+fn pair_count(keyframe_poses: &[Pose2], config: &TeachConfig) -> usize {
+    let frames = keyframe_poses.len();
+    let windowed: usize = (0..frames).map(|a| config.window.min(frames - a - 1)).sum();
+    windowed
+        + config
+            .loop_closure
+            .candidates(keyframe_poses, config.window)
+            .len()
 }
 
 /// Renders every keyframe (the first half of a teach recording's work).
@@ -246,7 +321,7 @@ pub fn render_keyframes(
     config: &TeachConfig,
     progress: &mut dyn FnMut(usize, usize) -> bool,
 ) -> Option<Vec<Frame>> {
-    let total = keyframe_poses.len() + pair_count(keyframe_poses.len(), config.window);
+    let total = keyframe_poses.len() + pair_count(keyframe_poses, config);
     let mut renderer = Renderer::new();
     let mut frames = Vec::with_capacity(keyframe_poses.len());
     for (i, pose) in keyframe_poses.iter().enumerate() {
@@ -267,7 +342,8 @@ fn teach_from_frames(
     config: &TeachConfig,
     progress: &mut dyn FnMut(usize, usize) -> bool,
 ) -> Option<TeachRecording> {
-    let total = frames.len() + pair_count(frames.len(), config.window);
+    let loops = config.loop_closure.candidates(keyframe_poses, config.window);
+    let total = frames.len() + pair_count(keyframe_poses, config);
     let mut done = frames.len();
     let mut pointmaps = Vec::with_capacity(frames.len());
     let mut confidences = Vec::with_capacity(frames.len());
@@ -298,6 +374,25 @@ fn teach_from_frames(
             if !progress(done, total) {
                 return None;
             }
+        }
+    }
+    for (a, b) in loops {
+        let exact = oracle_matches(&view(a), &view(b), config.match_stride);
+        // A noise stream of its own, apart from the window's pair indices.
+        let index = (1u64 << 62) | ((a as u64) << 31) | b as u64;
+        let matches = config
+            .noise
+            .matches(exact, config.camera.width, config.camera.height, index);
+        if matches.len() >= config.loop_closure.min_matches {
+            pairs.push(PairMatches {
+                frame_a: a as u32,
+                frame_b: b as u32,
+                matches,
+            });
+        }
+        done += 1;
+        if !progress(done, total) {
+            return None;
         }
     }
     let (goal, goal_instance) = match frames.last() {
@@ -368,6 +463,139 @@ pub fn goal_in_frame(scene: &Scene, frame: &Frame, frame_index: u32) -> (Option<
 mod tests {
     use super::*;
     use crate::house::{HouseSize, procedural_house};
+
+    fn pose_at(x: f32, z: f32) -> Pose2 {
+        Pose2 { x, z, yaw: 0.0 }
+    }
+
+    #[test]
+    fn loop_candidates_are_revisits_beyond_the_window() {
+        // Out along z = 0, round a 1 m x 2 m loop, and along z = 0 again.
+        let mut poses = Vec::new();
+        let mut leg = |from: [f32; 2], to: [f32; 2]| {
+            for k in 0..10 {
+                let t = k as f32 / 10.0;
+                poses.push(pose_at(
+                    from[0] + (to[0] - from[0]) * t,
+                    from[1] + (to[1] - from[1]) * t,
+                ));
+            }
+        };
+        leg([0.0, 0.0], [2.0, 0.0]);
+        leg([2.0, 0.0], [2.0, 1.0]);
+        leg([2.0, 1.0], [0.0, 1.0]);
+        leg([0.0, 1.0], [0.0, 0.0]);
+        leg([0.0, 0.0], [2.0, 0.0]);
+        let closure = LoopClosure::default();
+        let pairs = closure.candidates(&poses, 3);
+        assert!(!pairs.is_empty());
+        for &(a, b) in &pairs {
+            assert!(a + 3 < b, "{a}, {b} is in the window");
+            let d = dist(poses[a].position(), poses[b].position());
+            assert!(d <= closure.max_distance);
+            let route: f32 = (a..b)
+                .map(|i| dist(poses[i].position(), poses[i + 1].position()))
+                .sum();
+            assert!(
+                route - d >= closure.min_detour,
+                "{a}, {b}: a detour of {}",
+                route - d
+            );
+        }
+        for a in 0..poses.len() {
+            assert!(pairs.iter().filter(|p| p.0 == a).count() <= closure.per_frame);
+        }
+        // The first leg's keyframes meet the last leg's (the same places, 6 m of route apart).
+        assert!(
+            pairs
+                .iter()
+                .any(|&(a, b)| a < 10 && b >= 40 && dist(poses[a].position(), poses[b].position()) < 0.01)
+        );
+        assert!(LoopClosure::OFF.candidates(&poses, 3).is_empty());
+    }
+
+    #[test]
+    fn loop_closure_joins_a_route_that_comes_back() {
+        let scene = procedural_house(9, HouseSize::Small);
+        let base = TeachConfig {
+            camera: CameraSpec {
+                width: 96,
+                height: 72,
+                ..CameraSpec::default()
+            },
+            ..TeachConfig::default()
+        };
+        let room = scene.rooms[0].rect;
+        let c = room.centre();
+        // Round a loop in the room and along its first side again, in the same direction.
+        let path = [
+            c,
+            [c[0] + 1.0, c[1]],
+            [c[0] + 1.0, c[1] + 0.8],
+            [c[0] - 0.4, c[1] + 0.8],
+            [c[0] - 0.4, c[1]],
+            [c[0] + 0.6, c[1]],
+        ];
+        // Keyframes every 0.25 m along each side, turning on the spot at corners (30 degree steps).
+        let mut keys: Vec<Pose2> = Vec::new();
+        for w in path.windows(2) {
+            let yaw = (w[1][1] - w[0][1]).atan2(w[1][0] - w[0][0]);
+            if let Some(last) = keys.last().copied() {
+                let turn = wrap_angle(yaw - last.yaw);
+                let steps = (turn.abs() / 30f32.to_radians()).ceil() as usize;
+                for k in 1..steps {
+                    keys.push(Pose2 {
+                        yaw: last.yaw + turn * k as f32 / steps as f32,
+                        ..last
+                    });
+                }
+            }
+            let n = (dist(w[0], w[1]) / 0.25).ceil() as usize;
+            for k in 0..n {
+                let t = k as f32 / n as f32;
+                let p = [
+                    w[0][0] + (w[1][0] - w[0][0]) * t,
+                    w[0][1] + (w[1][1] - w[0][1]) * t,
+                ];
+                assert!(base.robot.fits(&scene, p));
+                keys.push(Pose2 {
+                    x: p[0],
+                    z: p[1],
+                    yaw,
+                });
+            }
+        }
+        let least_costs = |config: &TeachConfig| {
+            let recording = record_teach(&scene, &keys, config);
+            let map =
+                mnav_core::PixelMap::build(&recording.run, &mnav_core::BuildOptions::default()).unwrap();
+            // The goal: the floor where the route began, as the first keyframe sees it.
+            let goal = mnav_core::Goal {
+                frame: 0,
+                pixels: (0..96).map(|x| Pixel::new(x, 71)).collect(),
+            };
+            let costs = map.plan(&goal, recording.run.pointmaps.first()).unwrap();
+            let last = keys.len() as u32 - 1;
+            let least = map
+                .frame_member_costs(last, &costs)
+                .into_iter()
+                .fold(f32::INFINITY, f32::min);
+            (recording.run.pairs.len(), least)
+        };
+        let windowed = TeachConfig {
+            loop_closure: LoopClosure::OFF,
+            ..base
+        };
+        let (pairs_without, cost_without) = least_costs(&windowed);
+        let (pairs_with, cost_with) = least_costs(&base);
+        assert!(
+            pairs_with > pairs_without,
+            "{pairs_with} pairs with loop closure, {pairs_without} without"
+        );
+        // Without loop closure the last keyframe reaches the start only the long way round the loop.
+        assert!(cost_without > 2.5, "{cost_without} m without loop closure");
+        assert!(cost_with < 1.5, "{cost_with} m with loop closure");
+    }
 
     #[test]
     fn a_driven_path_gives_a_connected_teach_run() {

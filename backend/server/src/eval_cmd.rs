@@ -13,7 +13,7 @@ use mnav_sim::episode::{Controller, EpisodeSummary, Task, run_episode, setup_epi
 use mnav_sim::navigation::NavigationMap;
 use mnav_sim::oracle::{NoiseModel, NoisePreset};
 use mnav_sim::route::robot_geodesics;
-use mnav_sim::teach::TeachConfig;
+use mnav_sim::teach::{LoopClosure, TeachConfig};
 use serde_json::{Value, json};
 
 use crate::controllers::{
@@ -72,6 +72,16 @@ pub struct EvalArgs {
     /// weights file was trained for.
     #[arg(long)]
     context: Option<usize>,
+    /// Map frames nearest the robot that each view is matched with (the published oracle uses 8).
+    #[arg(
+        long,
+        default_value_t = mnav_sim::navigation::CANDIDATE_FRAMES as u64,
+        value_parser = clap::value_parser!(u64).range(1..)
+    )]
+    submap: u64,
+    /// Build the maps from the window of following keyframes only, as published (no loop closure).
+    #[arg(long)]
+    no_loop_closure: bool,
     /// Print one JSON line as the last line.
     #[arg(long)]
     json: bool,
@@ -155,6 +165,11 @@ pub fn eval(args: EvalArgs) -> Result<()> {
                 preset: args.noise,
                 seed: args.seed + k,
             },
+            loop_closure: if args.no_loop_closure {
+                LoopClosure::OFF
+            } else {
+                LoopClosure::default()
+            },
             ..TeachConfig::default()
         };
         let robot = config.robot;
@@ -168,6 +183,7 @@ pub fn eval(args: EvalArgs) -> Result<()> {
                 skipped += 1;
                 continue;
             };
+            let nav = nav.with_submap(args.submap as usize);
             for method in &args.methods {
                 let controller: Box<dyn Controller + '_> = match method.as_str() {
                     name @ ("pixelreact" | "wayobject") => {

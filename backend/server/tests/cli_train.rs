@@ -315,6 +315,9 @@ fn the_seed_split_and_bad_input_are_enforced() {
     let out = run(&["eval", "--seed", "5", "--methods", "analytic"]);
     assert!(!out.status.success());
     assert!(String::from_utf8_lossy(&out.stderr).contains("held-out"));
+    let out = run(&["eval", "--submap", "0", "--methods", "analytic"]);
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("--submap"));
     // Fitting on a folder without shards, or on a damaged shard, says so.
     std::fs::create_dir_all(&d).unwrap();
     let out = run(&[

@@ -57,6 +57,8 @@ pub struct NavigationMap {
     pub costs: NodeCosts,
     pub goal: Goal,
     config: TeachConfig,
+    /// Map frames matched against each view ([`CANDIDATE_FRAMES`] unless set).
+    submap: usize,
 }
 
 /// One costed view.
@@ -100,7 +102,15 @@ impl NavigationMap {
             costs,
             goal,
             config: *config,
+            submap: CANDIDATE_FRAMES,
         })
+    }
+
+    /// Localises over the `frames` map frames nearest the robot instead (at least 1; the published
+    /// oracle uses 8).
+    pub fn with_submap(mut self, frames: usize) -> Self {
+        self.submap = frames.max(1);
+        self
     }
 
     /// The teach configuration the map was recorded with (camera, noise, match stride).
@@ -118,7 +128,7 @@ impl NavigationMap {
             .map(|(i, p)| ((p.x - pose.x).hypot(p.z - pose.z), i as u32))
             .collect();
         order.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
-        order.into_iter().take(CANDIDATE_FRAMES).map(|(_, i)| i).collect()
+        order.into_iter().take(self.submap).map(|(_, i)| i).collect()
     }
 
     /// The WayPixel costmap of `frame`, rendered at `pose`; `index` seeds the noise of this view.
@@ -153,7 +163,7 @@ impl NavigationMap {
                 };
                 let exact = oracle_matches(&query_view, &map_view, self.config.match_stride);
                 let seed = index
-                    .wrapping_mul(CANDIDATE_FRAMES as u64 + 1)
+                    .wrapping_mul(self.submap as u64 + 1)
                     .wrapping_add(k as u64 + 1);
                 let matches = self
                     .config
@@ -323,6 +333,29 @@ mod tests {
         let geodesics = crate::route::robot_geodesics(&scene, &robot);
         let setup = setup_episode(&scene, &geodesics, &config, Task::Imitate, 0).unwrap();
         (config, scene, geodesics, setup)
+    }
+
+    #[test]
+    fn the_submap_is_the_nearest_map_frames() {
+        let (config, scene, _, setup) = imitate_episode();
+        let nav = NavigationMap::build(&scene, &setup, &config).unwrap();
+        let pose = setup.start;
+        let frames = nav.candidates(&pose);
+        assert_eq!(frames.len(), CANDIDATE_FRAMES.min(nav.recording.poses.len()));
+        let far = |i: &u32| {
+            let p = nav.recording.poses[*i as usize];
+            (p.x - pose.x).hypot(p.z - pose.z)
+        };
+        assert!(
+            frames.windows(2).all(|w| far(&w[0]) <= far(&w[1])),
+            "nearest first"
+        );
+        let farthest = frames.iter().map(far).fold(0.0, f32::max);
+        let others = (0..nav.recording.poses.len() as u32).filter(|i| !frames.contains(i));
+        assert!(others.map(|i| far(&i)).all(|d| d >= farthest));
+        let nav = nav.with_submap(3);
+        assert_eq!(nav.candidates(&pose), frames[..3]);
+        assert_eq!(nav.with_submap(0).candidates(&pose), frames[..1]);
     }
 
     #[test]

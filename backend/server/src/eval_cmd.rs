@@ -14,6 +14,7 @@ use mnav_sim::navigation::NavigationMap;
 use mnav_sim::oracle::{NoiseModel, NoisePreset};
 use mnav_sim::route::robot_geodesics;
 use mnav_sim::teach::{LoopClosure, TeachConfig};
+
 use serde_json::{Value, json};
 
 use crate::controllers::{
@@ -72,6 +73,16 @@ pub struct EvalArgs {
     /// weights file was trained for.
     #[arg(long)]
     context: Option<usize>,
+    #[command(flatten)]
+    map: MapOptions,
+    /// Print one JSON line as the last line.
+    #[arg(long)]
+    json: bool,
+}
+
+/// How episode maps are built and localised against (`eval` and `sim episode`).
+#[derive(Debug, Clone, clap::Args)]
+pub struct MapOptions {
     /// Map frames nearest the robot that each view is matched with (the published oracle uses 8).
     #[arg(
         long,
@@ -82,9 +93,20 @@ pub struct EvalArgs {
     /// Build the maps from the window of following keyframes only, as published (no loop closure).
     #[arg(long)]
     no_loop_closure: bool,
-    /// Print one JSON line as the last line.
-    #[arg(long)]
-    json: bool,
+}
+
+impl MapOptions {
+    pub fn loop_closure(&self) -> LoopClosure {
+        if self.no_loop_closure {
+            LoopClosure::OFF
+        } else {
+            LoopClosure::default()
+        }
+    }
+
+    pub fn submap(&self) -> usize {
+        usize::try_from(self.submap).unwrap_or(usize::MAX)
+    }
 }
 
 /// Sums of one (method, task) cell.
@@ -165,11 +187,7 @@ pub fn eval(args: EvalArgs) -> Result<()> {
                 preset: args.noise,
                 seed: args.seed + k,
             },
-            loop_closure: if args.no_loop_closure {
-                LoopClosure::OFF
-            } else {
-                LoopClosure::default()
-            },
+            loop_closure: args.map.loop_closure(),
             ..TeachConfig::default()
         };
         let robot = config.robot;
@@ -183,7 +201,7 @@ pub fn eval(args: EvalArgs) -> Result<()> {
                 skipped += 1;
                 continue;
             };
-            let nav = nav.with_submap(args.submap as usize);
+            let nav = nav.with_submap(args.map.submap());
             for method in &args.methods {
                 let controller: Box<dyn Controller + '_> = match method.as_str() {
                     name @ ("pixelreact" | "wayobject") => {

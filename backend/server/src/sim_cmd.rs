@@ -198,6 +198,8 @@ pub struct SimEpisodeArgs {
     /// what its weights were trained for).
     #[arg(long)]
     context: Option<usize>,
+    #[command(flatten)]
+    map: crate::eval_cmd::MapOptions,
 }
 
 pub fn episode(args: SimEpisodeArgs) -> Result<()> {
@@ -210,6 +212,7 @@ pub fn episode(args: SimEpisodeArgs) -> Result<()> {
             preset: args.noise,
             seed: args.seed,
         },
+        loop_closure: args.map.loop_closure(),
         ..TeachConfig::default()
     };
     let robot = config.robot;
@@ -220,7 +223,8 @@ pub fn episode(args: SimEpisodeArgs) -> Result<()> {
         "expert" | "labels" => None,
         _ => Some(
             mnav_sim::navigation::NavigationMap::build(&scene, &setup, &config)
-                .with_context(|| format!("{}: building the episode's map", scene.name))?,
+                .with_context(|| format!("{}: building the episode's map", scene.name))?
+                .with_submap(args.map.submap()),
         ),
     };
     let controller: Box<dyn mnav_sim::episode::Controller> = match (args.controller.as_str(), &nav) {

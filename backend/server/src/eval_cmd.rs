@@ -14,7 +14,6 @@ use mnav_sim::navigation::NavigationMap;
 use mnav_sim::oracle::{NoiseModel, NoisePreset};
 use mnav_sim::route::robot_geodesics;
 use mnav_sim::teach::{LoopClosure, TeachConfig};
-
 use serde_json::{Value, json};
 
 use crate::controllers::{

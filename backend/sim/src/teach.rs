@@ -303,15 +303,9 @@ pub fn record_teach_with_progress(
     teach_from_frames(scene, keyframe_poses, frames, config, progress)
 }
 
-/// Number of frame pairs matched for `keyframe_poses`: the window's and the loop candidates.
-fn pair_count(keyframe_poses: &[Pose2], config: &TeachConfig) -> usize {
-    let frames = keyframe_poses.len();
-    let windowed: usize = (0..frames).map(|a| config.window.min(frames - a - 1)).sum();
-    windowed
-        + config
-            .loop_closure
-            .candidates(keyframe_poses, config.window)
-            .len()
+/// Number of frame pairs matched for `frames` keyframes: the window's and `loops` loop candidates.
+fn pair_count(frames: usize, window: usize, loops: usize) -> usize {
+    (0..frames).map(|a| window.min(frames - a - 1)).sum::<usize>() + loops
 }
 
 /// Renders every keyframe (the first half of a teach recording's work).
@@ -321,7 +315,11 @@ pub fn render_keyframes(
     config: &TeachConfig,
     progress: &mut dyn FnMut(usize, usize) -> bool,
 ) -> Option<Vec<Frame>> {
-    let total = keyframe_poses.len() + pair_count(keyframe_poses, config);
+    let loops = config
+        .loop_closure
+        .candidates(keyframe_poses, config.window)
+        .len();
+    let total = keyframe_poses.len() + pair_count(keyframe_poses.len(), config.window, loops);
     let mut renderer = Renderer::new();
     let mut frames = Vec::with_capacity(keyframe_poses.len());
     for (i, pose) in keyframe_poses.iter().enumerate() {
@@ -343,7 +341,7 @@ fn teach_from_frames(
     progress: &mut dyn FnMut(usize, usize) -> bool,
 ) -> Option<TeachRecording> {
     let loops = config.loop_closure.candidates(keyframe_poses, config.window);
-    let total = frames.len() + pair_count(keyframe_poses, config);
+    let total = frames.len() + pair_count(frames.len(), config.window, loops.len());
     let mut done = frames.len();
     let mut pointmaps = Vec::with_capacity(frames.len());
     let mut confidences = Vec::with_capacity(frames.len());
@@ -464,6 +462,19 @@ mod tests {
     use super::*;
     use crate::house::{HouseSize, procedural_house};
 
+    /// A small procedural house and a teach configuration with a 96 × 72 camera.
+    fn small_house_at_96x72() -> (Scene, TeachConfig) {
+        let config = TeachConfig {
+            camera: CameraSpec {
+                width: 96,
+                height: 72,
+                ..CameraSpec::default()
+            },
+            ..TeachConfig::default()
+        };
+        (procedural_house(9, HouseSize::Small), config)
+    }
+
     fn pose_at(x: f32, z: f32) -> Pose2 {
         Pose2 { x, z, yaw: 0.0 }
     }
@@ -516,15 +527,7 @@ mod tests {
 
     #[test]
     fn loop_closure_joins_a_route_that_comes_back() {
-        let scene = procedural_house(9, HouseSize::Small);
-        let base = TeachConfig {
-            camera: CameraSpec {
-                width: 96,
-                height: 72,
-                ..CameraSpec::default()
-            },
-            ..TeachConfig::default()
-        };
+        let (scene, base) = small_house_at_96x72();
         let room = scene.rooms[0].rect;
         let c = room.centre();
         // Round a loop in the room and along its first side again, in the same direction.
@@ -599,15 +602,7 @@ mod tests {
 
     #[test]
     fn a_driven_path_gives_a_connected_teach_run() {
-        let scene = procedural_house(9, HouseSize::Small);
-        let config = TeachConfig {
-            camera: CameraSpec {
-                width: 96,
-                height: 72,
-                ..CameraSpec::default()
-            },
-            ..TeachConfig::default()
-        };
+        let (scene, config) = small_house_at_96x72();
         let room = scene.rooms[0].rect;
         let start = Pose2 {
             x: room.centre()[0],

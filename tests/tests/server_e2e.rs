@@ -112,7 +112,21 @@ fn teach_by_teleop_map_click_a_goal_and_navigate_there() {
     let stopped = server.ok("POST", &format!("/api/v1/recordings/{recording_id}/stop"), None);
     let frames = stopped["frames"].as_u64().unwrap();
     assert!(frames >= 6, "{stopped}");
-    assert!(stopped["route_length"].as_f64().unwrap() > 2.0, "{stopped}");
+    // A frame is stored each `record_distance` of odometry, so the stored route ends up to one
+    // step (plus one camera frame of driving) short of where the robot stopped: the route length
+    // is at least the distance driven less that, and never more than the route driven
+    // (≤ 2.5 m plus the turn-in slack of the pursuit).
+    let record_distance = server.ok("GET", "/api/v1/settings", None)["record_distance"]
+        .as_f64()
+        .unwrap();
+    let end = server.sim_pose();
+    let driven = f64::from((end.x - home.x).hypot(end.z - home.z));
+    let route_length = stopped["route_length"].as_f64().unwrap();
+    assert!(driven > 2.2 - 0.05, "drove {driven} m: {stopped}");
+    assert!(
+        route_length >= driven - record_distance - 0.1 && route_length < 3.0,
+        "route length {route_length} m after driving {driven} m (frames every {record_distance} m): {stopped}"
+    );
 
     // Map.
     let job = server.ok("POST", "/api/v1/maps", Some(json!({"recording": recording_id})));

@@ -821,10 +821,9 @@ impl ContextTable {
         .into_iter()
         .map(|(k, v)| (k.to_string(), v))
         .collect();
-        let partial = path.with_extension("partial");
-        candle_core::safetensors::save(&tensors, &partial)?;
-        std::fs::rename(&partial, path).with_context(|| format!("writing {}", path.display()))?;
-        Ok(())
+        let bytes = safetensors::serialize(&tensors, None)
+            .with_context(|| format!("encoding the embeddings cache {}", path.display()))?;
+        write_atomic(path, &bytes).with_context(|| format!("writing {}", path.display()))
     }
 
     fn load(path: &Path) -> Result<Self> {

@@ -85,10 +85,10 @@ pub struct MapOptions {
     /// Map frames nearest the robot that each view is matched with (the published oracle uses 8).
     #[arg(
         long,
-        default_value_t = mnav_sim::navigation::CANDIDATE_FRAMES as u64,
-        value_parser = clap::value_parser!(u64).range(1..)
+        default_value_t = mnav_sim::navigation::CANDIDATE_FRAMES,
+        value_parser = clap::builder::RangedU64ValueParser::<usize>::new().range(1..)
     )]
-    submap: u64,
+    pub submap: usize,
     /// Build the maps from the window of following keyframes only, as published (no loop closure).
     #[arg(long)]
     no_loop_closure: bool,
@@ -101,10 +101,6 @@ impl MapOptions {
         } else {
             LoopClosure::default()
         }
-    }
-
-    pub fn submap(&self) -> usize {
-        usize::try_from(self.submap).unwrap_or(usize::MAX)
     }
 }
 
@@ -200,7 +196,7 @@ pub fn eval(args: EvalArgs) -> Result<()> {
                 skipped += 1;
                 continue;
             };
-            let nav = nav.with_submap(args.map.submap());
+            let nav = nav.with_submap(args.map.submap);
             for method in &args.methods {
                 let controller: Box<dyn Controller + '_> = match method.as_str() {
                     name @ ("pixelreact" | "wayobject") => {

@@ -224,7 +224,7 @@ pub fn episode(args: SimEpisodeArgs) -> Result<()> {
         _ => Some(
             mnav_sim::navigation::NavigationMap::build(&scene, &setup, &config)
                 .with_context(|| format!("{}: building the episode's map", scene.name))?
-                .with_submap(args.map.submap()),
+                .with_submap(args.map.submap),
         ),
     };
     let controller: Box<dyn mnav_sim::episode::Controller> = match (args.controller.as_str(), &nav) {

@@ -9,7 +9,9 @@ use anyhow::{Result, bail, ensure};
 use clap::Args;
 use mnav_control::CostInput;
 use mnav_sim::SceneSource;
-use mnav_sim::episode::{Controller, EpisodeSummary, Task, run_episode, setup_episode};
+use mnav_sim::episode::{
+    AT_OBJECT_DISTANCE, Controller, EpisodeSummary, SUCCESS_DISTANCE, Task, run_episode, setup_episode,
+};
 use mnav_sim::navigation::NavigationMap;
 use mnav_sim::oracle::{NoiseModel, NoisePreset};
 use mnav_sim::route::robot_geodesics;
@@ -112,6 +114,9 @@ struct Cell {
     spl: f64,
     soft_spl: f64,
     spl_published: f64,
+    failures: usize,
+    /// Failures that ended at the goal object, on another side than its goal point.
+    failed_at_goal_object: usize,
 }
 
 impl Cell {
@@ -121,6 +126,8 @@ impl Cell {
         self.spl += f64::from(s.spl);
         self.soft_spl += f64::from(s.soft_spl);
         self.spl_published += f64::from(s.spl_published);
+        self.failures += usize::from(!s.success);
+        self.failed_at_goal_object += usize::from(s.at_goal_object());
     }
 
     fn mean(&self, v: f64) -> f64 {
@@ -138,6 +145,7 @@ impl Cell {
             "spl": self.mean(self.spl),
             "soft_spl": self.mean(self.soft_spl),
             "spl_published": self.mean(self.spl_published),
+            "failed_at_goal_object": self.failed_at_goal_object,
         })
     }
 }
@@ -318,6 +326,28 @@ fn print_table(args: &EvalArgs, cells: &BTreeMap<(String, &'static str), Cell>) 
             })
             .collect();
         println!("| {method} |{row}");
+    }
+    let object_goal_tasks: Vec<Task> = args
+        .tasks
+        .iter()
+        .copied()
+        .filter(|t| t.goal_is_object())
+        .collect();
+    if !object_goal_tasks.is_empty() {
+        println!(
+            "\nFailures that ended at the goal object (within {AT_OBJECT_DISTANCE} m of it, more than {SUCCESS_DISTANCE} m from its goal point):\n"
+        );
+        for &t in &object_goal_tasks {
+            let counts: Vec<String> = args
+                .methods
+                .iter()
+                .map(|m| {
+                    let c = cells.get(&(m.clone(), t.name())).cloned().unwrap_or_default();
+                    format!("{m} {} of {}", c.failed_at_goal_object, c.failures)
+                })
+                .collect();
+            println!("- {}: {}", t.name(), counts.join(", "));
+        }
     }
     if args.methods.iter().any(|m| m == "pixelreact") && args.methods.iter().any(|m| m == "wayobject") {
         println!("\nObject vs pixel (standard SPL, PixelReact − WayObject):\n");

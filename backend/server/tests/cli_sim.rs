@@ -124,6 +124,8 @@ fn sim_episode_is_deterministic_and_the_expert_succeeds() {
         ] {
             assert!(first.get(key).is_some(), "summary lacks {key}");
         }
+        // Only an object goal (Alt Goal) reports how far the robot ended from the object.
+        assert!(first.get("final_object_distance").is_none(), "{first}");
         assert!(first["spl"].as_f64().unwrap() > 0.85);
     }
     let out = Command::new(env!("CARGO_BIN_EXE_mast3r-nav"))

@@ -289,6 +289,8 @@ fn train_data_fit_episode_and_eval() {
             let v = cell[key].as_f64().unwrap();
             assert!((0.0..=1.0).contains(&v), "{method} {key} = {v}");
         }
+        // Imitate's goal is a place, not an object: no failure can have ended at a goal object.
+        assert_eq!(cell["failed_at_goal_object"], 0, "{method}: {cell}");
     }
 }
 

@@ -48,6 +48,11 @@ impl Task {
     }
 
     /// Geodesic distance from the goal at which the start is chosen (published protocol).
+    /// Whether the goal is an object the operator picked (and the goal point a free spot beside it).
+    pub fn goal_is_object(&self) -> bool {
+        *self == Task::AltGoal
+    }
+
     pub fn start_distance(&self) -> f32 {
         match self {
             Task::Imitate | Task::AltGoal => 5.0,
@@ -87,6 +92,10 @@ pub enum EpisodeError {
 /// Protocol constants.
 pub const SUCCESS_DISTANCE: f32 = 1.0;
 pub const MAX_STEPS: usize = 300;
+/// A failed episode whose robot ended this close (metres, robot centre to footprint) to the goal
+/// object counts as having reached the object but not the goal point beside it (see
+/// [`EpisodeSummary::at_goal_object`]); the robot's radius is 0.2 m, so this is "touching or nearly".
+pub const AT_OBJECT_DISTANCE: f32 = 0.6;
 
 /// Everything an episode needs, before any controller acts.
 #[derive(Debug, Clone)]
@@ -322,6 +331,22 @@ pub struct EpisodeSummary {
     pub path_length: f32,
     pub shortest_path: f32,
     pub final_distance: f32,
+    /// Where the goal is an object (Alt Goal): distance from the robot's final position to the
+    /// object's footprint, metres. The goal point is one free spot beside the object (its centre
+    /// snapped to free space), so a robot can end against the object and still fail.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub final_object_distance: Option<f32>,
+}
+
+impl EpisodeSummary {
+    /// A failure that ended at the goal object (within [`AT_OBJECT_DISTANCE`] of it) but more than
+    /// [`SUCCESS_DISTANCE`] from its goal point: the robot found the object, on another side.
+    pub fn at_goal_object(&self) -> bool {
+        !self.success
+            && self
+                .final_object_distance
+                .is_some_and(|d| d <= AT_OBJECT_DISTANCE)
+    }
 }
 
 /// Runs an episode: oracle stop within [`SUCCESS_DISTANCE`], at most [`MAX_STEPS`] steps.
@@ -385,6 +410,13 @@ pub fn run_episode(
         path_length,
         shortest_path: setup.shortest_path,
         final_distance: distance,
+        final_object_distance: setup.goal_instance.and_then(|instance| {
+            scene
+                .goal_objects()
+                .into_iter()
+                .find(|(i, _)| *i == instance)
+                .map(|(_, footprint)| footprint.distance_to(pose.position()))
+        }),
     };
     (summary, driven)
 }
@@ -393,6 +425,42 @@ pub fn run_episode(
 mod tests {
     use super::*;
     use crate::house::{HouseSize, procedural_house};
+
+    #[test]
+    fn a_failure_at_the_goal_object_is_told_from_other_failures() {
+        let failed = EpisodeSummary {
+            task: Task::AltGoal,
+            controller: "test".into(),
+            success: false,
+            spl: 0.0,
+            soft_spl: 0.4,
+            spl_published: 0.0,
+            soft_spl_published: 0.5,
+            steps: MAX_STEPS,
+            collisions: 80,
+            path_length: 7.0,
+            shortest_path: 5.0,
+            final_distance: 1.6,
+            final_object_distance: Some(0.21),
+        };
+        assert!(failed.at_goal_object());
+        let elsewhere = EpisodeSummary {
+            final_object_distance: Some(AT_OBJECT_DISTANCE + 0.01),
+            ..failed.clone()
+        };
+        assert!(!elsewhere.at_goal_object());
+        let no_object = EpisodeSummary {
+            task: Task::Imitate,
+            final_object_distance: None,
+            ..failed.clone()
+        };
+        assert!(!no_object.at_goal_object());
+        let succeeded = EpisodeSummary {
+            success: true,
+            ..failed
+        };
+        assert!(!succeeded.at_goal_object(), "a success is not a failure anywhere");
+    }
 
     #[test]
     fn the_expert_solves_every_task_with_spl_near_one() {
@@ -416,6 +484,16 @@ mod tests {
                 assert!(summary.success, "{task} seed {seed}: {summary:?}");
                 assert!(summary.spl > 0.85, "{task} seed {seed}: SPL {}", summary.spl);
                 assert_eq!(driven.len(), summary.steps + 1);
+                // The goal object's distance is reported exactly where the goal is an object; the
+                // expert, at the goal point, is beside the object and so not a failure at it.
+                assert_eq!(summary.final_object_distance.is_some(), task.goal_is_object());
+                if let Some(d) = summary.final_object_distance {
+                    assert!(
+                        d < SUCCESS_DISTANCE + 0.6,
+                        "{task} seed {seed}: {d} m from the object"
+                    );
+                }
+                assert!(!summary.at_goal_object());
                 // Deterministic.
                 let again = setup_episode(&scene, &geodesics, &config, task, seed).unwrap();
                 assert_eq!(again.start, setup.start);

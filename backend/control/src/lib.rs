@@ -48,4 +48,6 @@ pub use network::{
     EmbeddingContext, PixelReactConfig, PixelReactNet, Rollout, WAYPOINT_SPACING, WAYPOINTS, context_means,
 };
 pub use recovery::{RecoveryConfig, StallRecovery};
-pub use train::{AdamConfig, CONTEXT_METADATA, TrainError, Trainer, load_network, weights_context};
+pub use train::{
+    AdamConfig, CONTEXT_METADATA, TrainError, Trainer, average_weights, load_network, weights_context,
+};

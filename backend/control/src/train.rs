@@ -333,6 +333,14 @@ fn serialize(
         let bytes = values.iter().flat_map(|v| v.to_le_bytes()).collect();
         raw.push((name.clone(), t.dims().to_vec(), bytes));
     }
+    serialize_f32(&raw, metadata)
+}
+
+/// Safetensors bytes of F32 tensors given as (name, shape, little-endian bytes).
+fn serialize_f32(
+    raw: &[(String, Vec<usize>, Vec<u8>)],
+    metadata: Option<BTreeMap<String, String>>,
+) -> Result<Vec<u8>, TrainError> {
     let views = raw
         .iter()
         .map(|(name, shape, bytes)| {
@@ -368,6 +376,71 @@ pub fn weights_context(bytes: &[u8]) -> Result<usize, TrainError> {
             .parse()
             .map_err(|_| TrainError::Checkpoint(format!("{CONTEXT_METADATA} metadata {v:?} is not a count"))),
     }
+}
+
+/// The element-wise mean of weights files of one network (safetensors bytes, F32), with
+/// `metadata` as the result's metadata. Averaging networks fine-tuned from the same checkpoint
+/// keeps what each learnt, where they differ, halfway (the shipped files are such a mean, see
+/// `weights/README.md`). Sums in f32 in the order given, then divides by the count, so a mean of
+/// two is exactly `(a + b) / 2` rounded once. Refused when the files' tensor names, shapes or
+/// types differ.
+pub fn average_weights(files: &[&[u8]], metadata: BTreeMap<String, String>) -> Result<Vec<u8>, TrainError> {
+    let Some((first, rest)) = files.split_first() else {
+        return Err(TrainError::Checkpoint("no weights to average".into()));
+    };
+    // Name → (shape, values).
+    type Tensors = BTreeMap<String, (Vec<usize>, Vec<f32>)>;
+    let read = |bytes: &[u8]| -> Result<Tensors, TrainError> {
+        let file = safetensors::SafeTensors::deserialize(bytes)
+            .map_err(|e| TrainError::Checkpoint(e.to_string()))?;
+        let mut out = BTreeMap::new();
+        for (name, view) in file.tensors() {
+            if view.dtype() != safetensors::Dtype::F32 {
+                return Err(TrainError::Checkpoint(format!(
+                    "{name} is {:?}, not F32",
+                    view.dtype()
+                )));
+            }
+            let values = view
+                .data()
+                .chunks_exact(4)
+                .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
+                .collect();
+            out.insert(name, (view.shape().to_vec(), values));
+        }
+        Ok(out)
+    };
+    let mut sum = read(first)?;
+    for (k, bytes) in rest.iter().enumerate() {
+        let other = read(bytes)?;
+        if other.len() != sum.len() || other.keys().ne(sum.keys()) {
+            return Err(TrainError::Checkpoint(format!(
+                "weights file {} holds other tensors than the first",
+                k + 2
+            )));
+        }
+        for (name, (shape, values)) in other {
+            let (want, acc) = sum
+                .get_mut(&name)
+                .ok_or_else(|| TrainError::Checkpoint(format!("missing tensor {name}")))?;
+            if *want != shape {
+                return Err(TrainError::Checkpoint(format!(
+                    "{name} has shape {shape:?} in weights file {}, {want:?} in the first",
+                    k + 2
+                )));
+            }
+            acc.iter_mut().zip(values).for_each(|(a, v)| *a += v);
+        }
+    }
+    let n = files.len() as f32;
+    let raw: Vec<(String, Vec<usize>, Vec<u8>)> = sum
+        .into_iter()
+        .map(|(name, (shape, values))| {
+            let bytes = values.iter().flat_map(|v| (v / n).to_le_bytes()).collect();
+            (name, shape, bytes)
+        })
+        .collect();
+    serialize_f32(&raw, (!metadata.is_empty()).then_some(metadata))
 }
 
 /// Loads trained weights (from [`Trainer::weights_bytes`] or a checkpoint) for inference.
@@ -409,6 +482,84 @@ mod tests {
                 }
             })
             .collect()
+    }
+
+    /// A weights file of named F32 tensors.
+    fn weights_file(tensors: &[(&str, Vec<usize>, Vec<f32>)], meta: Option<(&str, &str)>) -> Vec<u8> {
+        let raw: Vec<(String, Vec<usize>, Vec<u8>)> = tensors
+            .iter()
+            .map(|(n, shape, v)| {
+                (
+                    n.to_string(),
+                    shape.clone(),
+                    v.iter().flat_map(|x| x.to_le_bytes()).collect(),
+                )
+            })
+            .collect();
+        serialize_f32(
+            &raw,
+            meta.map(|(k, v)| BTreeMap::from([(k.to_string(), v.to_string())])),
+        )
+        .unwrap()
+    }
+
+    #[test]
+    fn averaging_weights_is_the_element_wise_mean_and_refuses_other_networks() {
+        let a = weights_file(
+            &[
+                ("w", vec![2, 2], vec![1.0, 2.0, 3.0, 4.0]),
+                ("b", vec![2], vec![0.1, -0.3]),
+            ],
+            Some((CONTEXT_METADATA, "5")),
+        );
+        let b = weights_file(
+            &[
+                ("w", vec![2, 2], vec![3.0, 2.0, -1.0, 0.5]),
+                ("b", vec![2], vec![0.2, 0.7]),
+            ],
+            None,
+        );
+        let meta = BTreeMap::from([(CONTEXT_METADATA.to_string(), "5".to_string())]);
+        let mean = average_weights(&[&a, &b], meta.clone()).unwrap();
+        assert_eq!(read_metadata(&mean).unwrap(), meta);
+        assert_eq!(weights_context(&mean).unwrap(), 5);
+        let loaded = candle_core::safetensors::load_buffer(&mean, &Device::Cpu).unwrap();
+        assert_eq!(
+            loaded["w"].to_vec2::<f32>().unwrap(),
+            vec![vec![2.0, 2.0], vec![1.0, 2.25]]
+        );
+        let bias = loaded["b"].to_vec1::<f32>().unwrap();
+        assert_eq!(
+            bias,
+            vec![(0.1f32 + 0.2) / 2.0, (-0.3f32 + 0.7) / 2.0],
+            "summed in f32, halved"
+        );
+        // The mean of one file is that file's tensors.
+        let one = average_weights(&[&a], BTreeMap::new()).unwrap();
+        let one = candle_core::safetensors::load_buffer(&one, &Device::Cpu).unwrap();
+        assert_eq!(
+            one["w"].to_vec2::<f32>().unwrap(),
+            vec![vec![1.0, 2.0], vec![3.0, 4.0]]
+        );
+
+        let reshaped = weights_file(
+            &[("w", vec![4], vec![0.0; 4]), ("b", vec![2], vec![0.0; 2])],
+            None,
+        );
+        let err = average_weights(&[&a, &reshaped], BTreeMap::new())
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("shape"), "{err}");
+        let renamed = weights_file(
+            &[("w", vec![2, 2], vec![0.0; 4]), ("c", vec![2], vec![0.0; 2])],
+            None,
+        );
+        let err = average_weights(&[&a, &renamed], BTreeMap::new())
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("other tensors"), "{err}");
+        assert!(average_weights(&[], BTreeMap::new()).is_err());
+        assert!(average_weights(&[&a, b"not safetensors"], BTreeMap::new()).is_err());
     }
 
     #[test]

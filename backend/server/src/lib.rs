@@ -184,6 +184,9 @@ enum TrainCommand {
     /// Fit a trained controller's heads to the mean embedding of the current and earlier views
     /// (the published goal_uses_context) on drives from `train data --drives`.
     Context(train_cmd::TrainContextArgs),
+    /// The element-wise mean of weights files of one network (say two fine-tuning runs from the
+    /// same checkpoint); how the shipped files were made.
+    Average(train_cmd::TrainAverageArgs),
 }
 
 #[derive(Debug, Subcommand)]
@@ -235,6 +238,7 @@ fn run(cli: Cli) -> Result<()> {
         Some(Command::Train(TrainCommand::Data(a))) => train_cmd::data(a),
         Some(Command::Train(TrainCommand::Fit(a))) => train_cmd::fit(a),
         Some(Command::Train(TrainCommand::Context(a))) => train_cmd::context(a),
+        Some(Command::Train(TrainCommand::Average(a))) => train_cmd::average(a),
         Some(Command::Bench(BenchCommand::Map(a))) => bench::map(a),
         Some(Command::Bench(BenchCommand::Sim(a))) => bench::sim(a),
         Some(Command::Bench(BenchCommand::Mast3r(a))) => bench::mast3r(a),

@@ -256,6 +256,38 @@ fn train_data_fit_episode_and_eval() {
     ]);
     assert!(summary["steps"].as_u64().unwrap() >= 1);
 
+    // `train average`: the fit's weights (no context) and the context-tuned ones (3) disagree on
+    // the context, so the mean needs --context; the mean of a file with itself is that file.
+    let tuned_path = context.join("weights.safetensors");
+    let t = tuned_path.to_str().unwrap();
+    let mean_path = tmp.path().join("mean.safetensors");
+    let m = mean_path.to_str().unwrap();
+    let refused = run(&["train", "average", "--out", m, w, t]);
+    assert!(!refused.status.success());
+    assert!(String::from_utf8_lossy(&refused.stderr).contains("--context"));
+    assert!(!mean_path.exists(), "nothing written when refused");
+    let report = ok(&["train", "average", "--out", m, "--context", "3", w, t, "--json"]);
+    assert_eq!(report["context"].as_u64(), Some(3));
+    assert_eq!(
+        mnav_control::weights_context(&std::fs::read(&mean_path).unwrap()).unwrap(),
+        3
+    );
+    ok(&["train", "average", "--out", m, w, w, "--json"]);
+    let fitted =
+        candle_core::safetensors::load_buffer(&std::fs::read(&weights).unwrap(), &candle_core::Device::Cpu)
+            .unwrap();
+    let same =
+        candle_core::safetensors::load_buffer(&std::fs::read(&mean_path).unwrap(), &candle_core::Device::Cpu)
+            .unwrap();
+    assert_eq!(fitted.len(), same.len());
+    for (name, tensor) in &fitted {
+        let a = tensor.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        let b = same[name].flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        assert_eq!(a, b, "{name}");
+    }
+    let one = run(&["train", "average", "--out", m, w]);
+    assert!(!one.status.success(), "one file is not a mean");
+
     let out = run(&[
         "train",
         "data",

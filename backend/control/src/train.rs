@@ -413,7 +413,7 @@ pub fn average_weights(files: &[&[u8]], metadata: BTreeMap<String, String>) -> R
     let mut sum = read(first)?;
     for (k, bytes) in rest.iter().enumerate() {
         let other = read(bytes)?;
-        if other.len() != sum.len() || other.keys().ne(sum.keys()) {
+        if other.keys().ne(sum.keys()) {
             return Err(TrainError::Checkpoint(format!(
                 "weights file {} holds other tensors than the first",
                 k + 2

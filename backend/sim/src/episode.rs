@@ -47,12 +47,12 @@ impl Task {
         }
     }
 
-    /// Geodesic distance from the goal at which the start is chosen (published protocol).
     /// Whether the goal is an object the operator picked (and the goal point a free spot beside it).
     pub fn goal_is_object(&self) -> bool {
         *self == Task::AltGoal
     }
 
+    /// Geodesic distance from the goal at which the start is chosen (published protocol).
     pub fn start_distance(&self) -> f32 {
         match self {
             Task::Imitate | Task::AltGoal => 5.0,

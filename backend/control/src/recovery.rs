@@ -5,6 +5,13 @@
 //! robot was told to move forward but hardly moved, it backs up a little and turns away, then hands
 //! control back. The same wrapper serves every method of the evaluation, learnt or not.
 //!
+//! A stall (or dithering in place) where the controller's own costmap says the goal is reached
+//! ([`StallRecovery::command`]'s `at_goal`) is different: the robot found the goal object, against a face the evaluation's goal
+//! point is not beside (it is one free spot next to the object), and backing up and turning a
+//! little only brings it back to the same spot. There the recovery searches along the object
+//! instead: it backs up, turns about 70° to one side and drives half a metre before handing back,
+//! so each contact is further along; the side is kept for the episode unless that drive is blocked.
+//!
 //! Units: metres and radians per control step, ROS sign conventions (positive angular = left).
 
 use serde::{Deserialize, Serialize};
@@ -25,6 +32,14 @@ pub struct RecoveryConfig {
     /// Steps turning in place afterwards, at `turn_speed` radians per step.
     pub turn_steps: usize,
     pub turn_speed: f32,
+    /// At the goal (see the module notes): steps turning (at `turn_speed`) and then driving forward
+    /// (at `back_speed`) after backing up.
+    pub search_turn_steps: usize,
+    pub search_steps: usize,
+    /// At the goal a search also starts after this many consecutive steps in which the robot moved
+    /// less than `stall_fraction · back_speed`, whatever it was told: a controller that believes it
+    /// has arrived dithers in place with commands too small to count as stalls.
+    pub goal_idle_steps: usize,
 }
 
 impl Default for RecoveryConfig {
@@ -37,15 +52,33 @@ impl Default for RecoveryConfig {
             back_speed: 0.05,
             turn_steps: 6,
             turn_speed: 0.1,
+            search_turn_steps: 12,
+            search_steps: 10,
+            goal_idle_steps: 8,
         }
     }
 }
 
 #[derive(Debug, Clone, Copy, PartialEq)]
 enum Phase {
-    Driving { stalled: usize },
-    BackingUp { left: usize, side: f32 },
-    Turning { left: usize, side: f32 },
+    Driving {
+        stalled: usize,
+        idle: usize,
+    },
+    BackingUp {
+        left: usize,
+        side: f32,
+        search: bool,
+    },
+    Turning {
+        left: usize,
+        side: f32,
+        search: bool,
+    },
+    /// The last leg of a search at the goal.
+    Searching {
+        left: usize,
+    },
 }
 
 /// The stall watcher and its recovery manoeuvre (see the module notes).
@@ -57,23 +90,33 @@ pub struct StallRecovery {
     last_linear: f32,
     /// The side of the last recovery's turn, alternated when the controller gives no side.
     last_side: f32,
+    /// The side searches at the goal go to, once one has started.
+    search_side: Option<f32>,
     recoveries: usize,
+    searches: usize,
 }
 
 impl StallRecovery {
     pub fn new(config: RecoveryConfig) -> Self {
         Self {
             config,
-            phase: Phase::Driving { stalled: 0 },
+            phase: Phase::Driving { stalled: 0, idle: 0 },
             last_linear: 0.0,
             last_side: -1.0,
+            search_side: None,
             recoveries: 0,
+            searches: 0,
         }
     }
 
-    /// Recoveries started so far.
+    /// Recoveries started so far (searches at the goal included).
     pub fn recoveries(&self) -> usize {
         self.recoveries
+    }
+
+    /// Recoveries that were searches at the goal.
+    pub fn searches(&self) -> usize {
+        self.searches
     }
 
     /// Whether a recovery manoeuvre is under way (the controller's command is being overridden).
@@ -82,66 +125,110 @@ impl StallRecovery {
     }
 
     /// The command to send this step: `moved` is the distance odometry saw over the previous step,
-    /// `proposed` the controller's command for this one.
-    pub fn command(&mut self, moved: f32, proposed: (f32, f32)) -> (f32, f32) {
+    /// `proposed` the controller's command for this one, and `at_goal` whether the controller's
+    /// costmap says the goal is reached (its cost to go within the success distance).
+    pub fn command(&mut self, moved: f32, proposed: (f32, f32), at_goal: bool) -> (f32, f32) {
         let c = &self.config;
         let commanded = self.last_linear;
         let stalled_step = commanded >= c.min_command && moved < c.stall_fraction * commanded;
         self.phase = match self.phase {
-            Phase::Driving { stalled } => {
+            Phase::Driving { stalled, idle } => {
                 let stalled = if stalled_step { stalled + 1 } else { 0 };
-                if stalled >= c.stall_steps {
+                let idle_step = at_goal && moved < c.stall_fraction * c.back_speed;
+                let idle = if idle_step { idle + 1 } else { 0 };
+                if stalled >= c.stall_steps || idle >= c.goal_idle_steps {
                     // Turn toward the side the controller was steering; with no side, alternate.
-                    let side = if proposed.1 > 1e-3 {
+                    // A search keeps the side it first took.
+                    let steered = if proposed.1 > 1e-3 {
                         1.0
                     } else if proposed.1 < -1e-3 {
                         -1.0
                     } else {
                         -self.last_side
                     };
+                    let side = match (at_goal, self.search_side) {
+                        (true, Some(side)) => side,
+                        (true, None) => *self.search_side.insert(steered),
+                        (false, _) => steered,
+                    };
                     self.last_side = side;
                     self.recoveries += 1;
+                    self.searches += usize::from(at_goal);
                     Phase::BackingUp {
                         left: c.back_steps,
                         side,
+                        search: at_goal,
                     }
                 } else {
-                    Phase::Driving { stalled }
+                    Phase::Driving { stalled, idle }
                 }
             }
             // Blocked behind as well: go straight to turning.
-            Phase::BackingUp { side, .. } if moved < c.stall_fraction * c.back_speed => Phase::Turning {
-                left: c.turn_steps,
-                side,
-            },
+            Phase::BackingUp { side, search, .. } if moved < c.stall_fraction * c.back_speed => {
+                Phase::Turning {
+                    left: self.turn_steps(search),
+                    side,
+                    search,
+                }
+            }
+            // The search's drive is blocked: end it, and search the other way next time.
+            Phase::Searching { left } if left < c.search_steps && stalled_step => {
+                self.search_side = self.search_side.map(|side| -side);
+                Phase::Driving { stalled: 0, idle: 0 }
+            }
             phase => phase,
         };
         let (command, next) = match self.phase {
             Phase::Driving { .. } => (proposed, self.phase),
-            Phase::BackingUp { left, side } => {
+            Phase::BackingUp { left, side, search } => {
                 let next = if left > 1 {
-                    Phase::BackingUp { left: left - 1, side }
+                    Phase::BackingUp {
+                        left: left - 1,
+                        side,
+                        search,
+                    }
                 } else {
                     Phase::Turning {
-                        left: c.turn_steps,
+                        left: self.turn_steps(search),
                         side,
+                        search,
                     }
                 };
                 ((-c.back_speed, 0.0), next)
             }
-            Phase::Turning { left, side } => {
-                let next = if left > 1 {
-                    Phase::Turning { left: left - 1, side }
-                } else {
-                    Phase::Driving { stalled: 0 }
+            Phase::Turning { left, side, search } => {
+                let next = match (left > 1, search) {
+                    (true, _) => Phase::Turning {
+                        left: left - 1,
+                        side,
+                        search,
+                    },
+                    (false, true) if c.search_steps > 0 => Phase::Searching { left: c.search_steps },
+                    (false, _) => Phase::Driving { stalled: 0, idle: 0 },
                 };
                 ((0.0, side * c.turn_speed), next)
+            }
+            Phase::Searching { left } => {
+                let next = if left > 1 {
+                    Phase::Searching { left: left - 1 }
+                } else {
+                    Phase::Driving { stalled: 0, idle: 0 }
+                };
+                ((c.back_speed, 0.0), next)
             }
         };
         self.phase = next;
         // Backing up is judged by its own test above, not as a stalled forward command.
         self.last_linear = command.0.max(0.0);
         command
+    }
+
+    fn turn_steps(&self, search: bool) -> usize {
+        if search {
+            self.config.search_turn_steps
+        } else {
+            self.config.turn_steps
+        }
     }
 }
 
@@ -153,11 +240,11 @@ mod tests {
     fn passes_commands_through_while_the_robot_moves() {
         let mut r = StallRecovery::new(RecoveryConfig::default());
         for _ in 0..50 {
-            assert_eq!(r.command(0.05, (0.05, 0.02)), (0.05, 0.02));
+            assert_eq!(r.command(0.05, (0.05, 0.02), false), (0.05, 0.02));
         }
         // Small commands never count as stalls (turning in place, arriving).
         for _ in 0..50 {
-            assert_eq!(r.command(0.0, (0.005, 0.1)), (0.005, 0.1));
+            assert_eq!(r.command(0.0, (0.005, 0.1), false), (0.005, 0.1));
         }
         assert_eq!(r.recoveries(), 0);
     }
@@ -167,24 +254,24 @@ mod tests {
         let config = RecoveryConfig::default();
         let mut r = StallRecovery::new(config.clone());
         // The first command has nothing to be judged against; then four stalled steps.
-        assert_eq!(r.command(0.0, (0.05, 0.0)), (0.05, 0.0));
+        assert_eq!(r.command(0.0, (0.05, 0.0), false), (0.05, 0.0));
         for _ in 1..config.stall_steps {
-            assert_eq!(r.command(0.001, (0.05, 0.0)), (0.05, 0.0));
+            assert_eq!(r.command(0.001, (0.05, 0.0), false), (0.05, 0.0));
         }
-        assert_eq!(r.command(0.001, (0.05, 0.03)), (-0.05, 0.0));
+        assert_eq!(r.command(0.001, (0.05, 0.03), false), (-0.05, 0.0));
         assert!(r.recovering());
         for _ in 1..config.back_steps {
-            assert_eq!(r.command(0.05, (0.05, -0.1)), (-0.05, 0.0));
+            assert_eq!(r.command(0.05, (0.05, -0.1), false), (-0.05, 0.0));
         }
         for _ in 0..config.turn_steps {
             assert_eq!(
-                r.command(0.0, (0.05, -0.1)),
+                r.command(0.0, (0.05, -0.1), false),
                 (0.0, 0.1),
                 "left, as steered at the stall"
             );
         }
         assert!(!r.recovering());
-        assert_eq!(r.command(0.0, (0.05, -0.1)), (0.05, -0.1));
+        assert_eq!(r.command(0.0, (0.05, -0.1), false), (0.05, -0.1));
         assert_eq!(r.recoveries(), 1);
     }
 
@@ -192,27 +279,121 @@ mod tests {
     fn blocked_behind_skips_to_the_turn_and_sides_alternate_without_a_hint() {
         let config = RecoveryConfig::default();
         let mut r = StallRecovery::new(config.clone());
-        r.command(0.0, (0.05, 0.0));
+        r.command(0.0, (0.05, 0.0), false);
         for _ in 1..config.stall_steps {
-            r.command(0.0, (0.05, 0.0));
+            r.command(0.0, (0.05, 0.0), false);
         }
-        let first = r.command(0.0, (0.05, 0.0));
+        let first = r.command(0.0, (0.05, 0.0), false);
         assert_eq!(first, (-0.05, 0.0));
         // Did not move backward: turn now.
-        let (v, w) = r.command(0.0, (0.05, 0.0));
+        let (v, w) = r.command(0.0, (0.05, 0.0), false);
         assert_eq!(v, 0.0);
         let first_side = w.signum();
         for _ in 1..config.turn_steps {
-            r.command(0.0, (0.05, 0.0));
+            r.command(0.0, (0.05, 0.0), false);
         }
         // Stall again: the other side.
-        r.command(0.0, (0.05, 0.0));
+        r.command(0.0, (0.05, 0.0), false);
         for _ in 1..config.stall_steps {
-            r.command(0.0, (0.05, 0.0));
+            r.command(0.0, (0.05, 0.0), false);
         }
-        assert_eq!(r.command(0.0, (0.05, 0.0)), (-0.05, 0.0));
-        let (_, w) = r.command(0.0, (0.05, 0.0));
+        assert_eq!(r.command(0.0, (0.05, 0.0), false), (-0.05, 0.0));
+        let (_, w) = r.command(0.0, (0.05, 0.0), false);
         assert_eq!(w.signum(), -first_side);
         assert_eq!(r.recoveries(), 2);
+    }
+
+    /// One step of driving, then stalls until a recovery starts; returns the recovery's first command.
+    fn stall(
+        r: &mut StallRecovery,
+        config: &RecoveryConfig,
+        proposed: (f32, f32),
+        at_goal: bool,
+    ) -> (f32, f32) {
+        r.command(0.05, proposed, at_goal);
+        for _ in 1..config.stall_steps {
+            r.command(0.001, proposed, at_goal);
+        }
+        r.command(0.001, proposed, at_goal)
+    }
+
+    #[test]
+    fn a_stall_at_the_goal_searches_along_it_on_one_side() {
+        let config = RecoveryConfig::default();
+        let mut r = StallRecovery::new(config.clone());
+        assert_eq!(stall(&mut r, &config, (0.05, -0.02), true), (-0.05, 0.0));
+        for _ in 1..config.back_steps {
+            assert_eq!(r.command(0.05, (0.05, 0.0), true), (-0.05, 0.0));
+        }
+        // A longer turn than an ordinary recovery's, to the side steered at the stall (right).
+        for _ in 0..config.search_turn_steps {
+            assert_eq!(r.command(0.0, (0.05, 0.0), true), (0.0, -0.1));
+        }
+        // Then a drive forward, whatever the controller says.
+        for _ in 0..config.search_steps {
+            assert_eq!(r.command(0.05, (0.0, 0.1), true), (0.05, 0.0));
+        }
+        assert!(!r.recovering());
+        assert_eq!(r.command(0.05, (0.05, 0.1), true), (0.05, 0.1));
+        // The next stall at the goal searches the same way although the controller now steers left.
+        assert_eq!(stall(&mut r, &config, (0.05, 0.1), true), (-0.05, 0.0));
+        for _ in 1..config.back_steps {
+            r.command(0.05, (0.05, 0.1), true);
+        }
+        assert_eq!(r.command(0.0, (0.05, 0.1), true), (0.0, -0.1));
+        assert_eq!((r.recoveries(), r.searches()), (2, 2));
+    }
+
+    #[test]
+    fn a_blocked_search_turns_the_next_one_around_and_other_stalls_are_unchanged() {
+        let config = RecoveryConfig::default();
+        let mut r = StallRecovery::new(config.clone());
+        stall(&mut r, &config, (0.05, 0.02), true);
+        for _ in 1..config.back_steps {
+            r.command(0.05, (0.05, 0.0), true);
+        }
+        for _ in 0..config.search_turn_steps {
+            assert_eq!(r.command(0.0, (0.05, 0.0), true), (0.0, 0.1), "left, as steered");
+        }
+        // The drive starts, then is blocked: control goes back at once.
+        assert_eq!(r.command(0.0, (0.05, 0.0), true), (0.05, 0.0));
+        assert_eq!(r.command(0.0, (0.04, 0.03), true), (0.04, 0.03));
+        assert!(!r.recovering());
+        // An ordinary stall (not at the goal) is the short recovery toward the controller's side.
+        stall(&mut r, &config, (0.05, 0.02), false);
+        for _ in 1..config.back_steps {
+            r.command(0.05, (0.05, 0.0), false);
+        }
+        for _ in 0..config.turn_steps {
+            assert_eq!(r.command(0.0, (0.05, 0.0), false), (0.0, 0.1));
+        }
+        assert_eq!(r.command(0.0, (0.05, 0.0), false), (0.05, 0.0));
+        // The next search goes right: the left one was blocked.
+        stall(&mut r, &config, (0.05, 0.02), true);
+        for _ in 1..config.back_steps {
+            r.command(0.05, (0.05, 0.0), true);
+        }
+        assert_eq!(r.command(0.0, (0.05, 0.0), true), (0.0, -0.1));
+        assert_eq!((r.recoveries(), r.searches()), (3, 2));
+    }
+
+    #[test]
+    fn dithering_in_place_at_the_goal_starts_a_search_and_elsewhere_does_not() {
+        let config = RecoveryConfig::default();
+        // Tiny forward commands, turning left and right in turn; the robot hardly moves.
+        let dithering = |k: usize| (0.005, if k.is_multiple_of(2) { 0.1 } else { -0.1 });
+        let dither = |r: &mut StallRecovery, k: usize, at_goal: bool| r.command(0.001, dithering(k), at_goal);
+        let mut away = StallRecovery::new(config.clone());
+        for k in 0..100 {
+            assert_eq!(dither(&mut away, k, false), dithering(k));
+        }
+        assert_eq!(away.recoveries(), 0);
+        let mut r = StallRecovery::new(config.clone());
+        for k in 0..config.goal_idle_steps - 1 {
+            assert!(!r.recovering(), "step {k}");
+            dither(&mut r, k, true);
+        }
+        assert_eq!(dither(&mut r, 0, true), (-0.05, 0.0));
+        assert_eq!(r.searches(), 1);
     }
 }

@@ -32,6 +32,28 @@ impl WayPixelCostmap {
             f32::INFINITY
         }
     }
+
+    /// Estimated metres to the goal from the camera: the least (floor distance to a pixel's point +
+    /// that pixel's cost to goal) over the view — Eq. 5 evaluated at the camera, with the distance
+    /// measured on the floor plane (camera x and z; y is the vertical), as the robot travels and as
+    /// the evaluation's success distance is measured. `None` when no pixel has a point and a finite
+    /// cost.
+    pub fn cost_to_go(&self, pointmap: &Pointmap) -> Option<f32> {
+        let mut best = f32::INFINITY;
+        for (i, &c) in self.costs.iter().enumerate() {
+            if !c.is_finite() {
+                continue;
+            }
+            let p = Pixel {
+                x: i as u32 % self.size.width,
+                y: i as u32 / self.size.width,
+            };
+            if let Some(point) = pointmap.get(p) {
+                best = best.min(point[0].hypot(point[2]) + c);
+            }
+        }
+        best.is_finite().then_some(best)
+    }
 }
 
 const TILE: u32 = 8;
@@ -1325,6 +1347,26 @@ mod tests {
     use crate::graph::BuildOptions;
     use crate::synthetic::{SceneSpec, synthetic_query, synthetic_teach_run};
     use proptest::prelude::*;
+
+    #[test]
+    fn cost_to_go_is_the_least_floor_distance_plus_cost() {
+        let size = ImageSize::new(3, 1);
+        let pointmap = Pointmap::new(
+            size,
+            vec![[0.0, 0.4, 1.0], [0.3, 0.4, 0.4], [f32::NAN, f32::NAN, f32::NAN]],
+        )
+        .unwrap();
+        let costmap = |costs: Vec<f32>| WayPixelCostmap { size, costs };
+        // 1 m ahead at cost 0, or 0.5 m (floor distance of (0.3, 0.4)) at cost 0.3.
+        let got = costmap(vec![0.0, 0.3, 0.0]).cost_to_go(&pointmap).unwrap();
+        assert!((got - 0.8).abs() < 1e-6, "{got}");
+        // An unreachable pixel and a pixel with no point do not count.
+        let got = costmap(vec![0.0, f32::INFINITY, 0.0])
+            .cost_to_go(&pointmap)
+            .unwrap();
+        assert!((got - 1.0).abs() < 1e-6, "{got}");
+        assert_eq!(costmap(vec![f32::INFINITY; 3]).cost_to_go(&pointmap), None);
+    }
 
     /// Random pointmaps with smooth surfaces, depth jumps and invalid pixels; random sources.
     fn pointmap_and_sources() -> impl Strategy<Value = (Pointmap, Vec<Point3>, Vec<f32>)> {

@@ -11,7 +11,7 @@ use mnav_control::{
     StallRecovery, WaypointFollower, load_network, wayobject_goalness, waypixel_goalness, weights_context,
 };
 use mnav_core::WayPixelCostmap;
-use mnav_sim::episode::{Controller, Observation};
+use mnav_sim::episode::{Controller, Observation, SUCCESS_DISTANCE};
 use mnav_sim::geodesic::{DistanceField, GeodesicMap};
 use mnav_sim::navigation::{NavigationMap, object_costs, waypoint_labels};
 use mnav_sim::render::{Frame, Renderer};
@@ -122,6 +122,8 @@ pub struct LearntController<'a> {
     frame: Frame,
     /// The last rollout predicted (for display and tests).
     pub last_waypoints: Vec<[f32; 4]>,
+    /// The last view's [`WayPixelCostmap::cost_to_go`].
+    estimate: Option<f32>,
     record: Option<DriveRecord>,
 }
 
@@ -144,6 +146,7 @@ impl<'a> LearntController<'a> {
             renderer: Renderer::new(),
             frame: Frame::default(),
             last_waypoints: Vec::new(),
+            estimate: None,
             record: None,
         })
     }
@@ -176,7 +179,10 @@ impl<'a> LearntController<'a> {
             &mut self.frame,
             &observation.pose,
             observation.step as u64 + 1_000_000,
-        )?;
+        );
+        // A view without a costmap leaves no estimate.
+        self.estimate = view.as_ref().ok().and_then(|v| v.costmap.cost_to_go(&v.pointmap));
+        let view = view?;
         match &self.record {
             Some(record) => {
                 let sample = view_sample(&self.frame, &view.costmap);
@@ -192,6 +198,10 @@ impl<'a> LearntController<'a> {
 impl Controller for LearntController<'_> {
     fn name(&self) -> &str {
         &self.name
+    }
+
+    fn cost_to_go(&self) -> Option<f32> {
+        self.estimate
     }
 
     fn act(&mut self, observation: &Observation) -> (f32, f32) {
@@ -214,7 +224,9 @@ impl Controller for LearntController<'_> {
 
 /// Any controller with [`StallRecovery`] on top: odometry (the pose change since the last step)
 /// tells when the robot is pushing against something, and the recovery backs it out. The inner
-/// controller still sees every step, so its own state stays current.
+/// controller still sees every step, so its own state stays current. Where the inner controller's
+/// [`Controller::cost_to_go`] is within the success distance (where the server's navigation loop
+/// would stop) but the episode goes on, a stall or dithering starts a search along the goal.
 pub struct Recovering<'a> {
     inner: Box<dyn Controller + 'a>,
     recovery: StallRecovery,
@@ -236,14 +248,24 @@ impl Controller for Recovering<'_> {
         self.inner.name()
     }
 
+    fn cost_to_go(&self) -> Option<f32> {
+        self.inner.cost_to_go()
+    }
+
     fn act(&mut self, observation: &Observation) -> (f32, f32) {
         let pose = observation.pose;
         let moved = self.last_pose.map_or(0.0, |p| (pose.x - p.x).hypot(pose.z - p.z));
         self.last_pose = Some(pose);
         let proposed = self.inner.act(observation);
-        let command = self.recovery.command(moved, proposed);
+        let at_goal = self.inner.cost_to_go().is_some_and(|c| c <= SUCCESS_DISTANCE);
+        let command = self.recovery.command(moved, proposed, at_goal);
         if command != proposed {
-            tracing::debug!("step {}: stalled; recovering", observation.step);
+            tracing::debug!(
+                "step {}: stalled; recovering (cost to go {:?}, {} searches at the goal)",
+                observation.step,
+                self.inner.cost_to_go(),
+                self.recovery.searches()
+            );
         }
         command
     }
@@ -331,6 +353,7 @@ pub struct AnalyticController<'a> {
     renderer: Renderer,
     frame: Frame,
     steering: BearingSteering,
+    estimate: Option<f32>,
 }
 
 impl<'a> AnalyticController<'a> {
@@ -341,6 +364,7 @@ impl<'a> AnalyticController<'a> {
             renderer: Renderer::new(),
             frame: Frame::default(),
             steering: BearingSteering::default(),
+            estimate: None,
         }
     }
 }
@@ -372,6 +396,10 @@ impl Controller for AnalyticController<'_> {
         "analytic"
     }
 
+    fn cost_to_go(&self) -> Option<f32> {
+        self.estimate
+    }
+
     fn act(&mut self, observation: &Observation) -> (f32, f32) {
         let view = self.nav.observe(
             self.scene,
@@ -381,10 +409,9 @@ impl Controller for AnalyticController<'_> {
             observation.step as u64 + 2_000_000,
         );
         let hfov = self.nav.config().camera.hfov_degrees.to_radians();
-        match view
-            .ok()
-            .and_then(|v| lowest_cost_bearing(&waypixel_goalness(&v.costmap), hfov))
-        {
+        let view = view.ok();
+        self.estimate = view.as_ref().and_then(|v| v.costmap.cost_to_go(&v.pointmap));
+        match view.and_then(|v| lowest_cost_bearing(&waypixel_goalness(&v.costmap), hfov)) {
             Some(bearing) => self.steering.command(bearing, true),
             None => (0.0, SEARCH_TURN),
         }
@@ -558,14 +585,19 @@ mod tests {
         use mnav_sim::house::{HouseSize, procedural_house};
         use mnav_sim::teach::TeachConfig;
 
-        /// Full speed ahead, whatever it sees.
-        struct Forward;
+        /// Full speed ahead, whatever it sees; `arrived` says it believes it is at the goal.
+        struct Forward {
+            arrived: bool,
+        }
         impl Controller for Forward {
             fn name(&self) -> &str {
                 "forward"
             }
             fn act(&mut self, _: &Observation) -> (f32, f32) {
                 (0.05, 0.0)
+            }
+            fn cost_to_go(&self) -> Option<f32> {
+                Some(if self.arrived { 0.2 } else { 3.0 })
             }
         }
 
@@ -590,17 +622,30 @@ mod tests {
             (moves, backed_up)
         };
         // Alone, the controller ends pressed into something for good.
-        let (moves, backed_up) = drive(&mut Forward);
+        let (moves, backed_up) = drive(&mut Forward { arrived: false });
         assert!(!backed_up);
         assert!(
             moves[500..].iter().all(|&m| m < 1e-3),
             "the straight drive should end stuck"
         );
         // With the recovery it backs out, and keeps moving.
-        let mut recovering = Recovering::new(Box::new(Forward), RecoveryConfig::default());
+        let mut recovering = Recovering::new(Box::new(Forward { arrived: false }), RecoveryConfig::default());
         let (moves, backed_up) = drive(&mut recovering);
         assert!(backed_up);
         assert!(recovering.recovery.recoveries() >= 1);
+        assert_eq!(recovering.recovery.searches(), 0, "not at the goal: no search");
+        let late: f32 = moves[500..].iter().sum();
+        assert!(late > 0.5, "moved {late} m in the last 100 steps");
+        // Believing it has arrived (the oracle has not stopped it), each stall is a search instead.
+        let mut searching = Recovering::new(Box::new(Forward { arrived: true }), RecoveryConfig::default());
+        let (moves, _) = drive(&mut searching);
+        assert!(searching.recovery.searches() >= 1);
+        assert_eq!(searching.recovery.searches(), searching.recovery.recoveries());
+        assert_eq!(
+            searching.cost_to_go(),
+            Some(0.2),
+            "the wrapper passes the estimate on"
+        );
         let late: f32 = moves[500..].iter().sum();
         assert!(late > 0.5, "moved {late} m in the last 100 steps");
     }

@@ -265,6 +265,11 @@ pub struct Observation<'a> {
 pub trait Controller {
     fn name(&self) -> &str;
     fn act(&mut self, observation: &Observation) -> (f32, f32);
+    /// The controller's own estimate of the metres left to the goal, from what it saw at its last
+    /// [`Self::act`] (`None` when it keeps none). The episode's oracle stop decides success, not this.
+    fn cost_to_go(&self) -> Option<f32> {
+        None
+    }
 }
 
 /// Follows the geodesic shortest path to the goal: checks the metrics (SPL close to 1) and later

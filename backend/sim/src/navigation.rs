@@ -65,6 +65,8 @@ pub struct NavigationMap {
 #[derive(Debug, Clone)]
 pub struct CostedView {
     pub costmap: WayPixelCostmap,
+    /// The view's own pointmap (with the noise preset's errors), which the costs were bridged over.
+    pub pointmap: mnav_core::Pointmap,
     /// The map frame the costs came through (least median), and the candidates tried.
     pub reference_frame: u32,
     pub candidates: Vec<u32>,
@@ -182,6 +184,7 @@ impl NavigationMap {
             .query_costmap_with(&query, &pointmaps, &self.costs, backend)?;
         Ok(CostedView {
             costmap: result.costmap,
+            pointmap: query.pointmap,
             reference_frame: result.reference_frame,
             candidates,
         })

@@ -277,27 +277,6 @@ fn goal_world(nav: &NavigationMap, goal: &Goal) -> Option<[f32; 2]> {
     (n > 0.0).then(|| [sx / n, sz / n])
 }
 
-/// Estimated metres to the goal from the robot: the least (floor distance to a pixel's point + that
-/// pixel's cost to goal) over the view — Eq. 5 evaluated at the camera, with the distance measured
-/// on the floor plane (camera x and z; y is the vertical), as the robot travels and as the
-/// evaluation's success distance is measured.
-pub fn cost_to_go(costmap: &WayPixelCostmap, pointmap: &Pointmap) -> Option<f64> {
-    let mut best = f32::INFINITY;
-    for (i, &c) in costmap.costs.iter().enumerate() {
-        if !c.is_finite() {
-            continue;
-        }
-        let p = mnav_core::Pixel {
-            x: i as u32 % costmap.size.width,
-            y: i as u32 / costmap.size.width,
-        };
-        if let Some(point) = pointmap.get(p) {
-            best = best.min(point[0].hypot(point[2]) + c);
-        }
-    }
-    best.is_finite().then_some(f64::from(best))
-}
-
 /// How the loop knows where the robot is on the map.
 enum Localiser {
     /// The simulator's oracle (the published evaluation's): the view rendered at the true pose,
@@ -504,7 +483,8 @@ impl Pipeline {
                 (step.command.linear / rate) as f32,
                 (step.command.angular / rate) as f32,
             );
-            let (linear, angular) = self.recovery.command(moved as f32, proposed);
+            // Never at the goal here: the loop stops there itself (`reached`), so it never searches.
+            let (linear, angular) = self.recovery.command(moved as f32, proposed, false);
             // Replaced only when the recovery overrides it (no f32 round trip otherwise).
             if (linear, angular) != proposed {
                 step.command = Velocity {
@@ -582,7 +562,7 @@ impl Pipeline {
                 return step;
             }
         };
-        step.estimate = cost_to_go(&costmap, &pointmap);
+        step.estimate = costmap.cost_to_go(&pointmap).map(f64::from);
         step.reference = Some(reference);
         if step.estimate.is_some_and(|c| c <= goal_tolerance) {
             step.command = Velocity::default();
@@ -772,25 +752,6 @@ impl Worker {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use mnav_core::ImageSize;
-
-    #[test]
-    fn cost_to_go_is_the_least_floor_distance_plus_cost() {
-        let size = ImageSize::new(3, 1);
-        let pointmap = Pointmap::new(
-            size,
-            vec![[0.0, 0.4, 1.0], [0.3, 0.4, 0.4], [f32::NAN, f32::NAN, f32::NAN]],
-        )
-        .unwrap();
-        let costmap = |costs: Vec<f32>| WayPixelCostmap { size, costs };
-        // 1 m ahead at cost 0, or 0.5 m (floor distance of (0.3, 0.4)) at cost 0.3.
-        let got = cost_to_go(&costmap(vec![0.0, 0.3, 0.0]), &pointmap).unwrap();
-        assert!((got - 0.8).abs() < 1e-6, "{got}");
-        // An unreachable pixel and a pixel with no point do not count.
-        let got = cost_to_go(&costmap(vec![0.0, f32::INFINITY, 0.0]), &pointmap).unwrap();
-        assert!((got - 1.0).abs() < 1e-6, "{got}");
-        assert_eq!(cost_to_go(&costmap(vec![f32::INFINITY; 3]), &pointmap), None);
-    }
 
     #[test]
     fn a_robot_that_does_not_move_when_told_to_is_backed_out() {

@@ -6,11 +6,12 @@
 //! control back. The same wrapper serves every method of the evaluation, learnt or not.
 //!
 //! A stall (or dithering in place) where the controller's own costmap says the goal is reached
-//! ([`StallRecovery::command`]'s `at_goal`) is different: the robot found the goal object, against a face the evaluation's goal
-//! point is not beside (it is one free spot next to the object), and backing up and turning a
-//! little only brings it back to the same spot. There the recovery searches along the object
-//! instead: it backs up, turns about 70° to one side and drives half a metre before handing back,
-//! so each contact is further along; the side is kept for the episode unless that drive is blocked.
+//! ([`StallRecovery::command`]'s `at_goal`) is different: the robot found the goal object, against
+//! a face the evaluation's goal point is not beside (it is one free spot next to the object), and
+//! backing up and turning a little only brings it back to the same spot. There the recovery
+//! searches along the object instead: it backs up, turns about 70° to one side and drives half a
+//! metre before handing back, so each contact is further along; the side is kept for the episode
+//! unless that drive is blocked.
 //!
 //! Units: metres and radians per control step, ROS sign conventions (positive angular = left).
 

@@ -132,11 +132,12 @@ impl StallRecovery {
         let c = &self.config;
         let commanded = self.last_linear;
         let stalled_step = commanded >= c.min_command && moved < c.stall_fraction * commanded;
+        // Under a quarter of a backing-up step: blocked behind, or (at the goal) dithering in place.
+        let barely_moved = moved < c.stall_fraction * c.back_speed;
         self.phase = match self.phase {
             Phase::Driving { stalled, idle } => {
                 let stalled = if stalled_step { stalled + 1 } else { 0 };
-                let idle_step = at_goal && moved < c.stall_fraction * c.back_speed;
-                let idle = if idle_step { idle + 1 } else { 0 };
+                let idle = if at_goal && barely_moved { idle + 1 } else { 0 };
                 if stalled >= c.stall_steps || idle >= c.goal_idle_steps {
                     // Turn toward the side the controller was steering; with no side, alternate.
                     // A search keeps the side it first took.
@@ -165,13 +166,11 @@ impl StallRecovery {
                 }
             }
             // Blocked behind as well: go straight to turning.
-            Phase::BackingUp { side, search, .. } if moved < c.stall_fraction * c.back_speed => {
-                Phase::Turning {
-                    left: self.turn_steps(search),
-                    side,
-                    search,
-                }
-            }
+            Phase::BackingUp { side, search, .. } if barely_moved => Phase::Turning {
+                left: self.turn_steps(search),
+                side,
+                search,
+            },
             // The search's drive is blocked: end it, and search the other way next time.
             Phase::Searching { left } if left < c.search_steps && stalled_step => {
                 self.search_side = self.search_side.map(|side| -side);
@@ -304,28 +303,34 @@ mod tests {
         assert_eq!(r.recoveries(), 2);
     }
 
-    /// One step of driving, then stalls until a recovery starts; returns the recovery's first command.
-    fn stall(
+    /// One step of driving, then stalls until a recovery starts, and checks that the recovery backs
+    /// up for its full length.
+    fn stall_and_back_up(
         r: &mut StallRecovery,
         config: &RecoveryConfig,
         proposed: (f32, f32),
         at_goal: bool,
-    ) -> (f32, f32) {
+    ) {
         r.command(0.05, proposed, at_goal);
         for _ in 1..config.stall_steps {
             r.command(0.001, proposed, at_goal);
         }
-        r.command(0.001, proposed, at_goal)
+        let back_up = (-config.back_speed, 0.0);
+        assert_eq!(
+            r.command(0.001, proposed, at_goal),
+            back_up,
+            "the recovery starts"
+        );
+        for _ in 1..config.back_steps {
+            assert_eq!(r.command(0.05, proposed, at_goal), back_up);
+        }
     }
 
     #[test]
     fn a_stall_at_the_goal_searches_along_it_on_one_side() {
         let config = RecoveryConfig::default();
         let mut r = StallRecovery::new(config.clone());
-        assert_eq!(stall(&mut r, &config, (0.05, -0.02), true), (-0.05, 0.0));
-        for _ in 1..config.back_steps {
-            assert_eq!(r.command(0.05, (0.05, 0.0), true), (-0.05, 0.0));
-        }
+        stall_and_back_up(&mut r, &config, (0.05, -0.02), true);
         // A longer turn than an ordinary recovery's, to the side steered at the stall (right).
         for _ in 0..config.search_turn_steps {
             assert_eq!(r.command(0.0, (0.05, 0.0), true), (0.0, -0.1));
@@ -337,10 +342,7 @@ mod tests {
         assert!(!r.recovering());
         assert_eq!(r.command(0.05, (0.05, 0.1), true), (0.05, 0.1));
         // The next stall at the goal searches the same way although the controller now steers left.
-        assert_eq!(stall(&mut r, &config, (0.05, 0.1), true), (-0.05, 0.0));
-        for _ in 1..config.back_steps {
-            r.command(0.05, (0.05, 0.1), true);
-        }
+        stall_and_back_up(&mut r, &config, (0.05, 0.1), true);
         assert_eq!(r.command(0.0, (0.05, 0.1), true), (0.0, -0.1));
         assert_eq!((r.recoveries(), r.searches()), (2, 2));
     }
@@ -349,10 +351,7 @@ mod tests {
     fn a_blocked_search_turns_the_next_one_around_and_other_stalls_are_unchanged() {
         let config = RecoveryConfig::default();
         let mut r = StallRecovery::new(config.clone());
-        stall(&mut r, &config, (0.05, 0.02), true);
-        for _ in 1..config.back_steps {
-            r.command(0.05, (0.05, 0.0), true);
-        }
+        stall_and_back_up(&mut r, &config, (0.05, 0.02), true);
         for _ in 0..config.search_turn_steps {
             assert_eq!(r.command(0.0, (0.05, 0.0), true), (0.0, 0.1), "left, as steered");
         }
@@ -361,19 +360,13 @@ mod tests {
         assert_eq!(r.command(0.0, (0.04, 0.03), true), (0.04, 0.03));
         assert!(!r.recovering());
         // An ordinary stall (not at the goal) is the short recovery toward the controller's side.
-        stall(&mut r, &config, (0.05, 0.02), false);
-        for _ in 1..config.back_steps {
-            r.command(0.05, (0.05, 0.0), false);
-        }
+        stall_and_back_up(&mut r, &config, (0.05, 0.02), false);
         for _ in 0..config.turn_steps {
             assert_eq!(r.command(0.0, (0.05, 0.0), false), (0.0, 0.1));
         }
         assert_eq!(r.command(0.0, (0.05, 0.0), false), (0.05, 0.0));
         // The next search goes right: the left one was blocked.
-        stall(&mut r, &config, (0.05, 0.02), true);
-        for _ in 1..config.back_steps {
-            r.command(0.05, (0.05, 0.0), true);
-        }
+        stall_and_back_up(&mut r, &config, (0.05, 0.02), true);
         assert_eq!(r.command(0.0, (0.05, 0.0), true), (0.0, -0.1));
         assert_eq!((r.recoveries(), r.searches()), (3, 2));
     }

@@ -9,9 +9,11 @@
 //! ([`StallRecovery::command`]'s `at_goal`) is different: the robot found the goal object, against
 //! a face the evaluation's goal point is not beside (it is one free spot next to the object), and
 //! backing up and turning a little only brings it back to the same spot. There the recovery
-//! searches along the object instead: it backs up, turns about 70° to one side and drives half a
-//! metre before handing back, so each contact is further along; the side is kept for the episode
-//! unless that drive is blocked.
+//! searches round the object instead: it backs up, turns about 70° to one side and then follows the
+//! object's outline for up to 2 m (curving back toward it while free, turning away while sliding
+//! along it, a short turn away where blocked head-on) before handing back. The side is kept for the
+//! episode until a whole search goes by without the episode ending; the next one goes round the
+//! other way.
 //!
 //! Units: metres and radians per control step, ROS sign conventions (positive angular = left).
 
@@ -33,10 +35,14 @@ pub struct RecoveryConfig {
     /// Steps turning in place afterwards, at `turn_speed` radians per step.
     pub turn_steps: usize,
     pub turn_speed: f32,
-    /// At the goal (see the module notes): steps turning (at `turn_speed`) and then driving forward
-    /// (at `back_speed`) after backing up.
+    /// At the goal (see the module notes): steps turning (at `turn_speed`) after backing up, and
+    /// then steps following the object's outline (at `back_speed`).
     pub search_turn_steps: usize,
     pub search_steps: usize,
+    /// While a search drives, it curves back toward the object at this many radians per step.
+    pub search_curve: f32,
+    /// Steps turning away (at `turn_speed`) when a search's drive is blocked, before driving on.
+    pub search_bump_steps: usize,
     /// At the goal a search also starts after this many consecutive steps in which the robot moved
     /// less than `stall_fraction · back_speed`, whatever it was told: a controller that believes it
     /// has arrived dithers in place with commands too small to count as stalls.
@@ -54,7 +60,9 @@ impl Default for RecoveryConfig {
             turn_steps: 6,
             turn_speed: 0.1,
             search_turn_steps: 12,
-            search_steps: 10,
+            search_steps: 40,
+            search_curve: 0.1,
+            search_bump_steps: 3,
             goal_idle_steps: 8,
         }
     }
@@ -76,9 +84,12 @@ enum Phase {
         side: f32,
         search: bool,
     },
-    /// The last leg of a search at the goal.
+    /// The last leg of a search at the goal: following the object's outline (it is on the side
+    /// opposite `side`) for `left` more steps, the next `away` of them turning away from it.
     Searching {
         left: usize,
+        side: f32,
+        away: usize,
     },
 }
 
@@ -172,10 +183,11 @@ impl StallRecovery {
                 search,
             },
             // The search's drive is blocked: end it, and search the other way next time.
-            Phase::Searching { left } if left < c.search_steps && stalled_step => {
-                self.search_side = self.search_side.map(|side| -side);
-                Phase::Driving { stalled: 0, idle: 0 }
-            }
+            Phase::Searching { left, side, away: 0 } if stalled_step => Phase::Searching {
+                left,
+                side,
+                away: c.search_bump_steps,
+            },
             phase => phase,
         };
         let (command, next) = match self.phase {
@@ -203,18 +215,39 @@ impl StallRecovery {
                         side,
                         search,
                     },
-                    (false, true) if c.search_steps > 0 => Phase::Searching { left: c.search_steps },
+                    (false, true) if c.search_steps > 0 => Phase::Searching {
+                        left: c.search_steps,
+                        side,
+                        away: 0,
+                    },
                     (false, _) => Phase::Driving { stalled: 0, idle: 0 },
                 };
                 ((0.0, side * c.turn_speed), next)
             }
-            Phase::Searching { left } => {
+            Phase::Searching { left, side, away } => {
                 let next = if left > 1 {
-                    Phase::Searching { left: left - 1 }
+                    Phase::Searching {
+                        left: left - 1,
+                        side,
+                        away: away.saturating_sub(1),
+                    }
                 } else {
+                    // The whole search went by without the episode ending: the goal point is
+                    // not that way round.
+                    self.search_side = self.search_side.map(|s| -s);
                     Phase::Driving { stalled: 0, idle: 0 }
                 };
-                ((c.back_speed, 0.0), next)
+                // Sliding along something (moved, but clearly less than commanded): turn away a
+                // little so the drive runs along it; free: curve back toward the object.
+                let sliding = commanded >= c.min_command && moved < 0.9 * commanded;
+                let command = if away > 0 {
+                    (0.0, side * c.turn_speed)
+                } else if sliding {
+                    (c.back_speed, side * c.search_curve)
+                } else {
+                    (c.back_speed, -side * c.search_curve)
+                };
+                (command, next)
             }
         };
         self.phase = next;
@@ -327,48 +360,51 @@ mod tests {
     }
 
     #[test]
-    fn a_stall_at_the_goal_searches_along_it_on_one_side() {
+    fn a_stall_at_the_goal_searches_round_it_on_one_side() {
         let config = RecoveryConfig::default();
         let mut r = StallRecovery::new(config.clone());
         stall_and_back_up(&mut r, &config, (0.05, -0.02), true);
-        // A longer turn than an ordinary recovery's, to the side steered at the stall (right).
+        // A longer turn than an ordinary recovery's, to the side steered at the stall (right), so
+        // the object is on the left.
         for _ in 0..config.search_turn_steps {
             assert_eq!(r.command(0.0, (0.05, 0.0), true), (0.0, -0.1));
         }
-        // Then a drive forward, whatever the controller says.
-        for _ in 0..config.search_steps {
-            assert_eq!(r.command(0.05, (0.0, 0.1), true), (0.05, 0.0));
+        let mut budget = config.search_steps;
+        // Then a drive curving back toward the object (left), whatever the controller says ...
+        assert_eq!(r.command(0.0, (0.0, -0.1), true), (0.05, 0.1));
+        assert_eq!(r.command(0.05, (0.0, -0.1), true), (0.05, 0.1));
+        // ... away from it (right) while sliding along it ...
+        assert_eq!(r.command(0.03, (0.0, -0.1), true), (0.05, -0.1));
+        // ... and, blocked head-on, a short turn away before driving on.
+        for _ in 0..config.search_bump_steps {
+            assert_eq!(r.command(0.001, (0.0, -0.1), true), (0.0, -0.1));
         }
+        assert_eq!(r.command(0.0, (0.0, -0.1), true), (0.05, 0.1));
+        budget -= 4 + config.search_bump_steps;
+        for _ in 0..budget {
+            assert!(r.recovering());
+            r.command(0.05, (0.0, -0.1), true);
+        }
+        // The whole search went by: control goes back, and the next search goes round the other
+        // way (left), whatever the controller steers.
         assert!(!r.recovering());
         assert_eq!(r.command(0.05, (0.05, 0.1), true), (0.05, 0.1));
-        // The next stall at the goal searches the same way although the controller now steers left.
-        stall_and_back_up(&mut r, &config, (0.05, 0.1), true);
-        assert_eq!(r.command(0.0, (0.05, 0.1), true), (0.0, -0.1));
+        stall_and_back_up(&mut r, &config, (0.05, -0.1), true);
+        assert_eq!(r.command(0.0, (0.05, -0.1), true), (0.0, 0.1));
         assert_eq!((r.recoveries(), r.searches()), (2, 2));
     }
 
     #[test]
-    fn a_blocked_search_turns_the_next_one_around_and_other_stalls_are_unchanged() {
+    fn a_stall_away_from_the_goal_is_the_short_recovery() {
         let config = RecoveryConfig::default();
         let mut r = StallRecovery::new(config.clone());
-        stall_and_back_up(&mut r, &config, (0.05, 0.02), true);
-        for _ in 0..config.search_turn_steps {
-            assert_eq!(r.command(0.0, (0.05, 0.0), true), (0.0, 0.1), "left, as steered");
-        }
-        // The drive starts, then is blocked: control goes back at once.
-        assert_eq!(r.command(0.0, (0.05, 0.0), true), (0.05, 0.0));
-        assert_eq!(r.command(0.0, (0.04, 0.03), true), (0.04, 0.03));
-        assert!(!r.recovering());
-        // An ordinary stall (not at the goal) is the short recovery toward the controller's side.
         stall_and_back_up(&mut r, &config, (0.05, 0.02), false);
         for _ in 0..config.turn_steps {
             assert_eq!(r.command(0.0, (0.05, 0.0), false), (0.0, 0.1));
         }
+        assert!(!r.recovering());
         assert_eq!(r.command(0.0, (0.05, 0.0), false), (0.05, 0.0));
-        // The next search goes right: the left one was blocked.
-        stall_and_back_up(&mut r, &config, (0.05, 0.02), true);
-        assert_eq!(r.command(0.0, (0.05, 0.0), true), (0.0, -0.1));
-        assert_eq!((r.recoveries(), r.searches()), (3, 2));
+        assert_eq!((r.recoveries(), r.searches()), (1, 0));
     }
 
     #[test]

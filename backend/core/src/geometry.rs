@@ -156,6 +156,28 @@ pub struct TeachRun {
 }
 
 impl TeachRun {
+    /// Drops the matches of each pair that fail [`crate::verify::verify_matches`] between the two
+    /// frames' pointmaps; returns how many were dropped. Pairs naming a frame without a pointmap are
+    /// left as they are (building the map reports them).
+    pub fn verify_matches(&mut self, options: &crate::verify::VerifyOptions) -> usize {
+        let mut dropped = 0;
+        for pair in &mut self.pairs {
+            let (Some(a), Some(b)) = (
+                self.pointmaps.get(pair.frame_a as usize),
+                self.pointmaps.get(pair.frame_b as usize),
+            ) else {
+                continue;
+            };
+            let keep = crate::verify::verify_matches(a, b, &pair.matches, options);
+            dropped += keep.iter().filter(|&&k| !k).count();
+            let mut kept = keep.iter();
+            pair.matches.retain(|_| kept.next().copied().unwrap_or(true));
+        }
+        dropped
+    }
+}
+
+impl TeachRun {
     pub fn frame_count(&self) -> usize {
         self.pointmaps.len()
     }

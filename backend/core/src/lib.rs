@@ -37,6 +37,7 @@ pub mod plan;
 pub mod query;
 pub mod synthetic;
 pub mod union_find;
+pub mod verify;
 
 pub use costmap::{
     CostSources, CpuMinPlus, MinPlusBackend, QueryCostmap, REFERENCE_MATCH_SHARE, WayPixelCostmap,
@@ -49,3 +50,4 @@ pub use graph::{BuildOptions, BuildStats, BuildTimings, CsrGraph, IntraStrategy,
 pub use matcher::{ImageGeometry, Matcher, PairCorrespondences};
 pub use plan::{GoalSources, NodeCosts};
 pub use query::{Query, ReferenceMatches};
+pub use verify::{VerifyOptions, verify_matches};

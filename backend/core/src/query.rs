@@ -15,3 +15,21 @@ pub struct Query {
     pub pointmap: Pointmap,
     pub references: Vec<ReferenceMatches>,
 }
+
+impl Query {
+    /// The query with the matches that fail [`crate::verify::verify_matches`] against their map
+    /// frame's pointmap (`reference_pointmaps`, one per reference, in order) dropped.
+    pub fn verified(
+        mut self,
+        reference_pointmaps: &[&Pointmap],
+        options: &crate::verify::VerifyOptions,
+    ) -> Query {
+        for (reference, map_pointmap) in self.references.iter_mut().zip(reference_pointmaps) {
+            let keep =
+                crate::verify::verify_matches(&self.pointmap, map_pointmap, &reference.matches, options);
+            let mut kept = keep.iter();
+            reference.matches.retain(|_| kept.next().copied().unwrap_or(true));
+        }
+        self
+    }
+}

@@ -94,9 +94,18 @@ pub struct MapOptions {
     /// Build the maps from the window of following keyframes only, as published (no loop closure).
     #[arg(long)]
     no_loop_closure: bool,
+    /// Keep every match the matcher reports, as published (no geometric verification of the map's
+    /// and the views' matches).
+    #[arg(long)]
+    no_verify: bool,
 }
 
 impl MapOptions {
+    /// The verification of matches these options ask for.
+    pub fn verify(&self) -> Option<mnav_core::VerifyOptions> {
+        (!self.no_verify).then(mnav_core::VerifyOptions::default)
+    }
+
     pub fn loop_closure(&self) -> LoopClosure {
         if self.no_loop_closure {
             LoopClosure::OFF
@@ -191,6 +200,7 @@ pub fn eval(args: EvalArgs) -> Result<()> {
                 seed: args.seed + k,
             },
             loop_closure: args.map.loop_closure(),
+            verify: args.map.verify(),
             ..TeachConfig::default()
         };
         let robot = config.robot;

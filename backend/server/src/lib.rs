@@ -115,6 +115,10 @@ struct BuildArgs {
     /// Drop correspondences whose pixels have a confidence below this (needs conf/ in the bundle).
     #[arg(long)]
     min_confidence: Option<f32>,
+    /// Drop the matches that disagree with the similarity transform between their two frames'
+    /// pointmaps first (RANSAC; what the navigation server does).
+    #[arg(long)]
+    verify: bool,
     /// Print one JSON line with counts and stage timings as the last line.
     #[arg(long)]
     json: bool,

@@ -13,8 +13,14 @@ use crate::{BuildArgs, CostmapArgs, InspectArgs, PlanArgs};
 pub fn build(args: BuildArgs) -> Result<()> {
     let mut stages = Stages::default();
     let clock = Instant::now();
-    let bundle = mnav_bundle::load_teach_bundle(&args.bundle)?;
+    let mut bundle = mnav_bundle::load_teach_bundle(&args.bundle)?;
     stages.insert("load", clock.elapsed().as_secs_f64());
+    if args.verify {
+        let clock = Instant::now();
+        let dropped = bundle.run.verify_matches(&mnav_core::VerifyOptions::default());
+        tracing::info!("{dropped} matches failed the geometric verification");
+        stages.insert("verify", clock.elapsed().as_secs_f64());
+    }
     if args.min_confidence.is_some() && bundle.run.confidences.is_empty() {
         bail!(
             "--min-confidence needs confidences, but {} has no conf/ folder",

@@ -187,6 +187,11 @@ pub struct SimEpisodeArgs {
     /// Seed of the teach route.
     #[arg(long, default_value_t = 0)]
     seed: u64,
+    /// Seed of the matcher noise (default: --seed). `eval` seeds house S's noise with S and its route
+    /// with 0, so `--scene procedural:S:medium --seed 0 --noise-seed S --noise mast3r-like` replays
+    /// one of its episodes.
+    #[arg(long)]
+    noise_seed: Option<u64>,
     /// Print the summary as one JSON line as the last line.
     #[arg(long)]
     json: bool,
@@ -210,9 +215,10 @@ pub fn episode(args: SimEpisodeArgs) -> Result<()> {
     let config = TeachConfig {
         noise: NoiseModel {
             preset: args.noise,
-            seed: args.seed,
+            seed: args.noise_seed.unwrap_or(args.seed),
         },
         loop_closure: args.map.loop_closure(),
+        verify: args.map.verify(),
         ..TeachConfig::default()
     };
     let robot = config.robot;
@@ -270,12 +276,35 @@ pub fn episode(args: SimEpisodeArgs) -> Result<()> {
     value["goal"] = json!(setup.goal);
     value["goal_instance"] = json!(setup.goal_instance);
     value["start"] = json!([setup.start.x, setup.start.z, setup.start.yaw]);
+    value["driven"] = json!(driven.iter().map(|p| [p.x, p.z, p.yaw]).collect::<Vec<_>>());
     mnav_core::atomic_write::write_atomic(&summary_path, &serde_json::to_vec_pretty(&value)?)
         .with_context(|| format!("writing {}", summary_path.display()))?;
     let mut plan = FloorPlan::new(&scene, 40.0);
     let teach: Vec<[f32; 2]> = setup.teach_trajectory.iter().map(|p| p.position()).collect();
     let path: Vec<[f32; 2]> = driven.iter().map(|p| p.position()).collect();
-    plan.polyline(&teach, TEACH_BLUE, 3);
+    // The map keeps the route up to its last kept keyframe (Alt Goal's ends at the goal's best
+    // view); the rest of the teach drive is drawn thin.
+    let mapped = setup
+        .teach_keyframes
+        .get(setup.map_frames.saturating_sub(1))
+        .and_then(|k| setup.teach_trajectory.iter().position(|p| p == k))
+        .map_or(teach.len(), |i| i + 1);
+    plan.polyline(&teach, TEACH_BLUE, 1);
+    plan.polyline(&teach[..mapped], TEACH_BLUE, 3);
+    if let Some((_, footprint)) = scene
+        .goal_objects()
+        .into_iter()
+        .find(|(i, _)| Some(*i) == setup.goal_instance)
+    {
+        let corners = [
+            footprint.min,
+            [footprint.max[0], footprint.min[1]],
+            footprint.max,
+            [footprint.min[0], footprint.max[1]],
+            footprint.min,
+        ];
+        plan.polyline(&corners, GOAL_GREEN, 2);
+    }
     plan.polyline(&path, DRIVEN_RED, 3);
     plan.disc(setup.start.position(), robot.radius, START_ORANGE);
     plan.disc(

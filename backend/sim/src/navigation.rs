@@ -79,7 +79,10 @@ impl NavigationMap {
         if keys.is_empty() {
             return Err(NavigationError::NoKeyframes);
         }
-        let recording = record_teach(scene, keys, config);
+        let mut recording = record_teach(scene, keys, config);
+        if let Some(verify) = &config.verify {
+            recording.run.verify_matches(verify);
+        }
         let map = PixelMap::build(&recording.run, &BuildOptions::default())?;
         let goal = goal_region(&recording, config, setup.goal, setup.goal_instance).ok_or(
             NavigationError::GoalNotSeen {
@@ -178,7 +181,10 @@ impl NavigationMap {
             .iter()
             .map(|&c| &self.recording.run.pointmaps[c as usize])
             .collect();
-        let query = Query { pointmap, references };
+        let mut query = Query { pointmap, references };
+        if let Some(verify) = &self.config.verify {
+            query = query.verified(&pointmaps, verify);
+        }
         let result = self
             .map
             .query_costmap_with(&query, &pointmaps, &self.costs, backend)?;
@@ -387,6 +393,64 @@ mod tests {
             .unwrap();
         let objects = object_costs(&frame, &view.costmap);
         assert!(objects.iter().any(|o| o.1.is_finite()));
+    }
+
+    /// The mast3r-like preset's wrong matches (5 % pointed at random pixels) between two teach
+    /// keyframes fail the geometric verification; the right ones, with the preset's depth and scale
+    /// errors, pass it.
+    #[test]
+    fn verification_drops_the_noise_presets_wrong_matches() {
+        let (config, scene, _, setup) = imitate_episode();
+        let noise = crate::oracle::NoiseModel {
+            preset: crate::oracle::NoisePreset::Mast3rLike,
+            seed: 5,
+        };
+        let camera = config.camera;
+        let mut renderer = Renderer::new();
+        let (mut fa, mut fb) = (Frame::default(), Frame::default());
+        let (mut total, mut wrong, mut wrong_kept, mut right_dropped) = (0, 0, 0, 0);
+        for k in 0..6 {
+            let (pa, pb) = (setup.teach_keyframes[k], setup.teach_keyframes[k + 1]);
+            renderer.render(&scene, &camera, &pa, &mut fa);
+            renderer.render(&scene, &camera, &pb, &mut fb);
+            let exact = oracle_matches(
+                &View {
+                    frame: &fa,
+                    pose: pa,
+                    camera,
+                },
+                &View {
+                    frame: &fb,
+                    pose: pb,
+                    camera,
+                },
+                config.match_stride,
+            );
+            let right: std::collections::HashSet<(Pixel, Pixel)> = exact.iter().copied().collect();
+            let noisy = noise.matches(exact, camera.width, camera.height, k as u64);
+            let (a, _) = noise.pointmap(&fa, &camera, k as u64);
+            let (b, _) = noise.pointmap(&fb, &camera, k as u64 + 1);
+            let keep = mnav_core::verify_matches(&a, &b, &noisy, &mnav_core::VerifyOptions::default());
+            total += noisy.len();
+            for (m, kept) in noisy.iter().zip(&keep) {
+                if right.contains(m) {
+                    right_dropped += usize::from(!kept);
+                } else {
+                    wrong += 1;
+                    wrong_kept += usize::from(*kept);
+                }
+            }
+        }
+        assert!(total > 1000 && wrong > 30, "{total} matches, {wrong} wrong");
+        assert!(
+            wrong_kept * 10 <= wrong,
+            "{wrong_kept} of {wrong} wrong matches kept"
+        );
+        assert!(
+            right_dropped * 50 <= total - wrong,
+            "{right_dropped} of {} right matches dropped",
+            total - wrong
+        );
     }
 
     #[test]

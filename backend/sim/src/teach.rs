@@ -26,6 +26,10 @@ pub struct TeachConfig {
     pub max_steps: usize,
     /// Keyframes that pass a place again are matched too.
     pub loop_closure: LoopClosure,
+    /// Matches that disagree with the transform between their two views are dropped before they
+    /// enter a map or a costmap ([`mnav_core::verify`]); `None` keeps every match the matcher
+    /// reports, as the published pipeline does.
+    pub verify: Option<mnav_core::VerifyOptions>,
 }
 
 /// Loop closure: keyframes far apart along the route but near each other in space are matched
@@ -109,6 +113,7 @@ impl Default for TeachConfig {
             },
             max_steps: 40_000,
             loop_closure: LoopClosure::default(),
+            verify: Some(mnav_core::VerifyOptions::default()),
         }
     }
 }

@@ -375,7 +375,11 @@ fn finish(
     if !progress.report(0.8, "building the graph") {
         return Ok(None);
     }
-    let (map, timings) = PixelMap::build_timed(parts.run, &request.options)?;
+    // The bundle keeps what the matcher reported; the graph is built from the verified matches.
+    let mut run = parts.run.clone();
+    let dropped = run.verify_matches(&mnav_core::VerifyOptions::default());
+    tracing::info!("map of recording {id}: {dropped} matches failed the geometric verification");
+    let (map, timings) = PixelMap::build_timed(&run, &request.options)?;
     seconds.insert(
         "graph".into(),
         timings.nodes + timings.intra + timings.merge + timings.csr,

@@ -366,10 +366,13 @@ impl Mast3rLocaliser {
             .iter()
             .map(|r| &self.run.pointmaps[r.frame as usize])
             .collect();
+        // Wrong matches onto low-cost pixels would give whole regions of the view costs near
+        // zero (Eq. 5 takes the least); the verification drops them.
         let query = mnav_core::Query {
             pointmap: geometry.pointmap.clone(),
             references,
-        };
+        }
+        .verified(&pointmaps, &mnav_core::VerifyOptions::default());
         let result = self
             .map
             .query_costmap_with(&query, &pointmaps, &self.costs, compute)?;

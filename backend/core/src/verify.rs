@@ -228,7 +228,7 @@ pub fn verify_matches(
             })
             .collect()
     };
-    let mut rng = SplitMix64::new(0x5EED_0F_7E57 ^ valid.len() as u64);
+    let mut rng = SplitMix64::new(0x005E_ED0F_7E57 ^ valid.len() as u64);
     let mut best: Option<(usize, Vec<bool>)> = None;
     for _ in 0..options.iterations {
         let i = rng.below(valid.len());

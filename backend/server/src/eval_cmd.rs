@@ -101,9 +101,9 @@ pub struct MapOptions {
 }
 
 impl MapOptions {
-    /// The verification of matches these options ask for.
-    pub fn verify(&self) -> Option<mnav_core::VerifyOptions> {
-        (!self.no_verify).then(mnav_core::VerifyOptions::default)
+    /// Whether matches are verified ([`mnav_sim::teach::TeachConfig::verify`]).
+    pub fn verify(&self) -> bool {
+        !self.no_verify
     }
 
     pub fn loop_closure(&self) -> LoopClosure {

@@ -80,8 +80,8 @@ impl NavigationMap {
             return Err(NavigationError::NoKeyframes);
         }
         let mut recording = record_teach(scene, keys, config);
-        if let Some(verify) = &config.verify {
-            recording.run.verify_matches(verify);
+        if config.verify {
+            recording.run.verify_matches(&mnav_core::VerifyOptions::default());
         }
         let map = PixelMap::build(&recording.run, &BuildOptions::default())?;
         let goal = goal_region(&recording, config, setup.goal, setup.goal_instance).ok_or(
@@ -182,8 +182,8 @@ impl NavigationMap {
             .map(|&c| &self.recording.run.pointmaps[c as usize])
             .collect();
         let mut query = Query { pointmap, references };
-        if let Some(verify) = &self.config.verify {
-            query = query.verified(&pointmaps, verify);
+        if self.config.verify {
+            query = query.verified(&pointmaps, &mnav_core::VerifyOptions::default());
         }
         let result = self
             .map

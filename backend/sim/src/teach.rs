@@ -27,9 +27,9 @@ pub struct TeachConfig {
     /// Keyframes that pass a place again are matched too.
     pub loop_closure: LoopClosure,
     /// Matches that disagree with the transform between their two views are dropped before they
-    /// enter a map or a costmap ([`mnav_core::verify`]); `None` keeps every match the matcher
-    /// reports, as the published pipeline does.
-    pub verify: Option<mnav_core::VerifyOptions>,
+    /// enter a map or a costmap ([`mnav_core::verify`], default thresholds); `false` keeps every
+    /// match the matcher reports, as the published pipeline does.
+    pub verify: bool,
 }
 
 /// Loop closure: keyframes far apart along the route but near each other in space are matched
@@ -113,7 +113,7 @@ impl Default for TeachConfig {
             },
             max_steps: 40_000,
             loop_closure: LoopClosure::default(),
-            verify: Some(mnav_core::VerifyOptions::default()),
+            verify: true,
         }
     }
 }

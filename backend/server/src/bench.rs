@@ -148,10 +148,32 @@ fn costmap_figures(
             &frame_sources,
         );
     });
+    // The geometric verification of the query's matches, which the navigation loop runs before
+    // the costs (every reference of the submap).
+    let mut kept = 0;
+    let verify_seconds = median_seconds(repeats, || {
+        kept = query
+            .references
+            .iter()
+            .map(|r| {
+                let keep = mnav_core::verify_matches(
+                    &query.pointmap,
+                    &scene.run.pointmaps[r.frame as usize],
+                    &r.matches,
+                    &mnav_core::VerifyOptions::default(),
+                );
+                keep.iter().filter(|&&k| k).count()
+            })
+            .sum::<usize>();
+    });
+    let matches: usize = query.references.iter().map(|r| r.matches.len()).sum();
     Ok(json!({
         "width": size.width,
         "height": size.height,
         "matched_pixels": sources.len(),
+        "verify_seconds": verify_seconds,
+        "verify_matches": matches,
+        "verify_kept": kept,
         "seconds": seconds,
         "first_call_seconds": first_seconds,
         "brute_force_seconds": brute_seconds,

@@ -168,10 +168,7 @@ impl TeachRun {
             ) else {
                 continue;
             };
-            let keep = crate::verify::verify_matches(a, b, &pair.matches, options);
-            dropped += keep.iter().filter(|&&k| !k).count();
-            let mut kept = keep.iter();
-            pair.matches.retain(|_| kept.next().copied().unwrap_or(true));
+            dropped += crate::verify::retain_verified(a, b, &mut pair.matches, options);
         }
         dropped
     }

@@ -25,10 +25,7 @@ impl Query {
         options: &crate::verify::VerifyOptions,
     ) -> Query {
         for (reference, map_pointmap) in self.references.iter_mut().zip(reference_pointmaps) {
-            let keep =
-                crate::verify::verify_matches(&self.pointmap, map_pointmap, &reference.matches, options);
-            let mut kept = keep.iter();
-            reference.matches.retain(|_| kept.next().copied().unwrap_or(true));
+            crate::verify::retain_verified(&self.pointmap, map_pointmap, &mut reference.matches, options);
         }
         self
     }

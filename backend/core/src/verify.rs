@@ -268,6 +268,21 @@ pub fn verify_matches(
     keep
 }
 
+/// Drops from `matches` those [`verify_matches`] rejects (keeping their order); returns how many
+/// were dropped.
+pub fn retain_verified(
+    a: &Pointmap,
+    b: &Pointmap,
+    matches: &mut Vec<(Pixel, Pixel)>,
+    options: &VerifyOptions,
+) -> usize {
+    let keep = verify_matches(a, b, matches, options);
+    let before = matches.len();
+    let mut kept = keep.iter();
+    matches.retain(|_| kept.next().copied().unwrap_or(true));
+    before - matches.len()
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

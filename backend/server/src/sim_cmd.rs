@@ -284,11 +284,7 @@ pub fn episode(args: SimEpisodeArgs) -> Result<()> {
     let path: Vec<[f32; 2]> = driven.iter().map(|p| p.position()).collect();
     // The map keeps the route up to its last kept keyframe (Alt Goal's ends at the goal's best
     // view); the rest of the teach drive is drawn thin.
-    let mapped = setup
-        .teach_keyframes
-        .get(setup.map_frames.saturating_sub(1))
-        .and_then(|k| setup.teach_trajectory.iter().position(|p| p == k))
-        .map_or(teach.len(), |i| i + 1);
+    let mapped = setup.last_mapped_pose().map_or(teach.len(), |i| i + 1);
     plan.polyline(&teach, TEACH_BLUE, 1);
     plan.polyline(&teach[..mapped], TEACH_BLUE, 3);
     if let Some((_, footprint)) = scene

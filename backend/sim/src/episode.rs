@@ -168,9 +168,7 @@ pub fn setup_episode(
     // Start: the teach state (within the mapped part) whose geodesic distance is closest to the
     // task's distance; Reverse faces back along the route.
     let mapped_until = match map_frames_hint {
-        Some(_) => teach_keyframes
-            .get(map_frames - 1)
-            .and_then(|k| trajectory.iter().position(|p| p == k)),
+        Some(_) => last_mapped_pose(&trajectory, &teach_keyframes, map_frames),
         None => None,
     }
     .unwrap_or(trajectory.len() - 1);
@@ -198,6 +196,21 @@ pub fn setup_episode(
         start,
         shortest_path,
     })
+}
+
+/// Index in `trajectory` of the last of the first `map_frames` keyframes (the last pose a map of
+/// them covers); `None` when there is none.
+fn last_mapped_pose(trajectory: &[Pose2], keyframes: &[Pose2], map_frames: usize) -> Option<usize> {
+    let last = keyframes.get(map_frames.checked_sub(1)?)?;
+    trajectory.iter().position(|p| p == last)
+}
+
+impl EpisodeSetup {
+    /// Index in [`Self::teach_trajectory`] of the last pose the episode's map covers (its last
+    /// kept keyframe; Alt Goal's map ends at the goal's best view).
+    pub fn last_mapped_pose(&self) -> Option<usize> {
+        last_mapped_pose(&self.teach_trajectory, &self.teach_keyframes, self.map_frames)
+    }
 }
 
 fn end_of(trajectory: &[Pose2]) -> [f32; 2] {

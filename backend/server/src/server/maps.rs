@@ -231,7 +231,7 @@ fn build(
     if !progress.report(0.0, "matching frames (simulator oracle)") {
         return Ok(None);
     }
-    let Some(teach) = record_teach_with_progress(&scene, &poses, &config, &mut |done, total| {
+    let Some(mut teach) = record_teach_with_progress(&scene, &poses, &config, &mut |done, total| {
         progress.report(
             0.8 * done as f64 / total.max(1) as f64,
             "matching frames (simulator oracle)",
@@ -253,7 +253,7 @@ fn build(
         request,
         progress,
         MapParts {
-            run: &teach.run,
+            run: &mut teach.run,
             images: &images,
             size,
             poses_json: Some(&poses_json),
@@ -324,7 +324,7 @@ fn build_with_mast3r(
         }
     }
     seconds.insert("match".into(), t.elapsed().as_secs_f64());
-    let run = mnav_core::TeachRun {
+    let mut run = mnav_core::TeachRun {
         pointmaps,
         confidences,
         pairs: pair_matches,
@@ -342,7 +342,7 @@ fn build_with_mast3r(
         request,
         progress,
         MapParts {
-            run: &run,
+            run: &mut run,
             images: &rgb,
             size,
             poses_json: None,
@@ -354,7 +354,7 @@ fn build_with_mast3r(
 
 /// What a map folder is written from.
 struct MapParts<'a> {
-    run: &'a mnav_core::TeachRun,
+    run: &'a mut mnav_core::TeachRun,
     /// The frames as the map's pixels are numbered (model size for MASt3R).
     images: &'a [(Vec<u8>, u32, u32)],
     size: ImageSize,
@@ -375,11 +375,14 @@ fn finish(
     if !progress.report(0.8, "building the graph") {
         return Ok(None);
     }
-    // The bundle keeps what the matcher reported; the graph is built from the verified matches.
-    let mut run = parts.run.clone();
-    let dropped = run.verify_matches(&mnav_core::VerifyOptions::default());
+    // The graph is built from the verified matches; the bundle keeps what the matcher reported
+    // (only the pairs are copied for that, not the pointmaps).
+    let reported = parts.run.pairs.clone();
+    let dropped = parts.run.verify_matches(&mnav_core::VerifyOptions::default());
     tracing::info!("map of recording {id}: {dropped} matches failed the geometric verification");
-    let (map, timings) = PixelMap::build_timed(&run, &request.options)?;
+    let built = PixelMap::build_timed(parts.run, &request.options);
+    parts.run.pairs = reported;
+    let (map, timings) = built?;
     seconds.insert(
         "graph".into(),
         timings.nodes + timings.intra + timings.merge + timings.csr,

@@ -46,6 +46,9 @@ pub struct RobotInfo {
     pub odometry: Option<Odometry>,
     /// The simulated scene (`procedural:SEED:SIZE` or a mesh path) when simulated.
     pub scene: Option<String>,
+    /// What is wrong with the robot's data now (two publishers on a topic, refused images or
+    /// odometry); the dashboard shows them in red.
+    pub warnings: Vec<String>,
 }
 
 /// Width and height in pixels.
@@ -70,6 +73,8 @@ pub struct TopicInfo {
     pub rejected: u64,
     /// Seconds since the newest message; `null` when none arrived.
     pub age_seconds: Option<f64>,
+    /// Publishers heard on it in the last 2 s: more than one means two robots' data would mix.
+    pub publishers: u32,
 }
 
 /// A velocity command: forward m/s, turn rad/s (positive left).
@@ -104,12 +109,26 @@ pub enum ControlMode {
 pub struct ControlStatus {
     pub mode: ControlMode,
     pub estop: bool,
-    /// The operator holding the control lease, if any.
+    /// The name of the operator holding the control lease, if any.
     pub lease_holder: Option<String>,
+    /// Seconds since the holder's last input (the lease lapses at `lease_timeout_seconds`).
+    pub lease_idle_seconds: Option<f64>,
+    pub lease_timeout_seconds: f64,
+    /// Another operator's request for control, waiting for the holder's answer.
+    pub request: Option<ControlRequest>,
     /// The command sent last.
     pub command: Velocity,
     /// Commands sent to the robot so far.
     pub commands_sent: u64,
+}
+
+/// A request for control: granted by the holder, or when the holder has not answered in time.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, JsonSchema)]
+pub struct ControlRequest {
+    /// Who asks.
+    pub from: String,
+    /// Until the request is granted without an answer.
+    pub seconds_left: f64,
 }
 
 /// A teach recording.
@@ -126,6 +145,9 @@ pub struct Recording {
     pub stopped_at: Option<f64>,
     pub camera: Option<ImageSize>,
     pub simulated: bool,
+    /// Why the recording stopped by itself (disk full, data folder gone, a second publisher on a
+    /// robot topic), when it did.
+    pub note: Option<String>,
 }
 
 /// `POST /api/v1/recordings`.
@@ -256,6 +278,8 @@ pub struct NavigationStatus {
     pub state: NavigationState,
     pub map: Option<i64>,
     pub goal: Option<i64>,
+    /// The goal's name.
+    pub goal_name: Option<String>,
     /// Frames processed since start.
     pub frames: u64,
     /// Estimated metres to the goal from the latest view.
@@ -275,6 +299,14 @@ pub struct NavigationStatus {
     pub message: String,
 }
 
+/// One point of `GET /api/v1/navigation/history`: the estimated cost to go (metres) of the frame
+/// taken at `t` (Unix seconds).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, JsonSchema)]
+pub struct CostSample {
+    pub t: f64,
+    pub cost: f64,
+}
+
 /// `GET|PUT /api/v1/settings`. A `PUT` may send any subset of the fields.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize, JsonSchema)]
 pub struct Settings {
@@ -289,6 +321,13 @@ pub struct Settings {
     pub goal_tolerance: f64,
     /// `pixelreact` (the shipped network; the default) or `analytic` (steer toward the lowest costs).
     pub controller: String,
+    /// The control lease lapses after this many seconds without its holder's input.
+    #[serde(default = "default_lease_timeout")]
+    pub lease_timeout_seconds: f64,
+}
+
+fn default_lease_timeout() -> f64 {
+    30.0
 }
 
 /// `PUT /api/v1/settings`: the fields to change.
@@ -301,6 +340,7 @@ pub struct SettingsPatch {
     pub max_angular: Option<f64>,
     pub goal_tolerance: Option<f64>,
     pub controller: Option<String>,
+    pub lease_timeout_seconds: Option<f64>,
 }
 
 /// `POST /api/v1/sim/reset`: put the simulated robot somewhere (default: where it started).
@@ -337,9 +377,11 @@ pub struct FloorPlanInfo {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize, JsonSchema)]
 #[serde(tag = "type", rename_all = "snake_case")]
 pub enum ServerMessage {
-    /// Sent first: who this client is and whether it holds the lease.
+    /// Sent first: this connection's operator id (issued by the server, secret to this
+    /// connection: send it as `X-Client-Id` to act as this operator over REST) and name.
     Hello {
         client: String,
+        name: String,
         version: String,
     },
     /// About 10 times a second.
@@ -369,6 +411,33 @@ pub struct LiveState {
     pub sim: Option<SimPose>,
     /// Where the per-frame costmaps are computed.
     pub compute: ComputeStatus,
+    /// The data folder's disk.
+    pub storage: StorageStatus,
+    /// This connection's operator.
+    pub you: Option<OperatorView>,
+    /// Seconds since the Unix epoch when the server made this message (a heartbeat).
+    pub server_time: f64,
+}
+
+/// What one operator sees of itself.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, JsonSchema)]
+pub struct OperatorView {
+    pub name: String,
+    /// Whether this operator holds the control lease.
+    pub holds_lease: bool,
+    /// Whether another operator asks this one (the holder) for control.
+    pub asked: bool,
+}
+
+/// The data folder's disk.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, JsonSchema)]
+pub struct StorageStatus {
+    /// Bytes free (`null` if the system cannot tell).
+    pub free_bytes: Option<u64>,
+    /// Recordings refuse to start below this.
+    pub min_free_bytes: u64,
+    /// Why writing is refused now, if it is (disk full, data folder gone).
+    pub problem: Option<String>,
 }
 
 /// The compute backend in use (`--compute`).
@@ -393,12 +462,20 @@ pub enum ClientMessage {
         engaged: bool,
     },
     /// Take the control lease if it is free.
-    Acquire,
-    Release,
+    Acquire {},
+    /// Give the lease up (or withdraw a request).
+    Release {},
+    /// Ask for control: taken at once when free, else the holder is asked.
+    Request {},
+    /// The holder's answer to a request for control.
+    Answer {
+        grant: bool,
+    },
 }
 
-/// The first byte of a binary WebSocket message; then a little-endian u64 sequence number, then
-/// the image file.
+/// The first byte of a binary WebSocket message; then a little-endian u64 sequence number, a
+/// little-endian f64 capture time (seconds since the Unix epoch: when the camera took the frame the
+/// image shows), then the image file.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, JsonSchema)]
 #[repr(u8)]
 pub enum BinaryKind {
@@ -417,13 +494,25 @@ impl BinaryKind {
         }
     }
 
-    /// `[kind, sequence (8 bytes LE), payload…]`.
-    pub fn frame(self, sequence: u64, payload: &[u8]) -> Vec<u8> {
-        let mut out = Vec::with_capacity(9 + payload.len());
+    /// Bytes before the payload.
+    pub const HEADER: usize = 17;
+
+    /// `[kind, sequence (8 bytes LE), capture time (f64, 8 bytes LE), payload…]`.
+    pub fn frame(self, sequence: u64, captured_at: f64, payload: &[u8]) -> Vec<u8> {
+        let mut out = Vec::with_capacity(Self::HEADER + payload.len());
         out.push(self as u8);
         out.extend_from_slice(&sequence.to_le_bytes());
+        out.extend_from_slice(&captured_at.to_le_bytes());
         out.extend_from_slice(payload);
         out
+    }
+
+    /// The kind, sequence and capture time of a binary message, and its payload.
+    pub fn parse(message: &[u8]) -> Option<(Self, u64, f64, &[u8])> {
+        let kind = Self::from_byte(*message.first()?)?;
+        let sequence = u64::from_le_bytes(message.get(1..9)?.try_into().ok()?);
+        let captured_at = f64::from_le_bytes(message.get(9..17)?.try_into().ok()?);
+        Some((kind, sequence, captured_at, message.get(Self::HEADER..)?))
     }
 }
 
@@ -444,6 +533,17 @@ mod tests {
         );
         assert!(serde_json::from_str::<ClientMessage>(r#"{"type":"fly"}"#).is_err());
         assert!(serde_json::from_str::<ClientMessage>(r#"{"type":"estop","engaged":true,"x":1}"#).is_err());
+        // Messages without fields refuse unknown ones too.
+        assert_eq!(
+            serde_json::from_str::<ClientMessage>(r#"{"type":"acquire"}"#).unwrap(),
+            ClientMessage::Acquire {}
+        );
+        for bad in [
+            r#"{"type":"acquire","x":1}"#,
+            r#"{"type":"release","client":"a"}"#,
+        ] {
+            assert!(serde_json::from_str::<ClientMessage>(bad).is_err(), "{bad}");
+        }
         let e = serde_json::to_string(&ServerMessage::Event {
             level: "info".into(),
             message: "hi".into(),
@@ -454,12 +554,17 @@ mod tests {
 
     #[test]
     fn binary_frames_carry_kind_and_sequence() {
-        let f = BinaryKind::Costmap.frame(7, b"png");
+        let f = BinaryKind::Costmap.frame(7, 1.5e9, b"png");
         assert_eq!(f[0], 2);
         assert_eq!(u64::from_le_bytes(f[1..9].try_into().unwrap()), 7);
-        assert_eq!(&f[9..], b"png");
+        assert_eq!(&f[17..], b"png");
+        assert_eq!(
+            BinaryKind::parse(&f),
+            Some((BinaryKind::Costmap, 7, 1.5e9, &b"png"[..]))
+        );
         assert_eq!(BinaryKind::from_byte(f[0]), Some(BinaryKind::Costmap));
         assert_eq!(BinaryKind::from_byte(9), None);
+        assert_eq!(BinaryKind::parse(&f[..12]), None);
     }
 
     #[test]

@@ -25,7 +25,7 @@ fn teach_by_teleop_map_click_a_goal_and_navigate_there() {
     });
 
     // The WebSocket: hello, state, and camera frames as binary messages.
-    let url = format!("ws://{}/api/v1/ws?client=e2e-watcher", server.addr);
+    let url = format!("ws://{}/api/v1/ws?name=e2e-watcher", server.addr);
     let (kinds, states) = server.runtime.block_on(async {
         let (mut socket, _) = tokio_tungstenite::connect_async(url.as_str()).await.unwrap();
         let (mut kinds, mut states) = (Vec::new(), 0);
@@ -47,7 +47,11 @@ fn teach_by_teleop_map_click_a_goal_and_navigate_there() {
                 }
                 tokio_tungstenite::tungstenite::Message::Binary(b) => {
                     assert_eq!(b[0], 1, "camera kind");
-                    assert_eq!(&b[9..11], &[0xFF, 0xD8], "a JPEG");
+                    assert_eq!(
+                        &b[17..19],
+                        &[0xFF, 0xD8],
+                        "a JPEG after kind, sequence, capture time"
+                    );
                     kinds.push("camera");
                 }
                 _ => {}

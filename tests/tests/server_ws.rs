@@ -1,6 +1,6 @@
 //! The dashboard's WebSocket: teleop in drives the simulated robot and the watchdog stops it when
 //! the messages stop; a second operator only watches while the first holds the lease; off loopback a
-//! connection without the token only watches.
+//! connection needs the token.
 
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 
@@ -70,9 +70,11 @@ fn teleop_over_the_websocket_drives_and_the_lease_holder_alone_may() {
     let start = server.sim_pose();
     let addr = server.addr.clone();
     server.runtime.block_on(async {
-        let mut operator = connect(&addr, "client=op-one").await;
+        let mut operator = connect(&addr, "name=op-one").await;
         let hello = next_of(&mut operator, "hello").await;
-        assert_eq!(hello["client"], "op-one");
+        assert_eq!(hello["name"], "op-one");
+        let secret = hello["client"].as_str().unwrap().to_string();
+        assert_eq!(secret.len(), 32, "the server issues a 128-bit id: {hello}");
         for _ in 0..20 {
             send(
                 &mut operator,
@@ -86,7 +88,9 @@ fn teleop_over_the_websocket_drives_and_the_lease_holder_alone_may() {
         })
         .await;
 
-        let mut other = connect(&addr, "client=op-two").await;
+        let mut other = connect(&addr, "name=op-two").await;
+        let other_hello = next_of(&mut other, "hello").await;
+        assert_ne!(other_hello["client"], hello["client"]);
         send(
             &mut other,
             json!({"type": "teleop", "linear": 0.4, "angular": 0.0}),
@@ -118,10 +122,15 @@ fn teleop_over_the_websocket_drives_and_the_lease_holder_alone_may() {
         operator.close(None).await.unwrap();
         tokio::time::sleep(Duration::from_millis(300)).await;
         send(&mut other, json!({"type": "acquire"})).await;
-        state_where(&mut other, "op-two holding the lease, e-stop released", |s| {
+        let state = state_where(&mut other, "op-two holding the lease, e-stop released", |s| {
             s["control"]["lease_holder"] == "op-two" && s["control"]["estop"] == false
         })
         .await;
+        assert_eq!(state["you"]["holds_lease"], true);
+        assert!(
+            !state.to_string().contains(&secret),
+            "ids are never shown to others"
+        );
     });
     let moved = server.sim_pose();
     let distance = (moved.x - start.x).hypot(moved.z - start.z);
@@ -135,23 +144,28 @@ fn teleop_over_the_websocket_drives_and_the_lease_holder_alone_may() {
 }
 
 #[test]
-fn off_loopback_a_websocket_without_the_token_only_watches() {
+fn off_loopback_a_websocket_needs_the_token() {
     let token = "fedcba9876543210fedcba";
     let server = Server::start_with(&["--host", "0.0.0.0", "--token", token]);
     let addr = server.addr.clone();
     server.runtime.block_on(async {
-        let mut watcher = connect(&addr, "client=visitor").await;
+        // Without the token there is no stream at all (the camera shows someone's home).
+        let refused = tokio_tungstenite::connect_async(format!("ws://{addr}/api/v1/ws?name=visitor"))
+            .await
+            .unwrap_err();
+        match refused {
+            tokio_tungstenite::tungstenite::Error::Http(response) => {
+                assert_eq!(response.status(), 401);
+                let body: Value = serde_json::from_slice(response.body().as_deref().unwrap()).unwrap();
+                assert_eq!(body["error"], "unauthorized", "{body}");
+            }
+            other => panic!("expected a 401, got {other}"),
+        }
+        let mut watcher = connect(&addr, &format!("name=visitor&token={token}")).await;
         next_of(&mut watcher, "state").await;
-        send(
-            &mut watcher,
-            json!({"type": "teleop", "linear": 0.2, "angular": 0.0}),
-        )
-        .await;
-        let refused = next_of(&mut watcher, "error").await;
-        assert!(refused["reason"].as_str().unwrap().contains("token"), "{refused}");
         // Engaging the e-stop is always allowed.
         send(&mut watcher, json!({"type": "estop", "engaged": true})).await;
-        let mut operator = connect(&addr, &format!("client=owner&token={token}")).await;
+        let mut operator = connect(&addr, &format!("name=owner&token={token}")).await;
         send(&mut operator, json!({"type": "estop", "engaged": false})).await;
         send(
             &mut operator,

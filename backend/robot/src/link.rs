@@ -4,6 +4,12 @@
 //! Frames are never queued: each new camera sample replaces the previous one, and a consumer that
 //! is slower than the camera simply gets the newest frame when it asks. Decoding (JPEG or raw
 //! pixels to RGB) happens when a frame is asked for, once per frame, not on zenoh's receive thread.
+//!
+//! The link guards the robot's state against what it receives: images larger than
+//! [`LinkOptions::max_image_pixels`] are refused before they are decoded, odometry with non-finite
+//! values is refused, and each topic counts the publishers it heard from in the last
+//! [`PUBLISHER_WINDOW`] ([`TopicStatus::publishers`]): two robots on one topic would interleave
+//! their frames and odometry, which the server refuses to record.
 
 use std::sync::{Arc, Condvar, Mutex};
 use std::time::{Duration, Instant};
@@ -86,6 +92,23 @@ pub struct CameraFrame {
     pub received_at: Instant,
 }
 
+impl CameraFrame {
+    /// When the frame arrived, in Unix seconds on this machine's clock (the robot's own stamps
+    /// may come from a clock that is not synchronised with ours).
+    pub fn captured_at(&self) -> f64 {
+        unix_seconds_of(self.received_at)
+    }
+}
+
+/// An [`Instant`] of the past as Unix seconds.
+pub fn unix_seconds_of(at: Instant) -> f64 {
+    let now = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map(|d| d.as_secs_f64())
+        .unwrap_or(0.0);
+    now - at.elapsed().as_secs_f64()
+}
+
 /// The newest odometry and when it arrived.
 #[derive(Debug, Clone, PartialEq)]
 pub struct OdometryReading {
@@ -111,16 +134,26 @@ impl OdometryReading {
     }
 }
 
+/// Images larger than this are refused unless the link is told otherwise (about 16 MP).
+pub const DEFAULT_MAX_IMAGE_PIXELS: u64 = 4096 * 4096;
+/// Publishers count as present for this long after their last sample.
+pub const PUBLISHER_WINDOW: Duration = Duration::from_secs(2);
+
 /// How one subscribed topic is doing.
 #[derive(Debug, Clone, PartialEq)]
 pub struct TopicStatus {
     pub topic: String,
     pub key: String,
     pub messages: u64,
-    /// Samples that could not be decoded.
+    /// Samples that could not be decoded, or were refused.
     pub rejected: u64,
     /// Time since the newest message; `None` if none arrived.
     pub last_message_age: Option<Duration>,
+    /// Distinct publishers heard from within [`PUBLISHER_WINDOW`] (samples that name no publisher
+    /// count as one).
+    pub publishers: usize,
+    /// Why the newest refused sample was refused, while it is recent.
+    pub last_rejection: Option<String>,
 }
 
 /// The link's view of the robot's topics.
@@ -167,6 +200,10 @@ pub struct LinkOptions {
     pub velocity: VelocityMessage,
     /// The ROS node name this link appears as.
     pub node_name: String,
+    /// Whose samples it takes and whom its commands reach.
+    pub reach: crate::node::Reach,
+    /// Camera images with more pixels than this are refused before decoding.
+    pub max_image_pixels: u64,
 }
 
 impl Default for LinkOptions {
@@ -177,6 +214,8 @@ impl Default for LinkOptions {
             frames: FrameSource::Compressed,
             velocity: VelocityMessage::Twist,
             node_name: "mast3r_nav".to_string(),
+            reach: crate::node::Reach::Network,
+            max_image_pixels: DEFAULT_MAX_IMAGE_PIXELS,
         }
     }
 }
@@ -210,6 +249,28 @@ struct TopicCounters {
     messages: u64,
     rejected: u64,
     last: Option<Instant>,
+    /// Publishers (see [`crate::node::sample_source`]; `None` for unnamed ones) and when each was
+    /// last heard.
+    sources: Vec<(Option<String>, Instant)>,
+    last_rejection: Option<(String, Instant)>,
+}
+
+impl TopicCounters {
+    fn heard(&mut self, source: Option<&str>, at: Instant) {
+        self.sources
+            .retain(|(_, seen)| at.saturating_duration_since(*seen) <= PUBLISHER_WINDOW);
+        match self.sources.iter_mut().find(|(s, _)| s.as_deref() == source) {
+            Some(entry) => entry.1 = at,
+            None => self.sources.push((source.map(str::to_string), at)),
+        }
+    }
+
+    fn publishers(&self, now: Instant) -> usize {
+        self.sources
+            .iter()
+            .filter(|(_, seen)| now.saturating_duration_since(*seen) <= PUBLISHER_WINDOW)
+            .count()
+    }
 }
 
 #[derive(Debug)]
@@ -227,25 +288,23 @@ const CAMERA_INFO: usize = 1;
 const ODOMETRY: usize = 2;
 
 impl LinkState {
-    /// Counts a sample; a malformed one is logged (the first and then every hundredth) and dropped.
-    fn count<T>(
-        &self,
-        index: usize,
-        received_at: Instant,
-        decoded: Result<T, crate::cdr::CdrError>,
-    ) -> Option<T> {
+    /// Counts a sample; a malformed or refused one is logged (the first and then every hundredth)
+    /// and dropped.
+    fn count<T>(&self, index: usize, received: &Received<'_>, decoded: Result<T, String>) -> Option<T> {
         let mut c = lock(self.topics.get(index)?);
+        c.heard(received.source.as_deref(), received.received_at);
         match decoded {
             Ok(value) => {
                 c.messages += 1;
-                c.last = Some(received_at);
+                c.last = Some(received.received_at);
                 Some(value)
             }
             Err(error) => {
                 c.rejected += 1;
                 if c.rejected % 100 == 1 {
-                    warn!(topic = %c.topic, rejected = c.rejected, "dropping a malformed message: {error}");
+                    warn!(topic = %c.topic, rejected = c.rejected, "dropping a message: {error}");
                 }
+                c.last_rejection = Some((error, received.received_at));
                 None
             }
         }
@@ -313,17 +372,24 @@ impl ZenohRobotLink {
                         messages: 0,
                         rejected: 0,
                         last: None,
+                        sources: Vec::new(),
+                        last_rejection: None,
                     })
                 })
                 .collect(),
         });
 
+        let node = node.with_reach(options.reach);
+        let max_pixels = options.max_image_pixels;
         let mut subscriptions = Vec::new();
         let s = state.clone();
         subscriptions.push(match options.frames {
             FrameSource::Compressed => {
                 node.subscribe(frame_topic, frame_type, Qos::SENSOR_DATA, move |r| {
-                    if let Some(m) = s.count(FRAMES, r.received_at, CompressedImage::from_cdr(&r.payload)) {
+                    let decoded = CompressedImage::from_cdr(&r.payload)
+                        .map_err(|e| e.to_string())
+                        .and_then(|m| check_compressed(&m, max_pixels).map(|()| m));
+                    if let Some(m) = s.count(FRAMES, &r, decoded) {
                         let pixels = EncodedPixels::Compressed {
                             format: m.format,
                             data: m.data,
@@ -333,7 +399,10 @@ impl ZenohRobotLink {
                 })?
             }
             FrameSource::Raw => node.subscribe(frame_topic, frame_type, Qos::SENSOR_DATA, move |r| {
-                if let Some(m) = s.count(FRAMES, r.received_at, Image::from_cdr(&r.payload)) {
+                let decoded = Image::from_cdr(&r.payload)
+                    .map_err(|e| e.to_string())
+                    .and_then(|m| check_size(m.width, m.height, max_pixels).map(|()| m));
+                if let Some(m) = s.count(FRAMES, &r, decoded) {
                     s.store_frame(m.header.clone(), EncodedPixels::Raw(m), r.received_at);
                 }
             })?,
@@ -344,7 +413,8 @@ impl ZenohRobotLink {
             MessageType::of::<CameraInfo>(),
             Qos::DEFAULT,
             move |r: Received<'_>| {
-                if let Some(info) = s.count(CAMERA_INFO, r.received_at, CameraInfo::from_cdr(&r.payload)) {
+                let decoded = CameraInfo::from_cdr(&r.payload).map_err(|e| e.to_string());
+                if let Some(info) = s.count(CAMERA_INFO, &r, decoded) {
                     *lock(&s.camera_info) = Some(info);
                 }
             },
@@ -355,7 +425,10 @@ impl ZenohRobotLink {
             MessageType::of::<Odometry>(),
             Qos::DEFAULT,
             move |r: Received<'_>| {
-                if let Some(odometry) = s.count(ODOMETRY, r.received_at, Odometry::from_cdr(&r.payload)) {
+                let decoded = Odometry::from_cdr(&r.payload)
+                    .map_err(|e| e.to_string())
+                    .and_then(|o| check_odometry(&o).map(|()| o));
+                if let Some(odometry) = s.count(ODOMETRY, &r, decoded) {
                     *lock(&s.odometry) = Some(OdometryReading {
                         odometry,
                         received_at: r.received_at,
@@ -497,11 +570,67 @@ impl RobotLink for ZenohRobotLink {
                         messages: c.messages,
                         rejected: c.rejected,
                         last_message_age: c.last.map(|t| now.saturating_duration_since(t)),
+                        publishers: c.publishers(now),
+                        last_rejection: c
+                            .last_rejection
+                            .as_ref()
+                            .filter(|(_, at)| now.saturating_duration_since(*at) <= REJECTION_SHOWN)
+                            .map(|(why, _)| why.clone()),
                     }
                 })
                 .collect(),
         }
     }
+}
+
+/// A refusal stays in the topic's status this long after the last refused sample.
+const REJECTION_SHOWN: Duration = Duration::from_secs(10);
+
+/// Refuses an image of more than `max` pixels.
+fn check_size(width: u32, height: u32, max: u64) -> Result<(), String> {
+    let pixels = u64::from(width) * u64::from(height);
+    if pixels > max {
+        return Err(format!(
+            "a {width}x{height} image ({pixels} pixels) is larger than the limit of {max} pixels (--max-image-pixels)"
+        ));
+    }
+    Ok(())
+}
+
+/// Reads a compressed image's size from its header (nothing is decoded) and refuses it past `max`.
+fn check_compressed(image: &CompressedImage, max: u64) -> Result<(), String> {
+    let reader = image::ImageReader::new(std::io::Cursor::new(&image.data))
+        .with_guessed_format()
+        .map_err(|e| format!("cannot read the {:?} image: {e}", image.format))?;
+    let (width, height) = reader
+        .into_dimensions()
+        .map_err(|e| format!("cannot read the {:?} image's size: {e}", image.format))?;
+    check_size(width, height, max)
+}
+
+/// Refuses odometry with NaN or infinite values (they would reach the planner and the dashboard).
+fn check_odometry(o: &Odometry) -> Result<(), String> {
+    let p = &o.pose.pose;
+    let t = &o.twist.twist;
+    let values = [
+        p.position.x,
+        p.position.y,
+        p.position.z,
+        p.orientation.x,
+        p.orientation.y,
+        p.orientation.z,
+        p.orientation.w,
+        t.linear.x,
+        t.linear.y,
+        t.linear.z,
+        t.angular.x,
+        t.angular.y,
+        t.angular.z,
+    ];
+    if values.iter().any(|v| !v.is_finite()) {
+        return Err("odometry with NaN or infinite values refused".to_string());
+    }
+    Ok(())
 }
 
 /// RGB pixels of a received image, or why they cannot be had.

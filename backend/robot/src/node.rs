@@ -4,6 +4,11 @@
 //! tools see them), publishers stamp every sample with the attachment rmw_zenoh requires, and
 //! subscriptions decode the attachment of samples that have one. In the bridge style none of that
 //! exists and a sample is its CDR payload alone.
+//!
+//! Every sample a node publishes carries a zenoh timestamp of its session, so a subscriber can tell
+//! publishers apart ([`Received::source`]) in either style. A node's [`Reach`] keeps its traffic
+//! inside its own session (the built-in simulated robot and the server that drives it) or lets it
+//! onto the network.
 
 use std::borrow::Cow;
 use std::sync::Arc;
@@ -40,7 +45,27 @@ pub struct RosNode {
     session: zenoh::Session,
     style: KeyStyle,
     identity: NodeIdentity,
+    reach: Reach,
     _token: Option<LivelinessToken>,
+}
+
+/// Whom a node's publishers reach and whose samples its subscriptions take.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum Reach {
+    /// Only entities of the same zenoh session: nothing goes out, nothing comes in.
+    Process,
+    /// Anyone on the zenoh network.
+    #[default]
+    Network,
+}
+
+impl Reach {
+    fn locality(self) -> zenoh::sample::Locality {
+        match self {
+            Reach::Process => zenoh::sample::Locality::SessionLocal,
+            Reach::Network => zenoh::sample::Locality::Any,
+        }
+    }
 }
 
 /// How a topic's samples are sent.
@@ -85,8 +110,15 @@ impl RosNode {
             session: session.clone(),
             style,
             identity,
+            reach: Reach::Network,
             _token: token,
         })
+    }
+
+    /// The node with its endpoints kept to `reach` (declare them after this).
+    pub fn with_reach(mut self, reach: Reach) -> Self {
+        self.reach = reach;
+        self
     }
 
     pub fn session(&self) -> &zenoh::Session {
@@ -144,6 +176,7 @@ impl RosNode {
             .congestion_control(congestion)
             .priority(priority)
             .express(express)
+            .allowed_destination(self.reach.locality())
             .wait()
             .map_err(zenoh_error(format!("declaring publisher {key}")))?;
         let token = self.endpoint_token(EntityKind::Publisher, topic, ty, qos)?;
@@ -154,6 +187,7 @@ impl RosNode {
         });
         Ok(TopicPublisher {
             publisher,
+            session: self.session.clone(),
             key,
             topic: topic.clone(),
             rmw,
@@ -176,13 +210,16 @@ impl RosNode {
         let subscriber = self
             .session
             .declare_subscriber(key.clone())
+            .allowed_origin(self.reach.locality())
             .callback(move |sample: Sample| {
                 let received_at = Instant::now();
                 let attachment = sample.attachment().map(|a| Attachment::decode(&a.to_bytes()));
+                let source = sample_source(&sample, attachment.as_ref());
                 on_sample(Received {
                     key: sample.key_expr().as_str(),
                     payload: sample.payload().to_bytes(),
                     attachment,
+                    source,
                     received_at,
                 });
             })
@@ -211,7 +248,24 @@ pub struct Received<'a> {
     pub payload: Cow<'a, [u8]>,
     /// `None` when the sample had no attachment (the bridge style sends none).
     pub attachment: Option<Result<Attachment, AttachmentError>>,
+    /// Who published it, as far as the sample tells: see [`sample_source`].
+    pub source: Option<String>,
     pub received_at: Instant,
+}
+
+/// The publisher of a sample: rmw_zenoh's publisher GID when it has an attachment, else the id of
+/// the zenoh session (or router) that timestamped it; `None` for an unstamped bridge-style sample.
+pub fn sample_source(
+    sample: &Sample,
+    attachment: Option<&Result<Attachment, AttachmentError>>,
+) -> Option<String> {
+    if let Some(Ok(a)) = attachment {
+        return Some(format!(
+            "gid:{}",
+            a.gid.iter().map(|b| format!("{b:02x}")).collect::<String>()
+        ));
+    }
+    sample.timestamp().map(|t| format!("zid:{}", t.get_id()))
 }
 
 #[derive(Debug)]
@@ -225,6 +279,8 @@ struct RmwPublication {
 #[derive(Debug)]
 pub struct TopicPublisher {
     publisher: Publisher<'static>,
+    /// Stamps every sample (its id tells subscribers who published).
+    session: zenoh::Session,
     key: String,
     topic: TopicName,
     rmw: Option<RmwPublication>,
@@ -270,7 +326,10 @@ impl TopicPublisher {
 
     /// Publishes a CDR payload.
     pub fn put_payload(&self, payload: Vec<u8>) -> Result<(), RobotError> {
-        let mut put = self.publisher.put(ZBytes::from(payload));
+        let mut put = self
+            .publisher
+            .put(ZBytes::from(payload))
+            .timestamp(self.session.new_timestamp());
         if let Some(rmw) = &self.rmw {
             let attachment = Attachment {
                 sequence_number: rmw.sequence.fetch_add(1, Ordering::Relaxed) + 1,

@@ -43,6 +43,9 @@ pub struct SimRobotOptions {
     pub jpeg_quality: u8,
     pub publish_compressed: bool,
     pub publish_raw: bool,
+    /// Whom its topics reach: [`Reach::Process`] keeps the robot private to the session's process
+    /// (no other peer sees it or drives it).
+    pub reach: crate::node::Reach,
 }
 
 impl Default for SimRobotOptions {
@@ -54,6 +57,7 @@ impl Default for SimRobotOptions {
             jpeg_quality: 80,
             publish_compressed: true,
             publish_raw: true,
+            reach: crate::node::Reach::Network,
         }
     }
 }
@@ -104,7 +108,8 @@ impl SimRobotNode {
         options: SimRobotOptions,
     ) -> Result<Self, RobotError> {
         let topics = RobotTopics::new(&options.namespace)?;
-        let node = RosNode::new(session, options.style, &options.namespace, &options.node_name)?;
+        let node = RosNode::new(session, options.style, &options.namespace, &options.node_name)?
+            .with_reach(options.reach);
         let publishers = Publishers {
             camera_info: node.publisher(
                 &topics.camera_info,

@@ -4,13 +4,19 @@
 //! or 500 when the server failed; extractor rejections (bad JSON, wrong types, bad path ids) are
 //! turned into the same shape. Request bodies are limited to [`MAX_BODY`].
 //!
-//! Control actions (every method but `GET`) name their operator in `X-Client-Id` (default `api`)
-//! and, when the server has a token, carry it as `Authorization: Bearer <token>`.
+//! Control actions (every method but `GET`) name their operator in `X-Client-Id`: an id the server
+//! issued (a dashboard's WebSocket session), or none for the anonymous `api` operator. When the
+//! server has a token (it listens beyond loopback) every request but `GET /health` carries it as
+//! `Authorization: Bearer <token>` (or `?token=`, percent-encoded, for WebSockets).
+//!
+//! Every error response, whoever makes it (a handler, an extractor, a layer, the router), has the
+//! [`ApiErrorBody`] shape: [`error_shape`] rewrites the few that axum and tower make as plain text
+//! or empty bodies. Path ids are canonical decimal numbers (`+1` and `01` name nothing).
 
 use std::sync::Arc;
 use std::time::Instant;
 
-use axum::extract::rejection::{JsonRejection, PathRejection};
+use axum::extract::rejection::PathRejection;
 use axum::extract::{FromRequest, FromRequestParts, Request, State};
 use axum::http::{HeaderMap, Method, StatusCode, header};
 use axum::middleware::Next;
@@ -69,6 +75,9 @@ fn code(status: StatusCode) -> &'static str {
         StatusCode::PAYLOAD_TOO_LARGE => "too_large",
         StatusCode::UNSUPPORTED_MEDIA_TYPE => "unsupported_media_type",
         StatusCode::METHOD_NOT_ALLOWED => "method_not_allowed",
+        StatusCode::INSUFFICIENT_STORAGE => "insufficient_storage",
+        StatusCode::REQUEST_TIMEOUT => "timeout",
+        StatusCode::SERVICE_UNAVAILABLE => "unavailable",
         _ => "internal",
     }
 }
@@ -85,6 +94,12 @@ impl IntoResponse for ApiError {
 
 impl From<super::store::StoreError> for ApiError {
     fn from(e: super::store::StoreError) -> Self {
+        if e.is_disk_full() {
+            return Self::new(StatusCode::INSUFFICIENT_STORAGE, e.to_string());
+        }
+        if matches!(e, super::store::StoreError::Gone { .. }) {
+            return Self::new(StatusCode::SERVICE_UNAVAILABLE, e.to_string());
+        }
         Self::internal(e)
     }
 }
@@ -93,8 +108,10 @@ impl From<super::control::ControlError> for ApiError {
     fn from(e: super::control::ControlError) -> Self {
         use super::control::ControlError::*;
         let status = match e {
-            LeaseHeld { .. } | Estopped => StatusCode::CONFLICT,
+            LeaseHeld { .. } | Estopped | NoRequest => StatusCode::CONFLICT,
             Invalid(_) => StatusCode::BAD_REQUEST,
+            UnknownClient => StatusCode::UNAUTHORIZED,
+            TooManySessions => StatusCode::SERVICE_UNAVAILABLE,
         };
         Self::new(status, e.to_string())
     }
@@ -106,14 +123,26 @@ type ApiResult<T> = Result<T, ApiError>;
 #[derive(Debug)]
 pub struct ApiJson<T>(pub T);
 
-impl<S: Send + Sync, T: serde::de::DeserializeOwned> FromRequest<S> for ApiJson<T> {
+impl<T: serde::de::DeserializeOwned> FromRequest<Arc<App>> for ApiJson<T> {
     type Rejection = ApiError;
 
-    async fn from_request(req: Request, state: &S) -> Result<Self, Self::Rejection> {
+    async fn from_request(req: Request, app: &Arc<App>) -> Result<Self, Self::Rejection> {
+        let json = req
+            .headers()
+            .get(header::CONTENT_TYPE)
+            .and_then(|v| v.to_str().ok())
+            .and_then(|v| v.parse::<mime_type::Essence>().ok())
+            .is_some_and(|m| m.is_json());
+        if !json {
+            return Err(ApiError::new(
+                StatusCode::UNSUPPORTED_MEDIA_TYPE,
+                "Expected request with `Content-Type: application/json`",
+            ));
+        }
+        let BodyBytes(bytes) = BodyBytes::from_request(req, app).await?;
+        let value: serde_json::Value = serde_json::from_slice(&bytes)
+            .map_err(|e| ApiError::bad_request(format!("bad JSON body: {e}")))?;
         // Every body is a JSON object (serde would also take a struct as an array of its fields).
-        let Json(value) = Json::<serde_json::Value>::from_request(req, state)
-            .await
-            .map_err(json_rejection)?;
         if !value.is_object() {
             return Err(ApiError::bad_request("the body must be a JSON object"));
         }
@@ -123,15 +152,52 @@ impl<S: Send + Sync, T: serde::de::DeserializeOwned> FromRequest<S> for ApiJson<
     }
 }
 
-fn json_rejection(rejection: JsonRejection) -> ApiError {
-    let status = match &rejection {
-        JsonRejection::MissingJsonContentType(_) => StatusCode::UNSUPPORTED_MEDIA_TYPE,
-        JsonRejection::BytesRejection(_) if rejection.status() == StatusCode::PAYLOAD_TOO_LARGE => {
-            StatusCode::PAYLOAD_TOO_LARGE
+/// A request body, read whole within the server's body timeout and [`MAX_BODY`].
+#[derive(Debug)]
+pub struct BodyBytes(pub axum::body::Bytes);
+
+impl FromRequest<Arc<App>> for BodyBytes {
+    type Rejection = ApiError;
+
+    async fn from_request(req: Request, app: &Arc<App>) -> Result<Self, Self::Rejection> {
+        let deadline = app.http_limits.body_timeout;
+        match tokio::time::timeout(deadline, axum::body::Bytes::from_request(req, app)).await {
+            Ok(Ok(bytes)) => Ok(Self(bytes)),
+            Ok(Err(rejection)) => Err(ApiError::new(rejection.status(), rejection.body_text())),
+            Err(_) => Err(ApiError::new(
+                StatusCode::REQUEST_TIMEOUT,
+                format!(
+                    "the request body did not arrive within {:.0} s",
+                    deadline.as_secs_f64()
+                ),
+            )),
         }
-        _ => StatusCode::BAD_REQUEST,
-    };
-    ApiError::new(status, rejection.body_text())
+    }
+}
+
+mod mime_type {
+    /// The `type/subtype` of a content type, for the JSON check.
+    #[derive(Debug)]
+    pub struct Essence(String);
+
+    impl std::str::FromStr for Essence {
+        type Err = ();
+        fn from_str(s: &str) -> Result<Self, ()> {
+            Ok(Self(
+                s.split(';')
+                    .next()
+                    .unwrap_or_default()
+                    .trim()
+                    .to_ascii_lowercase(),
+            ))
+        }
+    }
+
+    impl Essence {
+        pub fn is_json(&self) -> bool {
+            self.0 == "application/json" || (self.0.starts_with("application/") && self.0.ends_with("+json"))
+        }
+    }
 }
 
 /// A JSON body that may be left out (then `T::default()`).
@@ -158,6 +224,16 @@ impl<S: Send + Sync, T: serde::de::DeserializeOwned + Send> FromRequestParts<S> 
         parts: &mut axum::http::request::Parts,
         state: &S,
     ) -> Result<Self, Self::Rejection> {
+        // Numeric ids must be canonical: serde would also read `+1` or `01` as 1.
+        if let Ok(raw) = axum::extract::RawPathParams::from_request_parts(parts, state).await {
+            for (name, value) in &raw {
+                if matches!(name, "id" | "index") && !canonical_number(value) {
+                    return Err(ApiError::bad_request(format!(
+                        "bad path: {name} must be a decimal number without sign or leading zeros, got {value:?}"
+                    )));
+                }
+            }
+        }
         match axum::extract::Path::<T>::from_request_parts(parts, state).await {
             Ok(axum::extract::Path(v)) => Ok(Self(v)),
             Err(rejection) => Err(path_rejection(rejection)),
@@ -165,35 +241,33 @@ impl<S: Send + Sync, T: serde::de::DeserializeOwned + Send> FromRequestParts<S> 
     }
 }
 
+/// `0`, or digits without a leading zero.
+fn canonical_number(text: &str) -> bool {
+    !text.is_empty() && text.bytes().all(|b| b.is_ascii_digit()) && (text == "0" || !text.starts_with('0'))
+}
+
 fn path_rejection(rejection: PathRejection) -> ApiError {
     ApiError::bad_request(format!("bad path: {}", rejection.body_text()))
 }
 
-/// The operator behind a request (`X-Client-Id`, default `api`).
+/// The operator behind a request: `X-Client-Id`, an id the server issued; `api` without one.
 #[derive(Debug)]
 pub struct ClientId(pub String);
 
-/// Checks an operator id: 1 to 64 of `[A-Za-z0-9_.-]`.
-pub fn valid_client_id(id: &str) -> bool {
-    (1..=64).contains(&id.len())
-        && id
-            .bytes()
-            .all(|b| b.is_ascii_alphanumeric() || b"_.-".contains(&b))
-}
-
-impl<S: Send + Sync> FromRequestParts<S> for ClientId {
+impl FromRequestParts<Arc<App>> for ClientId {
     type Rejection = ApiError;
 
     async fn from_request_parts(
         parts: &mut axum::http::request::Parts,
-        _: &S,
+        app: &Arc<App>,
     ) -> Result<Self, Self::Rejection> {
         match parts.headers.get("x-client-id") {
-            None => Ok(Self("api".into())),
+            None => Ok(Self(super::control::ANONYMOUS.into())),
             Some(v) => match v.to_str() {
-                Ok(id) if valid_client_id(id) => Ok(Self(id.to_string())),
-                _ => Err(ApiError::bad_request(
-                    "X-Client-Id must be 1 to 64 letters, digits, '_', '.' or '-'",
+                Ok(id) if app.control.known(id) => Ok(Self(id.to_string())),
+                _ => Err(ApiError::new(
+                    StatusCode::UNAUTHORIZED,
+                    "unknown X-Client-Id: operator ids are issued by the server (the WebSocket's hello message); leave it out to act as the anonymous api operator",
                 )),
             },
         }
@@ -206,49 +280,90 @@ pub fn token_matches(expected: &str, given: &str) -> bool {
     a.len() == b.len() && a.iter().zip(b).fold(0u8, |acc, (x, y)| acc | (x ^ y)) == 0
 }
 
-/// The token a request carries: `Authorization: Bearer …` or `?token=…` (for WebSockets).
-pub fn request_token<'a>(headers: &'a HeaderMap, query: Option<&'a str>) -> Option<&'a str> {
+/// The token a request carries: `Authorization: Bearer …` or `?token=…` (percent-encoded).
+pub fn request_token(headers: &HeaderMap, query: Option<&str>) -> Option<String> {
     if let Some(v) = headers.get(header::AUTHORIZATION).and_then(|v| v.to_str().ok())
         && let Some(t) = v.strip_prefix("Bearer ")
     {
-        return Some(t.trim());
+        return Some(t.trim().to_string());
     }
-    query?.split('&').find_map(|kv| kv.strip_prefix("token="))
+    let query = query?;
+    serde_urlencoded::from_str::<Vec<(String, String)>>(query)
+        .ok()?
+        .into_iter()
+        .find_map(|(k, v)| (k == "token").then_some(v))
 }
 
-/// Refuses control actions without the token (when the server has one).
+/// Refuses a request without the server's token, when it has one.
+pub fn check_token(app: &App, headers: &HeaderMap, query_token: Option<&str>) -> Result<(), ApiError> {
+    let Some(expected) = &app.token else {
+        return Ok(());
+    };
+    let given = request_token(headers, None).or_else(|| query_token.map(str::to_string));
+    if given.is_some_and(|t| token_matches(expected, &t)) {
+        return Ok(());
+    }
+    Err(ApiError::new(
+        StatusCode::UNAUTHORIZED,
+        "this server listens beyond loopback: every request but /api/v1/health needs its token (`Authorization: Bearer <token>`, or `?token=` on WebSockets)",
+    ))
+}
+
+/// Off loopback, everything under `/api/v1` but the health check needs the token (the camera
+/// stream shows the inside of someone's home).
 async fn require_token(State(app): State<Arc<App>>, request: Request, next: Next) -> Response {
-    if let Some(expected) = &app.token {
-        let control = !matches!(*request.method(), Method::GET | Method::HEAD | Method::OPTIONS);
-        if control {
-            let ok = request_token(request.headers(), request.uri().query())
-                .is_some_and(|t| token_matches(expected, t));
-            if !ok {
-                return ApiError::new(
-                    StatusCode::UNAUTHORIZED,
-                    "this server listens beyond loopback: control actions need `Authorization: Bearer <token>`",
-                )
-                .into_response();
-            }
+    let open = request.method() == Method::GET && request.uri().path() == "/health";
+    if !open {
+        let query_token = request_token(&HeaderMap::new(), request.uri().query());
+        if let Err(e) = check_token(&app, request.headers(), query_token.as_deref()) {
+            return e.into_response();
         }
     }
     next.run(request).await
 }
 
-async fn fallback() -> ApiError {
-    ApiError::not_found("no such endpoint (see /api/v1/openapi.json)")
+/// Gives every error response the [`ApiErrorBody`] shape: the ones axum and tower make themselves
+/// (405 without a body, 413 or 400 as plain text, a failed WebSocket upgrade) are rewritten, with
+/// their text as the reason.
+pub async fn error_shape(request: Request, next: Next) -> Response {
+    let response = next.run(request).await;
+    let status = response.status();
+    if !(status.is_client_error() || status.is_server_error()) {
+        return response;
+    }
+    let is_json = response
+        .headers()
+        .get(header::CONTENT_TYPE)
+        .and_then(|v| v.to_str().ok())
+        .is_some_and(|v| v.starts_with("application/json"));
+    if is_json {
+        return response;
+    }
+    let (parts, body) = response.into_parts();
+    let text = axum::body::to_bytes(body, 64 * 1024)
+        .await
+        .map(|b| String::from_utf8_lossy(&b).trim().to_string())
+        .unwrap_or_default();
+    let reason = if text.is_empty() {
+        match status {
+            StatusCode::METHOD_NOT_ALLOWED => "method not allowed on this endpoint".to_string(),
+            s => s.canonical_reason().unwrap_or("error").to_lowercase(),
+        }
+    } else {
+        text
+    };
+    let mut shaped = ApiError::new(status, reason).into_response();
+    // Keep what the original said about the protocol (Allow, Retry-After, Sec-WebSocket-Version).
+    for (name, value) in &parts.headers {
+        if name != header::CONTENT_TYPE && name != header::CONTENT_LENGTH {
+            shaped.headers_mut().insert(name.clone(), value.clone());
+        }
+    }
+    shaped
 }
 
-async fn method_not_allowed(request: Request, next: Next) -> Response {
-    let response = next.run(request).await;
-    if response.status() == StatusCode::METHOD_NOT_ALLOWED {
-        return ApiError::new(
-            StatusCode::METHOD_NOT_ALLOWED,
-            "method not allowed on this endpoint",
-        )
-        .into_response();
-    }
-    response
+async fn fallback() -> ApiError {
+    ApiError::not_found("no such endpoint (see /api/v1/openapi.json)")
 }
 
 /// The whole app: `/api/v1`, the WebSocket and the dashboard.
@@ -257,7 +372,7 @@ pub fn router(app: Arc<App>) -> Router {
         .route("/health", get(health))
         .route("/openapi.json", get(openapi))
         .route("/robots", get(robots))
-        .route("/robots/{id}", get(robot))
+        .route("/robots/{robot}", get(robot))
         .route("/control", get(control_status))
         .route("/control/lease", post(acquire_lease).delete(release_lease))
         .route("/teleop", post(teleop))
@@ -280,6 +395,7 @@ pub fn router(app: Arc<App>) -> Router {
         .route("/jobs/{id}", get(get_job))
         .route("/jobs/{id}/cancel", post(cancel_job))
         .route("/navigation", get(navigation_status))
+        .route("/navigation/history", get(navigation_history))
         .route("/navigation/start", post(start_navigation))
         .route("/navigation/pause", post(pause_navigation))
         .route("/navigation/resume", post(resume_navigation))
@@ -293,11 +409,11 @@ pub fn router(app: Arc<App>) -> Router {
         .route("/meshcat", get(super::meshcat::upgrade))
         .fallback(fallback)
         .layer(axum::middleware::from_fn_with_state(app.clone(), require_token))
-        .layer(axum::middleware::from_fn(method_not_allowed))
         .layer(axum::extract::DefaultBodyLimit::max(MAX_BODY));
     Router::new()
         .nest("/api/v1", api)
-        .fallback(get(dashboard))
+        .fallback(dashboard)
+        .layer(axum::middleware::from_fn(error_shape))
         .with_state(app)
 }
 
@@ -307,7 +423,14 @@ pub fn router(app: Arc<App>) -> Router {
 struct Dashboard;
 
 /// A file of the dashboard; paths without one (client-side views) get `index.html`.
-async fn dashboard(uri: axum::http::Uri) -> Response {
+async fn dashboard(method: Method, uri: axum::http::Uri) -> Response {
+    if method != Method::GET && method != Method::HEAD {
+        return ApiError::new(
+            StatusCode::METHOD_NOT_ALLOWED,
+            format!("{method} {uri}: the dashboard's pages are read with GET; the API is under /api/v1"),
+        )
+        .into_response();
+    }
     let path = uri.path().trim_start_matches('/');
     let (name, file) = match Dashboard::get(path) {
         Some(file) if !path.is_empty() => (path, file),
@@ -395,8 +518,10 @@ async fn estop(
 ) -> ApiResult<Json<ControlStatus>> {
     app.control.estop(&client, request.engaged, Instant::now())?;
     if request.engaged {
-        app.hub
-            .event("warn", format!("emergency stop engaged by {client}"));
+        app.hub.event(
+            "warn",
+            format!("emergency stop engaged by {}", app.control.name_of(&client)),
+        );
     }
     Ok(Json(app.control.status(Instant::now())))
 }
@@ -416,7 +541,7 @@ async fn list_recordings(State(app): State<Arc<App>>) -> ApiResult<Json<Vec<Reco
 async fn start_recording(
     State(app): State<Arc<App>>,
     ClientId(client): ClientId,
-    body: axum::body::Bytes,
+    BodyBytes(body): BodyBytes,
 ) -> ApiResult<(StatusCode, Json<Recording>)> {
     let body: StartRecording = optional_json(&body)?;
     app.control.authorize(&client, Instant::now())?;
@@ -425,18 +550,25 @@ async fn start_recording(
         .unwrap_or_else(|| format!("teach {}", super::store::now() as u64));
     check_name(&name)?;
     let hub = app.hub.clone();
+    let setup = super::recorder::RecordingSetup {
+        settings: app.settings.clone(),
+        min_free_bytes: app.min_free_bytes,
+        events: Box::new(move |level, m| hub.event(level, m)),
+    };
     let id = app
         .recorder
-        .start(
-            app.store.clone(),
-            app.robot.clone(),
-            app.settings.clone(),
-            &name,
-            move |m| hub.event("warn", m),
-        )
-        .map_err(|e| ApiError::conflict(format!("{e:#}")))?;
-    app.hub
-        .event("info", format!("recording {id} started by {client}"));
+        .start(app.store.clone(), app.robot.clone(), setup, &name)
+        .map_err(|e| match e.downcast_ref::<super::store::StoreError>() {
+            Some(s) if s.is_disk_full() => ApiError::new(StatusCode::INSUFFICIENT_STORAGE, format!("{e:#}")),
+            Some(super::store::StoreError::Gone { .. }) => {
+                ApiError::new(StatusCode::SERVICE_UNAVAILABLE, format!("{e:#}"))
+            }
+            _ => ApiError::conflict(format!("{e:#}")),
+        })?;
+    app.hub.event(
+        "info",
+        format!("recording {id} started by {}", app.control.name_of(&client)),
+    );
     Ok((StatusCode::CREATED, Json(recording_or_404(&app, id)?.public)))
 }
 
@@ -466,7 +598,8 @@ async fn stop_recording(
         )));
     }
     app.control.authorize(&client, Instant::now())?;
-    app.recorder
+    let stopped = app
+        .recorder
         .stop(&app.store)
         .await
         .map_err(|e| ApiError::internal(format!("{e:#}")))?;
@@ -478,6 +611,14 @@ async fn stop_recording(
             row.public.frames, row.public.route_length
         ),
     );
+    if let Some((_, false)) = stopped {
+        app.hub.event(
+            "warn",
+            format!(
+                "recording {id}: the disk is full; its stop is kept in memory and written when space returns"
+            ),
+        );
+    }
     Ok(Json(row.public))
 }
 
@@ -675,15 +816,8 @@ async fn create_goal(
         .map
         .plan(&goal, loaded.run().pointmaps.get(goal.frame as usize))
         .map_err(|e| ApiError::bad_request(format!("planning to the goal: {e}")))?;
-    let goal_id = app.store.next_goal_id()?;
-    let path = app.store.goal_path(&row, goal_id);
-    if let Some(parent) = path.parent() {
-        std::fs::create_dir_all(parent)
-            .map_err(|e| ApiError::internal(format!("{}: {e}", parent.display())))?;
-    }
-    mnav_bundle::write_goal(&path, &goal).map_err(ApiError::internal)?;
     let info = GoalInfo {
-        id: goal_id,
+        id: 0,
         map: id,
         name,
         frame: goal.frame,
@@ -694,7 +828,19 @@ async fn create_goal(
         reachable_nodes: costs.reachable_count() as u64,
         created_at: super::store::now(),
     };
-    app.store.insert_goal(&info)?;
+    let store = app.store.clone();
+    let info = tokio::task::spawn_blocking(move || {
+        store.insert_goal(&info, |goal_id| {
+            let path = store.goal_path(&row, goal_id);
+            if let Some(parent) = path.parent() {
+                std::fs::create_dir_all(parent).map_err(|e| format!("{}: {e}", parent.display()))?;
+            }
+            mnav_bundle::write_goal(&path, &goal).map_err(|e| e.to_string())
+        })
+    })
+    .await
+    .map_err(ApiError::internal)?
+    .map_err(ApiError::internal)?;
     Ok((StatusCode::CREATED, Json(info)))
 }
 
@@ -768,6 +914,10 @@ async fn navigation_status(State(app): State<Arc<App>>) -> Json<NavigationStatus
     Json(app.navigator.status())
 }
 
+async fn navigation_history(State(app): State<Arc<App>>) -> Json<Vec<CostSample>> {
+    Json(app.navigator.history())
+}
+
 async fn start_navigation(
     State(app): State<Arc<App>>,
     ClientId(client): ClientId,
@@ -788,6 +938,7 @@ async fn start_navigation(
         loaded,
         goal: region,
         goal_id: goal.id,
+        goal_name: goal.name.clone(),
         settings: app.settings.clone(),
         robot: app.robot.clone(),
         control: app.control.clone(),
@@ -800,7 +951,9 @@ async fn start_navigation(
             match media::costmap_png(&frame.costmap) {
                 Ok((png, _)) => {
                     hub.costmap.send_replace(Some(Encoded {
-                        message: Arc::new(BinaryKind::Costmap.frame(frame.sequence, &png)),
+                        message: BinaryKind::Costmap
+                            .frame(frame.sequence, frame.captured_at, &png)
+                            .into(),
                     }));
                 }
                 Err(e) => tracing::warn!("costmap PNG: {e}"),
@@ -815,7 +968,11 @@ async fn start_navigation(
         .map_err(|e| ApiError::conflict(format!("{e:#}")))?;
     app.hub.event(
         "info",
-        format!("navigation to goal {} started by {client}", goal.id),
+        format!(
+            "navigation to goal {} started by {}",
+            goal.id,
+            app.control.name_of(&client)
+        ),
     );
     Ok(Json(app.navigator.status()))
 }
@@ -888,6 +1045,9 @@ pub fn apply_settings(current: &Settings, patch: &SettingsPatch) -> Result<Setti
     if let Some(v) = range("goal_tolerance", patch.goal_tolerance, 0.1, 5.0)? {
         s.goal_tolerance = v;
     }
+    if let Some(v) = range("lease_timeout_seconds", patch.lease_timeout_seconds, 2.0, 3600.0)? {
+        s.lease_timeout_seconds = v;
+    }
     if let Some(c) = &patch.controller {
         if !["pixelreact", "analytic"].contains(&c.as_str()) {
             return Err(format!("controller must be pixelreact or analytic, got {c:?}"));
@@ -906,6 +1066,8 @@ async fn put_settings(
     app.control.authorize(&client, Instant::now())?;
     app.store.put_settings(&next)?;
     app.control.set_limits(next.max_linear, next.max_angular);
+    app.control
+        .set_lease_timeout(std::time::Duration::from_secs_f64(next.lease_timeout_seconds));
     *app.settings.write().unwrap_or_else(|p| p.into_inner()) = next.clone();
     Ok(Json(next))
 }
@@ -952,7 +1114,7 @@ async fn floorplan_png(State(app): State<Arc<App>>) -> ApiResult<Response> {
 async fn sim_reset(
     State(app): State<Arc<App>>,
     ClientId(client): ClientId,
-    body: axum::body::Bytes,
+    BodyBytes(body): BodyBytes,
 ) -> ApiResult<Json<ControlStatus>> {
     if app.robot.sim.is_none() {
         return Err(ApiError::not_found("the robot is not simulated"));
@@ -1166,7 +1328,7 @@ mod tests {
         .await;
         assert_eq!(
             status,
-            StatusCode::BAD_REQUEST,
+            StatusCode::UNAUTHORIZED,
             "{}",
             String::from_utf8_lossy(&body)
         );
@@ -1233,10 +1395,15 @@ mod tests {
         assert!(!token_matches("abc", "abcd"));
         let mut headers = HeaderMap::new();
         headers.insert(header::AUTHORIZATION, "Bearer t0k".parse().unwrap());
-        assert_eq!(request_token(&headers, None), Some("t0k"));
+        assert_eq!(request_token(&headers, None).as_deref(), Some("t0k"));
         assert_eq!(
-            request_token(&HeaderMap::new(), Some("a=1&token=xyz")),
+            request_token(&HeaderMap::new(), Some("a=1&token=xyz")).as_deref(),
             Some("xyz")
+        );
+        // Percent-encoded, as browsers send it.
+        assert_eq!(
+            request_token(&HeaderMap::new(), Some("token=a%2Bb%20c")).as_deref(),
+            Some("a+b c")
         );
         assert_eq!(request_token(&HeaderMap::new(), Some("a=1")), None);
     }

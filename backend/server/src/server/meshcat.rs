@@ -5,6 +5,9 @@
 //!
 //! A pixel-relative map has no global frame: frames are placed for display only, at the simulator's
 //! ground-truth poses, or at the recording's odometry for other robots.
+//!
+//! A map's scene is built and encoded once and shared by all its viewers ([`SceneCache`]: the
+//! newest [`CACHED_SCENES`] maps, one build at a time); at most [`MAX_VIEWERS`] viewers at once.
 
 use std::sync::Arc;
 use std::time::Duration;
@@ -371,6 +374,76 @@ fn robot_pose(app: &App) -> Option<(f64, [f64; 3])> {
     Some((o[2], [o[0], o[1], 0.0]))
 }
 
+/// Maps whose encoded scenes are kept.
+pub const CACHED_SCENES: usize = 2;
+/// 3D viewers at most.
+pub const MAX_VIEWERS: usize = 16;
+
+/// A map's scene, encoded: the commands and the display offset of the robot.
+#[derive(Debug)]
+pub struct BuiltScene {
+    pub commands: Vec<axum::body::Bytes>,
+    pub offset: [f32; 2],
+}
+
+/// Built scenes by map id, newest last, and the viewers' slots.
+#[derive(Debug)]
+pub struct SceneCache {
+    scenes: tokio::sync::Mutex<Vec<(i64, Arc<BuiltScene>)>>,
+    viewers: Arc<tokio::sync::Semaphore>,
+}
+
+impl Default for SceneCache {
+    fn default() -> Self {
+        Self {
+            scenes: tokio::sync::Mutex::default(),
+            viewers: Arc::new(tokio::sync::Semaphore::new(MAX_VIEWERS)),
+        }
+    }
+}
+
+impl SceneCache {
+    /// The scene of `row`, built now if it is not cached (builds wait for each other: one map in
+    /// memory at a time).
+    pub async fn get(&self, app: &Arc<App>, row: super::store::MapRow) -> anyhow::Result<Arc<BuiltScene>> {
+        let id = row.public.id;
+        let mut scenes = self.scenes.lock().await;
+        if let Some(at) = scenes.iter().position(|(k, _)| *k == id) {
+            let entry = scenes.remove(at);
+            let scene = entry.1.clone();
+            scenes.push(entry);
+            return Ok(scene);
+        }
+        let worker = app.clone();
+        let built = tokio::task::spawn_blocking(move || {
+            let odometry: Vec<[f64; 3]> = worker
+                .store
+                .frames(row.public.recording)
+                .map(|f| f.iter().map(|f| f.odometry).collect())
+                .unwrap_or_default();
+            LoadedMap::load(row, &worker.scenes).map(|loaded| {
+                let (commands, offset) = map_scene(&loaded, &odometry);
+                BuiltScene {
+                    commands: commands.iter().map(|c| c.encode().into()).collect(),
+                    offset,
+                }
+            })
+        })
+        .await??;
+        let scene = Arc::new(built);
+        scenes.push((id, scene.clone()));
+        if scenes.len() > CACHED_SCENES {
+            scenes.remove(0);
+        }
+        Ok(scene)
+    }
+
+    /// How many maps' scenes are held.
+    pub async fn len(&self) -> usize {
+        self.scenes.lock().await.len()
+    }
+}
+
 #[derive(Debug, serde::Deserialize)]
 pub struct MeshcatQuery {
     /// The map to draw (default: the newest).
@@ -393,38 +466,38 @@ pub async fn upgrade(
     if let (Some(id), None) = (query.map, &row) {
         return ApiError::not_found(format!("no map {id}")).into_response();
     }
-    ws.on_upgrade(move |socket| session(app, socket, row))
+    let Ok(permit) = app.meshcat.viewers.clone().try_acquire_owned() else {
+        return ApiError::new(
+            axum::http::StatusCode::SERVICE_UNAVAILABLE,
+            format!("{MAX_VIEWERS} 3D viewers are open already; close one"),
+        )
+        .into_response();
+    };
+    ws.on_upgrade(move |socket| async move {
+        session(app, socket, row).await;
+        drop(permit);
+    })
 }
 
 async fn session(app: Arc<App>, socket: WebSocket, row: Option<super::store::MapRow>) {
     let (mut tx, mut rx) = socket.split();
-    let mut scene = Vec::new();
     let mut offset = [0f32; 2];
     if let Some(row) = row {
-        let worker = app.clone();
-        let built = tokio::task::spawn_blocking(move || {
-            let odometry: Vec<[f64; 3]> = worker
-                .store
-                .frames(row.public.recording)
-                .map(|f| f.iter().map(|f| f.odometry).collect())
-                .unwrap_or_default();
-            LoadedMap::load(row, &worker.scenes).map(|loaded| map_scene(&loaded, &odometry))
-        })
-        .await;
-        match built {
-            Ok(Ok((commands, shift))) => {
-                scene = commands;
-                offset = shift;
+        match app.meshcat.get(&app, row).await {
+            Ok(scene) => {
+                offset = scene.offset;
+                for command in &scene.commands {
+                    if tx.send(Message::Binary(command.clone())).await.is_err() {
+                        return;
+                    }
+                }
             }
-            Ok(Err(e)) => tracing::warn!("3D view: {e:#}"),
-            Err(e) => tracing::warn!("3D view: {e}"),
+            Err(e) => tracing::warn!("3D view: {e:#}"),
         }
     }
-    scene.push(robot_box("/meshcat/robot"));
-    for command in scene {
-        if tx.send(Message::Binary(command.encode().into())).await.is_err() {
-            return;
-        }
+    let robot = robot_box("/meshcat/robot").encode();
+    if tx.send(Message::Binary(robot.into())).await.is_err() {
+        return;
     }
     let mut ticker = tokio::time::interval(Duration::from_millis(100));
     let mut shutdown = app.shutdown.subscribe();

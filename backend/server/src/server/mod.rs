@@ -5,10 +5,12 @@
 //! - [`control`]: teleop / autonomy arbitration, e-stop, control lease, watchdog.
 //! - [`recorder`], [`maps`], [`nav`]: teach recording, map build jobs and goals, the navigation loop.
 //! - [`api`], [`ws`], [`openapi`]: REST, WebSocket, the OpenAPI document.
+//! - [`http`]: the HTTP listener with its timeouts and connection cap.
 
 pub mod api;
 pub mod compute;
 pub mod control;
+pub mod http;
 pub mod maps;
 pub mod mast3r;
 pub mod media;
@@ -77,6 +79,20 @@ pub struct ServeArgs {
     /// the CPU), gpu (fail without one) or cpu.
     #[arg(long, env = "MNAV_COMPUTE", default_value = "auto")]
     pub compute: mnav_gpu::ComputeBackend,
+    /// Publish the built-in simulated robot on the zenoh network (by default it is private to this
+    /// server: its topics never leave the process, so other servers on the host do not see it and
+    /// no other peer can drive it).
+    #[arg(long)]
+    pub expose_sim: bool,
+    /// Recordings refuse to start with less than this many MiB free on the data folder's disk (and
+    /// stop below a quarter of it).
+    #[arg(long, default_value_t = 200, value_name = "MIB")]
+    pub min_free_mib: u64,
+    /// Camera images larger than this many pixels are refused (with a warning in the robot state).
+    #[arg(long, default_value_t = mnav_robot::link::DEFAULT_MAX_IMAGE_PIXELS, value_name = "PIXELS")]
+    pub max_image_pixels: u64,
+    #[command(flatten)]
+    pub http: http::HttpArgs,
     #[command(flatten)]
     pub zenoh: ZenohArgs,
 }
@@ -120,14 +136,15 @@ pub fn default_settings() -> Settings {
         // The shipped PixelReact weights beat the analytic baseline on every task of the held-out
         // evaluation (weights/README.md).
         controller: "pixelreact".into(),
+        lease_timeout_seconds: control::LEASE_TIMEOUT.as_secs_f64(),
     }
 }
 
 /// An encoded image on its way to the dashboards (the newest one only).
 #[derive(Debug, Clone)]
 pub struct Encoded {
-    /// The binary WebSocket message (kind byte, sequence, file).
-    pub message: Arc<Vec<u8>>,
+    /// The binary WebSocket message (kind byte, sequence, capture time, file).
+    pub message: axum::body::Bytes,
 }
 
 /// Fan-out to WebSocket clients: the newest camera frame and costmap (watch: slow clients skip to
@@ -179,8 +196,15 @@ pub struct App {
     pub compute: Arc<compute::Compute>,
     pub navigator: nav::Navigator,
     pub hub: Arc<Hub>,
-    /// Required for control actions when set.
+    /// Required for everything but the health check and the page when set.
     pub token: Option<String>,
+    /// Bytes that must stay free for a recording to start.
+    pub min_free_bytes: u64,
+    /// Dashboard WebSocket connections left.
+    pub viewers: Arc<tokio::sync::Semaphore>,
+    /// 3D views of maps, built once and shared by their viewers.
+    pub meshcat: meshcat::SceneCache,
+    pub http_limits: http::HttpLimits,
     pub started: Instant,
     pub shutdown: watch::Sender<bool>,
     _session: zenoh::Session,
@@ -207,10 +231,12 @@ impl App {
     /// Opens the store, the zenoh session, the robot (starting the simulator if asked).
     pub fn open(args: &ServeArgs) -> Result<Arc<Self>> {
         let data = args.data.clone().unwrap_or_else(default_data_dir);
-        let store = Arc::new(
-            store::Store::open(&data)
-                .with_context(|| format!("opening the data folder {}", data.display()))?,
-        );
+        let (store, swept) = store::Store::open_swept(&data)
+            .with_context(|| format!("opening the data folder {}", data.display()))?;
+        let store = Arc::new(store);
+        if swept.deferred {
+            tracing::warn!("the data folder's disk is full: browsing and driving work, writing does not");
+        }
         let (session, endpoints) =
             mnav_robot::open_session(&args.zenoh.options()).context("opening the zenoh session")?;
         tracing::info!(
@@ -221,6 +247,11 @@ impl App {
         let settings = store.settings(&default_settings())?;
         let scenes = maps::SceneCache::default();
         let compute = Arc::new(compute::Compute::start(args.compute)?);
+        // The built-in robot's topics stay inside this process unless it is exposed.
+        let locality = match (args.robot, args.expose_sim) {
+            (RobotKind::Sim, false) => mnav_robot::node::Reach::Process,
+            _ => mnav_robot::node::Reach::Network,
+        };
         let sim = match args.robot {
             RobotKind::Sim => {
                 let world = robot::SimWorld::spawn(
@@ -229,6 +260,7 @@ impl App {
                     CameraSpec::default(),
                     RealTimeConfig::default(),
                     compute.clone(),
+                    locality,
                 )?;
                 scenes.insert(&world.source, world.scene.clone());
                 Some(world)
@@ -237,11 +269,17 @@ impl App {
         };
         let link = LinkOptions {
             namespace: args.namespace.clone(),
+            reach: locality,
+            max_image_pixels: args.max_image_pixels,
             ..LinkOptions::default()
         };
         let robot = Arc::new(robot::RobotHub::open(&session, link, sim)?);
         let token = match (&args.token, args.host.is_loopback()) {
-            (Some(t), _) if t.len() < 16 => anyhow::bail!("--token must be at least 16 characters"),
+            (Some(t), _)
+                if t.chars().count() < 16 || t.chars().any(|c| c.is_whitespace() || c.is_control()) =>
+            {
+                anyhow::bail!("--token must be at least 16 characters, without spaces")
+            }
             (Some(t), _) => Some(t.clone()),
             (None, true) => None,
             (None, false) => {
@@ -251,6 +289,7 @@ impl App {
             }
         };
         let control = Arc::new(control::Control::new(settings.max_linear, settings.max_angular));
+        control.set_lease_timeout(std::time::Duration::from_secs_f64(settings.lease_timeout_seconds));
         let mast3r = match &args.mast3r_weights {
             Some(weights) => Some(Arc::new(mast3r::Mast3rService::load(
                 &mast3r::Mast3rSettings {
@@ -276,6 +315,10 @@ impl App {
             navigator: nav::Navigator::default(),
             hub: Arc::new(Hub::default()),
             token,
+            min_free_bytes: args.min_free_mib.saturating_mul(1 << 20),
+            viewers: Arc::new(tokio::sync::Semaphore::new(ws::MAX_VIEWERS)),
+            meshcat: meshcat::SceneCache::default(),
+            http_limits: args.http.limits(),
             started: Instant::now(),
             shutdown: watch::channel(false).0,
             _session: session,
@@ -289,11 +332,26 @@ impl App {
             .unwrap_or_else(|p| p.into_inner().clone())
     }
 
-    /// Starts the background tasks: the command arbiter and the camera encoder.
+    /// Starts the background tasks: the command arbiter, the camera encoder and the storage
+    /// watch.
     pub fn spawn_tasks(self: &Arc<Self>) {
         let link: Arc<dyn mnav_robot::link::RobotLink> = self.robot.link.clone();
         tokio::spawn(self.control.clone().run(link, self.shutdown.subscribe()));
         tokio::spawn(camera_stream(self.clone()));
+        tokio::spawn(storage_watch(self.clone()));
+    }
+
+    /// The data folder's disk as the dashboards show it.
+    pub fn storage_status(&self) -> mnav_protocol::api::StorageStatus {
+        let problem = match self.store.require_free(self.min_free_bytes, "recording") {
+            Ok(()) => None,
+            Err(e) => Some(e.to_string()),
+        };
+        mnav_protocol::api::StorageStatus {
+            free_bytes: self.store.free_bytes(),
+            min_free_bytes: self.min_free_bytes,
+            problem,
+        }
     }
 
     /// Stops everything that moves: navigation, recording, the simulator.
@@ -334,7 +392,9 @@ async fn camera_stream(app: Arc<App>) {
         };
         let encoded = tokio::task::spawn_blocking(move || {
             media::jpeg(&frame.rgb, frame.width, frame.height).map(|jpeg| Encoded {
-                message: Arc::new(BinaryKind::Camera.frame(frame.sequence, &jpeg)),
+                message: BinaryKind::Camera
+                    .frame(frame.sequence, frame.captured_at(), &jpeg)
+                    .into(),
             })
         })
         .await;
@@ -348,7 +408,39 @@ async fn camera_stream(app: Arc<App>) {
     }
 }
 
-/// `mast3r-nav serve`: runs until Ctrl-C.
+/// Every few seconds: writes what a full disk held back, and warns once when the data folder goes
+/// away.
+async fn storage_watch(app: Arc<App>) {
+    let mut shutdown = app.shutdown.subscribe();
+    let mut ticker = tokio::time::interval(std::time::Duration::from_secs(2));
+    let mut gone_reported = false;
+    loop {
+        tokio::select! {
+            _ = ticker.tick() => {}
+            _ = shutdown.changed() => break,
+        }
+        let store = app.store.clone();
+        let checked = tokio::task::spawn_blocking(move || {
+            store.flush_pending();
+            store.check_present()
+        })
+        .await;
+        match checked {
+            Ok(Err(e)) if !gone_reported => {
+                gone_reported = true;
+                app.hub.event(
+                    "error",
+                    format!("{e}: nothing more can be stored; restart the server"),
+                );
+            }
+            Ok(Ok(())) => gone_reported = false,
+            _ => {}
+        }
+    }
+}
+
+/// `mast3r-nav serve`: runs until Ctrl-C or SIGTERM (what systemd and container runtimes send),
+/// both stopping gracefully.
 pub fn serve(args: ServeArgs) -> Result<()> {
     let runtime = tokio::runtime::Builder::new_multi_thread()
         .enable_all()
@@ -366,9 +458,16 @@ pub fn serve(args: ServeArgs) -> Result<()> {
         println!("MASt3R-Nav dashboard: http://{local}/");
         use std::io::Write;
         std::io::stdout().flush()?;
-        serve_on(app, listener, async {
-            if let Err(e) = tokio::signal::ctrl_c().await {
-                tracing::warn!("waiting for Ctrl-C: {e}");
+        let mut terminate = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate())
+            .context("listening for SIGTERM")?;
+        serve_on(app, listener, async move {
+            tokio::select! {
+                interrupted = tokio::signal::ctrl_c() => {
+                    if let Err(e) = interrupted {
+                        tracing::warn!("waiting for Ctrl-C: {e}");
+                    }
+                }
+                _ = terminate.recv() => tracing::info!("SIGTERM: stopping"),
             }
         })
         .await
@@ -382,13 +481,8 @@ pub async fn serve_on(
     shutdown: impl std::future::Future<Output = ()> + Send + 'static,
 ) -> Result<()> {
     let router = api::router(app.clone());
-    axum::serve(
-        listener,
-        router.into_make_service_with_connect_info::<SocketAddr>(),
-    )
-    .with_graceful_shutdown(shutdown)
-    .await
-    .context("serving HTTP")?;
+    let limits = app.http_limits;
+    let served = http::serve(listener, router, limits, shutdown).await;
     app.close().await;
-    Ok(())
+    served
 }

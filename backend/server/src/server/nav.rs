@@ -19,7 +19,7 @@ use mnav_control::{
 };
 use mnav_core::{CpuMinPlus, Goal, MinPlusBackend, Pointmap, WayPixelCostmap};
 use mnav_protocol::StageSeconds;
-use mnav_protocol::api::{NavigationState, NavigationStatus, Settings, Velocity};
+use mnav_protocol::api::{CostSample, NavigationState, NavigationStatus, Settings, Velocity};
 use mnav_robot::link::{CameraFrame, RobotLink};
 use mnav_sim::navigation::NavigationMap;
 use mnav_sim::render::{Frame, Renderer, camera_to_world};
@@ -37,10 +37,16 @@ pub const NO_PROGRESS_TIMEOUT: Duration = Duration::from_secs(90);
 #[derive(Debug)]
 pub struct NavFrame {
     pub sequence: u64,
+    /// When the camera frame the costmap was computed from was taken (Unix seconds).
+    pub captured_at: f64,
     pub costmap: WayPixelCostmap,
 }
 
+/// Seconds of cost-to-go history kept for dashboards that open (or reload) mid-run.
+pub const HISTORY_SECONDS: f64 = 60.0;
+
 type FrameSink = Box<dyn Fn(NavFrame) + Send + Sync>;
+type History = Arc<Mutex<std::collections::VecDeque<CostSample>>>;
 type EventSink = Box<dyn Fn(&str, String) + Send + Sync>;
 
 struct Running {
@@ -53,6 +59,7 @@ pub struct Navigator {
     status: Arc<Mutex<NavigationStatus>>,
     paused: Arc<AtomicBool>,
     running: Mutex<Option<Running>>,
+    history: History,
     /// World position `[x, z]` of the active goal (simulated maps: for the floor plan and tests).
     goal_world: Arc<Mutex<Option<[f32; 2]>>>,
 }
@@ -61,6 +68,7 @@ impl Default for Navigator {
     fn default() -> Self {
         Self {
             status: Arc::new(Mutex::new(idle_status())),
+            history: Arc::default(),
             paused: Arc::new(AtomicBool::new(false)),
             running: Mutex::new(None),
             goal_world: Arc::new(Mutex::new(None)),
@@ -81,6 +89,7 @@ fn idle_status() -> NavigationStatus {
         state: NavigationState::Idle,
         map: None,
         goal: None,
+        goal_name: None,
         frames: 0,
         cost_to_go: None,
         reference_frame: None,
@@ -102,6 +111,7 @@ pub struct NavRun {
     pub loaded: LoadedMap,
     pub goal: Goal,
     pub goal_id: i64,
+    pub goal_name: String,
     pub settings: Arc<std::sync::RwLock<Settings>>,
     pub robot: Arc<RobotHub>,
     pub control: Arc<Control>,
@@ -125,6 +135,11 @@ impl std::fmt::Debug for NavRun {
 impl Navigator {
     pub fn status(&self) -> NavigationStatus {
         lock(&self.status).clone()
+    }
+
+    /// The cost to go of the current (or last) run over the last [`HISTORY_SECONDS`].
+    pub fn history(&self) -> Vec<CostSample> {
+        lock(&self.history).iter().copied().collect()
     }
 
     pub fn goal_world(&self) -> Option<[f32; 2]> {
@@ -200,8 +215,10 @@ impl Navigator {
             status.state = NavigationState::Running;
             status.map = Some(map_id);
             status.goal = Some(run.goal_id);
+            status.goal_name = Some(run.goal_name.clone());
             status.message = format!("navigating with {controller}");
         }
+        lock(&self.history).clear();
         self.paused.store(false, Ordering::Relaxed);
         let stop = Arc::new(AtomicBool::new(false));
         let worker = Worker {
@@ -210,6 +227,7 @@ impl Navigator {
             robot: run.robot,
             control: run.control,
             status: self.status.clone(),
+            history: self.history.clone(),
             paused: self.paused.clone(),
             stop: stop.clone(),
             publish_frame: run.publish_frame,
@@ -609,6 +627,7 @@ struct Worker {
     robot: Arc<RobotHub>,
     control: Arc<Control>,
     status: Arc<Mutex<NavigationStatus>>,
+    history: History,
     paused: Arc<AtomicBool>,
     stop: Arc<AtomicBool>,
     publish_frame: FrameSink,
@@ -691,7 +710,7 @@ impl Worker {
             let step = self.pipeline.step(sight, moved, rate, settings.goal_tolerance);
             if step.reached {
                 let estimate = step.estimate.unwrap_or(0.0);
-                self.publish(frame.sequence, step, &recent);
+                self.publish(&frame, step, &recent);
                 return End::Reached(estimate);
             }
             if let Err(e) = self.control.autonomy(step.command, Instant::now()) {
@@ -713,12 +732,23 @@ impl Worker {
                     NO_PROGRESS_TIMEOUT.as_secs()
                 ));
             }
-            self.publish(frame.sequence, step, &recent);
+            self.publish(&frame, step, &recent);
         }
         End::Stopped
     }
 
-    fn publish(&self, sequence: u64, step: Step, recent: &std::collections::VecDeque<Instant>) {
+    fn publish(&self, frame: &CameraFrame, step: Step, recent: &std::collections::VecDeque<Instant>) {
+        let captured_at = frame.captured_at();
+        if let Some(cost) = step.estimate {
+            let mut history = lock(&self.history);
+            history.push_back(CostSample { t: captured_at, cost });
+            while history
+                .front()
+                .is_some_and(|s| s.t < captured_at - HISTORY_SECONDS)
+            {
+                history.pop_front();
+            }
+        }
         {
             let mut status = lock(&self.status);
             status.frames += 1;
@@ -747,7 +777,11 @@ impl Worker {
             };
         }
         if let Some(costmap) = step.costmap {
-            (self.publish_frame)(NavFrame { sequence, costmap });
+            (self.publish_frame)(NavFrame {
+                sequence: frame.sequence,
+                captured_at,
+                costmap,
+            });
         }
     }
 }

@@ -81,7 +81,7 @@ pub const OPERATIONS: &[Operation] = &[
     ),
     op(
         "get",
-        "/robots/{id}",
+        "/robots/{robot}",
         "One robot",
         N,
         J(schema::<RobotInfo>),
@@ -291,6 +291,15 @@ pub const OPERATIONS: &[Operation] = &[
         false,
     ),
     op(
+        "get",
+        "/navigation/history",
+        "Cost to go of the current (or last) run over the last minute",
+        N,
+        L(schema::<CostSample>),
+        200,
+        false,
+    ),
+    op(
         "post",
         "/navigation/start",
         "Navigate to a goal",
@@ -392,7 +401,7 @@ pub const OPERATIONS: &[Operation] = &[
     op(
         "get",
         "/ws",
-        "WebSocket: ServerMessage out (JSON text; binary images), ClientMessage in",
+        "WebSocket: ServerMessage out (JSON text; binary images), ClientMessage in; ?name=OPERATOR (&token= off loopback)",
         N,
         N,
         101,

@@ -2,6 +2,11 @@
 //! moved [`Settings::record_distance`] or turned [`Settings::record_angle_degrees`] since the last
 //! stored one is stored at once (PNG, then its row: see [`super::store`]) with its odometry and, for
 //! the simulator, its ground-truth pose.
+//!
+//! A recording refuses to start, and stops by itself with a note saying why, when what it would
+//! store cannot be trusted or kept: a second publisher on one of the robot's topics (two robots'
+//! frames would interleave), a disk below the free-space margin or full, or a data folder that has
+//! gone. Stopping always stops (see [`Store::stop_recording`]).
 
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
@@ -54,10 +59,29 @@ struct Active {
     task: tokio::task::JoinHandle<()>,
 }
 
+type Slot = Arc<Mutex<Option<Active>>>;
+
 /// The one recording that may run at a time.
 #[derive(Default)]
 pub struct Recorder {
-    active: Mutex<Option<Active>>,
+    active: Slot,
+}
+
+impl std::fmt::Debug for RecordingSetup {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("RecordingSetup")
+            .field("min_free_bytes", &self.min_free_bytes)
+            .finish()
+    }
+}
+
+/// What a recording needs besides the store and the robot.
+pub struct RecordingSetup {
+    pub settings: Arc<std::sync::RwLock<Settings>>,
+    /// Bytes that must stay free on the data folder's disk.
+    pub min_free_bytes: u64,
+    /// Warnings and errors for the operators.
+    pub events: Box<dyn Fn(&str, String) + Send + Sync>,
 }
 
 impl std::fmt::Debug for Recorder {
@@ -70,26 +94,31 @@ impl std::fmt::Debug for Recorder {
 
 impl Recorder {
     fn active(&self) -> std::sync::MutexGuard<'_, Option<Active>> {
-        self.active.lock().unwrap_or_else(|p| p.into_inner())
+        lock_slot(&self.active)
     }
 
     pub fn active_id(&self) -> Option<i64> {
         self.active().as_ref().map(|a| a.id)
     }
 
-    /// Starts recording; `settings` is read for every frame so changes apply at once.
+    /// Starts recording; the settings are read for every frame so changes apply at once.
     pub fn start(
         &self,
         store: Arc<Store>,
         robot: Arc<RobotHub>,
-        settings: Arc<std::sync::RwLock<Settings>>,
+        setup: RecordingSetup,
         name: &str,
-        events: impl Fn(String) + Send + 'static,
     ) -> Result<i64> {
         let mut active = self.active();
         if let Some(a) = active.as_ref() {
             bail!("recording {} is running; stop it first", a.id);
         }
+        if let Some(conflict) = robot.conflict() {
+            bail!("{conflict}; recording refused until it ends");
+        }
+        store
+            .require_free(setup.min_free_bytes, "starting a recording")
+            .map_err(anyhow::Error::new)?;
         let sim = robot.sim.as_ref().map(|s| SimRecordingInfo {
             scene: s.source.clone(),
             hfov_degrees: s.camera.hfov_degrees,
@@ -99,13 +128,15 @@ impl Recorder {
             .create_recording(name, sim.as_ref())
             .context("creating the recording")?;
         let (stop, stopped) = watch::channel(false);
-        let task = tokio::spawn(record(id, store, robot, settings, stopped, events));
+        let task = tokio::spawn(record(id, store, robot, setup, stopped, self.active.clone()));
         *active = Some(Active { id, stop, task });
         Ok(id)
     }
 
-    /// Stops the running recording (waiting for the frame in flight to be stored).
-    pub async fn stop(&self, store: &Store) -> Result<Option<i64>> {
+    /// Stops the running recording (waiting for the frame in flight to be stored). The recording
+    /// ends even when its row cannot be written; `Ok(Some((id, false)))` says the stop waits in
+    /// memory for the disk.
+    pub async fn stop(&self, store: &Store) -> Result<Option<(i64, bool)>> {
         let Some(active) = self.active().take() else {
             return Ok(None);
         };
@@ -114,10 +145,29 @@ impl Recorder {
         if let Err(e) = active.task.await {
             tracing::warn!("recording {}: the recording task failed: {e}", active.id);
         }
-        store
-            .stop_recording(active.id)
+        let written = store
+            .stop_recording(active.id, None)
             .context("stopping the recording")?;
-        Ok(Some(active.id))
+        Ok(Some((active.id, written)))
+    }
+}
+
+fn lock_slot(slot: &Slot) -> std::sync::MutexGuard<'_, Option<Active>> {
+    slot.lock().unwrap_or_else(|p| p.into_inner())
+}
+
+/// Ends recording `id` from inside its own task, with `note` saying why.
+fn stop_by_itself(id: i64, store: &Store, slot: &Slot, setup: &RecordingSetup, note: String) {
+    {
+        let mut active = lock_slot(slot);
+        if active.as_ref().is_some_and(|a| a.id == id) {
+            // The handle is this task's own: dropping it detaches nothing that still runs.
+            *active = None;
+        }
+    }
+    (setup.events)("error", format!("recording {id} stopped: {note}"));
+    if let Err(e) = store.stop_recording(id, Some(&note)) {
+        (setup.events)("error", format!("recording {id}: {e}"));
     }
 }
 
@@ -125,10 +175,11 @@ async fn record(
     id: i64,
     store: Arc<Store>,
     robot: Arc<RobotHub>,
-    settings: Arc<std::sync::RwLock<Settings>>,
+    setup: RecordingSetup,
     mut stopped: watch::Receiver<bool>,
-    events: impl Fn(String),
+    slot: Slot,
 ) {
+    let events = |m: String| (setup.events)("warn", m);
     let mut updates = robot.link.frame_updates();
     let mut last: Option<[f64; 3]> = None;
     let mut size: Option<ImageSize> = None;
@@ -138,11 +189,18 @@ async fn record(
             changed = updates.changed() => if changed.is_err() { break },
             _ = stopped.changed() => break,
         }
+        if let Some(conflict) = robot.conflict() {
+            return stop_by_itself(id, &store, &slot, &setup, conflict);
+        }
+        if let Err(e) = store.require_free(setup.min_free_bytes / 4, "storing frames") {
+            return stop_by_itself(id, &store, &slot, &setup, e.to_string());
+        }
         let Some((frame, odometry)) = frame_with_odometry(&robot.link).await else {
             continue;
         };
         let pose = odometry.pose();
-        let current = settings
+        let current = setup
+            .settings
             .read()
             .map(|s| s.clone())
             .unwrap_or_else(|p| p.into_inner().clone());
@@ -185,15 +243,27 @@ async fn record(
                 [p.x, p.z, p.yaw]
             }),
         };
-        let store = store.clone();
+        let writer = store.clone();
         let written =
-            tokio::task::spawn_blocking(move || store.add_frame(id, &row, &frame.rgb, frame_size)).await;
+            tokio::task::spawn_blocking(move || writer.add_frame(id, &row, &frame.rgb, frame_size)).await;
         match written {
             Ok(Ok(())) => {
                 index += 1;
                 last = Some(pose);
             }
-            Ok(Err(e)) => events(format!("recording {id}: frame {index} not stored: {e}")),
+            Ok(Err(e)) if e.is_disk_full() || matches!(e, super::store::StoreError::Gone { .. }) => {
+                return stop_by_itself(
+                    id,
+                    &store,
+                    &slot,
+                    &setup,
+                    format!("frame {index} not stored: {e}"),
+                );
+            }
+            Ok(Err(e)) => match store.check_present() {
+                Err(gone) => return stop_by_itself(id, &store, &slot, &setup, gone.to_string()),
+                Ok(()) => events(format!("recording {id}: frame {index} not stored: {e}")),
+            },
             Err(e) => events(format!("recording {id}: frame {index} not stored: {e}")),
         }
     }

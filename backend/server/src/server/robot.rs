@@ -27,6 +27,8 @@ pub struct SimWorld {
     pub spec: RobotSpec,
     pub rate: RealTimeConfig,
     session: zenoh::Session,
+    /// Private to this process unless exposed (`--expose-sim`).
+    reach: mnav_robot::node::Reach,
     /// Where the camera frames are rendered (the GPU when there is one).
     compute: Arc<super::compute::Compute>,
     running: Mutex<Running>,
@@ -55,6 +57,7 @@ impl SimWorld {
         camera: CameraSpec,
         rate: RealTimeConfig,
         compute: Arc<super::compute::Compute>,
+        reach: mnav_robot::node::Reach,
     ) -> Result<Self> {
         let scene = source
             .parse::<SceneSource>()
@@ -71,6 +74,7 @@ impl SimWorld {
             spec,
             rate,
             session: session.clone(),
+            reach,
             compute,
             running: Mutex::new(Running {
                 node: None,
@@ -113,8 +117,15 @@ impl SimWorld {
             robot = robot.with_renderer(renderer);
         }
         running.node = Some(
-            SimRobotNode::spawn(&self.session, robot, SimRobotOptions::default())
-                .context("starting the simulated robot")?,
+            SimRobotNode::spawn(
+                &self.session,
+                robot,
+                SimRobotOptions {
+                    reach: self.reach,
+                    ..SimRobotOptions::default()
+                },
+            )
+            .context("starting the simulated robot")?,
         );
         running.start = pose;
         Ok(())
@@ -198,8 +209,20 @@ impl RobotHub {
         })
     }
 
+    /// Why the robot's data cannot be trusted now: a topic with more than one publisher.
+    pub fn conflict(&self) -> Option<String> {
+        conflict_of(&self.link.connection())
+    }
+
     pub fn info(&self) -> RobotInfo {
         let connection = self.link.connection();
+        let mut warnings: Vec<String> = conflict_of(&connection).into_iter().collect();
+        warnings.extend(
+            connection
+                .topics
+                .iter()
+                .filter_map(|t| t.last_rejection.as_ref().map(|why| format!("{}: {why}", t.topic))),
+        );
         let frame = self.link.latest_frame().ok().flatten();
         RobotInfo {
             id: self.id.clone(),
@@ -213,6 +236,7 @@ impl RobotHub {
                     messages: t.messages,
                     rejected: t.rejected,
                     age_seconds: t.last_message_age.map(|a| a.as_secs_f64()),
+                    publishers: t.publishers as u32,
                 })
                 .collect(),
             intrinsics: frame
@@ -229,6 +253,23 @@ impl RobotHub {
                 velocity: [o.linear(), o.angular()],
             }),
             scene: self.sim.as_ref().map(|s| s.source.clone()),
+            warnings,
         }
     }
+}
+
+/// The topics that more than one publisher sends on, as a warning.
+fn conflict_of(connection: &mnav_robot::link::ConnectionState) -> Option<String> {
+    let crowded: Vec<String> = connection
+        .topics
+        .iter()
+        .filter(|t| t.publishers > 1)
+        .map(|t| format!("{} ({} publishers)", t.topic, t.publishers))
+        .collect();
+    (!crowded.is_empty()).then(|| {
+        format!(
+            "more than one robot publishes on {}: their frames and odometry would mix",
+            crowded.join(", ")
+        )
+    })
 }

@@ -9,9 +9,13 @@
 //! ```
 //!
 //! Every file is written atomically (temporary file, fsync, rename) before the row that names it is
-//! committed, so a crash leaves either both or an unreferenced file, never a row without its file.
-//! SQLite runs in WAL mode with `synchronous = NORMAL`'s durability upgraded to `FULL` for frame
-//! rows: a `kill -9` mid-recording loses at most the frame in flight.
+//! committed, so a crash leaves either both or an unreferenced file, never a row without its file;
+//! [`Store::open`] sweeps such leftovers (unfinished map folders, temporary files) away. Ids come
+//! from SQLite (`AUTOINCREMENT`) inside the transaction that writes their row.
+//! SQLite runs in WAL mode with `synchronous = FULL`, so a `kill -9` mid-recording loses at most the
+//! frame in flight. One process owns a data folder (an exclusive lock on `DATA/.lock`), so the
+//! database runs in exclusive locking mode: no shared-memory file, which lets a server start on a
+//! full disk (it browses and drives; writes are refused with the reason).
 
 use std::path::{Path, PathBuf};
 use std::sync::{Mutex, MutexGuard};
@@ -36,11 +40,35 @@ pub enum StoreError {
     },
     #[error("{0}")]
     Corrupt(String),
+    #[error(
+        "the data folder {path} is in use by another mast3r-nav process (its lock file is held); \
+         stop it or give this one another --data folder"
+    )]
+    Locked { path: PathBuf },
+    #[error("the disk holding {path} is full ({free} bytes free): {what} refused; free some space")]
+    DiskFull { path: PathBuf, free: u64, what: String },
+    #[error("the data folder {path} has gone (deleted or unmounted while the server ran)")]
+    Gone { path: PathBuf },
+}
+
+impl StoreError {
+    /// Whether the error is the disk (or the database file) being full.
+    pub fn is_disk_full(&self) -> bool {
+        match self {
+            Self::DiskFull { .. } => true,
+            Self::Database { source, .. } => {
+                source.sqlite_error_code() == Some(rusqlite::ErrorCode::DiskFull)
+            }
+            Self::Io { source, .. } => source.kind() == std::io::ErrorKind::StorageFull,
+            _ => false,
+        }
+    }
 }
 
 type Result<T> = std::result::Result<T, StoreError>;
 
-const SCHEMA_VERSION: i64 = 1;
+/// 2: `recordings.note` (why a recording stopped by itself).
+const SCHEMA_VERSION: i64 = 2;
 
 const SCHEMA: &str = "
 CREATE TABLE IF NOT EXISTS recordings (
@@ -52,7 +80,8 @@ CREATE TABLE IF NOT EXISTS recordings (
     width INTEGER,
     height INTEGER,
     intrinsics TEXT,
-    sim TEXT
+    sim TEXT,
+    note TEXT
 );
 CREATE TABLE IF NOT EXISTS frames (
     recording INTEGER NOT NULL REFERENCES recordings(id) ON DELETE CASCADE,
@@ -143,12 +172,54 @@ pub struct MapRow {
     pub dir: PathBuf,
 }
 
+/// What [`Store::open`] cleared away from a previous process.
+#[derive(Debug, Clone, Default, PartialEq, Eq)]
+pub struct Sweep {
+    /// Map folders no map row names (builds killed before they finished).
+    pub map_folders: Vec<PathBuf>,
+    /// Recording folders no recording row names.
+    pub recording_folders: Vec<PathBuf>,
+    /// Temporary files of atomic writes that never finished.
+    pub temporary_files: Vec<PathBuf>,
+    /// Whether the start-up bookkeeping could not be written (a full disk): it is retried later.
+    pub deferred: bool,
+}
+
 /// The store: one database connection and the data folder.
 #[derive(Debug)]
 pub struct Store {
     db: Mutex<Connection>,
     root: PathBuf,
     db_path: PathBuf,
+    /// Held for the store's life: one process per data folder.
+    _lock: std::fs::File,
+    /// Recordings stopped while their row could not be written (full disk): the stop is kept here,
+    /// shown by every query, and written by [`Self::flush_pending`].
+    pending_stops: Mutex<std::collections::BTreeMap<i64, PendingStop>>,
+    /// The identity (device, inode) of the data folder when opened, to notice it being replaced.
+    identity: Option<(u64, u64)>,
+    /// Jobs a previous process left running, to be marked failed when there is space (see
+    /// [`Self::flush_pending`]).
+    left_over_jobs: Mutex<Vec<i64>>,
+}
+
+#[derive(Debug, Clone, PartialEq)]
+struct PendingStop {
+    /// `stopped`, or `interrupted` for a recording a previous process left running.
+    state: &'static str,
+    at: f64,
+    note: Option<String>,
+}
+
+/// Bytes free for unprivileged writes on the filesystem holding `path`.
+pub fn free_bytes(path: &Path) -> Option<u64> {
+    let stat = rustix::fs::statvfs(path).ok()?;
+    Some(stat.f_bavail.saturating_mul(stat.f_frsize))
+}
+
+fn folder_identity(path: &Path) -> Option<(u64, u64)> {
+    use std::os::unix::fs::MetadataExt;
+    std::fs::metadata(path).ok().map(|m| (m.dev(), m.ino()))
 }
 
 /// Seconds since the Unix epoch.
@@ -160,12 +231,43 @@ pub fn now() -> f64 {
 }
 
 impl Store {
-    /// Opens (or creates) the store in `root`. Recordings left `recording` and jobs left running by
-    /// a previous process are marked `interrupted` / `failed`.
+    /// Opens (or creates) the store in `root`, locking it for this process. Recordings left
+    /// `recording` and jobs left running by a previous process are marked `interrupted` / `failed`,
+    /// and what they left half-written is removed (see [`Sweep`]). On a full disk the store still
+    /// opens: that bookkeeping is deferred and reads work.
     pub fn open(root: &Path) -> Result<Self> {
+        Self::open_swept(root).map(|(store, _)| store)
+    }
+
+    /// [`Self::open`], saying what was swept.
+    pub fn open_swept(root: &Path) -> Result<(Self, Sweep)> {
         for sub in ["recordings", "maps"] {
             let dir = root.join(sub);
             std::fs::create_dir_all(&dir).map_err(|source| StoreError::Io { path: dir, source })?;
+        }
+        let lock_path = root.join(".lock");
+        let lock = std::fs::OpenOptions::new()
+            .create(true)
+            .truncate(false)
+            .write(true)
+            .open(&lock_path)
+            .map_err(|source| StoreError::Io {
+                path: lock_path.clone(),
+                source,
+            })?;
+        match lock.try_lock() {
+            Ok(()) => {}
+            Err(std::fs::TryLockError::WouldBlock) => {
+                return Err(StoreError::Locked {
+                    path: root.to_path_buf(),
+                });
+            }
+            Err(std::fs::TryLockError::Error(source)) => {
+                return Err(StoreError::Io {
+                    path: lock_path,
+                    source,
+                });
+            }
         }
         let db_path = root.join("mast3r-nav.sqlite3");
         let database = |source| StoreError::Database {
@@ -173,8 +275,14 @@ impl Store {
             source,
         };
         let db = Connection::open(&db_path).map_err(database)?;
-        db.execute_batch("PRAGMA journal_mode = WAL; PRAGMA synchronous = FULL; PRAGMA foreign_keys = ON;")
-            .map_err(database)?;
+        // Exclusive locking before WAL: SQLite then keeps the WAL index in memory, not in a -shm
+        // file that a full disk could not hold (the folder lock already makes this process the
+        // only user).
+        db.execute_batch(
+            "PRAGMA locking_mode = EXCLUSIVE; PRAGMA journal_mode = WAL; PRAGMA synchronous = FULL;
+             PRAGMA foreign_keys = ON;",
+        )
+        .map_err(database)?;
         let version: i64 = db
             .query_row("PRAGMA user_version", [], |r| r.get(0))
             .map_err(database)?;
@@ -184,26 +292,162 @@ impl Store {
                 db_path.display()
             )));
         }
-        db.execute_batch(SCHEMA).map_err(database)?;
-        db.execute_batch(&format!("PRAGMA user_version = {SCHEMA_VERSION}"))
-            .map_err(database)?;
+        let store = Self {
+            db: Mutex::new(db),
+            root: root.to_path_buf(),
+            db_path,
+            _lock: lock,
+            pending_stops: Mutex::default(),
+            identity: folder_identity(root),
+            left_over_jobs: Mutex::default(),
+        };
+        let mut sweep = Sweep::default();
+        // Writes only for a fresh or older database (a current one opens without writing).
+        store.migrate(version)?;
+        match store.mark_left_over() {
+            Ok(()) => {}
+            Err(e) if e.is_disk_full() => {
+                tracing::warn!("start-up bookkeeping deferred: {e}");
+                sweep.deferred = true;
+                // Shown as interrupted meanwhile: nothing records them.
+                let at = now();
+                let left: Vec<i64> = store
+                    .conn()
+                    .prepare("SELECT id FROM recordings WHERE state = 'recording'")
+                    .and_then(|mut s| s.query_map([], |r| r.get(0))?.collect())
+                    .map_err(|e| store.err(e))?;
+                let mut pending = store.pending();
+                for id in left {
+                    pending.insert(
+                        id,
+                        PendingStop {
+                            state: "interrupted",
+                            at,
+                            note: None,
+                        },
+                    );
+                }
+                drop(pending);
+                let jobs: Vec<i64> = store
+                    .conn()
+                    .prepare("SELECT id FROM jobs WHERE state IN ('queued', 'running')")
+                    .and_then(|mut s| s.query_map([], |r| r.get(0))?.collect())
+                    .map_err(|e| store.err(e))?;
+                *store.left_over_jobs.lock().unwrap_or_else(|p| p.into_inner()) = jobs;
+            }
+            Err(e) => return Err(e),
+        }
+        store.sweep(&mut sweep)?;
+        Ok((store, sweep))
+    }
+
+    fn migrate(&self, version: i64) -> Result<()> {
+        let conn = self.conn();
+        if version == 1 {
+            conn.execute_batch("ALTER TABLE recordings ADD COLUMN note TEXT")
+                .map_err(|e| self.err(e))?;
+        }
+        if version < SCHEMA_VERSION {
+            conn.execute_batch(SCHEMA).map_err(|e| self.err(e))?;
+            conn.execute_batch(&format!("PRAGMA user_version = {SCHEMA_VERSION}"))
+                .map_err(|e| self.err(e))?;
+        }
+        Ok(())
+    }
+
+    /// Marks what a previous process left running as ended.
+    fn mark_left_over(&self) -> Result<()> {
+        let conn = self.conn();
         let t = now();
-        db.execute(
+        conn.execute(
             "UPDATE recordings SET state = 'interrupted', stopped_at = ?1 WHERE state = 'recording'",
             [t],
         )
-        .map_err(database)?;
-        db.execute(
+        .map_err(|e| self.err(e))?;
+        conn.execute(
             "UPDATE jobs SET state = 'failed', message = 'the server stopped during the job', finished_at = ?1
              WHERE state IN ('queued', 'running')",
             [t],
         )
-        .map_err(database)?;
-        Ok(Self {
-            db: Mutex::new(db),
-            root: root.to_path_buf(),
-            db_path,
-        })
+        .map_err(|e| self.err(e))?;
+        Ok(())
+    }
+
+    /// Removes map and recording folders no row names, and temporary files of unfinished atomic
+    /// writes. Runs before anything is written, so nothing of this process is in flight.
+    fn sweep(&self, sweep: &mut Sweep) -> Result<()> {
+        let referenced_maps: std::collections::BTreeSet<PathBuf> =
+            self.maps()?.into_iter().map(|m| m.dir).collect();
+        let recordings: std::collections::BTreeSet<String> = self
+            .conn()
+            .prepare("SELECT id FROM recordings")
+            .and_then(|mut s| {
+                s.query_map([], |r| r.get::<_, i64>(0))?
+                    .map(|id| id.map(|id| id.to_string()))
+                    .collect::<std::result::Result<_, _>>()
+            })
+            .map_err(|e| self.err(e))?;
+        for entry in read_dir(&self.root.join("maps"))? {
+            if entry.is_dir() && !referenced_maps.contains(&entry) {
+                remove_dir(&entry)?;
+                sweep.map_folders.push(entry);
+            }
+        }
+        for entry in read_dir(&self.root.join("recordings"))? {
+            let named = entry
+                .file_name()
+                .and_then(|n| n.to_str())
+                .is_some_and(|n| recordings.contains(n));
+            if entry.is_dir() && !named {
+                remove_dir(&entry)?;
+                sweep.recording_folders.push(entry);
+            }
+        }
+        remove_temporary_files(&self.root, &mut sweep.temporary_files)?;
+        if sweep != &Sweep::default() {
+            tracing::info!(
+                "data folder swept: {} unfinished map folder(s), {} orphaned recording folder(s), {} temporary file(s) removed",
+                sweep.map_folders.len(),
+                sweep.recording_folders.len(),
+                sweep.temporary_files.len()
+            );
+        }
+        Ok(())
+    }
+
+    /// The data folder.
+    pub fn root(&self) -> &Path {
+        &self.root
+    }
+
+    /// Bytes free on the data folder's disk (`None` if it cannot be asked).
+    pub fn free_bytes(&self) -> Option<u64> {
+        free_bytes(&self.root)
+    }
+
+    /// Refuses `what` unless at least `margin` bytes are free.
+    pub fn require_free(&self, margin: u64, what: &str) -> Result<()> {
+        self.check_present()?;
+        match self.free_bytes() {
+            Some(free) if free < margin => Err(StoreError::DiskFull {
+                path: self.root.clone(),
+                free,
+                what: what.to_string(),
+            }),
+            _ => Ok(()),
+        }
+    }
+
+    /// Fails if the data folder was deleted or replaced since the store opened it.
+    pub fn check_present(&self) -> Result<()> {
+        let now = folder_identity(&self.root);
+        let db = folder_identity(&self.db_path);
+        if now.is_none() || db.is_none() || (self.identity.is_some() && now != self.identity) {
+            return Err(StoreError::Gone {
+                path: self.root.clone(),
+            });
+        }
+        Ok(())
     }
 
     fn conn(&self) -> MutexGuard<'_, Connection> {
@@ -299,15 +543,69 @@ impl Store {
         Ok(())
     }
 
-    /// Ends a recording (`stopped`).
-    pub fn stop_recording(&self, id: i64) -> Result<()> {
+    /// Ends a recording (`stopped`, with `note` saying why when it stopped by itself). A stop
+    /// always takes effect: when its row cannot be written (full disk) it is kept in memory, shown
+    /// by every query, and written by [`Self::flush_pending`]; `Ok(false)` says so.
+    pub fn stop_recording(&self, id: i64, note: Option<&str>) -> Result<bool> {
+        let stop = PendingStop {
+            state: "stopped",
+            at: now(),
+            note: note.map(str::to_string),
+        };
+        match self.write_stop(id, &stop) {
+            Ok(()) => Ok(true),
+            Err(e) if e.is_disk_full() || matches!(e, StoreError::Database { .. }) => {
+                tracing::warn!("recording {id}: the stop is kept in memory until it can be written: {e}");
+                self.pending().insert(id, stop);
+                Ok(false)
+            }
+            Err(e) => Err(e),
+        }
+    }
+
+    fn write_stop(&self, id: i64, stop: &PendingStop) -> Result<()> {
         self.conn()
             .execute(
-                "UPDATE recordings SET state = 'stopped', stopped_at = ?2 WHERE id = ?1 AND state = 'recording'",
-                params![id, now()],
+                "UPDATE recordings SET state = ?4, stopped_at = ?2, note = COALESCE(?3, note)
+                 WHERE id = ?1 AND state = 'recording'",
+                params![id, stop.at, stop.note, stop.state],
             )
             .map_err(|e| self.err(e))?;
         Ok(())
+    }
+
+    fn pending(&self) -> MutexGuard<'_, std::collections::BTreeMap<i64, PendingStop>> {
+        self.pending_stops.lock().unwrap_or_else(|p| p.into_inner())
+    }
+
+    /// Writes the stops and start-up bookkeeping that a full disk held back; returns how many
+    /// stops are still waiting.
+    pub fn flush_pending(&self) -> usize {
+        let jobs = std::mem::take(&mut *self.left_over_jobs.lock().unwrap_or_else(|p| p.into_inner()));
+        let unwritten: Vec<i64> = jobs
+            .into_iter()
+            .filter(|id| {
+                self.conn()
+                    .execute(
+                        "UPDATE jobs SET state = 'failed', message = 'the server stopped during the job', finished_at = ?2
+                         WHERE id = ?1 AND state IN ('queued', 'running')",
+                        params![id, now()],
+                    )
+                    .is_err()
+            })
+            .collect();
+        self.left_over_jobs
+            .lock()
+            .unwrap_or_else(|p| p.into_inner())
+            .extend(unwritten);
+        let waiting: Vec<(i64, PendingStop)> =
+            self.pending().iter().map(|(id, s)| (*id, s.clone())).collect();
+        for (id, stop) in waiting {
+            if self.write_stop(id, &stop).is_ok() {
+                self.pending().remove(&id);
+            }
+        }
+        self.pending().len()
     }
 
     pub fn recording(&self, id: i64) -> Result<Option<RecordingRow>> {
@@ -325,7 +623,7 @@ impl Store {
         let conn = self.conn();
         let sql = format!(
             "SELECT r.id, r.name, r.state, r.started_at, r.stopped_at, r.width, r.height, r.intrinsics, r.sim,
-                    (SELECT COUNT(*) FROM frames f WHERE f.recording = r.id)
+                    (SELECT COUNT(*) FROM frames f WHERE f.recording = r.id), r.note
              FROM recordings r {filter} ORDER BY r.id"
         );
         let mut statement = conn.prepare(&sql).map_err(|e| self.err(e))?;
@@ -342,6 +640,7 @@ impl Store {
                     r.get::<_, Option<String>>(7)?,
                     r.get::<_, Option<String>>(8)?,
                     r.get::<_, i64>(9)?,
+                    r.get::<_, Option<String>>(10)?,
                 ))
             })
             .map_err(|e| self.err(e))?
@@ -349,9 +648,16 @@ impl Store {
             .map_err(|e| self.err(e))?;
         drop(statement);
         drop(conn);
+        let pending = self.pending().clone();
         rows.into_iter()
             .map(
-                |(id, name, state, started_at, stopped_at, width, height, intrinsics, sim, frames)| {
+                |(id, name, state, started_at, stopped_at, width, height, intrinsics, sim, frames, note)| {
+                    let (state, stopped_at, note) = match pending.get(&id) {
+                        Some(p) if state == "recording" => {
+                            (p.state.to_string(), Some(p.at), p.note.clone().or(note))
+                        }
+                        _ => (state, stopped_at, note),
+                    };
                     let camera = width
                         .zip(height)
                         .map(|(width, height)| ImageSize { width, height });
@@ -367,6 +673,7 @@ impl Store {
                             stopped_at,
                             camera,
                             simulated: sim.is_some(),
+                            note,
                         },
                         intrinsics: intrinsics.as_deref().map(from_json).transpose()?,
                         sim,
@@ -608,36 +915,40 @@ impl Store {
 
     // ---- goals ----
 
-    /// Registers a goal whose region file the caller has already written with [`Self::goal_path`]
-    /// of the id returned by [`Self::next_goal_id`].
-    pub fn insert_goal(&self, goal: &GoalInfo) -> Result<i64> {
-        let conn = self.conn();
-        conn.execute(
-            "INSERT INTO goals (id, map, name, frame, click_x, click_y, pixels, bbox, region, reachable_nodes, created_at)
-             VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7, ?8, ?9, ?10, ?11)",
-            params![
-                goal.id,
-                goal.map,
-                goal.name,
-                goal.frame,
-                goal.click[0],
-                goal.click[1],
-                goal.pixels,
-                json(&goal.bbox)?,
-                goal.region,
-                goal.reachable_nodes,
-                goal.created_at
-            ],
-        )
-        .map_err(|e| self.err(e))?;
-        Ok(conn.last_insert_rowid())
-    }
-
-    /// The id the next goal will get (goal ids are never reused: AUTOINCREMENT-like via max).
-    pub fn next_goal_id(&self) -> Result<i64> {
-        self.conn()
-            .query_row("SELECT COALESCE(MAX(id), 0) + 1 FROM goals", [], |r| r.get(0))
-            .map_err(|e| self.err(e))
+    /// Registers a goal: its id comes from the database inside the transaction that inserts its
+    /// row, `write_region(id)` writes its region file (with [`Self::goal_path`]) before the row is
+    /// committed, and nothing is kept if it fails. Concurrent clicks cannot share an id or a file.
+    pub fn insert_goal<E>(
+        &self,
+        goal: &GoalInfo,
+        write_region: impl FnOnce(i64) -> std::result::Result<(), E>,
+    ) -> std::result::Result<GoalInfo, InsertError<E>> {
+        let mut conn = self.conn();
+        let transaction = conn.transaction().map_err(|e| InsertError::Store(self.err(e)))?;
+        transaction
+            .execute(
+                "INSERT INTO goals (map, name, frame, click_x, click_y, pixels, bbox, region, reachable_nodes, created_at)
+                 VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7, ?8, ?9, ?10)",
+                params![
+                    goal.map,
+                    goal.name,
+                    goal.frame,
+                    goal.click[0],
+                    goal.click[1],
+                    goal.pixels,
+                    json(&goal.bbox).map_err(InsertError::Store)?,
+                    goal.region,
+                    goal.reachable_nodes,
+                    goal.created_at
+                ],
+            )
+            .map_err(|e| InsertError::Store(self.err(e)))?;
+        let id = transaction.last_insert_rowid();
+        write_region(id).map_err(InsertError::Write)?;
+        transaction
+            .commit()
+            .map_err(|e| InsertError::Store(self.err(e)))?;
+        Ok(GoalInfo { id, ..goal.clone() })
     }
 
     pub fn goal_path(&self, map: &MapRow, goal: i64) -> PathBuf {
@@ -746,6 +1057,59 @@ fn from_json<T: serde::de::DeserializeOwned>(text: &str) -> Result<T> {
     serde_json::from_str(text).map_err(|e| StoreError::Corrupt(format!("stored value {text:?}: {e}")))
 }
 
+/// Why [`Store::insert_goal`] failed: the database, or the caller's file write.
+#[derive(Debug, thiserror::Error)]
+pub enum InsertError<E> {
+    #[error(transparent)]
+    Store(StoreError),
+    #[error("writing the goal's region: {0}")]
+    Write(E),
+}
+
+/// The entries of a folder (none if it does not exist).
+fn read_dir(dir: &Path) -> Result<Vec<PathBuf>> {
+    match std::fs::read_dir(dir) {
+        Ok(entries) => entries
+            .map(|e| e.map(|e| e.path()))
+            .collect::<std::io::Result<Vec<_>>>()
+            .map_err(|source| StoreError::Io {
+                path: dir.to_path_buf(),
+                source,
+            }),
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(Vec::new()),
+        Err(source) => Err(StoreError::Io {
+            path: dir.to_path_buf(),
+            source,
+        }),
+    }
+}
+
+/// Whether `name` is a temporary file of [`mnav_core::atomic_write::write_atomic`]
+/// (`.<name>.tmp-<pid>-<n>`).
+fn is_temporary_file(name: &str) -> bool {
+    name.starts_with('.')
+        && name.rsplit_once(".tmp-").is_some_and(|(_, tail)| {
+            tail.split('-')
+                .all(|n| !n.is_empty() && n.bytes().all(|b| b.is_ascii_digit()))
+        })
+}
+
+fn remove_temporary_files(dir: &Path, removed: &mut Vec<PathBuf>) -> Result<()> {
+    for entry in read_dir(dir)? {
+        let name = entry.file_name().and_then(|n| n.to_str()).unwrap_or_default();
+        if entry.is_dir() {
+            remove_temporary_files(&entry, removed)?;
+        } else if is_temporary_file(name) {
+            std::fs::remove_file(&entry).map_err(|source| StoreError::Io {
+                path: entry.clone(),
+                source,
+            })?;
+            removed.push(entry);
+        }
+    }
+    Ok(())
+}
+
 fn remove_dir(dir: &Path) -> Result<()> {
     match std::fs::remove_dir_all(dir) {
         Ok(()) => Ok(()),
@@ -833,6 +1197,7 @@ mod tests {
             max_angular: 1.0,
             goal_tolerance: 0.8,
             controller: "pixelreact".into(),
+            lease_timeout_seconds: 30.0,
         };
         assert_eq!(store.settings(&defaults).unwrap(), defaults);
         let changed = Settings {

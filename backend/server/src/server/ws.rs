@@ -1,28 +1,33 @@
 //! `/api/v1/ws`: what a dashboard watches, and teleop in.
 //!
-//! Out: a [`ServerMessage::Hello`], then [`ServerMessage::State`] ten times a second, events and job
-//! updates as they happen (JSON text), and the newest camera frame and costmap as binary messages
-//! ([`BinaryKind`]). Frames go through `watch` channels: a slow client gets the newest frame when it
-//! is ready for one, never a growing queue. A client that cannot take a message for
-//! [`SEND_TIMEOUT`] is dropped.
+//! Each connection is an operator session ([`super::control::Session`]): the server issues its id
+//! (secret to the connection, sent once in [`ServerMessage::Hello`]) and the client names itself
+//! with `?name=`. Off loopback the connection needs the server's token (`?token=`, or the
+//! `Authorization` header).
 //!
-//! In: [`ClientMessage`]s (JSON text, at most [`MAX_MESSAGE`] bytes). Connect with
-//! `?client=<id>` to act as a named operator (the dashboard keeps its id across reloads) and, when
-//! the server has one, `&token=<token>` to be allowed to control; without the token a connection
-//! only watches.
+//! Out: the hello, then [`ServerMessage::State`] ten times a second, events and job updates as they
+//! happen (JSON text), and the newest camera frame and costmap as binary messages ([`BinaryKind`],
+//! stamped with their capture time). The stream goes out in rounds — the newest camera frame,
+//! costmap and state that changed since the last round, then a WebSocket ping — and the next round
+//! waits for the client's pong: a client reading slowly gets fewer, fresh messages instead of a
+//! queue of old ones in the socket buffers (a send buffer of one round, drop-stale, as
+//! foxglove_bridge's send buffer limit). A client that takes longer than [`SEND_TIMEOUT`] to take
+//! a message, or [`PONG_TIMEOUT`] to answer a round, is disconnected.
+//!
+//! In: [`ClientMessage`]s (JSON text, at most [`MAX_MESSAGE`] bytes).
 
 use std::sync::Arc;
-use std::sync::atomic::{AtomicU64, Ordering};
 use std::time::{Duration, Instant};
 
 use axum::extract::ws::{Message, WebSocket, WebSocketUpgrade};
 use axum::extract::{Query, State};
-use axum::http::HeaderMap;
+use axum::http::{HeaderMap, StatusCode};
 use axum::response::{IntoResponse, Response};
 use futures_util::{SinkExt, StreamExt};
-use mnav_protocol::api::{ClientMessage, LiveState, ServerMessage, Velocity};
+use mnav_protocol::api::{ClientMessage, LiveState, OperatorView, ServerMessage, Velocity};
 
-use super::api::{ApiError, request_token, token_matches, valid_client_id};
+use super::api::{ApiError, check_token};
+use super::control::Session;
 use super::{App, Encoded};
 
 /// Largest client message (bytes).
@@ -31,51 +36,97 @@ pub const MAX_MESSAGE: usize = 16 * 1024;
 const STATE_PERIOD: Duration = Duration::from_millis(100);
 /// A client that takes longer than this to accept a message is disconnected.
 pub const SEND_TIMEOUT: Duration = Duration::from_secs(5);
+/// A client that does not answer a round's ping within this is disconnected.
+pub const PONG_TIMEOUT: Duration = Duration::from_secs(30);
+/// Dashboard connections at most.
+pub const MAX_VIEWERS: usize = 64;
+/// Longest operator name (characters).
+pub const MAX_NAME: usize = 40;
 
 /// Query parameters of the upgrade.
 #[derive(Debug, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct WsQuery {
-    pub client: Option<String>,
+    /// The operator's name, shown to others.
+    pub name: Option<String>,
     pub token: Option<String>,
 }
 
-static WATCHERS: AtomicU64 = AtomicU64::new(1);
+/// Checks an operator name: 1 to [`MAX_NAME`] printable characters, not only spaces.
+pub fn valid_name(name: &str) -> bool {
+    !name.trim().is_empty() && name.chars().count() <= MAX_NAME && !name.chars().any(char::is_control)
+}
 
 pub async fn upgrade(
     State(app): State<Arc<App>>,
-    Query(query): Query<WsQuery>,
+    query: Result<Query<WsQuery>, axum::extract::rejection::QueryRejection>,
     headers: HeaderMap,
-    ws: WebSocketUpgrade,
+    ws: Result<WebSocketUpgrade, axum::extract::ws::rejection::WebSocketUpgradeRejection>,
 ) -> Response {
-    let client = match query.client {
-        Some(c) if valid_client_id(&c) => c,
+    let Query(query) = match query {
+        Ok(q) => q,
+        Err(e) => {
+            return ApiError::bad_request(format!(
+                "{} (the server issues operator ids: connect with name= to be named, and token= off loopback)",
+                e.body_text()
+            ))
+            .into_response();
+        }
+    };
+    if let Err(e) = check_token(&app, &headers, query.token.as_deref()) {
+        return e.into_response();
+    }
+    let ws = match ws {
+        Ok(ws) => ws,
+        Err(e) => return ApiError::new(e.status(), e.body_text()).into_response(),
+    };
+    let name = match query.name {
+        Some(n) if valid_name(&n) => n.trim().to_string(),
         Some(_) => {
-            return ApiError::bad_request("client must be 1 to 64 letters, digits, '_', '.' or '-'")
+            return ApiError::bad_request(format!("name must be 1 to {MAX_NAME} printable characters"))
                 .into_response();
         }
-        None => format!("watcher-{}", WATCHERS.fetch_add(1, Ordering::Relaxed)),
+        None => "guest".to_string(),
     };
-    let may_control = match &app.token {
-        None => true,
-        Some(expected) => {
-            let given = query.token.as_deref().or_else(|| request_token(&headers, None));
-            given.is_some_and(|t| token_matches(expected, t))
-        }
+    let Ok(permit) = app.viewers.clone().try_acquire_owned() else {
+        return ApiError::new(
+            StatusCode::SERVICE_UNAVAILABLE,
+            format!("{MAX_VIEWERS} dashboards are connected already; try again later"),
+        )
+        .into_response();
+    };
+    let session = match app.control.open_session(&name) {
+        Ok(s) => s,
+        Err(e) => return ApiError::new(StatusCode::SERVICE_UNAVAILABLE, e.to_string()).into_response(),
     };
     ws.max_message_size(MAX_MESSAGE)
         .max_frame_size(MAX_MESSAGE)
-        .on_upgrade(move |socket| session(app, socket, client, may_control))
+        .on_upgrade(move |socket| async move {
+            let id = session.id.clone();
+            run(app.clone(), socket, session).await;
+            app.control.close_session(&id);
+            drop(permit);
+        })
 }
 
-/// The state message of this instant.
-pub fn state_message(app: &App) -> ServerMessage {
+/// The state message of this instant, as `client` (if any) sees it.
+pub fn state_message(app: &App, client: Option<&Session>) -> ServerMessage {
+    let now = Instant::now();
     let recording = app
         .recorder
         .active_id()
         .and_then(|id| app.store.recording(id).ok().flatten())
         .map(|r| r.public);
+    let you = client.map(|s| {
+        let (holds_lease, asked) = app.control.view(&s.id, now);
+        OperatorView {
+            name: s.name.clone(),
+            holds_lease,
+            asked,
+        }
+    });
     ServerMessage::State(Box::new(LiveState {
-        control: app.control.status(Instant::now()),
+        control: app.control.status(now),
         navigation: app.navigator.status(),
         recording,
         robot: app.robot.info(),
@@ -84,6 +135,9 @@ pub fn state_message(app: &App) -> ServerMessage {
             backend: app.compute.backend().into(),
             description: app.compute.description(),
         },
+        storage: app.storage_status(),
+        you,
+        server_time: super::store::now(),
     }))
 }
 
@@ -98,39 +152,54 @@ fn text(message: &ServerMessage) -> Option<Message> {
 }
 
 /// Applies one client message; `Err` is the reason sent back.
-fn apply(app: &App, client: &str, may_control: bool, message: ClientMessage) -> Result<(), String> {
+fn apply(app: &App, session: &Session, message: ClientMessage) -> Result<(), String> {
     let now = Instant::now();
-    let needs_control = !matches!(
-        message,
-        ClientMessage::Estop { engaged: true } | ClientMessage::Release
-    );
-    if needs_control && !may_control {
-        return Err("this connection only watches: connect with the server's token to control".into());
-    }
-    match message {
-        ClientMessage::Teleop { linear, angular } => app
-            .control
-            .teleop(client, Velocity { linear, angular }, now)
-            .map_err(|e| e.to_string()),
-        ClientMessage::Estop { engaged } => {
-            app.control
-                .estop(client, engaged, now)
-                .map_err(|e| e.to_string())?;
-            if engaged {
-                app.hub
-                    .event("warn", format!("emergency stop engaged by {client}"));
-            }
-            Ok(())
+    let client = session.id.as_str();
+    let result = match message {
+        ClientMessage::Teleop { linear, angular } => {
+            app.control.teleop(client, Velocity { linear, angular }, now)
         }
-        ClientMessage::Acquire => app.control.authorize(client, now).map_err(|e| e.to_string()),
-        ClientMessage::Release => {
+        ClientMessage::Estop { engaged } => {
+            let done = app.control.estop(client, engaged, now);
+            if engaged && done.is_ok() {
+                app.hub
+                    .event("warn", format!("emergency stop engaged by {}", session.name));
+            }
+            done
+        }
+        ClientMessage::Acquire {} => app.control.authorize(client, now),
+        ClientMessage::Release {} => {
             app.control.release(client);
             Ok(())
         }
+        ClientMessage::Request {} => {
+            let done = app.control.request(client, now);
+            if done.is_ok() && !app.control.view(client, now).0 {
+                app.hub
+                    .event("info", format!("{} asks for control", session.name));
+            }
+            done
+        }
+        ClientMessage::Answer { grant } => app.control.answer(client, grant, now),
+    };
+    result.map_err(|e| e.to_string())
+}
+
+/// What the next round carries.
+#[derive(Debug, Default)]
+struct Due {
+    camera: bool,
+    costmap: bool,
+    state: bool,
+}
+
+impl Due {
+    fn any(&self) -> bool {
+        self.camera || self.costmap || self.state
     }
 }
 
-async fn session(app: Arc<App>, socket: WebSocket, client: String, may_control: bool) {
+async fn run(app: Arc<App>, socket: WebSocket, session: Session) {
     let (mut tx, mut rx) = socket.split();
     let mut camera = app.hub.camera.subscribe();
     let mut costmap = app.hub.costmap.subscribe();
@@ -139,33 +208,70 @@ async fn session(app: Arc<App>, socket: WebSocket, client: String, may_control: 
     let mut ticker = tokio::time::interval(STATE_PERIOD);
     ticker.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Skip);
     let hello = ServerMessage::Hello {
-        client: client.clone(),
+        client: session.id.clone(),
+        name: session.name.clone(),
         version: env!("CARGO_PKG_VERSION").into(),
     };
-    let mut outbox: Option<Message> = text(&hello);
-    loop {
-        if let Some(message) = outbox.take() {
+    let mut due = Due {
+        camera: camera.borrow().is_some(),
+        costmap: costmap.borrow().is_some(),
+        state: true,
+    };
+    let mut round: u64 = 0;
+    // The round whose pong is awaited, and when its ping went out.
+    let mut awaiting: Option<(u64, Instant)> = None;
+    let mut outbox: Vec<Message> = text(&hello).into_iter().collect();
+    'session: loop {
+        if awaiting.is_none() && due.any() {
+            round += 1;
+            if std::mem::take(&mut due.camera)
+                && let Some(m) = binary(camera.borrow_and_update().as_ref())
+            {
+                outbox.push(m);
+            }
+            if std::mem::take(&mut due.costmap)
+                && let Some(m) = binary(costmap.borrow_and_update().as_ref())
+            {
+                outbox.push(m);
+            }
+            if std::mem::take(&mut due.state)
+                && let Some(m) = text(&state_message(&app, Some(&session)))
+            {
+                outbox.push(m);
+            }
+            outbox.push(Message::Ping(round.to_le_bytes().to_vec().into()));
+            awaiting = Some((round, Instant::now()));
+        }
+        for message in outbox.drain(..) {
             match tokio::time::timeout(SEND_TIMEOUT, tx.send(message)).await {
                 Ok(Ok(())) => {}
-                Ok(Err(_)) => break,
+                Ok(Err(_)) => break 'session,
                 Err(_) => {
-                    tracing::info!("WebSocket client {client} too slow; disconnected");
-                    break;
+                    tracing::info!("WebSocket client {} too slow; disconnected", session.name);
+                    break 'session;
                 }
             }
         }
-        outbox = tokio::select! {
+        if let Some((_, sent)) = awaiting
+            && sent.elapsed() > PONG_TIMEOUT
+        {
+            tracing::info!("WebSocket client {} stopped reading; disconnected", session.name);
+            break;
+        }
+        let reply = tokio::select! {
             _ = ticker.tick() => {
-                app.control.keep_alive(&client, Instant::now());
-                text(&state_message(&app))
+                due.state = true;
+                None
             }
             changed = camera.changed() => {
                 if changed.is_err() { break }
-                binary(camera.borrow_and_update().as_ref())
+                due.camera = true;
+                None
             }
             changed = costmap.changed() => {
                 if changed.is_err() { break }
-                binary(costmap.borrow_and_update().as_ref())
+                due.costmap = true;
+                None
             }
             event = events.recv() => match event {
                 Ok(m) => text(&m),
@@ -175,7 +281,7 @@ async fn session(app: Arc<App>, socket: WebSocket, client: String, may_control: 
             },
             incoming = rx.next() => match incoming {
                 Some(Ok(Message::Text(t))) => match serde_json::from_str::<ClientMessage>(&t) {
-                    Ok(m) => apply(&app, &client, may_control, m)
+                    Ok(m) => apply(&app, &session, m)
                         .err()
                         .and_then(|reason| text(&ServerMessage::Error { reason })),
                     Err(e) => text(&ServerMessage::Error { reason: format!("bad message: {e}") }),
@@ -183,15 +289,21 @@ async fn session(app: Arc<App>, socket: WebSocket, client: String, may_control: 
                 Some(Ok(Message::Binary(_))) => text(&ServerMessage::Error {
                     reason: "binary messages are not accepted; send JSON text".into(),
                 }),
+                Some(Ok(Message::Pong(payload))) => {
+                    if awaiting.is_some_and(|(r, _)| payload.as_ref() == r.to_le_bytes()) {
+                        awaiting = None;
+                    }
+                    None
+                }
                 Some(Ok(Message::Close(_))) | None | Some(Err(_)) => break,
                 Some(Ok(_)) => None,
             },
             _ = shutdown.changed() => break,
         };
+        outbox.extend(reply);
     }
-    app.control.release(&client);
 }
 
 fn binary(encoded: Option<&Encoded>) -> Option<Message> {
-    encoded.map(|e| Message::Binary(e.message.as_ref().clone().into()))
+    encoded.map(|e| Message::Binary(e.message.clone()))
 }

@@ -391,6 +391,7 @@ pub struct BuiltScene {
 pub struct SceneCache {
     scenes: tokio::sync::Mutex<Vec<(i64, Arc<BuiltScene>)>>,
     viewers: Arc<tokio::sync::Semaphore>,
+    builds: std::sync::atomic::AtomicU64,
 }
 
 impl Default for SceneCache {
@@ -398,6 +399,7 @@ impl Default for SceneCache {
         Self {
             scenes: tokio::sync::Mutex::default(),
             viewers: Arc::new(tokio::sync::Semaphore::new(MAX_VIEWERS)),
+            builds: std::sync::atomic::AtomicU64::new(0),
         }
     }
 }
@@ -414,6 +416,7 @@ impl SceneCache {
             scenes.push(entry);
             return Ok(scene);
         }
+        self.builds.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
         let worker = app.clone();
         let built = tokio::task::spawn_blocking(move || {
             let odometry: Vec<[f64; 3]> = worker
@@ -438,9 +441,9 @@ impl SceneCache {
         Ok(scene)
     }
 
-    /// How many maps' scenes are held.
-    pub async fn len(&self) -> usize {
-        self.scenes.lock().await.len()
+    /// How many scenes have been built since the server started.
+    pub fn builds(&self) -> u64 {
+        self.builds.load(std::sync::atomic::Ordering::Relaxed)
     }
 }
 

@@ -1,0 +1,164 @@
+//! Securing a real robot's zenoh link with zenoh's own access control, configured with
+//! `--zenoh-config` (docs/reliability.md): the robot accepts only peers with a user name and
+//! password from its dictionary, and its ACL lets only operators publish `cmd_vel`. A peer without
+//! credentials, and a viewer with them, cannot drive it; an operator can.
+
+#![allow(clippy::unwrap_used, clippy::expect_used)]
+
+mod common;
+
+use std::process::{Command, Stdio};
+use std::time::{Duration, Instant};
+
+use mnav_robot::config::ZenohOptions;
+use mnav_robot::link::{LinkOptions, RobotLink, ZenohRobotLink};
+
+const EXE: &str = env!("CARGO_BIN_EXE_mast3r-nav");
+
+/// The robot's side: listen on `endpoint`, accept the users of `dictionary`, and deny `cmd_vel`
+/// puts from viewers.
+fn robot_config(endpoint: &str, dictionary: &std::path::Path) -> String {
+    format!(
+        r#"{{
+  mode: "peer",
+  listen: {{ endpoints: ["{endpoint}"] }},
+  scouting: {{ multicast: {{ enabled: false }}, gossip: {{ enabled: false }} }},
+  transport: {{ auth: {{ usrpwd: {{ user: "robot", password: "robot-secret", dictionary_file: "{}" }} }} }},
+  access_control: {{
+    enabled: true,
+    default_permission: "allow",
+    rules: [
+      {{ id: "no-driving", messages: ["put", "delete"], flows: ["ingress"], permission: "deny",
+        key_exprs: ["cmd_vel", "**/cmd_vel"] }},
+    ],
+    subjects: [{{ id: "viewers", usernames: ["viewer"] }}],
+    policies: [{{ rules: ["no-driving"], subjects: ["viewers"] }}],
+  }},
+}}"#,
+        dictionary.display()
+    )
+}
+
+/// A peer connecting to `endpoint` as `user` (none: no credentials at all).
+fn peer_config(endpoint: &str, user: Option<(&str, &str)>) -> String {
+    let auth = match user {
+        Some((user, password)) => {
+            format!(r#"transport: {{ auth: {{ usrpwd: {{ user: "{user}", password: "{password}" }} }} }},"#)
+        }
+        None => String::new(),
+    };
+    format!(
+        r#"{{
+  mode: "peer",
+  connect: {{ endpoints: ["{endpoint}"] }},
+  listen: {{ endpoints: ["tcp/127.0.0.1:0"] }},
+  scouting: {{ multicast: {{ enabled: false }}, gossip: {{ enabled: false }} }},
+  {auth}
+}}"#
+    )
+}
+
+fn write(dir: &std::path::Path, name: &str, text: &str) -> std::path::PathBuf {
+    let path = dir.join(name);
+    std::fs::write(&path, text).unwrap();
+    path
+}
+
+/// `robot drive` forward for a second with the peer config `config`.
+fn drive(config: &std::path::Path) {
+    let status = Command::new(EXE)
+        .args([
+            "robot", "drive", "--linear", "0.5", "--for", "1s", "--rate", "50", "--wait", "2s",
+        ])
+        .arg("--zenoh-config")
+        .arg(config)
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .status()
+        .unwrap();
+    assert!(status.success());
+}
+
+#[test]
+fn only_a_peer_with_operator_credentials_drives_the_robot() {
+    let dir = tempfile::tempdir().unwrap();
+    let endpoint = format!("tcp/127.0.0.1:{}", common::free_port());
+    let dictionary = write(
+        dir.path(),
+        "users.txt",
+        "operator:drive-secret\nviewer:watch-secret\nrobot:robot-secret\n",
+    );
+    let robot = write(dir.path(), "robot.json5", &robot_config(&endpoint, &dictionary));
+    let _sim = common::Process(
+        Command::new(EXE)
+            .args([
+                "sim-robot",
+                "--scene",
+                "procedural:3:small",
+                "--width",
+                "96",
+                "--height",
+                "72",
+            ])
+            .arg("--zenoh-config")
+            .arg(&robot)
+            .stdout(Stdio::null())
+            .spawn()
+            .unwrap(),
+    );
+    // The test watches odometry as a viewer.
+    let viewer = write(
+        dir.path(),
+        "viewer.json5",
+        &peer_config(&endpoint, Some(("viewer", "watch-secret"))),
+    );
+    let (session, _) = mnav_robot::open_session(&ZenohOptions {
+        config_file: Some(viewer.clone()),
+        ..ZenohOptions::default()
+    })
+    .unwrap();
+    let link = ZenohRobotLink::open(&session, LinkOptions::default()).unwrap();
+    let position = |link: &ZenohRobotLink| {
+        let start = Instant::now();
+        loop {
+            if let Some(o) = link.odometry() {
+                let p = o.pose();
+                return [p[0], p[1]];
+            }
+            assert!(
+                start.elapsed() < Duration::from_secs(20),
+                "no odometry reaches the viewer"
+            );
+            std::thread::sleep(Duration::from_millis(50));
+        }
+    };
+    let moved = |from: [f64; 2], to: [f64; 2]| (from[0] - to[0]).hypot(from[1] - to[1]);
+    let start = position(&link);
+
+    let stranger = write(dir.path(), "stranger.json5", &peer_config(&endpoint, None));
+    drive(&stranger);
+    let wrong = write(
+        dir.path(),
+        "wrong.json5",
+        &peer_config(&endpoint, Some(("operator", "guess"))),
+    );
+    drive(&wrong);
+    drive(&viewer);
+    std::thread::sleep(Duration::from_millis(500));
+    let after = position(&link);
+    assert!(
+        moved(start, after) < 1e-3,
+        "a peer without operator rights moved the robot {:.3} m",
+        moved(start, after)
+    );
+
+    let operator = write(
+        dir.path(),
+        "operator.json5",
+        &peer_config(&endpoint, Some(("operator", "drive-secret"))),
+    );
+    drive(&operator);
+    std::thread::sleep(Duration::from_millis(500));
+    let driven = moved(after, position(&link));
+    assert!(driven > 0.2, "the operator drove only {driven:.3} m");
+}

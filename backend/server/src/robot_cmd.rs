@@ -289,6 +289,14 @@ pub struct RobotListArgs {
     zenoh: ZenohArgs,
 }
 
+/// Samples seen on one key while `robot list` watched.
+#[derive(Debug, Default)]
+struct KeyTraffic {
+    messages: u64,
+    bytes: u64,
+    sources: Vec<Option<String>>,
+}
+
 /// What `robot list` learnt about one topic.
 #[derive(Debug, Default, serde::Serialize)]
 struct TopicSummary {
@@ -298,8 +306,14 @@ struct TopicSummary {
     messages: u64,
     bytes: u64,
     rate_hz: f64,
+    /// Publishers seen sending (bridge and rmw styles), or declared (rmw liveliness), whichever
+    /// is more.
     publishers: usize,
     subscribers: usize,
+    #[serde(skip)]
+    sources: Vec<Option<String>>,
+    #[serde(skip)]
+    declared_publishers: usize,
 }
 
 fn push_unique<T: PartialEq>(items: &mut Vec<T>, item: T) {
@@ -310,16 +324,22 @@ fn push_unique<T: PartialEq>(items: &mut Vec<T>, item: T) {
 
 pub fn list(args: RobotListArgs) -> Result<()> {
     let (session, _) = args.zenoh.open()?;
-    // Traffic: every key that carries samples while we watch.
-    let traffic: Arc<Mutex<BTreeMap<String, (u64, u64)>>> = Arc::default();
+    // Traffic: every key that carries samples while we watch, and who sent them (publishers are
+    // told apart by their samples' timestamps or rmw GIDs: see mnav_robot::node::sample_source).
+    let traffic: Arc<Mutex<BTreeMap<String, KeyTraffic>>> = Arc::default();
     let t = traffic.clone();
     let _subscriber = session
         .declare_subscriber("**")
         .callback(move |sample| {
+            let attachment = sample
+                .attachment()
+                .map(|a| mnav_robot::rmw::Attachment::decode(&a.to_bytes()));
+            let source = mnav_robot::node::sample_source(&sample, attachment.as_ref());
             let mut t = t.lock().unwrap_or_else(std::sync::PoisonError::into_inner);
             let entry = t.entry(sample.key_expr().as_str().to_string()).or_default();
-            entry.0 += 1;
-            entry.1 += sample.payload().len() as u64;
+            entry.messages += 1;
+            entry.bytes += sample.payload().len() as u64;
+            push_unique(&mut entry.sources, source);
         })
         .wait()
         .map_err(|e| anyhow::anyhow!("subscribing to **: {e}"))?;
@@ -351,7 +371,7 @@ pub fn list(args: RobotListArgs) -> Result<()> {
     }
 
     let mut topics: BTreeMap<String, TopicSummary> = BTreeMap::new();
-    for (key, (messages, bytes)) in traffic {
+    for (key, KeyTraffic { messages, bytes, sources }) in traffic {
         let (topic, ty, style) = match keys::parse_rmw_key(&key) {
             Some(k) => (k.topic, Some(k.ros_type), "rmw"),
             None => (
@@ -369,6 +389,13 @@ pub fn list(args: RobotListArgs) -> Result<()> {
         summary.messages += messages;
         summary.bytes += bytes;
         summary.rate_hz = summary.messages as f64 / seconds;
+        for source in sources {
+            push_unique(&mut summary.sources, source);
+        }
+    }
+    for summary in topics.values_mut() {
+        // Samples that name no publisher count as one.
+        summary.publishers = summary.sources.len();
     }
     let mut nodes = Vec::new();
     for e in &entities {
@@ -381,13 +408,16 @@ pub fn list(args: RobotListArgs) -> Result<()> {
                 }
                 push_unique(&mut summary.styles, "rmw");
                 match kind {
-                    GraphEntityKind::Publisher => summary.publishers += 1,
+                    GraphEntityKind::Publisher => summary.declared_publishers += 1,
                     GraphEntityKind::Subscription => summary.subscribers += 1,
                     _ => {}
                 }
             }
             (None, _) => {}
         }
+    }
+    for summary in topics.values_mut() {
+        summary.publishers = summary.publishers.max(summary.declared_publishers);
     }
     nodes.sort();
     if args.json {
@@ -408,7 +438,8 @@ pub fn list(args: RobotListArgs) -> Result<()> {
             s.types.join(", ")
         };
         let graph = if s.publishers + s.subscribers > 0 {
-            format!(", {} pub / {} sub", s.publishers, s.subscribers)
+            let warning = if s.publishers > 1 { " (more than one publisher!)" } else { "" };
+            format!(", {} pub / {} sub{warning}", s.publishers, s.subscribers)
         } else {
             String::new()
         };

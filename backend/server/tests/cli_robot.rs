@@ -283,3 +283,28 @@ fn drive_without_velocities_off_a_terminal_is_an_error() {
         "{help}"
     );
 }
+
+#[test]
+fn robot_list_counts_the_publishers_of_bridge_style_topics() {
+    // Two bridge-style robots on one endpoint: the same keys, two publishers each.
+    let endpoint = format!("tcp/127.0.0.1:{}", common::free_port());
+    let _first = common::sim_robot(&endpoint, &[]);
+    let _second = common::Process(
+        Command::new(EXE)
+            .args(["sim-robot", "--scene", "procedural:4:small", "--width", "96", "--height", "72"])
+            .args(["--connect", endpoint.as_str(), "--listen", "tcp/127.0.0.1:0"])
+            .stdin(Stdio::null())
+            .stdout(Stdio::null())
+            .spawn()
+            .expect("start a second sim-robot"),
+    );
+    let args = ["robot", "list", "--for", "2s", "--json", "--connect", endpoint.as_str()];
+    let found = wait_until(Duration::from_secs(60), || {
+        let stdout = mast3r_nav(&args);
+        let listing: serde_json::Value = serde_json::from_str(stdout.lines().last().unwrap()).unwrap();
+        listing["topics"]["/odom"]["publishers"] == 2
+    });
+    let stdout = mast3r_nav(&["robot", "list", "--for", "2s", "--connect", endpoint.as_str()]);
+    assert!(found, "{stdout}");
+    assert!(stdout.contains("more than one publisher"), "{stdout}");
+}

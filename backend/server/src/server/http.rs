@@ -5,6 +5,11 @@
 //!
 //! WebSocket upgrades leave the cap and the idle limit when they upgrade: their sessions bound
 //! themselves ([`super::ws::MAX_VIEWERS`], pings).
+//!
+//! Requests hyper cannot parse (a garbled request line, a bad `Content-Length`, a URI or headers
+//! too long) never reach the router: hyper answers them itself with an empty 4xx. The connection's
+//! stream recognises that answer on its way out and sends it with the usual error body instead, so
+//! every response has one shape ([`with_error_body`]).
 
 use std::convert::Infallible;
 use std::future::Future;
@@ -159,6 +164,7 @@ async fn connection(
         inner: stream,
         started,
         activity: activity.clone(),
+        pending: Vec::new(),
     });
     let service = hyper::service::service_fn(move |request: hyper::Request<hyper::body::Incoming>| {
         let mut request = request.map(axum::body::Body::new);
@@ -206,11 +212,14 @@ async fn connection(
     }
 }
 
-/// A stream that notes when bytes last went either way (nanoseconds since `started`).
+/// A stream that notes when bytes last went either way (nanoseconds since `started`) and gives
+/// hyper's own error answers the usual body.
 struct Watched {
     inner: TcpStream,
     started: Instant,
     activity: Arc<AtomicU64>,
+    /// A rewritten answer still to be sent.
+    pending: Vec<u8>,
 }
 
 impl Watched {
@@ -218,6 +227,57 @@ impl Watched {
         let nanos = u64::try_from(self.started.elapsed().as_nanos()).unwrap_or(u64::MAX);
         self.activity.store(nanos, Ordering::Relaxed);
     }
+
+    /// Sends what is pending; `Ready(Ok)` once nothing is.
+    fn drain(&mut self, cx: &mut Context<'_>) -> Poll<std::io::Result<()>> {
+        while !self.pending.is_empty() {
+            match Pin::new(&mut self.inner).poll_write(cx, &self.pending) {
+                Poll::Ready(Ok(0)) => return Poll::Ready(Err(std::io::ErrorKind::WriteZero.into())),
+                Poll::Ready(Ok(n)) => {
+                    self.pending.drain(..n);
+                    self.touch();
+                }
+                Poll::Ready(Err(e)) => return Poll::Ready(Err(e)),
+                Poll::Pending => return Poll::Pending,
+            }
+        }
+        Poll::Ready(Ok(()))
+    }
+}
+
+/// hyper's answer to a request it could not parse (`HTTP/1.1 4xx …`, `content-length: 0`, no
+/// body) rewritten with an [`mnav_protocol::api::ApiErrorBody`]; `None` for anything else. The
+/// router never sends an error without a body ([`super::api::error_shape`]), so such an answer can
+/// only be hyper's.
+pub fn with_error_body(written: &[u8]) -> Option<Vec<u8>> {
+    if written.len() > 1024 || !written.ends_with(b"\r\n\r\n") {
+        return None;
+    }
+    let head = std::str::from_utf8(written).ok()?;
+    let status_line = head.lines().next()?;
+    let code: u16 = status_line.strip_prefix("HTTP/1.1 ")?.get(..3)?.parse().ok()?;
+    let status = axum::http::StatusCode::from_u16(code).ok()?;
+    let empty = head
+        .lines()
+        .any(|l| l.eq_ignore_ascii_case("content-length: 0"));
+    if !(status.is_client_error() || status.is_server_error()) || !empty {
+        return None;
+    }
+    let body = serde_json::json!({
+        "error": super::api::code(status),
+        "reason": format!(
+            "malformed request: {} (the server could not parse it as HTTP/1.1)",
+            status.canonical_reason().unwrap_or("error").to_lowercase()
+        ),
+    })
+    .to_string();
+    Some(
+        format!(
+            "{status_line}\r\ncontent-type: application/json\r\ncontent-length: {}\r\nconnection: close\r\n\r\n{body}",
+            body.len()
+        )
+        .into_bytes(),
+    )
 }
 
 impl AsyncRead for Watched {
@@ -239,6 +299,19 @@ impl AsyncRead for Watched {
 impl AsyncWrite for Watched {
     fn poll_write(self: Pin<&mut Self>, cx: &mut Context<'_>, data: &[u8]) -> Poll<std::io::Result<usize>> {
         let this = self.get_mut();
+        match this.drain(cx) {
+            Poll::Ready(Ok(())) => {}
+            Poll::Ready(Err(e)) => return Poll::Ready(Err(e)),
+            Poll::Pending => return Poll::Pending,
+        }
+        if let Some(rewritten) = with_error_body(data) {
+            this.pending = rewritten;
+            // Taken whole: the rewritten answer goes out in its place.
+            return match this.drain(cx) {
+                Poll::Ready(Err(e)) => Poll::Ready(Err(e)),
+                _ => Poll::Ready(Ok(data.len())),
+            };
+        }
         let polled = Pin::new(&mut this.inner).poll_write(cx, data);
         if matches!(polled, Poll::Ready(Ok(n)) if n > 0) {
             this.touch();
@@ -247,11 +320,19 @@ impl AsyncWrite for Watched {
     }
 
     fn poll_flush(self: Pin<&mut Self>, cx: &mut Context<'_>) -> Poll<std::io::Result<()>> {
-        Pin::new(&mut self.get_mut().inner).poll_flush(cx)
+        let this = self.get_mut();
+        match this.drain(cx) {
+            Poll::Ready(Ok(())) => Pin::new(&mut this.inner).poll_flush(cx),
+            other => other,
+        }
     }
 
     fn poll_shutdown(self: Pin<&mut Self>, cx: &mut Context<'_>) -> Poll<std::io::Result<()>> {
-        Pin::new(&mut self.get_mut().inner).poll_shutdown(cx)
+        let this = self.get_mut();
+        match this.drain(cx) {
+            Poll::Ready(Ok(())) => Pin::new(&mut this.inner).poll_shutdown(cx),
+            other => other,
+        }
     }
 
     fn poll_write_vectored(
@@ -260,6 +341,22 @@ impl AsyncWrite for Watched {
         bufs: &[std::io::IoSlice<'_>],
     ) -> Poll<std::io::Result<usize>> {
         let this = self.get_mut();
+        match this.drain(cx) {
+            Poll::Ready(Ok(())) => {}
+            Poll::Ready(Err(e)) => return Poll::Ready(Err(e)),
+            Poll::Pending => return Poll::Pending,
+        }
+        let total: usize = bufs.iter().map(|b| b.len()).sum();
+        if total <= 1024 {
+            let joined: Vec<u8> = bufs.iter().flat_map(|b| b.iter().copied()).collect();
+            if let Some(rewritten) = with_error_body(&joined) {
+                this.pending = rewritten;
+                return match this.drain(cx) {
+                    Poll::Ready(Err(e)) => Poll::Ready(Err(e)),
+                    _ => Poll::Ready(Ok(total)),
+                };
+            }
+        }
         let polled = Pin::new(&mut this.inner).poll_write_vectored(cx, bufs);
         if matches!(polled, Poll::Ready(Ok(n)) if n > 0) {
             this.touch();
@@ -269,5 +366,33 @@ impl AsyncWrite for Watched {
 
     fn is_write_vectored(&self) -> bool {
         self.inner.is_write_vectored()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn hypers_empty_error_answers_get_the_error_body() {
+        let hyper = b"HTTP/1.1 400 Bad Request\r\nconnection: close\r\ncontent-length: 0\r\ndate: Fri, 18 Dec 2026 18:03:49 GMT\r\n\r\n";
+        let rewritten = String::from_utf8(with_error_body(hyper).unwrap()).unwrap();
+        assert!(rewritten.starts_with("HTTP/1.1 400 Bad Request\r\n"), "{rewritten}");
+        let (head, body) = rewritten.split_once("\r\n\r\n").unwrap();
+        assert!(head.contains(&format!("content-length: {}", body.len())), "{head}");
+        let body: serde_json::Value = serde_json::from_str(body).unwrap();
+        assert_eq!(body["error"], "bad_request");
+        let long = b"HTTP/1.1 414 URI Too Long\r\ncontent-length: 0\r\n\r\n";
+        let rewritten = String::from_utf8(with_error_body(long).unwrap()).unwrap();
+        assert!(rewritten.contains("\"error\":\"too_large\""), "{rewritten}");
+        // Anything else passes untouched: answers with bodies, successes, partial heads.
+        for other in [
+            &b"HTTP/1.1 200 OK\r\ncontent-length: 0\r\n\r\n"[..],
+            b"HTTP/1.1 404 Not Found\r\ncontent-length: 20\r\n\r\n",
+            b"HTTP/1.1 400 Bad Request\r\ncontent-length: 0\r\n",
+            b"{\"error\":\"x\"}",
+        ] {
+            assert_eq!(with_error_body(other), None, "{}", String::from_utf8_lossy(other));
+        }
     }
 }

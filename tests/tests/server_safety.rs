@@ -301,6 +301,23 @@ fn every_error_has_one_shape_and_ids_are_read_strictly() {
     assert!(text.starts_with("HTTP/1.1 400"), "{text}");
     assert!(text.contains("\"error\":\"bad_request\""), "{text}");
 
+    // What hyper itself refuses (a garbled request line, a bad Content-Length, a URI too long)
+    // gets the same body.
+    for (raw, status) in [
+        (b"GARBAGE\r\n\r\n".to_vec(), "400"),
+        (b"GET /api/v1/health HTTP/1.1\r\nHost: x\r\nContent-Length: abc\r\n\r\n".to_vec(), "400"),
+        ([b"GET /".as_slice(), &[b'a'; 70_000], b" HTTP/1.1\r\n\r\n"].concat(), "414"),
+    ] {
+        let mut stream = std::net::TcpStream::connect(&server.addr).unwrap();
+        std::io::Write::write_all(&mut stream, &raw).unwrap();
+        let mut reply = Vec::new();
+        std::io::Read::read_to_end(&mut stream, &mut reply).unwrap();
+        let text = String::from_utf8_lossy(&reply);
+        assert!(text.starts_with(&format!("HTTP/1.1 {status}")), "{text}");
+        let body: Value = serde_json::from_str(text.split_once("\r\n\r\n").unwrap().1).unwrap();
+        assert!(body["error"].is_string() && body["reason"].is_string(), "{text}");
+    }
+
     // `+1` and `01` are not recording 1.
     let id = server.ok("POST", "/api/v1/recordings", None)["id"]
         .as_i64()

@@ -290,7 +290,7 @@ pub struct RobotListArgs {
 }
 
 /// Samples seen on one key while `robot list` watched.
-#[derive(Debug, Default)]
+#[derive(Debug, Default, Clone)]
 struct KeyTraffic {
     messages: u64,
     bytes: u64,

@@ -67,8 +67,11 @@ impl Soak {
             Ok(r) => {
                 if r.status >= 500 {
                     self.errors_5xx += 1;
-                    self.failures
-                        .push(format!("{method} {path}: {} {}", r.status, String::from_utf8_lossy(&r.body)));
+                    self.failures.push(format!(
+                        "{method} {path}: {} {}",
+                        r.status,
+                        String::from_utf8_lossy(&r.body)
+                    ));
                 }
                 let v = if r.body.is_empty() || r.header("content-type") != Some("application/json") {
                     Value::Null
@@ -121,7 +124,11 @@ impl Soak {
         let mut last = start;
         while start.elapsed().as_secs_f64() < seconds {
             last = Instant::now();
-            self.call("POST", "/api/v1/teleop", Some(json!({"linear": 0.35, "angular": angular})));
+            self.call(
+                "POST",
+                "/api/v1/teleop",
+                Some(json!({"linear": 0.35, "angular": angular})),
+            );
             std::thread::sleep(Duration::from_millis(50));
         }
         last
@@ -157,7 +164,17 @@ fn main() {
     });
     let data = tempfile::tempdir().unwrap();
     let mut child = Command::new(&exe)
-        .args(["serve", "--port", "0", "--zenoh-port", "0", "--compute", "cpu", "--scene", &args.scene])
+        .args([
+            "serve",
+            "--port",
+            "0",
+            "--zenoh-port",
+            "0",
+            "--compute",
+            "cpu",
+            "--scene",
+            &args.scene,
+        ])
         .arg("--data")
         .arg(data.path())
         .stdout(Stdio::piped())
@@ -166,7 +183,9 @@ fn main() {
         .unwrap_or_else(|e| panic!("{}: {e}", exe.display()));
     let pid = child.id();
     let mut line = String::new();
-    BufReader::new(child.stdout.take().unwrap()).read_line(&mut line).unwrap();
+    BufReader::new(child.stdout.take().unwrap())
+        .read_line(&mut line)
+        .unwrap();
     let addr = line
         .trim()
         .strip_prefix("MASt3R-Nav dashboard: http://")
@@ -180,7 +199,10 @@ fn main() {
     };
     let started = Instant::now();
     while soak.call("GET", "/api/v1/robots", None).1[0]["connected"] != true {
-        assert!(started.elapsed() < Duration::from_secs(60), "the robot never connected");
+        assert!(
+            started.elapsed() < Duration::from_secs(60),
+            "the robot never connected"
+        );
         std::thread::sleep(Duration::from_millis(100));
     }
 
@@ -240,7 +262,11 @@ fn main() {
         cycles += 1;
         soak.call("POST", "/api/v1/sim/reset", None);
         // Teach, with a stop-latency probe after each leg.
-        let Some(recording) = soak.ok("POST", "/api/v1/recordings", Some(json!({"name": format!("soak {cycles}")}))) else {
+        let Some(recording) = soak.ok(
+            "POST",
+            "/api/v1/recordings",
+            Some(json!({"name": format!("soak {cycles}")})),
+        ) else {
             std::thread::sleep(Duration::from_secs(1));
             continue;
         };
@@ -261,7 +287,12 @@ fn main() {
             .unwrap_or(0);
         frames_recorded += frames as u64;
         for i in 0..frames {
-            let image = mnav_tests::http(&addr, "GET", &format!("/api/v1/recordings/{recording}/frames/{i}/image"), None);
+            let image = mnav_tests::http(
+                &addr,
+                "GET",
+                &format!("/api/v1/recordings/{recording}/frames/{i}/image"),
+                None,
+            );
             if !image.is_ok_and(|r| r.status == 200 && r.body.starts_with(b"\x89PNG")) {
                 frames_lost += 1;
             }
@@ -288,7 +319,9 @@ fn main() {
                 }
             }
             if let Some(map) = map {
-                let info = soak.ok("GET", &format!("/api/v1/maps/{map}"), None).unwrap_or_default();
+                let info = soak
+                    .ok("GET", &format!("/api/v1/maps/{map}"), None)
+                    .unwrap_or_default();
                 let (last, w, h) = (
                     info["frames"].as_u64().unwrap_or(1).saturating_sub(1),
                     info["camera"]["width"].as_u64().unwrap_or(320),
@@ -302,7 +335,11 @@ fn main() {
                 if let Some(goal) = goal {
                     soak.call("POST", "/api/v1/sim/reset", None);
                     if soak
-                        .ok("POST", "/api/v1/navigation/start", Some(json!({"goal": goal["id"]})))
+                        .ok(
+                            "POST",
+                            "/api/v1/navigation/start",
+                            Some(json!({"goal": goal["id"]})),
+                        )
                         .is_some()
                     {
                         let t = Instant::now();

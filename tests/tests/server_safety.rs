@@ -305,8 +305,14 @@ fn every_error_has_one_shape_and_ids_are_read_strictly() {
     // gets the same body.
     for (raw, status) in [
         (b"GARBAGE\r\n\r\n".to_vec(), "400"),
-        (b"GET /api/v1/health HTTP/1.1\r\nHost: x\r\nContent-Length: abc\r\n\r\n".to_vec(), "400"),
-        ([b"GET /".as_slice(), &[b'a'; 70_000], b" HTTP/1.1\r\n\r\n"].concat(), "414"),
+        (
+            b"GET /api/v1/health HTTP/1.1\r\nHost: x\r\nContent-Length: abc\r\n\r\n".to_vec(),
+            "400",
+        ),
+        (
+            [b"GET /".as_slice(), &[b'a'; 70_000], b" HTTP/1.1\r\n\r\n"].concat(),
+            "414",
+        ),
     ] {
         let mut stream = std::net::TcpStream::connect(&server.addr).unwrap();
         std::io::Write::write_all(&mut stream, &raw).unwrap();

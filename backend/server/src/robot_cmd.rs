@@ -371,7 +371,15 @@ pub fn list(args: RobotListArgs) -> Result<()> {
     }
 
     let mut topics: BTreeMap<String, TopicSummary> = BTreeMap::new();
-    for (key, KeyTraffic { messages, bytes, sources }) in traffic {
+    for (
+        key,
+        KeyTraffic {
+            messages,
+            bytes,
+            sources,
+        },
+    ) in traffic
+    {
         let (topic, ty, style) = match keys::parse_rmw_key(&key) {
             Some(k) => (k.topic, Some(k.ros_type), "rmw"),
             None => (
@@ -438,7 +446,11 @@ pub fn list(args: RobotListArgs) -> Result<()> {
             s.types.join(", ")
         };
         let graph = if s.publishers + s.subscribers > 0 {
-            let warning = if s.publishers > 1 { " (more than one publisher!)" } else { "" };
+            let warning = if s.publishers > 1 {
+                " (more than one publisher!)"
+            } else {
+                ""
+            };
             format!(", {} pub / {} sub{warning}", s.publishers, s.subscribers)
         } else {
             String::new()

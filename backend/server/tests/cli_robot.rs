@@ -291,14 +291,30 @@ fn robot_list_counts_the_publishers_of_bridge_style_topics() {
     let _first = common::sim_robot(&endpoint, &[]);
     let _second = common::Process(
         Command::new(EXE)
-            .args(["sim-robot", "--scene", "procedural:4:small", "--width", "96", "--height", "72"])
+            .args([
+                "sim-robot",
+                "--scene",
+                "procedural:4:small",
+                "--width",
+                "96",
+                "--height",
+                "72",
+            ])
             .args(["--connect", endpoint.as_str(), "--listen", "tcp/127.0.0.1:0"])
             .stdin(Stdio::null())
             .stdout(Stdio::null())
             .spawn()
             .expect("start a second sim-robot"),
     );
-    let args = ["robot", "list", "--for", "2s", "--json", "--connect", endpoint.as_str()];
+    let args = [
+        "robot",
+        "list",
+        "--for",
+        "2s",
+        "--json",
+        "--connect",
+        endpoint.as_str(),
+    ];
     let found = wait_until(Duration::from_secs(60), || {
         let stdout = mast3r_nav(&args);
         let listing: serde_json::Value = serde_json::from_str(stdout.lines().last().unwrap()).unwrap();

@@ -136,6 +136,12 @@ fn two_default_servers_on_one_host_keep_their_robots_apart() {
     let refused = http(&c.addr, "POST", "/api/v1/recordings", Some("{}")).unwrap();
     assert_eq!(refused.status, 409, "{}", String::from_utf8_lossy(&refused.body));
     assert!(refused.json()["reason"].as_str().unwrap().contains("publish"));
+    let control = c.ok("GET", "/api/v1/control", None);
+    assert_eq!(
+        control["lease_holder"],
+        Value::Null,
+        "a refused start took the lease: {control}"
+    );
     drop(d);
 }
 
@@ -548,7 +554,7 @@ fn a_seeded_fuzz_of_every_operation_the_websocket_and_zenoh_gives_no_5xx_and_no_
             .join("/");
         let mut uri = format!("/api/v1{filled}");
         if rng.below(4) == 0 {
-            let query: &str = *rng.pick(QUERIES);
+            let query = *rng.pick(QUERIES);
             uri.push_str(query);
         }
         let body = match rng.below(4) {
@@ -757,9 +763,12 @@ fn robot_topics_fuzzed_over_zenoh_give_warnings_not_crashes() {
             std::thread::sleep(Duration::from_millis(5));
         }
     }
-    image.put(&huge).unwrap();
-    odom.put(&nan).unwrap();
-    server.wait_for("the refusals counted", |s| {
+    // The newest refusal of each topic is what the robot state shows: end with the two that
+    // matter (again until seen: the publishers drop samples under congestion).
+    server.wait_for("the refusals counted and shown", |s| {
+        image.put(&huge).unwrap();
+        odom.put(&nan).unwrap();
+        std::thread::sleep(Duration::from_millis(50));
         let robot = s.ok("GET", "/api/v1/robots", None)[0].clone();
         let rejected: u64 = robot["topics"]
             .as_array()
@@ -767,7 +776,8 @@ fn robot_topics_fuzzed_over_zenoh_give_warnings_not_crashes() {
             .iter()
             .map(|t| t["rejected"].as_u64().unwrap())
             .sum();
-        rejected > 300
+        let warnings = robot["warnings"].to_string();
+        rejected > 300 && warnings.contains("larger than the limit") && warnings.contains("NaN")
     });
     let robot = server.ok("GET", "/api/v1/robots", None)[0].clone();
     let warnings = robot["warnings"].to_string();

@@ -73,9 +73,9 @@ pub fn code(status: StatusCode) -> &'static str {
         StatusCode::CONFLICT => "conflict",
         StatusCode::UNAUTHORIZED => "unauthorized",
         StatusCode::FORBIDDEN => "forbidden",
-        StatusCode::PAYLOAD_TOO_LARGE | StatusCode::URI_TOO_LONG | StatusCode::REQUEST_HEADER_FIELDS_TOO_LARGE => {
-            "too_large"
-        }
+        StatusCode::PAYLOAD_TOO_LARGE
+        | StatusCode::URI_TOO_LONG
+        | StatusCode::REQUEST_HEADER_FIELDS_TOO_LARGE => "too_large",
         StatusCode::UNSUPPORTED_MEDIA_TYPE => "unsupported_media_type",
         StatusCode::METHOD_NOT_ALLOWED => "method_not_allowed",
         StatusCode::INSUFFICIENT_STORAGE => "insufficient_storage",
@@ -547,11 +547,22 @@ async fn start_recording(
     BodyBytes(body): BodyBytes,
 ) -> ApiResult<(StatusCode, Json<Recording>)> {
     let body: StartRecording = optional_json(&body)?;
-    app.control.authorize(&client, Instant::now())?;
     let name = body
         .name
         .unwrap_or_else(|| format!("teach {}", super::store::now() as u64));
     check_name(&name)?;
+    let refused = |e: anyhow::Error| match e.downcast_ref::<super::store::StoreError>() {
+        Some(s) if s.is_disk_full() => ApiError::new(StatusCode::INSUFFICIENT_STORAGE, format!("{e:#}")),
+        Some(super::store::StoreError::Gone { .. }) => {
+            ApiError::new(StatusCode::SERVICE_UNAVAILABLE, format!("{e:#}"))
+        }
+        _ => ApiError::conflict(format!("{e:#}")),
+    };
+    // A refused start leaves the lease as it was.
+    app.recorder
+        .can_start(&app.store, &app.robot, app.min_free_bytes)
+        .map_err(refused)?;
+    app.control.authorize(&client, Instant::now())?;
     let hub = app.hub.clone();
     let setup = super::recorder::RecordingSetup {
         settings: app.settings.clone(),
@@ -561,13 +572,7 @@ async fn start_recording(
     let id = app
         .recorder
         .start(app.store.clone(), app.robot.clone(), setup, &name)
-        .map_err(|e| match e.downcast_ref::<super::store::StoreError>() {
-            Some(s) if s.is_disk_full() => ApiError::new(StatusCode::INSUFFICIENT_STORAGE, format!("{e:#}")),
-            Some(super::store::StoreError::Gone { .. }) => {
-                ApiError::new(StatusCode::SERVICE_UNAVAILABLE, format!("{e:#}"))
-            }
-            _ => ApiError::conflict(format!("{e:#}")),
-        })?;
+        .map_err(refused)?;
     app.hub.event(
         "info",
         format!("recording {id} started by {}", app.control.name_of(&client)),
@@ -1389,6 +1394,24 @@ mod tests {
         ])
         .unwrap();
         assert!(App::open(&short).unwrap_err().to_string().contains("16"));
+        // Sixteen spaces are not a token either.
+        let data = tempfile::tempdir().unwrap();
+        let blank = ServeArgs::parse_from([
+            "mast3r-nav",
+            "--zenoh-port",
+            "0",
+            "--token",
+            "                ",
+            "--data",
+            data.path().to_str().unwrap(),
+        ])
+        .unwrap();
+        assert!(
+            App::open(&blank)
+                .unwrap_err()
+                .to_string()
+                .contains("without spaces")
+        );
     }
 
     #[test]

@@ -257,9 +257,7 @@ pub fn with_error_body(written: &[u8]) -> Option<Vec<u8>> {
     let status_line = head.lines().next()?;
     let code: u16 = status_line.strip_prefix("HTTP/1.1 ")?.get(..3)?.parse().ok()?;
     let status = axum::http::StatusCode::from_u16(code).ok()?;
-    let empty = head
-        .lines()
-        .any(|l| l.eq_ignore_ascii_case("content-length: 0"));
+    let empty = head.lines().any(|l| l.eq_ignore_ascii_case("content-length: 0"));
     if !(status.is_client_error() || status.is_server_error()) || !empty {
         return None;
     }
@@ -377,9 +375,15 @@ mod tests {
     fn hypers_empty_error_answers_get_the_error_body() {
         let hyper = b"HTTP/1.1 400 Bad Request\r\nconnection: close\r\ncontent-length: 0\r\ndate: Fri, 18 Dec 2026 18:03:49 GMT\r\n\r\n";
         let rewritten = String::from_utf8(with_error_body(hyper).unwrap()).unwrap();
-        assert!(rewritten.starts_with("HTTP/1.1 400 Bad Request\r\n"), "{rewritten}");
+        assert!(
+            rewritten.starts_with("HTTP/1.1 400 Bad Request\r\n"),
+            "{rewritten}"
+        );
         let (head, body) = rewritten.split_once("\r\n\r\n").unwrap();
-        assert!(head.contains(&format!("content-length: {}", body.len())), "{head}");
+        assert!(
+            head.contains(&format!("content-length: {}", body.len())),
+            "{head}"
+        );
         let body: serde_json::Value = serde_json::from_str(body).unwrap();
         assert_eq!(body["error"], "bad_request");
         let long = b"HTTP/1.1 414 URI Too Long\r\ncontent-length: 0\r\n\r\n";

@@ -61,6 +61,9 @@ struct Active {
 
 type Slot = Arc<Mutex<Option<Active>>>;
 
+/// Where a recording reports (level, message).
+pub type EventSink = Box<dyn Fn(&str, String) + Send + Sync>;
+
 /// The one recording that may run at a time.
 #[derive(Default)]
 pub struct Recorder {
@@ -81,7 +84,7 @@ pub struct RecordingSetup {
     /// Bytes that must stay free on the data folder's disk.
     pub min_free_bytes: u64,
     /// Warnings and errors for the operators.
-    pub events: Box<dyn Fn(&str, String) + Send + Sync>,
+    pub events: EventSink,
 }
 
 impl std::fmt::Debug for Recorder {
@@ -110,15 +113,7 @@ impl Recorder {
         name: &str,
     ) -> Result<i64> {
         let mut active = self.active();
-        if let Some(a) = active.as_ref() {
-            bail!("recording {} is running; stop it first", a.id);
-        }
-        if let Some(conflict) = robot.conflict() {
-            bail!("{conflict}; recording refused until it ends");
-        }
-        store
-            .require_free(setup.min_free_bytes, "starting a recording")
-            .map_err(anyhow::Error::new)?;
+        Self::check(active.as_ref(), &store, &robot, setup.min_free_bytes)?;
         let sim = robot.sim.as_ref().map(|s| SimRecordingInfo {
             scene: s.source.clone(),
             hfov_degrees: s.camera.hfov_degrees,
@@ -131,6 +126,23 @@ impl Recorder {
         let task = tokio::spawn(record(id, store, robot, setup, stopped, self.active.clone()));
         *active = Some(Active { id, stop, task });
         Ok(id)
+    }
+
+    /// Whether a recording could start now (nothing running, one publisher per topic, space).
+    pub fn can_start(&self, store: &Store, robot: &RobotHub, min_free_bytes: u64) -> Result<()> {
+        Self::check(self.active().as_ref(), store, robot, min_free_bytes)
+    }
+
+    fn check(active: Option<&Active>, store: &Store, robot: &RobotHub, min_free_bytes: u64) -> Result<()> {
+        if let Some(a) = active {
+            bail!("recording {} is running; stop it first", a.id);
+        }
+        if let Some(conflict) = robot.conflict() {
+            bail!("{conflict}; recording refused until it ends");
+        }
+        store
+            .require_free(min_free_bytes, "starting a recording")
+            .map_err(anyhow::Error::new)
     }
 
     /// Stops the running recording (waiting for the frame in flight to be stored). The recording

@@ -45,10 +45,33 @@ pub enum StoreError {
          stop it or give this one another --data folder"
     )]
     Locked { path: PathBuf },
-    #[error("the disk holding {path} is full ({free} bytes free): {what} refused; free some space")]
-    DiskFull { path: PathBuf, free: u64, what: String },
+    #[error("{}", disk_message(path, *free, *margin, what))]
+    DiskFull {
+        path: PathBuf,
+        free: u64,
+        /// What must stay free (0: the disk is simply full).
+        margin: u64,
+        what: String,
+    },
     #[error("the data folder {path} has gone (deleted or unmounted while the server ran)")]
     Gone { path: PathBuf },
+}
+
+fn disk_message(path: &Path, free: u64, margin: u64, what: &str) -> String {
+    let mib = |b: u64| b as f64 / f64::from(1u32 << 20);
+    if free == 0 || margin == 0 {
+        format!(
+            "the disk holding {} is full: {what} refused; free some space",
+            path.display()
+        )
+    } else {
+        format!(
+            "the disk holding {} has {:.1} MiB free, below the margin of {:.0} MiB (--min-free-mib): {what} refused; free some space",
+            path.display(),
+            mib(free),
+            mib(margin)
+        )
+    }
 }
 
 impl StoreError {
@@ -432,6 +455,7 @@ impl Store {
             Some(free) if free < margin => Err(StoreError::DiskFull {
                 path: self.root.clone(),
                 free,
+                margin,
                 what: what.to_string(),
             }),
             _ => Ok(()),

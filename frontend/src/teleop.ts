@@ -82,6 +82,13 @@ export class TeleopLoop {
     }
   }
 
+  /** Stops sending without a last zero (this page no longer drives: its commands would be refused). */
+  cancel() {
+    clearInterval(this.timer);
+    this.timer = undefined;
+    this.command = { linear: 0, angular: 0 };
+  }
+
   get active(): boolean {
     return this.timer !== undefined;
   }

@@ -53,4 +53,22 @@ describe("the teleop loop", () => {
     expect(loop.active).toBe(false);
     vi.useRealTimers();
   });
+  it("stops without a zero when this page no longer drives (another operator's commands count)", () => {
+    vi.useFakeTimers();
+    const sent: Array<{ linear: number; angular: number }> = [];
+    const loop = new TeleopLoop((v) => sent.push(v), 50);
+    loop.set({ linear: 0.2, angular: 0 });
+    vi.advanceTimersByTime(120);
+    const count = sent.length;
+    loop.cancel();
+    vi.advanceTimersByTime(500);
+    expect(sent.length).toBe(count);
+    expect(sent.every((v) => v.linear === 0.2)).toBe(true);
+    expect(loop.active).toBe(false);
+    // Driving again later starts afresh.
+    loop.set({ linear: 0.1, angular: 0 });
+    expect(sent[sent.length - 1].linear).toBe(0.1);
+    loop.set({ linear: 0, angular: 0 });
+    vi.useRealTimers();
+  });
 });

@@ -851,6 +851,51 @@ export interface paths {
         patch?: never;
         trace?: never;
     };
+    "/navigation/history": {
+        parameters: {
+            query?: never;
+            header?: never;
+            path?: never;
+            cookie?: never;
+        };
+        /** Cost to go of the current (or last) run over the last minute */
+        get: {
+            parameters: {
+                query?: never;
+                header?: never;
+                path?: never;
+                cookie?: never;
+            };
+            requestBody?: never;
+            responses: {
+                /** @description success */
+                200: {
+                    headers: {
+                        [name: string]: unknown;
+                    };
+                    content: {
+                        "application/json": components["schemas"]["CostSample"][];
+                    };
+                };
+                /** @description the request was refused (reason in the body) */
+                "4XX": {
+                    headers: {
+                        [name: string]: unknown;
+                    };
+                    content: {
+                        "application/json": components["schemas"]["ApiErrorBody"];
+                    };
+                };
+            };
+        };
+        put?: never;
+        post?: never;
+        delete?: never;
+        options?: never;
+        head?: never;
+        patch?: never;
+        trace?: never;
+    };
     "/navigation/pause": {
         parameters: {
             query?: never;
@@ -1419,7 +1464,7 @@ export interface paths {
         patch?: never;
         trace?: never;
     };
-    "/robots/{id}": {
+    "/robots/{robot}": {
         parameters: {
             query?: never;
             header?: never;
@@ -1432,7 +1477,7 @@ export interface paths {
                 query?: never;
                 header?: never;
                 path: {
-                    id: string;
+                    robot: number;
                 };
                 cookie?: never;
             };
@@ -1784,7 +1829,7 @@ export interface paths {
             path?: never;
             cookie?: never;
         };
-        /** WebSocket: ServerMessage out (JSON text; binary images), ClientMessage in */
+        /** WebSocket: ServerMessage out (JSON text; binary images), ClientMessage in; ?name=OPERATOR (&token= off loopback) */
         get: {
             parameters: {
                 query?: never;
@@ -1866,6 +1911,13 @@ export interface components {
         } | {
             /** @enum {string} */
             type: "release";
+        } | {
+            /** @enum {string} */
+            type: "request";
+        } | {
+            grant: boolean;
+            /** @enum {string} */
+            type: "answer";
         };
         /** @description The compute backend in use (`--compute`). */
         ComputeStatus: {
@@ -1876,6 +1928,16 @@ export interface components {
         };
         /** @description Who moves the robot right now. */
         ControlMode: ("teleop" | "autonomy") | "idle" | "estop";
+        /** @description A request for control: granted by the holder, or when the holder has not answered in time. */
+        ControlRequest: {
+            /** @description Who asks. */
+            from: string;
+            /**
+             * Format: double
+             * @description Until the request is granted without an answer.
+             */
+            seconds_left: number;
+        };
         /** @description `GET /api/v1/control`. */
         ControlStatus: {
             /** @description The command sent last. */
@@ -1886,9 +1948,28 @@ export interface components {
              */
             commands_sent: number;
             estop: boolean;
-            /** @description The operator holding the control lease, if any. */
+            /** @description The name of the operator holding the control lease, if any. */
             lease_holder?: string | null;
+            /**
+             * Format: double
+             * @description Seconds since the holder's last input (the lease lapses at `lease_timeout_seconds`).
+             */
+            lease_idle_seconds?: number | null;
+            /** Format: double */
+            lease_timeout_seconds: number;
             mode: components["schemas"]["ControlMode"];
+            /** @description Another operator's request for control, waiting for the holder's answer. */
+            request?: components["schemas"]["ControlRequest"] | (null);
+        };
+        /**
+         * @description One point of `GET /api/v1/navigation/history`: the estimated cost to go (metres) of the frame
+         *     taken at `t` (Unix seconds).
+         */
+        CostSample: {
+            /** Format: double */
+            cost: number;
+            /** Format: double */
+            t: number;
         };
         /** @description `POST /api/v1/estop`: engage (anyone may) or release (the lease holder). */
         EstopRequest: {
@@ -1999,7 +2080,16 @@ export interface components {
             /** @description The running recording, if any. */
             recording?: components["schemas"]["Recording"] | (null);
             robot: components["schemas"]["RobotInfo"];
+            /**
+             * Format: double
+             * @description Seconds since the Unix epoch when the server made this message (a heartbeat).
+             */
+            server_time: number;
             sim?: components["schemas"]["SimPose"] | (null);
+            /** @description The data folder's disk. */
+            storage: components["schemas"]["StorageStatus"];
+            /** @description This connection's operator. */
+            you?: components["schemas"]["OperatorView"] | (null);
         };
         /** @description A built map. */
         MapInfo: {
@@ -2048,6 +2138,8 @@ export interface components {
             frames: number;
             /** Format: int64 */
             goal?: number | null;
+            /** @description The goal's name. */
+            goal_name?: string | null;
             /** Format: int64 */
             map?: number | null;
             message: string;
@@ -2074,6 +2166,14 @@ export interface components {
             pose: number[];
             velocity: number[];
         };
+        /** @description What one operator sees of itself. */
+        OperatorView: {
+            /** @description Whether another operator asks this one (the holder) for control. */
+            asked: boolean;
+            /** @description Whether this operator holds the control lease. */
+            holds_lease: boolean;
+            name: string;
+        };
         /** @description One stored frame of a recording. */
         RecordedFrame: {
             /** Format: uint32 */
@@ -2093,6 +2193,11 @@ export interface components {
             /** Format: int64 */
             id: number;
             name: string;
+            /**
+             * @description Why the recording stopped by itself (disk full, data folder gone, a second publisher on a
+             *     robot topic), when it did.
+             */
+            note?: string | null;
             /**
              * Format: double
              * @description Metres driven between the stored frames.
@@ -2127,6 +2232,11 @@ export interface components {
             /** @description The simulated scene (`procedural:SEED:SIZE` or a mesh path) when simulated. */
             scene?: string | null;
             topics: components["schemas"]["TopicInfo"][];
+            /**
+             * @description What is wrong with the robot's data now (two publishers on a topic, refused images or
+             *     odometry); the dashboard shows them in red.
+             */
+            warnings: string[];
         };
         /**
          * @description Messages the server sends on `/api/v1/ws` as JSON text. Images come as binary messages (see
@@ -2134,6 +2244,7 @@ export interface components {
          */
         ServerMessage: {
             client: string;
+            name: string;
             /** @enum {string} */
             type: "hello";
             version: string;
@@ -2163,6 +2274,12 @@ export interface components {
              * @description Navigation stops when the estimated cost to go is below this (metres).
              */
             goal_tolerance: number;
+            /**
+             * Format: double
+             * @description The control lease lapses after this many seconds without its holder's input.
+             * @default 30
+             */
+            lease_timeout_seconds: number;
             /** Format: double */
             max_angular: number;
             /**
@@ -2186,6 +2303,8 @@ export interface components {
             controller?: string | null;
             /** Format: double */
             goal_tolerance?: number | null;
+            /** Format: double */
+            lease_timeout_seconds?: number | null;
             /** Format: double */
             max_angular?: number | null;
             /** Format: double */
@@ -2221,6 +2340,21 @@ export interface components {
             /** @default null */
             name: string | null;
         };
+        /** @description The data folder's disk. */
+        StorageStatus: {
+            /**
+             * Format: uint64
+             * @description Bytes free (`null` if the system cannot tell).
+             */
+            free_bytes?: number | null;
+            /**
+             * Format: uint64
+             * @description Recordings refuse to start below this.
+             */
+            min_free_bytes: number;
+            /** @description Why writing is refused now, if it is (disk full, data folder gone). */
+            problem?: string | null;
+        };
         /** @description One subscribed robot topic. */
         TopicInfo: {
             /**
@@ -2230,6 +2364,11 @@ export interface components {
             age_seconds?: number | null;
             /** Format: uint64 */
             messages: number;
+            /**
+             * Format: uint32
+             * @description Publishers heard on it in the last 2 s: more than one means two robots' data would mix.
+             */
+            publishers: number;
             /** Format: uint64 */
             rejected: number;
             topic: string;

@@ -1,11 +1,17 @@
-// Drive: live camera, keyboard and joystick teleop, teach recording.
-import { App, drawImage, el, report, toast } from "../app";
+// Drive: live camera, keyboard and joystick teleop (the driver's; watchers see it read-only),
+// settings, teach recording (off while the robot's data or the disk would spoil it).
+import { App, drawImage, el, report, showAge, toast } from "../app";
+import { formatVelocity, measuredSpeed } from "../freshness";
+import { drivesFrom } from "../keys";
+import { diskText, recordingBlocked } from "../status";
+import type { KeyTarget } from "../keys";
 import { TeleopLoop, isDriveKey, velocityFromJoystick, velocityFromKeys } from "../teleop";
 import type { Limits, Velocity } from "../teleop";
 
 export function mountDrive(app: App) {
   const canvas = el<HTMLCanvasElement>("drive-camera");
   app.camera.updates.subscribe(() => drawImage(canvas, app.camera.bitmap));
+  showAge(app, app.camera, el("drive-camera-age"), "camera", canvas.parentElement ?? undefined);
 
   const speed = el<HTMLInputElement>("speed");
   const speedValue = el<HTMLOutputElement>("speed-value");
@@ -14,18 +20,31 @@ export function mountDrive(app: App) {
     maxLinear: app.settings.value?.max_linear ?? 0.5,
     maxAngular: app.settings.value?.max_angular ?? 1.0,
   });
+  /** Whether this page drives (it holds the lease, or nobody does); see the lease view below. */
+  let canDrive = true;
   const shown = el("teleop-command");
+  const shownLabel = el("teleop-label");
   const loop = new TeleopLoop((v: Velocity) => {
-    shown.textContent = `${v.linear.toFixed(2)} m/s · ${v.angular.toFixed(2)} rad/s`;
+    shown.textContent = formatVelocity(v);
     app.live.send({ type: "teleop", linear: v.linear, angular: v.angular });
   });
+  // What the robot does (its odometry), beside what it is told.
+  const measured = el("measured-speed");
+  const showMeasured = () => {
+    const status = app.robot();
+    measured.textContent = measuredSpeed(app.state.value?.robot.odometry?.velocity, status);
+    measured.dataset.state = status.state;
+  };
+  app.state.subscribe(showMeasured);
+  app.clock.subscribe(showMeasured);
 
   // Keyboard: the command follows the keys held (hold-to-drive); losing focus releases them all.
   const held = new Set<string>();
   let fast = false;
   const update = () => loop.set(velocityFromKeys(held, Number(speed.value) / 100, fast, limits()));
   window.addEventListener("keydown", (e) => {
-    if (e.target instanceof HTMLInputElement && e.target.type !== "range") return;
+    if (e.target instanceof Element && !drivesFrom(e.target as KeyTarget)) return;
+    if (!canDrive) return;
     fast = e.shiftKey;
     if (isDriveKey(e.key)) {
       e.preventDefault();
@@ -36,11 +55,11 @@ export function mountDrive(app: App) {
   window.addEventListener("keyup", (e) => {
     fast = e.shiftKey;
     held.delete(e.key.toLowerCase());
-    update();
+    if (canDrive) update();
   });
   window.addEventListener("blur", () => {
     held.clear();
-    update();
+    if (canDrive) update();
   });
 
   // Joystick (mouse and touch through pointer events); released = zero.
@@ -56,18 +75,45 @@ export function mountDrive(app: App) {
     loop.set(velocityFromJoystick(dx, dy, Number(speed.value) / 100, limits()));
   };
   pad.addEventListener("pointerdown", (e) => {
+    if (!canDrive) return;
     dragging = true;
     pad.setPointerCapture(e.pointerId);
     move(e);
   });
   pad.addEventListener("pointermove", (e) => dragging && move(e));
   const release = () => {
+    if (!dragging) return;
     dragging = false;
     if (knob) knob.style.transform = "";
     loop.set({ linear: 0, angular: 0 });
   };
   pad.addEventListener("pointerup", release);
   pad.addEventListener("pointercancel", release);
+
+  // Teleop is the driver's (or anyone's while nobody drives, taking control): watchers get it
+  // read-only, and see what the robot is told instead of a command of their own.
+  const watching = el("watching");
+  app.lease.subscribe((v) => {
+    if (!v) return;
+    if (canDrive && !v.canDrive) {
+      // Control went elsewhere: stop sending (the new driver's commands count now).
+      held.clear();
+      loop.cancel();
+      if (knob) knob.style.transform = "";
+      dragging = false;
+    }
+    if (!canDrive && v.canDrive) shown.textContent = formatVelocity({ linear: 0, angular: 0 });
+    canDrive = v.canDrive;
+    speed.disabled = !canDrive;
+    pad.dataset.disabled = String(!canDrive);
+    pad.setAttribute("aria-disabled", String(!canDrive));
+    watching.hidden = v.watching === null;
+    watching.textContent = v.watching ?? "";
+    shownLabel.textContent = canDrive ? "commanded" : "robot told";
+    shownLabel.title = canDrive ? "The command this page sends" : "The command the server sends the robot (the driver's)";
+    const command = app.state.value?.control.command;
+    if (!canDrive) shown.textContent = command ? formatVelocity(command) : "–";
+  });
 
   // Limits and settings (speed limits apply to teleop and autonomy alike, on the server).
   const fields = {
@@ -76,6 +122,7 @@ export function mountDrive(app: App) {
     record_distance: el<HTMLInputElement>("set-record-distance"),
     record_angle_degrees: el<HTMLInputElement>("set-record-angle"),
     goal_tolerance: el<HTMLInputElement>("set-goal-tolerance"),
+    lease_timeout_seconds: el<HTMLInputElement>("set-lease-timeout"),
   };
   const controller = el<HTMLSelectElement>("set-controller");
   app.settings.subscribe((s) => {
@@ -83,7 +130,16 @@ export function mountDrive(app: App) {
     for (const [key, input] of Object.entries(fields)) input.value = String(s[key as keyof typeof fields]);
     controller.value = s.controller;
   });
-  el("save-settings").addEventListener("click", async () => {
+  // Settings are the driver's to change too (the server takes a free lease for it).
+  const save = el<HTMLButtonElement>("save-settings");
+  const settingsNote = el("settings-note");
+  app.lease.subscribe((v) => {
+    if (!v) return;
+    save.disabled = !v.canDrive;
+    settingsNote.hidden = v.canDrive;
+    settingsNote.textContent = v.canDrive ? "" : `${v.watching}: only the driver changes settings.`;
+  });
+  save.addEventListener("click", async () => {
     const patch: Record<string, number | string> = { controller: controller.value };
     for (const [key, input] of Object.entries(fields)) {
       const v = Number(input.value);
@@ -101,6 +157,8 @@ export function mountDrive(app: App) {
   const record = el<HTMLButtonElement>("record");
   const name = el<HTMLInputElement>("recording-name");
   const status = el("recording-status");
+  const blocked = el("record-blocked");
+  const disk = el("disk");
   record.addEventListener("click", async () => {
     const running = app.state.value?.recording;
     try {
@@ -117,6 +175,13 @@ export function mountDrive(app: App) {
     const r = s?.recording;
     record.textContent = r ? "Stop recording" : "Start recording";
     record.dataset.recording = String(Boolean(r));
+    // A recording that cannot be trusted (two robots' data mixed) or stored does not start.
+    const why = r ? null : recordingBlocked(s);
+    record.disabled = why !== null;
+    blocked.hidden = why === null;
+    if (blocked.textContent !== (why ?? "")) blocked.textContent = why ?? "";
+    disk.textContent = diskText(s?.storage);
+    disk.dataset.problem = String(Boolean(s?.storage?.problem));
     status.textContent = r ? `● ${r.name}: ${r.frames} frames, ${r.route_length.toFixed(1)} m` : "not recording";
   });
 }

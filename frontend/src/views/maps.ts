@@ -1,7 +1,8 @@
 // Maps: recordings → build jobs (progress, cancel) → maps; a map's filmstrip; click a goal.
-import { App, el, report, toast } from "../app";
+import { App, el, emptyState, report, toast } from "../app";
 import type { Schemas } from "../api/client";
 import { clickToPixel } from "../geometry";
+import { EMPTY_JOBS, EMPTY_RECORDINGS, emptyGoals, emptyMaps } from "../guide";
 
 type Recording = Schemas["Recording"];
 type MapInfo = Schemas["MapInfo"];
@@ -34,7 +35,13 @@ function button(label: string, action: () => Promise<unknown> | void, testId?: s
   return b;
 }
 
-export function mountMaps(app: App, show: (view: string) => void) {
+/** What other views ask of Maps. */
+export interface MapsView {
+  /** Opens map `id` (its filmstrip, its goals for Navigate), as its Open button does. */
+  openMap(id: number): Promise<void>;
+}
+
+export function mountMaps(app: App, show: (view: string) => void): MapsView {
   const recordingsList = el("recordings");
   const jobsList = el("jobs");
   const mapsList = el("maps");
@@ -46,6 +53,9 @@ export function mountMaps(app: App, show: (view: string) => void) {
   const goalName = el<HTMLInputElement>("goal-name");
   let frame = 0;
   const jobs = new Map<number, Job>();
+  const empty = (list: HTMLElement, items: HTMLElement[], state: Parameters<typeof emptyState>[0]) =>
+    list.replaceChildren(...(items.length ? items : [emptyState(state, show)]));
+  const progress = (p: { recordings?: number; maps?: number; goals?: number }) => app.progress.set({ ...app.progress.value, ...p });
 
   async function refresh() {
     const [recordings, maps, allJobs] = await Promise.all([
@@ -53,8 +63,9 @@ export function mountMaps(app: App, show: (view: string) => void) {
       app.api.get<MapInfo[]>("/maps"),
       app.api.get<Job[]>("/jobs"),
     ]);
-    recordingsList.replaceChildren(
-      ...recordings
+    empty(
+      recordingsList,
+      recordings
         .slice()
         .reverse()
         .map((r) =>
@@ -69,11 +80,13 @@ export function mountMaps(app: App, show: (view: string) => void) {
             }),
           ),
         ),
+      EMPTY_RECORDINGS,
     );
     for (const j of allJobs) jobs.set(j.id, j);
     renderJobs();
-    mapsList.replaceChildren(
-      ...maps
+    empty(
+      mapsList,
+      maps
         .slice()
         .reverse()
         .map((m) =>
@@ -83,19 +96,27 @@ export function mountMaps(app: App, show: (view: string) => void) {
             button("Delete", async () => {
               if (confirm(`Delete map "${m.name}" and its goals?`)) {
                 await app.api.del(`/maps/${m.id}`);
-                if (selected.map?.id === m.id) selected.map = null;
+                if (selected.map?.id === m.id) {
+                  selected.map = null;
+                  selected.goals = [];
+                  for (const l of selected.listeners) l();
+                }
                 await refresh();
               }
             }),
           ),
         ),
+      emptyMaps(recordings.length),
     );
+    if (!selected.map) renderGoals();
+    progress({ recordings: recordings.length, maps: maps.length });
   }
 
   function renderJobs() {
     const recent = [...jobs.values()].sort((a, b) => b.id - a.id).slice(0, 5);
-    jobsList.replaceChildren(
-      ...recent.map((j) => {
+    empty(
+      jobsList,
+      recent.map((j) => {
         const bar = document.createElement("progress");
         bar.max = 1;
         bar.value = j.progress;
@@ -107,6 +128,7 @@ export function mountMaps(app: App, show: (view: string) => void) {
         }
         return li;
       }),
+      EMPTY_JOBS,
     );
   }
 
@@ -131,7 +153,7 @@ export function mountMaps(app: App, show: (view: string) => void) {
       ...Array.from({ length: m.frames }, (_, i) => {
         const img = document.createElement("img");
         img.loading = "lazy";
-        img.src = `/api/v1/maps/${m.id}/frames/${i}/image`;
+        img.src = app.api.url(`/maps/${m.id}/frames/${i}/image`);
         img.alt = `frame ${i}`;
         img.dataset.frame = String(i);
         img.addEventListener("click", () => pick(i));
@@ -146,7 +168,7 @@ export function mountMaps(app: App, show: (view: string) => void) {
   function pick(i: number) {
     if (!selected.map) return;
     frame = i;
-    frameImage.src = `/api/v1/maps/${selected.map.id}/frames/${i}/image`;
+    frameImage.src = app.api.url(`/maps/${selected.map.id}/frames/${i}/image`);
     frameImage.dataset.frame = String(i);
     mask.removeAttribute("src");
     for (const img of filmstrip.querySelectorAll("img")) img.dataset.selected = String(img.dataset.frame === String(i));
@@ -167,7 +189,7 @@ export function mountMaps(app: App, show: (view: string) => void) {
         y: pixel[1],
         ...(goalName.value.trim() ? { name: goalName.value.trim() } : {}),
       });
-      mask.src = `/api/v1/goals/${goal.id}/mask`;
+      mask.src = app.api.url(`/goals/${goal.id}/mask`);
       toast(`goal "${goal.name}": ${goal.pixels} pixels (${goal.region}), ${goal.reachable_nodes} nodes reach it`);
       await loadGoals();
     } catch (err) {
@@ -179,13 +201,20 @@ export function mountMaps(app: App, show: (view: string) => void) {
     const m = selected.map;
     if (!m) return;
     selected.goals = await app.api.get<Goal[]>(`/maps/${m.id}/goals`);
-    goalsList.replaceChildren(
-      ...selected.goals.map((g) =>
+    renderGoals();
+    progress({ goals: selected.goals.length });
+    for (const l of selected.listeners) l();
+  }
+
+  function renderGoals() {
+    empty(
+      goalsList,
+      selected.goals.map((g) =>
         item(
           `${g.name} · frame ${g.frame} · ${g.pixels} px`,
           button("Show", () => {
             pick(g.frame);
-            mask.src = `/api/v1/goals/${g.id}/mask`;
+            mask.src = app.api.url(`/goals/${g.id}/mask`);
           }),
           button(
             "Navigate",
@@ -201,12 +230,27 @@ export function mountMaps(app: App, show: (view: string) => void) {
           }),
         ),
       ),
+      emptyGoals(selected.map !== null),
     );
-    for (const l of selected.listeners) l();
   }
+
+  // A recording that just stopped is listed (and counts for the guide) without a visit to Maps.
+  let recording = false;
+  app.state.subscribe((s) => {
+    if (!s) return;
+    const now = Boolean(s.recording);
+    if (recording && !now) void refresh().catch(report);
+    recording = now;
+  });
 
   for (const t of document.querySelectorAll<HTMLButtonElement>(".tabs button")) {
     if (t.dataset.view === "maps") t.addEventListener("click", () => void refresh().catch(report));
   }
   void refresh().catch(report);
+  return {
+    async openMap(id: number) {
+      if (selected.map?.id === id) return loadGoals();
+      await open(await app.api.get<MapInfo>(`/maps/${id}`));
+    },
+  };
 }

@@ -1,15 +1,15 @@
 // Navigate: the camera with the WayPixel costmap over it, predicted waypoints (projected and
-// top-down), cost to go over time, loop timings; start / pause / stop.
-import { App, el, report } from "../app";
+// top-down), cost to go over time, loop timings; start / pause / stop. A reload brings back the
+// run in progress (or just finished): its goal by name, its map's goals, its last minute of cost.
+import { App, el, emptyState, report, showAge } from "../app";
 import type { Schemas } from "../api/client";
 import { insetPoint, pinholeFromFov, projectWaypoint } from "../geometry";
 import type { Pinhole, Waypoint } from "../geometry";
+import { CostHistory, HISTORY_SECONDS, goalText, newRun, restoreTarget } from "../context";
+import { EMPTY_NAVIGATE } from "../guide";
 import { selected } from "./maps";
 
-/** Seconds of cost-to-go history in the plot. */
-const HISTORY = 60;
-
-export function mountNavigate(app: App) {
+export function mountNavigate(app: App, show: (view: string) => void, openMap: (id: number) => Promise<void>) {
   const canvas = el<HTMLCanvasElement>("nav-camera");
   const opacity = el<HTMLInputElement>("opacity");
   const goalSelect = el<HTMLSelectElement>("nav-goal");
@@ -20,10 +20,24 @@ export function mountNavigate(app: App) {
   const reference = el("reference");
   const legendMax = el("legend-max");
   const referenceImage = el<HTMLImageElement>("reference-image");
-  const history: Array<[number, number]> = [];
+  const goalCurrent = el("nav-goal-current");
+  /** Cost to go over time (the server's clock): the history endpoint's, then the state messages'. */
+  const history = new CostHistory();
   let nav: Schemas["NavigationStatus"] | null = null;
+  /** The goal to have selected in the list (the running one, after a reload). */
+  let preferredGoal: number | null = null;
+
+  // No goal yet: say where one comes from.
+  const noGoals = emptyState(EMPTY_NAVIGATE, show, "p");
+  el("nav-empty").replaceWith(noGoals);
+  noGoals.id = "nav-empty";
+  const costmapAge = el("nav-costmap-age");
+  showAge(app, app.camera, el("nav-camera-age"), "camera", canvas.parentElement ?? undefined);
+  showAge(app, app.costmap, costmapAge, "costmap");
 
   const fillGoals = () => {
+    noGoals.hidden = selected.goals.length > 0;
+    goalSelect.hidden = selected.goals.length === 0;
     goalSelect.replaceChildren(
       ...selected.goals.map((g) => {
         const o = document.createElement("option");
@@ -32,8 +46,10 @@ export function mountNavigate(app: App) {
         return o;
       }),
     );
+    if (preferredGoal !== null && selected.goals.some((g) => g.id === preferredGoal)) goalSelect.value = String(preferredGoal);
   };
   selected.listeners.push(fillGoals);
+  fillGoals();
 
   el("nav-start").addEventListener("click", () => {
     const goal = Number(goalSelect.value);
@@ -120,33 +136,67 @@ export function mountNavigate(app: App) {
     if (!ctx) return;
     const { width, height } = plot;
     ctx.clearRect(0, 0, width, height);
+    plot.dataset.points = String(history.length);
     if (history.length < 2) return;
-    const now = history[history.length - 1][0];
-    const top = Math.max(1, ...history.map((h) => h[1]));
+    const points = history.points;
+    const now = points[points.length - 1].t;
+    const top = Math.max(1, ...points.map((h) => h.cost));
     ctx.strokeStyle = "#d05";
     ctx.beginPath();
-    history.forEach(([t, c], i) => {
-      const x = width - ((now - t) / HISTORY) * width;
+    points.forEach(({ t, cost: c }, i) => {
+      const x = width - ((now - t) / HISTORY_SECONDS) * width;
       const y = height - (c / top) * (height - 12);
       if (i === 0) ctx.moveTo(x, y);
       else ctx.lineTo(x, y);
     });
     ctx.stroke();
     ctx.fillStyle = "#888";
-    ctx.fillText(`cost to go (max ${top.toFixed(1)} m, last ${HISTORY} s)`, 4, 10);
+    ctx.fillText(`cost to go (max ${top.toFixed(1)} m, last ${HISTORY_SECONDS} s)`, 4, 10);
   };
+
+  // On load: a run in progress (or just finished) comes back with its goal, its map's goal list
+  // and the last minute of its cost to go.
+  let restored = false;
+  async function restore(s: Schemas["NavigationStatus"]) {
+    const target = restoreTarget(s);
+    if (!target) return;
+    preferredGoal = target.goal;
+    const [samples] = await Promise.all([
+      app.api.get<Schemas["CostSample"][]>("/navigation/history").catch((e) => {
+        report(e);
+        return [];
+      }),
+      openMap(target.map).catch(report),
+    ]);
+    history.merge(samples);
+    drawPlot();
+    fillGoals();
+  }
 
   app.state.subscribe((s) => {
     if (!s) return;
+    const previous = nav;
     nav = s.navigation;
+    if (!restored) {
+      restored = true;
+      void restore(nav);
+    }
+    if (newRun(previous, nav)) {
+      history.clear();
+      preferredGoal = nav.goal ?? null;
+    }
+    const goal = goalText(nav);
+    if (goalCurrent.textContent !== goal) goalCurrent.textContent = goal;
     const cost = nav.cost_to_go == null ? "–" : `${nav.cost_to_go.toFixed(2)} m`;
     stateText.textContent = `${nav.state} · ${cost} to go · ${nav.frames} frames · ${nav.rate_hz.toFixed(1)} Hz${nav.message ? ` · ${nav.message}` : ""}`;
     stateText.dataset.state = nav.state;
+    // The costmap's age matters while one is being computed.
+    costmapAge.hidden = nav.state !== "running" && nav.state !== "paused";
     el("nav-pause").textContent = nav.state === "paused" ? "Resume" : "Pause";
     legendMax.textContent = nav.costmap_max == null ? "–" : `${nav.costmap_max.toFixed(1)} m`;
     reference.textContent = nav.reference_frame == null ? "" : `reference map frame: ${nav.reference_frame}`;
     if (nav.map != null && nav.reference_frame != null) {
-      const src = `/api/v1/maps/${nav.map}/frames/${nav.reference_frame}/image`;
+      const src = app.api.url(`/maps/${nav.map}/frames/${nav.reference_frame}/image`);
       if (referenceImage.getAttribute("src") !== src) referenceImage.src = src;
     }
     timings.replaceChildren(
@@ -158,11 +208,7 @@ export function mountNavigate(app: App) {
         return row;
       }),
     );
-    if (nav.state === "running" && nav.cost_to_go != null) {
-      const t = performance.now() / 1000;
-      history.push([t, nav.cost_to_go]);
-      while (history.length && history[0][0] < t - HISTORY) history.shift();
-    }
+    if (nav.state === "running" && nav.cost_to_go != null) history.add(s.server_time, nav.cost_to_go);
     drawInset(nav.waypoints as Waypoint[]);
     drawPlot();
   });

@@ -17,7 +17,7 @@ export function mountSim(app: App) {
   async function load() {
     try {
       plan = await app.api.get<FloorPlanInfo>("/sim/floorplan");
-      image.src = "/api/v1/sim/floorplan.png";
+      image.src = app.api.url("/sim/floorplan.png");
       await image.decode();
       canvas.width = plan.width;
       canvas.height = plan.height;

@@ -153,23 +153,27 @@ fn no_zenoh_peer_drives_the_built_in_robot() {
     server.wait_for("the robot", connected);
     server.ok("POST", "/api/v1/estop", Some(json!({"engaged": true})));
     let before = sim_position(&server);
-    let drive = Command::new(EXE)
-        .args([
-            "robot", "drive", "--linear", "0.5", "--for", "2s", "--rate", "100",
-        ])
-        .args([
-            "--wait",
-            "1s",
-            "--no-stop",
-            "--zenoh-port",
-            &rendezvous.to_string(),
-        ])
-        .stdout(Stdio::null())
-        .stderr(Stdio::null())
-        .status()
-        .unwrap();
-    assert!(drive.success());
-    std::thread::sleep(Duration::from_millis(300));
+    // A peer on the rendezvous publishing cmd_vel at 100 Hz, as the attacker did.
+    let drive = |seconds: &str| {
+        let status = Command::new(EXE)
+            .args([
+                "robot", "drive", "--linear", "0.5", "--for", seconds, "--rate", "100",
+            ])
+            .args([
+                "--wait",
+                "1s",
+                "--no-stop",
+                "--zenoh-port",
+                &rendezvous.to_string(),
+            ])
+            .stdout(Stdio::null())
+            .stderr(Stdio::null())
+            .status()
+            .unwrap();
+        assert!(status.success());
+        std::thread::sleep(Duration::from_millis(300));
+    };
+    drive("2s");
     let moved = distance(before, sim_position(&server));
     assert!(
         moved < 1e-3,
@@ -184,23 +188,7 @@ fn no_zenoh_peer_drives_the_built_in_robot() {
     )
     .unwrap();
     assert_eq!(released.status, 200);
-    let drive = Command::new(EXE)
-        .args([
-            "robot", "drive", "--linear", "0.5", "--for", "1s", "--rate", "100",
-        ])
-        .args([
-            "--wait",
-            "1s",
-            "--no-stop",
-            "--zenoh-port",
-            &rendezvous.to_string(),
-        ])
-        .stdout(Stdio::null())
-        .stderr(Stdio::null())
-        .status()
-        .unwrap();
-    assert!(drive.success());
-    std::thread::sleep(Duration::from_millis(300));
+    drive("1s");
     let moved = distance(before, sim_position(&server));
     assert!(moved < 1e-3, "a zenoh peer moved the private robot {moved:.3} m");
 }

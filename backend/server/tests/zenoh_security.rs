@@ -90,23 +90,7 @@ fn only_a_peer_with_operator_credentials_drives_the_robot() {
         "operator:drive-secret\nviewer:watch-secret\nrobot:robot-secret\n",
     );
     let robot = write(dir.path(), "robot.json5", &robot_config(&endpoint, &dictionary));
-    let _sim = common::Process(
-        Command::new(EXE)
-            .args([
-                "sim-robot",
-                "--scene",
-                "procedural:3:small",
-                "--width",
-                "96",
-                "--height",
-                "72",
-            ])
-            .arg("--zenoh-config")
-            .arg(&robot)
-            .stdout(Stdio::null())
-            .spawn()
-            .unwrap(),
-    );
+    let _sim = common::sim_robot_with(&["--zenoh-config", robot.to_str().unwrap()]);
     // The test watches odometry as a viewer.
     let viewer = write(
         dir.path(),
@@ -298,23 +282,7 @@ fn over_mutual_tls_only_a_peer_with_a_certificate_of_the_robots_ca_drives_it() {
         "robot.json5",
         &tls_config(d, Some(&endpoint), None, "fleet-ca", Some("robot")),
     );
-    let _sim = common::Process(
-        Command::new(EXE)
-            .args([
-                "sim-robot",
-                "--scene",
-                "procedural:3:small",
-                "--width",
-                "96",
-                "--height",
-                "72",
-            ])
-            .arg("--zenoh-config")
-            .arg(&robot)
-            .stdout(Stdio::null())
-            .spawn()
-            .unwrap(),
-    );
+    let _sim = common::sim_robot_with(&["--zenoh-config", robot.to_str().unwrap()]);
     let operator = write(
         d,
         "operator.json5",

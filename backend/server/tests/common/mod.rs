@@ -31,6 +31,11 @@ impl Drop for Process {
 
 /// `mast3r-nav sim-robot` in a small house with a 96×72 camera, listening on `endpoint`.
 pub fn sim_robot(endpoint: &str, extra: &[&str]) -> Process {
+    sim_robot_with(&[&["--listen", endpoint], extra].concat())
+}
+
+/// `mast3r-nav sim-robot` in a small house with a 96×72 camera, with these zenoh (and other) flags.
+pub fn sim_robot_with(flags: &[&str]) -> Process {
     let child = Command::new(env!("CARGO_BIN_EXE_mast3r-nav"))
         .args([
             "sim-robot",
@@ -41,8 +46,7 @@ pub fn sim_robot(endpoint: &str, extra: &[&str]) -> Process {
             "--height",
             "72",
         ])
-        .args(["--listen", endpoint])
-        .args(extra)
+        .args(flags)
         .stdin(Stdio::null())
         .stdout(Stdio::null())
         .spawn()

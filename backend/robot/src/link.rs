@@ -720,6 +720,76 @@ mod tests {
     }
 
     #[test]
+    fn images_past_the_limit_are_refused_from_their_header() {
+        let mut png = Vec::new();
+        image::ImageEncoder::write_image(
+            image::codecs::png::PngEncoder::new(&mut png),
+            &[0u8; 4 * 3 * 3],
+            4,
+            3,
+            image::ExtendedColorType::Rgb8,
+        )
+        .unwrap();
+        let image = CompressedImage {
+            format: "png".into(),
+            data: png,
+            ..CompressedImage::default()
+        };
+        assert!(check_compressed(&image, 12).is_ok());
+        let refused = check_compressed(&image, 11).unwrap_err();
+        assert!(
+            refused.contains("4x3") && refused.contains("larger than the limit"),
+            "{refused}"
+        );
+        let garbage = CompressedImage {
+            data: vec![1, 2, 3],
+            ..image
+        };
+        assert!(check_compressed(&garbage, 1 << 20).is_err());
+        assert!(check_size(u32::MAX, u32::MAX, u64::MAX).is_ok(), "no overflow");
+        assert!(check_size(6000, 6000, DEFAULT_MAX_IMAGE_PIXELS).is_err());
+    }
+
+    #[test]
+    fn odometry_with_nan_is_refused() {
+        let mut o = Odometry::default();
+        assert!(check_odometry(&o).is_ok());
+        o.twist.twist.angular.z = f64::INFINITY;
+        assert!(check_odometry(&o).is_err());
+        o.twist.twist.angular.z = 0.0;
+        o.pose.pose.orientation.w = f64::NAN;
+        assert!(check_odometry(&o).unwrap_err().contains("NaN"));
+    }
+
+    #[test]
+    fn publishers_are_counted_within_the_window() {
+        let mut c = TopicCounters {
+            topic: "/odom".into(),
+            key: "odom".into(),
+            messages: 0,
+            rejected: 0,
+            last: None,
+            sources: Vec::new(),
+            last_rejection: None,
+        };
+        let t0 = Instant::now();
+        c.heard(Some("zid:a"), t0);
+        c.heard(Some("zid:a"), t0 + Duration::from_millis(100));
+        assert_eq!(c.publishers(t0 + Duration::from_millis(100)), 1);
+        c.heard(Some("zid:b"), t0 + Duration::from_millis(200));
+        c.heard(None, t0 + Duration::from_millis(300));
+        assert_eq!(
+            c.publishers(t0 + Duration::from_millis(300)),
+            3,
+            "unnamed samples count as one"
+        );
+        // Publishers gone quiet drop out of the count.
+        let later = t0 + Duration::from_millis(300) + PUBLISHER_WINDOW + Duration::from_millis(1);
+        c.heard(Some("zid:a"), later);
+        assert_eq!(c.publishers(later), 1);
+    }
+
+    #[test]
     fn intrinsics_come_from_k() {
         let info = CameraInfo::pinhole(Header::default(), 320, 240, 92.4, 159.5, 119.5);
         let k = CameraIntrinsics::from_camera_info(&info).unwrap();

@@ -825,9 +825,26 @@ impl Store {
                 })
             })
             .map_err(|e| self.err(e))?
-            .collect::<std::result::Result<Vec<_>, _>>()
+            .collect::<std::result::Result<Vec<Job>, _>>()
             .map_err(|e| self.err(e))?;
-        Ok(rows)
+        drop(statement);
+        drop(conn);
+        // Jobs a previous process left running, while a full disk keeps them from being marked.
+        let left = self
+            .left_over_jobs
+            .lock()
+            .unwrap_or_else(|p| p.into_inner())
+            .clone();
+        Ok(rows
+            .into_iter()
+            .map(|mut job| {
+                if left.contains(&job.id) && matches!(job.state.as_str(), "queued" | "running") {
+                    job.state = "failed".into();
+                    job.message = "the server stopped during the job".into();
+                }
+                job
+            })
+            .collect())
     }
 
     // ---- maps ----
@@ -1211,6 +1228,74 @@ mod tests {
     }
 
     #[test]
+    fn what_a_full_disk_holds_back_is_shown_and_written_when_space_returns() {
+        let dir = tempfile::tempdir().unwrap();
+        let store = Store::open(dir.path()).unwrap();
+        let mut job = store.create_job("build_map", 1).unwrap();
+        job.state = "running".into();
+        store.update_job(&job).unwrap();
+        let recording = store.create_recording("left", None).unwrap();
+        // As Store::open leaves them when it cannot write (a full disk).
+        store.left_over_jobs.lock().unwrap().push(job.id);
+        store.pending().insert(
+            recording,
+            PendingStop {
+                state: "interrupted",
+                at: 1.0,
+                note: None,
+            },
+        );
+        assert_eq!(store.job(job.id).unwrap().unwrap().state, "failed");
+        assert_eq!(
+            store.recording(recording).unwrap().unwrap().public.state,
+            "interrupted"
+        );
+        assert_eq!(store.flush_pending(), 0);
+        assert!(store.left_over_jobs.lock().unwrap().is_empty());
+        drop(store);
+        let reopened = Store::open(dir.path()).unwrap();
+        assert_eq!(reopened.job(job.id).unwrap().unwrap().state, "failed");
+        assert_eq!(
+            reopened.recording(recording).unwrap().unwrap().public.state,
+            "interrupted"
+        );
+    }
+
+    #[test]
+    fn concurrent_goals_get_their_own_ids_and_a_failed_write_keeps_nothing() {
+        let dir = tempfile::tempdir().unwrap();
+        let store = std::sync::Arc::new(Store::open(dir.path()).unwrap());
+        let goal = GoalInfo {
+            id: 0,
+            map: 1,
+            name: "g".into(),
+            frame: 0,
+            click: [1, 2],
+            pixels: 1,
+            bbox: [1, 2, 1, 2],
+            region: "disc".into(),
+            reachable_nodes: 0,
+            created_at: 0.0,
+        };
+        // No map 1: insert without the foreign key (goals of a map that exists in real use).
+        store.conn().execute_batch("PRAGMA foreign_keys = OFF").unwrap();
+        let ids: Vec<i64> = std::thread::scope(|scope| {
+            let handles: Vec<_> = (0..8)
+                .map(|_| {
+                    let (store, goal) = (store.clone(), goal.clone());
+                    scope.spawn(move || store.insert_goal(&goal, |_| Ok::<(), String>(())).unwrap().id)
+                })
+                .collect();
+            handles.into_iter().map(|h| h.join().unwrap()).collect()
+        });
+        let unique: std::collections::BTreeSet<i64> = ids.iter().copied().collect();
+        assert_eq!(unique.len(), 8, "{ids:?}");
+        let failed = store.insert_goal(&goal, |_| Err("disk full".to_string()));
+        assert!(matches!(failed, Err(InsertError::Write(_))));
+        assert_eq!(store.goals(None).unwrap().len(), 8, "the failed goal left no row");
+    }
+
+    #[test]
     fn settings_default_until_stored() {
         let dir = tempfile::tempdir().unwrap();
         let store = Store::open(dir.path()).unwrap();
@@ -1230,6 +1315,29 @@ mod tests {
         };
         store.put_settings(&changed).unwrap();
         assert_eq!(store.settings(&defaults).unwrap(), changed);
+    }
+
+    #[test]
+    fn a_version_1_database_gains_the_note_column() {
+        let dir = tempfile::tempdir().unwrap();
+        {
+            let db = Connection::open(dir.path().join("mast3r-nav.sqlite3")).unwrap();
+            db.execute_batch(&SCHEMA.replace(",\n    note TEXT", "")).unwrap();
+            db.execute_batch(
+                "PRAGMA user_version = 1;
+                 INSERT INTO recordings (name, state, started_at) VALUES ('old', 'stopped', 1.0);",
+            )
+            .unwrap();
+        }
+        let store = Store::open(dir.path()).unwrap();
+        let old = store.recording(1).unwrap().unwrap();
+        assert_eq!((old.public.name.as_str(), old.public.note.clone()), ("old", None));
+        let id = store.create_recording("new", None).unwrap();
+        store.stop_recording(id, Some("disk full")).unwrap();
+        assert_eq!(
+            store.recording(id).unwrap().unwrap().public.note.as_deref(),
+            Some("disk full")
+        );
     }
 
     #[test]

@@ -247,7 +247,7 @@ impl Watched {
 
 /// hyper's answer to a request it could not parse (`HTTP/1.1 4xx …`, `content-length: 0`, no
 /// body) rewritten with an [`mnav_protocol::api::ApiErrorBody`]; `None` for anything else. The
-/// router never sends an error without a body ([`super::api::error_shape`]), so such an answer can
+/// router never sends an error without a body ([`super::api::error::error_shape`]), so such an answer can
 /// only be hyper's.
 pub fn with_error_body(written: &[u8]) -> Option<Vec<u8>> {
     if written.len() > 1024 || !written.ends_with(b"\r\n\r\n") {
@@ -262,7 +262,7 @@ pub fn with_error_body(written: &[u8]) -> Option<Vec<u8>> {
         return None;
     }
     let body = serde_json::json!({
-        "error": super::api::code(status),
+        "error": super::api::error::code(status),
         "reason": format!(
             "malformed request: {} (the server could not parse it as HTTP/1.1)",
             status.canonical_reason().unwrap_or("error").to_lowercase()

@@ -19,7 +19,7 @@ use futures_util::{SinkExt, StreamExt};
 use mnav_sim::render::{Pose2, camera_to_world};
 
 use super::App;
-use super::api::ApiError;
+use super::api::error::ApiError;
 use super::maps::{LoadedMap, MapSource};
 
 /// A msgpack value (the subset meshcat needs).
@@ -362,7 +362,7 @@ pub fn map_scene(loaded: &LoadedMap, odometry: &[[f64; 3]]) -> (Vec<Mp>, [f32; 2
 
 /// The robot's display pose `(yaw, [x, y, 0])`: the simulator's truth, else odometry.
 fn robot_pose(app: &App) -> Option<(f64, [f64; 3])> {
-    if let Some(sim) = super::api::sim_pose(app) {
+    if let Some(sim) = super::api::sim::sim_pose(app) {
         let p = Pose2 {
             x: sim.pose[0],
             z: sim.pose[1],

@@ -26,7 +26,8 @@ use axum::response::{IntoResponse, Response};
 use futures_util::{SinkExt, StreamExt};
 use mnav_protocol::api::{ClientMessage, LiveState, OperatorView, ServerMessage, Velocity};
 
-use super::api::{ApiError, check_token};
+use super::api::error::ApiError;
+use super::api::extract::check_token;
 use super::control::Session;
 use super::{App, Encoded};
 
@@ -130,7 +131,7 @@ pub fn state_message(app: &App, client: Option<&Session>) -> ServerMessage {
         navigation: app.navigator.status(),
         recording,
         robot: app.robot.info(),
-        sim: super::api::sim_pose(app),
+        sim: super::api::sim::sim_pose(app),
         compute: mnav_protocol::api::ComputeStatus {
             backend: app.compute.backend().into(),
             description: app.compute.description(),

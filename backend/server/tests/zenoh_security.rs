@@ -80,6 +80,26 @@ fn drive(config: &std::path::Path) {
     assert!(status.success());
 }
 
+/// The robot's odometry position as `link` (a viewer's) receives it.
+fn position(link: &ZenohRobotLink) -> [f64; 2] {
+    let start = Instant::now();
+    loop {
+        if let Some(o) = link.odometry() {
+            let p = o.pose();
+            return [p[0], p[1]];
+        }
+        assert!(
+            start.elapsed() < Duration::from_secs(20),
+            "no odometry reaches the viewer"
+        );
+        std::thread::sleep(Duration::from_millis(50));
+    }
+}
+
+fn moved(from: [f64; 2], to: [f64; 2]) -> f64 {
+    (from[0] - to[0]).hypot(from[1] - to[1])
+}
+
 #[test]
 fn only_a_peer_with_operator_credentials_drives_the_robot() {
     let dir = tempfile::tempdir().unwrap();
@@ -103,21 +123,6 @@ fn only_a_peer_with_operator_credentials_drives_the_robot() {
     })
     .unwrap();
     let link = ZenohRobotLink::open(&session, LinkOptions::default()).unwrap();
-    let position = |link: &ZenohRobotLink| {
-        let start = Instant::now();
-        loop {
-            if let Some(o) = link.odometry() {
-                let p = o.pose();
-                return [p[0], p[1]];
-            }
-            assert!(
-                start.elapsed() < Duration::from_secs(20),
-                "no odometry reaches the viewer"
-            );
-            std::thread::sleep(Duration::from_millis(50));
-        }
-    };
-    let moved = |from: [f64; 2], to: [f64; 2]| (from[0] - to[0]).hypot(from[1] - to[1]);
     let start = position(&link);
 
     let stranger = write(dir.path(), "stranger.json5", &peer_config(&endpoint, None));
@@ -294,19 +299,7 @@ fn over_mutual_tls_only_a_peer_with_a_certificate_of_the_robots_ca_drives_it() {
     })
     .unwrap();
     let link = ZenohRobotLink::open(&session, LinkOptions::default()).unwrap();
-    let position = || {
-        let start = Instant::now();
-        loop {
-            if let Some(o) = link.odometry() {
-                let p = o.pose();
-                return [p[0], p[1]];
-            }
-            assert!(start.elapsed() < Duration::from_secs(20), "no odometry over TLS");
-            std::thread::sleep(Duration::from_millis(50));
-        }
-    };
-    let moved = |from: [f64; 2], to: [f64; 2]| (from[0] - to[0]).hypot(from[1] - to[1]);
-    let start = position();
+    let start = position(&link);
     // Another CA's certificate, and no certificate at all.
     let stranger = write(
         d,
@@ -321,13 +314,13 @@ fn over_mutual_tls_only_a_peer_with_a_certificate_of_the_robots_ca_drives_it() {
     );
     drive(&anonymous);
     std::thread::sleep(Duration::from_millis(500));
-    let after = position();
+    let after = position(&link);
     assert!(
         moved(start, after) < 1e-3,
         "a peer without the fleet's certificate moved the robot"
     );
     drive(&operator);
     std::thread::sleep(Duration::from_millis(500));
-    let driven = moved(after, position());
+    let driven = moved(after, position(&link));
     assert!(driven > 0.2, "the operator drove only {driven:.3} m over TLS");
 }

@@ -228,6 +228,16 @@ impl Watched {
         self.activity.store(nanos, Ordering::Relaxed);
     }
 
+    /// When `data` is hyper's empty error answer, takes it whole and sends the rewritten one in its
+    /// place ([`with_error_body`]); `None` for anything else.
+    fn rewrite(&mut self, cx: &mut Context<'_>, data: &[u8]) -> Option<Poll<std::io::Result<usize>>> {
+        self.pending = with_error_body(data)?;
+        Some(match self.drain(cx) {
+            Poll::Ready(Err(e)) => Poll::Ready(Err(e)),
+            _ => Poll::Ready(Ok(data.len())),
+        })
+    }
+
     /// Sends what is pending; `Ready(Ok)` once nothing is.
     fn drain(&mut self, cx: &mut Context<'_>) -> Poll<std::io::Result<()>> {
         while !self.pending.is_empty() {
@@ -302,13 +312,8 @@ impl AsyncWrite for Watched {
             Poll::Ready(Err(e)) => return Poll::Ready(Err(e)),
             Poll::Pending => return Poll::Pending,
         }
-        if let Some(rewritten) = with_error_body(data) {
-            this.pending = rewritten;
-            // Taken whole: the rewritten answer goes out in its place.
-            return match this.drain(cx) {
-                Poll::Ready(Err(e)) => Poll::Ready(Err(e)),
-                _ => Poll::Ready(Ok(data.len())),
-            };
+        if let Some(taken) = this.rewrite(cx, data) {
+            return taken;
         }
         let polled = Pin::new(&mut this.inner).poll_write(cx, data);
         if matches!(polled, Poll::Ready(Ok(n)) if n > 0) {
@@ -347,12 +352,8 @@ impl AsyncWrite for Watched {
         let total: usize = bufs.iter().map(|b| b.len()).sum();
         if total <= 1024 {
             let joined: Vec<u8> = bufs.iter().flat_map(|b| b.iter().copied()).collect();
-            if let Some(rewritten) = with_error_body(&joined) {
-                this.pending = rewritten;
-                return match this.drain(cx) {
-                    Poll::Ready(Err(e)) => Poll::Ready(Err(e)),
-                    _ => Poll::Ready(Ok(total)),
-                };
+            if let Some(taken) = this.rewrite(cx, &joined) {
+                return taken;
             }
         }
         let polled = Pin::new(&mut this.inner).poll_write_vectored(cx, bufs);

@@ -90,6 +90,9 @@ impl StoreError {
 
 type Result<T> = std::result::Result<T, StoreError>;
 
+/// Why a job a previous process left running failed.
+const LEFT_OVER_JOB: &str = "the server stopped during the job";
+
 /// 2: `recordings.note` (why a recording stopped by itself).
 const SCHEMA_VERSION: i64 = 2;
 
@@ -356,7 +359,7 @@ impl Store {
                     .prepare("SELECT id FROM jobs WHERE state IN ('queued', 'running')")
                     .and_then(|mut s| s.query_map([], |r| r.get(0))?.collect())
                     .map_err(|e| store.err(e))?;
-                *store.left_over_jobs.lock().unwrap_or_else(|p| p.into_inner()) = jobs;
+                *store.left_over_jobs() = jobs;
             }
             Err(e) => return Err(e),
         }
@@ -387,13 +390,24 @@ impl Store {
             [t],
         )
         .map_err(|e| self.err(e))?;
-        conn.execute(
-            "UPDATE jobs SET state = 'failed', message = 'the server stopped during the job', finished_at = ?1
-             WHERE state IN ('queued', 'running')",
-            [t],
-        )
-        .map_err(|e| self.err(e))?;
+        drop(conn);
+        self.fail_left_over_jobs(None)
+    }
+
+    /// Marks jobs left queued or running (`only` that one, or all) as failed.
+    fn fail_left_over_jobs(&self, only: Option<i64>) -> Result<()> {
+        self.conn()
+            .execute(
+                "UPDATE jobs SET state = 'failed', message = ?1, finished_at = ?2
+                 WHERE state IN ('queued', 'running') AND (?3 IS NULL OR id = ?3)",
+                params![LEFT_OVER_JOB, now(), only],
+            )
+            .map_err(|e| self.err(e))?;
         Ok(())
+    }
+
+    fn left_over_jobs(&self) -> MutexGuard<'_, Vec<i64>> {
+        self.left_over_jobs.lock().unwrap_or_else(|p| p.into_inner())
     }
 
     /// Removes map and recording folders no row names, and temporary files of unfinished atomic
@@ -605,23 +619,12 @@ impl Store {
     /// Writes the stops and start-up bookkeeping that a full disk held back; returns how many
     /// stops are still waiting.
     pub fn flush_pending(&self) -> usize {
-        let jobs = std::mem::take(&mut *self.left_over_jobs.lock().unwrap_or_else(|p| p.into_inner()));
+        let jobs = std::mem::take(&mut *self.left_over_jobs());
         let unwritten: Vec<i64> = jobs
             .into_iter()
-            .filter(|id| {
-                self.conn()
-                    .execute(
-                        "UPDATE jobs SET state = 'failed', message = 'the server stopped during the job', finished_at = ?2
-                         WHERE id = ?1 AND state IN ('queued', 'running')",
-                        params![id, now()],
-                    )
-                    .is_err()
-            })
+            .filter(|id| self.fail_left_over_jobs(Some(*id)).is_err())
             .collect();
-        self.left_over_jobs
-            .lock()
-            .unwrap_or_else(|p| p.into_inner())
-            .extend(unwritten);
+        self.left_over_jobs().extend(unwritten);
         let waiting: Vec<(i64, PendingStop)> =
             self.pending().iter().map(|(id, s)| (*id, s.clone())).collect();
         for (id, stop) in waiting {
@@ -840,7 +843,7 @@ impl Store {
             .map(|mut job| {
                 if left.contains(&job.id) && matches!(job.state.as_str(), "queued" | "running") {
                     job.state = "failed".into();
-                    job.message = "the server stopped during the job".into();
+                    job.message = LEFT_OVER_JOB.into();
                 }
                 job
             })

@@ -85,6 +85,29 @@ pub struct Velocity {
     pub angular: f64,
 }
 
+impl Velocity {
+    /// Standing still.
+    pub const ZERO: Self = Self {
+        linear: 0.0,
+        angular: 0.0,
+    };
+
+    /// The velocity of a command given per step (metres and radians) to a robot stepping
+    /// `rate_hz` times a second. Exact for whole or half rates: an `f32` times such a rate is an
+    /// `f64` with no rounding, so [`Self::per_step`] gives the same step back.
+    pub fn from_step(linear: f32, angular: f32, rate_hz: f64) -> Self {
+        Self {
+            linear: f64::from(linear) * rate_hz,
+            angular: f64::from(angular) * rate_hz,
+        }
+    }
+
+    /// The distance and turn of one step at `rate_hz` (the inverse of [`Self::from_step`]).
+    pub fn per_step(&self, rate_hz: f64) -> (f32, f32) {
+        ((self.linear / rate_hz) as f32, (self.angular / rate_hz) as f32)
+    }
+}
+
 /// `POST /api/v1/estop`: engage (anyone may) or release (the lease holder).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, JsonSchema)]
 #[serde(deny_unknown_fields)]

@@ -8,7 +8,7 @@
 
 use std::io::{Read, Write};
 use std::net::TcpStream;
-use std::time::Duration;
+use std::time::{Duration, Instant};
 
 /// A response: status, headers (lower-case names) and body.
 #[derive(Debug, Clone)]
@@ -111,6 +111,27 @@ fn dechunk(mut data: &[u8]) -> Option<Vec<u8>> {
         out.extend_from_slice(data.get(..size)?);
         data = data.get(size + 2..)?;
     }
+}
+
+/// Polls `done` every `every` until it holds or `timeout` has passed; whether it held (asked once
+/// more at the deadline).
+pub fn wait_until(timeout: Duration, every: Duration, mut done: impl FnMut() -> bool) -> bool {
+    let deadline = Instant::now() + timeout;
+    while Instant::now() < deadline {
+        if done() {
+            return true;
+        }
+        std::thread::sleep(every);
+    }
+    done()
+}
+
+/// [`wait_until`] every 100 ms that fails the test, naming `what`, at the timeout.
+pub fn wait_for(what: &str, timeout: Duration, check: impl FnMut() -> bool) {
+    assert!(
+        wait_until(timeout, Duration::from_millis(100), check),
+        "timed out waiting for {what}"
+    );
 }
 
 #[cfg(test)]

@@ -108,7 +108,7 @@ fn the_3d_view_of_a_map_is_built_once_for_all_its_viewers_and_viewers_are_bounde
     });
     let map = small_map(&server);
     let addr = server.addr.clone();
-    let viewers = mast3r_nav::server::meshcat::MAX_VIEWERS;
+    let viewers = mnav_server::meshcat::MAX_VIEWERS;
     let received = server.runtime.block_on(async {
         let mut sockets = Vec::new();
         for _ in 0..viewers {

@@ -7,6 +7,8 @@
 //! A shard is `MNAVDS01`, the sample count (u32 LE), then the samples back to back (planes, then 41
 //! f32 LE: 10 × (x, y, cos, sin) and the distance), then a CRC-32 of everything before it.
 
+use mnav_core::Waypoint;
+
 use crate::encoding::{CHANNELS, EncodedCostmap, INPUT_HW, sinusoid};
 use crate::network::WAYPOINTS;
 
@@ -71,7 +73,7 @@ pub struct Sample {
     /// WayObject goal-ness at 60×80 (0..=100, [`NO_OBJECT`] where no object).
     pub wayobject: Vec<u8>,
     /// Ground-truth rollout (x, y in waypoint-spacing units, cos, sin).
-    pub waypoints: [[f32; 4]; WAYPOINTS],
+    pub waypoints: [Waypoint; WAYPOINTS],
     /// Remaining geodesic distance (metres).
     pub distance: f32,
 }
@@ -116,7 +118,7 @@ impl Sample {
         Self {
             waypixel: flip(&self.waypixel),
             wayobject: flip(&self.wayobject),
-            waypoints: self.waypoints.map(|[x, y, c, s]| [x, -y, c, -s]),
+            waypoints: self.waypoints.map(Waypoint::mirrored),
             distance: self.distance,
         }
     }
@@ -127,8 +129,8 @@ impl Sample {
         for v in self
             .waypoints
             .iter()
-            .flatten()
-            .chain(std::iter::once(&self.distance))
+            .flat_map(|w| w.to_array())
+            .chain(std::iter::once(self.distance))
         {
             out.extend_from_slice(&v.to_le_bytes());
         }
@@ -151,9 +153,9 @@ impl Sample {
         if let Some(v) = floats.iter().find(|v| !v.is_finite()) {
             return Err(bad(format!("non-finite label {v}")));
         }
-        let mut waypoints = [[0f32; 4]; WAYPOINTS];
+        let mut waypoints = [Waypoint::default(); WAYPOINTS];
         for (w, c) in waypoints.iter_mut().zip(floats.chunks_exact(4)) {
-            w.copy_from_slice(c);
+            *w = Waypoint::new(c[0], c[1], c[2], c[3]);
         }
         Ok(Self {
             waypixel,
@@ -212,7 +214,7 @@ mod tests {
             wayobject: (0..PLANE)
                 .map(|i| if i % 7 == 0 { NO_OBJECT } else { (i % 50) as u8 })
                 .collect(),
-            waypoints: std::array::from_fn(|i| [i as f32, -(i as f32) * 0.5, 1.0, 0.0]),
+            waypoints: std::array::from_fn(|i| Waypoint::new(i as f32, -(i as f32) * 0.5, 1.0, 0.0)),
             distance: 4.25 + f32::from(seed),
         }
     }
@@ -229,7 +231,7 @@ mod tests {
             }
         }
         for (a, b) in m.waypoints.iter().zip(&s.waypoints) {
-            assert_eq!(*a, [b[0], -b[1], b[2], -b[3]]);
+            assert_eq!(a.to_array(), [b.x, -b.y, b.cos, -b.sin]);
         }
         assert_eq!(m.distance, s.distance);
         assert_eq!(m.mirrored(), s, "mirroring twice is the identity");

@@ -14,6 +14,7 @@
 
 use std::collections::VecDeque;
 
+use mnav_core::Waypoint;
 use serde::{Deserialize, Serialize};
 
 use crate::network::{WAYPOINT_SPACING, WAYPOINTS};
@@ -102,9 +103,9 @@ impl WaypointFollower {
     }
 
     /// The command for one rollout of `[x, y, cos, sin]` waypoints (network units).
-    pub fn command(&mut self, waypoints: &[[f32; 4]]) -> (f32, f32) {
+    pub fn command(&mut self, waypoints: &[Waypoint]) -> (f32, f32) {
         let clamp_index = |i: usize| i.min(WAYPOINTS - 1).min(waypoints.len().saturating_sub(1));
-        let (Some(&[x, y, _, _]), Some(&[ahead, ..])) = (
+        let (Some(&Waypoint { x, y, .. }), Some(&Waypoint { x: ahead, .. })) = (
             waypoints.get(clamp_index(self.config.waypoint_index)),
             waypoints.get(clamp_index(self.config.speed_waypoint_index)),
         ) else {
@@ -153,9 +154,9 @@ impl WaypointFollower {
 mod tests {
     use super::*;
 
-    fn straight(x_step: f32, y_step: f32) -> Vec<[f32; 4]> {
+    fn straight(x_step: f32, y_step: f32) -> Vec<Waypoint> {
         (1..=WAYPOINTS)
-            .map(|i| [x_step * i as f32, y_step * i as f32, 1.0, 0.0])
+            .map(|i| Waypoint::new(x_step * i as f32, y_step * i as f32, 1.0, 0.0))
             .collect()
     }
 
@@ -180,7 +181,7 @@ mod tests {
         // follows waypoint 2 (right), the speed waypoint 5 (1.2 m ahead → the 0.05 m cap).
         let mut rollout = straight(1.0, 0.0);
         for (i, w) in rollout.iter_mut().enumerate().take(4) {
-            w[1] = -(i as f32 + 1.0);
+            w.y = -(i as f32 + 1.0);
         }
         let (v, w) = f.command(&rollout);
         assert_eq!(v, 0.05);

@@ -8,6 +8,7 @@ use std::collections::BTreeMap;
 
 use candle_core::{DType, Device, Tensor, Var};
 use candle_nn::{VarBuilder, VarMap};
+use mnav_core::rng::SplitMix64;
 
 use crate::dataset::{CostInput, Sample};
 use crate::encoding::{CHANNELS, INPUT_HW};
@@ -60,7 +61,7 @@ pub fn batch_tensors(
     let mut d = Vec::with_capacity(b);
     for s in samples {
         x.extend_from_slice(&s.encode(input).data);
-        y.extend(s.waypoints.iter().flatten());
+        y.extend(s.waypoints.iter().flat_map(|w| w.to_array()));
         d.push(s.distance);
     }
     Ok((
@@ -268,15 +269,8 @@ fn seeded_init(varmap: &VarMap, seed: u64) -> Result<(), TrainError> {
     let vars = varmap.data().lock().map_err(|_| poisoned())?;
     let mut names: Vec<&String> = vars.keys().collect();
     names.sort();
-    let mut state = seed ^ 0x9E37_79B9_7F4A_7C15;
-    let mut next = move || {
-        // SplitMix64.
-        state = state.wrapping_add(0x9E37_79B9_7F4A_7C15);
-        let mut z = state;
-        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-        ((z ^ (z >> 31)) >> 11) as f64 / (1u64 << 53) as f64
-    };
+    let mut rng = SplitMix64::new(seed ^ 0x9E37_79B9_7F4A_7C15);
+    let mut next = move || rng.unit_f64();
     for name in names {
         let var = &vars[name];
         let dims = var.dims().to_vec();
@@ -476,7 +470,7 @@ mod tests {
                     waypixel,
                     wayobject: vec![NO_OBJECT; PLANE],
                     waypoints: std::array::from_fn(|k| {
-                        [(k + 1) as f32, side * 0.3 * (k + 1) as f32, 1.0, 0.0]
+                        mnav_core::Waypoint::new((k + 1) as f32, side * 0.3 * (k + 1) as f32, 1.0, 0.0)
                     }),
                     distance: 3.0,
                 }

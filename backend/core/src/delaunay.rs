@@ -34,6 +34,7 @@
 //!   Euclidean minimum spanning tree (Prim, O(n²)) is returned instead, so the result stays connected.
 
 use crate::geometry::Point3;
+use crate::rng::SplitMix64;
 use robust::{Coord, Coord3D, insphere, orient2d, orient3d};
 
 /// Vertex id of the symbolic vertex at infinity.
@@ -337,9 +338,9 @@ fn insertion_order(coords: &[[f64; 3]]) -> Vec<u32> {
         })
         .collect();
 
-    let mut rng = SplitMix(0x9E37_79B9_7F4A_7C15);
+    let mut rng = SplitMix64::new(0x9E37_79B9_7F4A_7C15);
     for i in (1..m).rev() {
-        let j = (rng.next() % (i as u64 + 1)) as usize;
+        let j = (rng.next_u64() % (i as u64 + 1)) as usize;
         keyed.swap(i, j);
     }
     let mut bounds = Vec::new();
@@ -395,19 +396,6 @@ fn hilbert_key(mut x: [u32; 3], bits: u32) -> u64 {
         }
     }
     key
-}
-
-/// Small deterministic generator for the shuffle.
-struct SplitMix(u64);
-
-impl SplitMix {
-    fn next(&mut self) -> u64 {
-        self.0 = self.0.wrapping_add(0x9E37_79B9_7F4A_7C15);
-        let mut z = self.0;
-        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-        z ^ (z >> 31)
-    }
 }
 
 /// `f64::EPSILON / 2`, the unit roundoff.
@@ -1470,8 +1458,8 @@ mod tests {
     }
 
     fn lcg_points(n: usize, seed: u64, scale: f32) -> Vec<Point3> {
-        let mut rng = SplitMix(seed);
-        let mut u = move || (rng.next() >> 40) as f32 / (1u64 << 24) as f32;
+        let mut rng = SplitMix64::new(seed);
+        let mut u = move || rng.unit();
         (0..n).map(|_| [u() * scale, u() * scale, u() * scale]).collect()
     }
 
@@ -1599,9 +1587,9 @@ mod tests {
             seed in any::<u64>(),
         ) {
             let mut perm: Vec<usize> = (0..pts.len()).collect();
-            let mut rng = SplitMix(seed);
+            let mut rng = SplitMix64::new(seed);
             for i in (1..perm.len()).rev() {
-                perm.swap(i, (rng.next() % (i as u64 + 1)) as usize);
+                perm.swap(i, (rng.next_u64() % (i as u64 + 1)) as usize);
             }
             let shuffled: Vec<Point3> = perm.iter().map(|&i| pts[i]).collect();
             let a: BTreeSet<(u32, u32)> = delaunay_edges(&pts).into_iter().collect();
@@ -1620,9 +1608,9 @@ mod tests {
     fn edges_in_shuffled_order(pts: &[Point3], seed: u64) -> Vec<(u32, u32)> {
         let prep = Prepared::new(pts);
         let mut order: Vec<u32> = (0..prep.coords.len() as u32).collect();
-        let mut rng = SplitMix(seed);
+        let mut rng = SplitMix64::new(seed);
         for i in (1..order.len()).rev() {
-            order.swap(i, (rng.next() % (i as u64 + 1)) as usize);
+            order.swap(i, (rng.next_u64() % (i as u64 + 1)) as usize);
         }
         let built = build_with(&prep.coords, LOCAL_VERTICES, Some(order));
         assert!(!matches!(built, Built::Failed));
@@ -1660,8 +1648,8 @@ mod tests {
     /// nearly coplanar / cospherical configurations where the filters must hand over.
     #[test]
     fn filtered_predicates_agree_with_exact() {
-        let mut rng = SplitMix(77);
-        let mut u = move || (rng.next() >> 11) as f64 / (1u64 << 53) as f64 * 2.0 - 1.0;
+        let mut rng = SplitMix64::new(77);
+        let mut u = move || rng.unit_f64() * 2.0 - 1.0;
         let mut near_zero = 0;
         for case in 0..20_000 {
             let mut pts: Vec<[f64; 3]> = (0..5).map(|_| [u(), u(), u()]).collect();

@@ -35,9 +35,11 @@ pub mod map_file;
 pub mod matcher;
 pub mod plan;
 pub mod query;
+pub mod rng;
 pub mod synthetic;
 pub mod union_find;
 pub mod verify;
+pub mod waypoint;
 
 pub use costmap::{
     CostSources, CpuMinPlus, MinPlusBackend, QueryCostmap, REFERENCE_MATCH_SHARE, WayPixelCostmap,
@@ -51,3 +53,4 @@ pub use matcher::{ImageGeometry, Matcher, PairCorrespondences};
 pub use plan::{GoalSources, NodeCosts};
 pub use query::{Query, ReferenceMatches};
 pub use verify::{VerifyOptions, verify_matches};
+pub use waypoint::Waypoint;

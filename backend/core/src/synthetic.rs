@@ -7,6 +7,7 @@
 //! subset of the requested size is kept, so node counts can be set to the paper's scales.
 
 use crate::geometry::{ImageSize, PairMatches, Pixel, Point3, Pointmap, TeachRun};
+use crate::rng::SplitMix64;
 use crate::{Goal, Query, ReferenceMatches};
 
 const ROOM_X: f32 = 30.0;
@@ -97,31 +98,6 @@ pub struct SyntheticScene {
     pub poses: Vec<FloorPose>,
     /// A 12×12 pixel region at the centre of the last frame.
     pub goal: Goal,
-}
-
-/// Deterministic pseudo-random numbers (SplitMix64).
-#[derive(Debug, Clone)]
-pub struct SplitMix64(u64);
-
-impl SplitMix64 {
-    pub fn new(seed: u64) -> Self {
-        Self(seed)
-    }
-    pub fn next_u64(&mut self) -> u64 {
-        self.0 = self.0.wrapping_add(0x9E37_79B9_7F4A_7C15);
-        let mut z = self.0;
-        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-        z ^ (z >> 31)
-    }
-    /// Uniform in `0..n` (n > 0).
-    pub fn below(&mut self, n: usize) -> usize {
-        ((self.next_u64() >> 11) as f64 / (1u64 << 53) as f64 * n as f64) as usize
-    }
-    /// Uniform in `[0, 1)`.
-    pub fn unit(&mut self) -> f32 {
-        ((self.next_u64() >> 40) as f32) / (1u64 << 24) as f32
-    }
 }
 
 /// Pose at arc length `s` along the loop (wrapping around).

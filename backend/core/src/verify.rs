@@ -15,7 +15,7 @@
 //! supported by enough matches (too few, or a degenerate view), every match is kept.
 
 use crate::geometry::{Pixel, Point3, Pointmap};
-use crate::synthetic::SplitMix64;
+use crate::rng::SplitMix64;
 
 /// Thresholds of [`verify_matches`].
 #[derive(Debug, Clone, Copy, PartialEq)]

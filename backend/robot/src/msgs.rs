@@ -228,36 +228,49 @@ impl RosMessage for Pose {
     }
 }
 
-/// `geometry_msgs/msg/PoseWithCovariance`: row-major 6×6 covariance over (x, y, z, roll, pitch, yaw).
-#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
-pub struct PoseWithCovariance {
-    pub pose: Pose,
-    #[serde(serialize_with = "as_sequence")]
-    pub covariance: [f64; 36],
-}
-
-impl Default for PoseWithCovariance {
-    fn default() -> Self {
-        Self {
-            pose: Pose::default(),
-            covariance: [0.0; 36],
+/// Defines a `geometry_msgs` `…WithCovariance` message: a value, then the row-major 6×6 covariance
+/// of its six components, as on the wire. The pairs share this one definition (struct, default and
+/// codec); a macro rather than a generic struct because each keeps its `.msg` field name (`pose`,
+/// `twist`).
+macro_rules! with_covariance {
+    ($(#[$doc:meta])* $name:ident { $field:ident: $value:ty } = $type_name:literal) => {
+        $(#[$doc])*
+        #[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+        pub struct $name {
+            pub $field: $value,
+            #[serde(serialize_with = "as_sequence")]
+            pub covariance: [f64; 36],
         }
-    }
+
+        impl Default for $name {
+            fn default() -> Self {
+                Self {
+                    $field: <$value>::default(),
+                    covariance: [0.0; 36],
+                }
+            }
+        }
+
+        impl RosMessage for $name {
+            const TYPE_NAME: &'static str = $type_name;
+            fn write(&self, w: &mut CdrWriter) -> Result<(), CdrError> {
+                self.$field.write(w)?;
+                w.write_f64_array(&self.covariance);
+                Ok(())
+            }
+            fn read(r: &mut CdrReader<'_>) -> Result<Self, CdrError> {
+                Ok(Self {
+                    $field: <$value>::read(r)?,
+                    covariance: r.read_f64_array()?,
+                })
+            }
+        }
+    };
 }
 
-impl RosMessage for PoseWithCovariance {
-    const TYPE_NAME: &'static str = "geometry_msgs/msg/PoseWithCovariance";
-    fn write(&self, w: &mut CdrWriter) -> Result<(), CdrError> {
-        self.pose.write(w)?;
-        w.write_f64_array(&self.covariance);
-        Ok(())
-    }
-    fn read(r: &mut CdrReader<'_>) -> Result<Self, CdrError> {
-        Ok(Self {
-            pose: Pose::read(r)?,
-            covariance: r.read_f64_array()?,
-        })
-    }
+with_covariance! {
+    /// `geometry_msgs/msg/PoseWithCovariance`: row-major 6×6 covariance over (x, y, z, roll, pitch, yaw).
+    PoseWithCovariance { pose: Pose } = "geometry_msgs/msg/PoseWithCovariance"
 }
 
 /// `geometry_msgs/msg/Twist`: linear (m/s) and angular (rad/s) velocity.
@@ -331,36 +344,10 @@ pub fn decode_velocity_command(payload: &[u8]) -> Result<Twist, CdrError> {
     }
 }
 
-/// `geometry_msgs/msg/TwistWithCovariance`.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
-pub struct TwistWithCovariance {
-    pub twist: Twist,
-    #[serde(serialize_with = "as_sequence")]
-    pub covariance: [f64; 36],
-}
-
-impl Default for TwistWithCovariance {
-    fn default() -> Self {
-        Self {
-            twist: Twist::default(),
-            covariance: [0.0; 36],
-        }
-    }
-}
-
-impl RosMessage for TwistWithCovariance {
-    const TYPE_NAME: &'static str = "geometry_msgs/msg/TwistWithCovariance";
-    fn write(&self, w: &mut CdrWriter) -> Result<(), CdrError> {
-        self.twist.write(w)?;
-        w.write_f64_array(&self.covariance);
-        Ok(())
-    }
-    fn read(r: &mut CdrReader<'_>) -> Result<Self, CdrError> {
-        Ok(Self {
-            twist: Twist::read(r)?,
-            covariance: r.read_f64_array()?,
-        })
-    }
+with_covariance! {
+    /// `geometry_msgs/msg/TwistWithCovariance`: row-major 6×6 covariance over (x, y, z, rotation about
+    /// x, y, z) of the velocity.
+    TwistWithCovariance { twist: Twist } = "geometry_msgs/msg/TwistWithCovariance"
 }
 
 /// `nav_msgs/msg/Odometry`: pose in `header.frame_id`, twist in `child_frame_id`.

@@ -59,15 +59,8 @@ fn joined_sessions() -> (zenoh::Session, zenoh::Session) {
     (a, b)
 }
 
-fn wait_until(timeout: Duration, mut done: impl FnMut() -> bool) -> bool {
-    let deadline = Instant::now() + timeout;
-    while Instant::now() < deadline {
-        if done() {
-            return true;
-        }
-        std::thread::sleep(Duration::from_millis(10));
-    }
-    done()
+fn wait_until(timeout: Duration, done: impl FnMut() -> bool) -> bool {
+    mnav_tests::wait_until(timeout, Duration::from_millis(10), done)
 }
 
 /// Every odometry message of a topic, with its attachment, as received.

@@ -15,6 +15,7 @@
 
 use std::str::FromStr;
 
+use mnav_protocol::api::Velocity;
 use serde::{Deserialize, Serialize};
 
 use crate::geodesic::GeodesicMap;
@@ -274,10 +275,27 @@ pub struct Observation<'a> {
     pub setup: &'a EpisodeSetup,
 }
 
-/// Something that drives the robot: one (linear, angular) command per step (ROS conventions).
+impl Observation<'_> {
+    /// Steps a second: an episode's steps are [`STEP_RATE_HZ`] apart.
+    pub fn rate_hz(&self) -> f64 {
+        STEP_RATE_HZ
+    }
+
+    /// The velocity of a command given per step (metres, radians).
+    pub fn per_step(&self, linear: f32, angular: f32) -> Velocity {
+        Velocity::from_step(linear, angular, STEP_RATE_HZ)
+    }
+}
+
+/// Steps a second of an episode's robot (the simulated robot's default camera rate); the
+/// published protocol's limits are per step ([`RobotSpec`]).
+pub const STEP_RATE_HZ: f64 = 10.0;
+
+/// Something that drives the robot: one velocity command per step (ROS conventions: forward m/s,
+/// turn rad/s, positive left).
 pub trait Controller {
     fn name(&self) -> &str;
-    fn act(&mut self, observation: &Observation) -> (f32, f32);
+    fn act(&mut self, observation: &Observation) -> Velocity;
     /// The controller's own estimate of the metres left to the goal, from what it saw at its last
     /// [`Self::act`] (`None` when it keeps none). The episode's oracle stop decides success, not this.
     fn cost_to_go(&self) -> Option<f32> {
@@ -316,21 +334,22 @@ impl Controller for ExpertController<'_> {
         "expert"
     }
 
-    fn act(&mut self, observation: &Observation) -> (f32, f32) {
+    fn act(&mut self, observation: &Observation) -> Velocity {
         let p = observation.pose.position();
-        if let Some(path) = self.with_clearance.path_from(p) {
-            return pursue(&self.robot, &observation.pose, &path, LOOKAHEAD);
-        }
-        // Inside the clearance: the exact path grazes obstacles, so aim close to cut no corner.
-        match self.exact.path_from(p) {
-            Some(path) => pursue(
+        let (linear, angular) = if let Some(path) = self.with_clearance.path_from(p) {
+            pursue(&self.robot, &observation.pose, &path, LOOKAHEAD)
+        } else if let Some(path) = self.exact.path_from(p) {
+            // Inside the clearance: the exact path grazes obstacles, so aim close to cut no corner.
+            pursue(
                 &self.robot,
                 &observation.pose,
                 &path,
                 2.0 * self.robot.max_linear_step,
-            ),
-            None => (0.0, 0.0),
-        }
+            )
+        } else {
+            (0.0, 0.0)
+        };
+        observation.per_step(linear, angular)
     }
 }
 
@@ -391,11 +410,13 @@ pub fn run_episode(
     };
     let mut distance = goal_distance(pose.position());
     while steps < MAX_STEPS && distance > SUCCESS_DISTANCE {
-        let (linear, angular) = controller.act(&Observation {
+        let command = controller.act(&Observation {
             pose,
             step: steps,
             setup,
         });
+        // The one conversion to the robot's per-step motion.
+        let (linear, angular) = command.per_step(STEP_RATE_HZ);
         let outcome = robot.step(scene, &mut pose, linear, angular);
         path_length += outcome.moved;
         collisions += usize::from(outcome.collided);

@@ -7,7 +7,7 @@
 //! a piece that would cut a room off (checked by a flood fill of the free floor for the robot) is
 //! left out. Every box gets its own texture seed, so no two surfaces look alike.
 
-use mnav_core::synthetic::SplitMix64;
+use mnav_core::rng::SplitMix64;
 
 use crate::scene::{CEILING_INSTANCE, Category, Door, Rect, Room, Scene, SceneBox};
 

@@ -17,6 +17,7 @@
 
 use mnav_core::{
     BuildOptions, CoreError, Goal, NodeCosts, Pixel, PixelMap, Query, ReferenceMatches, WayPixelCostmap,
+    Waypoint,
 };
 
 use crate::episode::EpisodeSetup;
@@ -177,20 +178,17 @@ impl NavigationMap {
                 ReferenceMatches { frame: c, matches }
             })
             .collect();
-        let pointmaps: Vec<&mnav_core::Pointmap> = candidates
-            .iter()
-            .map(|&c| &self.recording.run.pointmaps[c as usize])
-            .collect();
-        let mut query = Query { pointmap, references };
-        if self.config.verify {
-            query = query.verified(&pointmaps, &mnav_core::VerifyOptions::default());
-        }
-        let result = self
-            .map
-            .query_costmap_with(&query, &pointmaps, &self.costs, backend)?;
+        let verify = self.config.verify.then(mnav_core::VerifyOptions::default);
+        let (result, pointmap) = Query { pointmap, references }.costmap(
+            &self.map,
+            &self.recording.run.pointmaps,
+            &self.costs,
+            verify.as_ref(),
+            backend,
+        )?;
         Ok(CostedView {
             costmap: result.costmap,
-            pointmap: query.pointmap,
+            pointmap,
             reference_frame: result.reference_frame,
             candidates,
         })
@@ -265,12 +263,12 @@ pub fn path_length(path: &[[f32; 2]]) -> f32 {
         .sum()
 }
 
-pub fn waypoint_labels(field: &DistanceField, pose: &Pose2) -> Option<([[f32; 4]; WAYPOINTS], f32)> {
+pub fn waypoint_labels(field: &DistanceField, pose: &Pose2) -> Option<([Waypoint; WAYPOINTS], f32)> {
     let path = field.path_from(pose.position())?;
     let distance = field.distance_from(pose.position())?;
     let f = pose.forward();
     let left = [f[1], -f[0]];
-    let mut out = [[0f32; 4]; WAYPOINTS];
+    let mut out = [Waypoint::default(); WAYPOINTS];
     let mut heading = 0f32;
     for (i, slot) in out.iter_mut().enumerate() {
         let s = (i + 1) as f32 * WAYPOINT_SPACING;
@@ -281,12 +279,12 @@ pub fn waypoint_labels(field: &DistanceField, pose: &Pose2) -> Option<([[f32; 4]
             heading = crate::robot::wrap_angle(pose.yaw - yaw);
         }
         let d = [p[0] - pose.x, p[1] - pose.z];
-        *slot = [
+        *slot = Waypoint::new(
             (d[0] * f[0] + d[1] * f[1]) / WAYPOINT_SPACING,
             (d[0] * left[0] + d[1] * left[1]) / WAYPOINT_SPACING,
             heading.cos(),
             heading.sin(),
-        ];
+        );
     }
     Some((out, distance))
 }
@@ -462,27 +460,27 @@ mod tests {
         assert!((distance - setup.shortest_path).abs() < 1e-3);
         // Consecutive waypoints are one spacing apart (in spacing units) until the goal.
         for w in labels.windows(2) {
-            let step = (w[1][0] - w[0][0]).hypot(w[1][1] - w[0][1]);
+            let step = (w[1].x - w[0].x).hypot(w[1].y - w[0].y);
             assert!(step <= 1.0 + 1e-3, "{step}");
         }
-        let first = labels[0][0].hypot(labels[0][1]);
+        let first = labels[0].x.hypot(labels[0].y);
         assert!((first - 1.0).abs() < 1e-3, "{first}");
         for l in &labels {
-            assert!((l[2].hypot(l[3]) - 1.0).abs() < 1e-5);
+            assert!((l.cos.hypot(l.sin) - 1.0).abs() < 1e-5);
         }
         // A robot facing the path's direction sees its first waypoint ahead; turned around, behind.
         // Turning left by the waypoint's bearing lowers the yaw by it.
         let ahead = Pose2 {
-            yaw: pose.yaw - labels[0][1].atan2(labels[0][0]),
+            yaw: pose.yaw - labels[0].y.atan2(labels[0].x),
             ..pose
         };
         let (l2, _) = waypoint_labels(&field, &ahead).unwrap();
-        assert!(l2[0][0] > 0.9 && l2[0][1].abs() < 0.1, "{:?}", l2[0]);
+        assert!(l2[0].x > 0.9 && l2[0].y.abs() < 0.1, "{:?}", l2[0]);
         let behind = Pose2 {
             yaw: ahead.yaw + std::f32::consts::PI,
             ..pose
         };
         let (l3, _) = waypoint_labels(&field, &behind).unwrap();
-        assert!(l3[0][0] < -0.9, "{:?}", l3[0]);
+        assert!(l3[0].x < -0.9, "{:?}", l3[0]);
     }
 }

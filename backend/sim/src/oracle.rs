@@ -9,7 +9,7 @@
 
 use std::str::FromStr;
 
-use mnav_core::synthetic::SplitMix64;
+use mnav_core::rng::SplitMix64;
 use mnav_core::{Pixel, Pointmap};
 
 use crate::render::{CameraSpec, Frame, Pose2, camera_to_world, world_to_camera};

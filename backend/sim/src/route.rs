@@ -1,6 +1,6 @@
 //! Teach routes: a seeded tour through several rooms along geodesic shortest paths.
 
-use mnav_core::synthetic::SplitMix64;
+use mnav_core::rng::SplitMix64;
 
 use crate::geodesic::GeodesicMap;
 use crate::render::Pose2;

@@ -2,9 +2,7 @@
 
 #![allow(clippy::unwrap_used, clippy::expect_used, dead_code)]
 
-use std::time::{Duration, Instant};
-
-use mast3r_nav::server::{App, ServeArgs, serve_on};
+use mnav_server::{App, ServeArgs, serve_on};
 use mnav_sim::render::Pose2;
 use mnav_tests::http;
 use serde_json::Value;
@@ -116,10 +114,4 @@ impl Drop for Server {
     }
 }
 
-pub fn wait_for(what: &str, timeout: Duration, mut check: impl FnMut() -> bool) {
-    let start = Instant::now();
-    while !check() {
-        assert!(start.elapsed() < timeout, "timed out waiting for {what}");
-        std::thread::sleep(Duration::from_millis(100));
-    }
-}
+pub use mnav_tests::wait_for;

@@ -1,0 +1,675 @@
+//! `mast3r-nav bench …`: the benchmarks (release builds only give real numbers). `bench map`, here:
+//! the map pipeline on synthetic scenes at the paper's scales.
+//!
+//! Table III's three scene sizes (178 / 417 / 639 frames, about 125 nodes per frame), Table II's
+//! 24k-node comparison of intra-frame strategies, and the dense WayPixel costmap at 320×240 and
+//! 512×384. Each timed stage runs `--repeats` times and the median is reported; the dense costmap is
+//! also checked against the brute-force loop so the speed is never bought with a wrong answer.
+
+mod gpu;
+mod link;
+
+use std::time::Instant;
+
+use anyhow::{Result, ensure};
+use clap::{Args, Subcommand};
+use mnav_core::costmap::{dense_costmap_brute_force, min_plus_distance_at};
+use mnav_core::synthetic::{SceneSpec, SyntheticScene, costed_query, synthetic_teach_run};
+use mnav_core::{BuildOptions, ImageSize, IntraStrategy, Pixel, PixelMap, dense_costmap};
+use serde_json::{Value, json};
+
+use mnav_nav::{CameraImage, Method, OracleLocaliser, Pipeline, Sight};
+
+use crate::output::print_json_line;
+
+#[derive(Debug, Subcommand)]
+pub enum BenchCommand {
+    /// Map build, Dijkstra, dense costmaps and map size at the paper's scales (Tables II and III).
+    Map(BenchMapArgs),
+    /// Simulator rendering speed and geodesic queries.
+    Sim(BenchSimArgs),
+    /// A full-size MASt3R forward pass (random weights in the released shapes).
+    Mast3r(BenchMast3rArgs),
+    /// Camera frames across processes over zenoh: latency and drops.
+    Link(link::BenchLinkArgs),
+    /// The navigation loop per camera frame (frame → cmd_vel) with the oracle matcher.
+    Nav(BenchNavArgs),
+    /// GPU kernels (wgpu) beside the CPU code per stage: dense costmap, bridging costs, reciprocal NN.
+    Gpu(gpu::BenchGpuArgs),
+}
+
+/// Runs a `bench` command.
+pub fn run(command: BenchCommand) -> Result<()> {
+    match command {
+        BenchCommand::Map(a) => map(a),
+        BenchCommand::Sim(a) => sim(a),
+        BenchCommand::Mast3r(a) => mast3r(a),
+        BenchCommand::Link(a) => link::link(a),
+        BenchCommand::Nav(a) => nav(a),
+        BenchCommand::Gpu(a) => gpu::gpu(a),
+    }
+}
+
+#[derive(Debug, Args)]
+pub struct BenchMapArgs {
+    /// Runs per timed stage (the median is reported).
+    #[arg(long, default_value_t = 5)]
+    repeats: usize,
+    /// Small scenes only (a smoke test of the benchmark itself, not the paper's scales).
+    #[arg(long)]
+    quick: bool,
+    /// Print one JSON line with every figure as the last line.
+    #[arg(long)]
+    json: bool,
+}
+
+/// Correspondences per pair that give about 125 nodes per frame after ×10 subsampling (Table III).
+const TABLE3_MATCHES_PER_PAIR: usize = 208;
+/// Table II: 62 frames of about 390 nodes each, 24k nodes in all.
+const TABLE2_FRAMES: usize = 62;
+const TABLE2_MATCHES_PER_PAIR: usize = 670;
+
+fn median_seconds(repeats: usize, mut f: impl FnMut()) -> f64 {
+    let mut times: Vec<f64> = (0..repeats.max(1))
+        .map(|_| {
+            let clock = Instant::now();
+            f();
+            clock.elapsed().as_secs_f64()
+        })
+        .collect();
+    times.sort_by(f64::total_cmp);
+    times[times.len() / 2]
+}
+
+fn scene(frames: usize, matches_per_pair: usize, quick: bool) -> SyntheticScene {
+    let mut spec = SceneSpec::paper_scale(frames);
+    spec.matches_per_pair = matches_per_pair;
+    if quick {
+        spec.size = ImageSize::new(160, 120);
+    }
+    synthetic_teach_run(&spec)
+}
+
+/// Figures of one build, and the map built (so callers need not build it again).
+fn map_figures(scene: &SyntheticScene, options: &BuildOptions, repeats: usize) -> Result<(Value, PixelMap)> {
+    let mut stage_runs: Vec<[f64; 4]> = Vec::new();
+    let mut built = None;
+    let build_seconds = median_seconds(repeats, || {
+        if let Ok((map, t)) = PixelMap::build_timed(&scene.run, options) {
+            stage_runs.push([t.nodes, t.intra, t.merge, t.csr]);
+            built = Some(map);
+        }
+    });
+    let Some(map) = built else {
+        anyhow::bail!("building the synthetic map failed");
+    };
+    let stage = |k: usize| {
+        let mut v: Vec<f64> = stage_runs.iter().map(|s| s[k]).collect();
+        v.sort_by(f64::total_cmp);
+        v[v.len() / 2]
+    };
+    let goal_pm = &scene.run.pointmaps[scene.goal.frame as usize];
+    let sources = mnav_core::GoalSources::resolve(&map, &scene.goal, Some(goal_pm))?;
+    let mut reachable = 0;
+    let dijkstra_seconds = median_seconds(repeats, || {
+        reachable = mnav_core::plan::dijkstra(map.graph(), &sources.nodes).reachable_count();
+    });
+    let bytes = map.to_bytes("").len();
+    let elements = map.node_count() + map.edge_count();
+    let figures = json!({
+        "frames": map.frame_count(),
+        "nodes": map.node_count(),
+        "intra_edges": map.stats().intra_edges,
+        "inter_edges": map.stats().inter_edges,
+        "reachable_nodes": reachable,
+        "build_seconds": build_seconds,
+        "stage_seconds": {"nodes": stage(0), "intra": stage(1), "merge": stage(2), "csr": stage(3)},
+        "dijkstra_seconds": dijkstra_seconds,
+        "bytes": bytes,
+        "bytes_per_node_plus_edge": bytes as f64 / elements.max(1) as f64,
+    });
+    Ok((figures, map))
+}
+
+/// Dense costmap of a query of `size` with about `matched` matched pixels costed through the map.
+fn costmap_figures(
+    scene: &SyntheticScene,
+    map: &PixelMap,
+    costs: &mnav_core::NodeCosts,
+    size: ImageSize,
+    matched: usize,
+    repeats: usize,
+) -> Result<Value> {
+    let (query, sources) = costed_query(scene, map, costs, size, scene.poses.len() / 2, matched);
+    ensure!(!sources.is_empty(), "the synthetic query has no costed matches");
+    // The navigation loop computes a costmap every frame, so what matters is the steady state: the
+    // first calls also pay for starting rayon's threads and growing their allocator arenas. Both
+    // are reported: the first call, and the median after WARM_UP untimed calls.
+    const WARM_UP: usize = 10;
+    let clock = Instant::now();
+    let mut fast = Some(dense_costmap(&query.pointmap, &sources));
+    let first_seconds = clock.elapsed().as_secs_f64();
+    for _ in 1..WARM_UP {
+        fast = Some(dense_costmap(&query.pointmap, &sources));
+    }
+    // A ~2 ms call is at the mercy of one late thread wake-up on this 2-vCPU machine: a median of a
+    // handful is noise, so this cheap stage always takes at least 41 runs.
+    let seconds = median_seconds(repeats.max(41), || {
+        fast = Some(dense_costmap(&query.pointmap, &sources))
+    });
+    let clock = Instant::now();
+    let slow = dense_costmap_brute_force(&query.pointmap, &sources);
+    let brute_seconds = clock.elapsed().as_secs_f64();
+    let fast = fast.ok_or_else(|| anyhow::anyhow!("no costmap computed"))?;
+    let max_abs_diff = fast
+        .costs
+        .iter()
+        .zip(&slow.costs)
+        .map(|(a, b)| if a == b { 0.0 } else { (a - b).abs() })
+        .fold(0.0f32, f32::max);
+    ensure!(
+        max_abs_diff == 0.0,
+        "dense costmap differs from brute force by {max_abs_diff}"
+    );
+    // The bridging step (Eq. 3) for the same matches, for completeness.
+    let reference = &query.references[0];
+    let map_pixels: Vec<Pixel> = reference.matches.iter().map(|m| m.1).collect();
+    let frame_sources = map.frame_sources(reference.frame, costs);
+    let bridge_seconds = median_seconds(repeats, || {
+        min_plus_distance_at(
+            &scene.run.pointmaps[reference.frame as usize],
+            &map_pixels,
+            &frame_sources,
+        );
+    });
+    // The geometric verification of the query's matches, which the navigation loop runs before
+    // the costs (every reference of the submap).
+    let mut kept = 0;
+    let verify_seconds = median_seconds(repeats, || {
+        kept = query
+            .references
+            .iter()
+            .map(|r| {
+                let keep = mnav_core::verify_matches(
+                    &query.pointmap,
+                    &scene.run.pointmaps[r.frame as usize],
+                    &r.matches,
+                    &mnav_core::VerifyOptions::default(),
+                );
+                keep.iter().filter(|&&k| k).count()
+            })
+            .sum::<usize>();
+    });
+    let matches: usize = query.references.iter().map(|r| r.matches.len()).sum();
+    Ok(json!({
+        "width": size.width,
+        "height": size.height,
+        "matched_pixels": sources.len(),
+        "verify_seconds": verify_seconds,
+        "verify_matches": matches,
+        "verify_kept": kept,
+        "seconds": seconds,
+        "first_call_seconds": first_seconds,
+        "brute_force_seconds": brute_seconds,
+        "speedup": brute_seconds / seconds,
+        "max_abs_diff": max_abs_diff,
+        "bridging_seconds": bridge_seconds,
+    }))
+}
+
+pub fn map(args: BenchMapArgs) -> Result<()> {
+    if cfg!(debug_assertions) {
+        tracing::warn!("debug build: timings are not representative; use --release");
+    }
+    let repeats = args.repeats;
+    let table3_frames: &[usize] = if args.quick { &[24, 48] } else { &[178, 417, 639] };
+    let mut table3 = Vec::new();
+    let mut largest: Option<(SyntheticScene, PixelMap)> = None;
+    for &frames in table3_frames {
+        let scene = scene(frames, TABLE3_MATCHES_PER_PAIR, args.quick);
+        let (plain, map) = map_figures(&scene, &BuildOptions::default(), repeats)?;
+        let (merged, _) = map_figures(
+            &scene,
+            &BuildOptions {
+                merge: true,
+                ..BuildOptions::default()
+            },
+            repeats,
+        )?;
+        let costs = map.plan(&scene.goal, Some(&scene.run.pointmaps[scene.goal.frame as usize]))?;
+        let clock = Instant::now();
+        for f in 0..map.frame_count() as u32 {
+            map.frame_costmap(f, &scene.run.pointmaps[f as usize], &costs);
+        }
+        let frame_costmaps_seconds = clock.elapsed().as_secs_f64();
+        table3.push(
+            json!({"emst": plain, "emst_merged": merged, "frame_costmaps_seconds": frame_costmaps_seconds}),
+        );
+        largest = Some((scene, map));
+    }
+
+    let table2_scene = scene(
+        if args.quick { 12 } else { TABLE2_FRAMES },
+        TABLE2_MATCHES_PER_PAIR,
+        args.quick,
+    );
+    let mut table2 = serde_json::Map::new();
+    for intra in IntraStrategy::ALL {
+        let (figures, _) = map_figures(
+            &table2_scene,
+            &BuildOptions {
+                intra,
+                ..BuildOptions::default()
+            },
+            repeats,
+        )?;
+        table2.insert(intra.name().to_string(), figures);
+    }
+    drop(table2_scene);
+
+    let Some((scene, map)) = largest else {
+        anyhow::bail!("no Table III scene was generated");
+    };
+    let costs = map.plan(&scene.goal, Some(&scene.run.pointmaps[scene.goal.frame as usize]))?;
+    let mut dense = Vec::new();
+    for (w, h, m) in [(320, 240, 2000), (512, 384, 2000), (512, 384, 5000)] {
+        dense.push(costmap_figures(
+            &scene,
+            &map,
+            &costs,
+            ImageSize::new(w, h),
+            m,
+            repeats,
+        )?);
+    }
+
+    let report = json!({
+        "bench": "map",
+        "quick": args.quick,
+        "repeats": repeats,
+        "table3": table3,
+        "table2": table2,
+        "dense_costmap": dense,
+    });
+    print_tables(&report);
+    if args.json {
+        print_json_line(&report)?;
+    }
+    Ok(())
+}
+
+fn print_tables(report: &Value) {
+    let ms = |v: &Value| v.as_f64().map(|s| format!("{:.2}", s * 1e3)).unwrap_or_default();
+    // serde_json's Display ignores width, so cells go through strings.
+    let n = |v: &Value| v.to_string();
+    println!(
+        "Table III scales (EMST, subsample 10; times in ms, median of {})",
+        report["repeats"]
+    );
+    println!(
+        "{:>7} {:>8} {:>8} {:>8} {:>9} {:>9} {:>9} {:>10} {:>12} {:>11}",
+        "frames",
+        "nodes",
+        "edges",
+        "build",
+        "dijkstra",
+        "merged",
+        "dijk(m)",
+        "bytes",
+        "bytes/(n+e)",
+        "frame-cmaps"
+    );
+    for row in report["table3"].as_array().into_iter().flatten() {
+        let (p, m) = (&row["emst"], &row["emst_merged"]);
+        let edges = p["intra_edges"].as_u64().unwrap_or(0) + p["inter_edges"].as_u64().unwrap_or(0);
+        println!(
+            "{:>7} {:>8} {:>8} {:>8} {:>9} {:>9} {:>9} {:>10} {:>12.2} {:>11}",
+            n(&p["frames"]),
+            n(&p["nodes"]),
+            edges,
+            ms(&p["build_seconds"]),
+            ms(&p["dijkstra_seconds"]),
+            n(&m["nodes"]),
+            ms(&m["dijkstra_seconds"]),
+            n(&p["bytes"]),
+            p["bytes_per_node_plus_edge"].as_f64().unwrap_or(0.0),
+            ms(&row["frame_costmaps_seconds"]),
+        );
+    }
+    println!("\nTable II strategies (times in ms)");
+    println!(
+        "{:>11} {:>8} {:>12} {:>8} {:>8} {:>9} {:>10}",
+        "strategy", "nodes", "intra edges", "build", "intra", "dijkstra", "bytes"
+    );
+    for (name, f) in report["table2"].as_object().into_iter().flatten() {
+        println!(
+            "{:>11} {:>8} {:>12} {:>8} {:>8} {:>9} {:>10}",
+            name,
+            n(&f["nodes"]),
+            n(&f["intra_edges"]),
+            ms(&f["build_seconds"]),
+            ms(&f["stage_seconds"]["intra"]),
+            ms(&f["dijkstra_seconds"]),
+            n(&f["bytes"])
+        );
+    }
+    println!("\nDense WayPixel costmap (Eq. 5; times in ms)");
+    println!(
+        "{:>9} {:>8} {:>8} {:>10} {:>12} {:>9} {:>9}",
+        "size", "matched", "dense", "first call", "brute force", "speedup", "bridging"
+    );
+    for d in report["dense_costmap"].as_array().into_iter().flatten() {
+        println!(
+            "{:>9} {:>8} {:>8} {:>10} {:>12} {:>9.0} {:>9}",
+            format!("{}x{}", d["width"], d["height"]),
+            n(&d["matched_pixels"]),
+            ms(&d["seconds"]),
+            ms(&d["first_call_seconds"]),
+            ms(&d["brute_force_seconds"]),
+            d["speedup"].as_f64().unwrap_or(0.0),
+            ms(&d["bridging_seconds"]),
+        );
+    }
+}
+
+#[derive(Debug, Args)]
+pub struct BenchSimArgs {
+    /// Scene to render.
+    #[arg(long, default_value = "procedural:3:medium")]
+    scene: mnav_sim::SceneSource,
+    /// Frames to render.
+    #[arg(long, default_value_t = 600)]
+    frames: usize,
+    /// Print one JSON line as the last line.
+    #[arg(long)]
+    json: bool,
+}
+
+/// Rendering speed on one core along a teach route, and geodesic map build and query times.
+pub fn sim(args: BenchSimArgs) -> Result<()> {
+    use mnav_sim::render::{CameraSpec, Frame, Renderer};
+    use mnav_sim::robot::RobotSpec;
+    use mnav_sim::teach::drive_path;
+
+    if cfg!(debug_assertions) {
+        tracing::warn!("debug build: timings are not representative; use --release");
+    }
+    let scene = args.scene.build()?;
+    let robot = RobotSpec::default();
+    let clock = Instant::now();
+    let geodesics = mnav_sim::route::route_planner(&scene, &robot);
+    let geodesic_build_seconds = clock.elapsed().as_secs_f64();
+    let (start, path) = mnav_sim::route::teach_route(&scene, &geodesics, &robot, 1, 4)
+        .ok_or_else(|| anyhow::anyhow!("{}: no teach route", scene.name))?;
+    let trajectory = drive_path(&scene, &robot, start, &path, 40_000);
+    let poses: Vec<_> = trajectory
+        .iter()
+        .cycle()
+        .step_by(3)
+        .take(args.frames.max(1))
+        .copied()
+        .collect();
+    let camera = CameraSpec::default();
+    let mut renderer = Renderer::new();
+    let mut frame = Frame::default();
+    let clock = Instant::now();
+    for pose in &poses {
+        renderer.render(&scene, &camera, pose, &mut frame);
+    }
+    let render_seconds = clock.elapsed().as_secs_f64();
+    let fps = poses.len() as f64 / render_seconds;
+    // Geodesic queries between points of the route.
+    let points: Vec<[f32; 2]> = trajectory.iter().step_by(10).map(|p| p.position()).collect();
+    let mut queries = 0usize;
+    let clock = Instant::now();
+    for (i, a) in points.iter().enumerate() {
+        for b in points.iter().skip(i + 1).step_by(7) {
+            std::hint::black_box(geodesics.distance(*a, *b));
+            queries += 1;
+        }
+    }
+    let geodesic_seconds = clock.elapsed().as_secs_f64() / queries.max(1) as f64;
+    let report = json!({
+        "bench": "sim",
+        "scene": scene.name,
+        "boxes": scene.boxes.len(),
+        "width": camera.width,
+        "height": camera.height,
+        "frames": poses.len(),
+        "fps_per_core": fps,
+        "geodesic_build_seconds": geodesic_build_seconds,
+        "geodesic_seconds": geodesic_seconds,
+        "geodesic_queries": queries,
+    });
+    println!(
+        "{}: {} boxes; RGB-D {}x{} at {:.0} frames/s on one core; geodesic map built in {:.1} ms, {:.1} µs per query",
+        scene.name,
+        scene.boxes.len(),
+        camera.width,
+        camera.height,
+        fps,
+        geodesic_build_seconds * 1e3,
+        geodesic_seconds * 1e6
+    );
+    if args.json {
+        print_json_line(&report)?;
+    }
+    Ok(())
+}
+
+#[derive(Debug, Args)]
+pub struct BenchMast3rArgs {
+    /// Image width and height (multiples of 16).
+    #[arg(long, default_value_t = 512)]
+    width: usize,
+    #[arg(long, default_value_t = 384)]
+    height: usize,
+    /// Forward passes to time after one untimed warm-up pass (the median is reported).
+    #[arg(long, default_value_t = 3)]
+    repeats: usize,
+    /// Print one JSON line as the last line.
+    #[arg(long)]
+    json: bool,
+}
+
+/// A full-size MASt3R forward pass on one image pair, random weights in the released shapes.
+pub fn mast3r(args: BenchMast3rArgs) -> Result<()> {
+    use candle_core::{DType, Device, Tensor};
+    use mnav_matcher::{HeadConfig, Mast3rBackbone, Mast3rConfig, Mast3rWeights, MastHead};
+
+    if cfg!(debug_assertions) {
+        tracing::warn!("debug build: timings are not representative; use --release");
+    }
+    let device = Device::Cpu;
+    let config = Mast3rConfig::default();
+    let clock = Instant::now();
+    let mut tensors = std::collections::HashMap::new();
+    for (name, shape) in Mast3rBackbone::expected_tensors(&config) {
+        tensors.insert(name, Tensor::randn(0f32, 0.02, shape, &device)?);
+    }
+    let weights = Mast3rWeights::from_tensors(tensors, &device)?;
+    let backbone = Mast3rBackbone::load(&config, &weights)?;
+    let varmap = candle_nn::VarMap::new();
+    let vb = candle_nn::VarBuilder::from_varmap(&varmap, DType::F32, &device);
+    let heads = [1, 2].map(|k| MastHead::load(&HeadConfig::released(), vb.pp(format!("downstream_head{k}"))));
+    let [Ok(head1), Ok(head2)] = heads else {
+        anyhow::bail!("building the full-size heads failed");
+    };
+    let build_seconds = clock.elapsed().as_secs_f64();
+    let img1 = Tensor::randn(0f32, 0.5, (1, 3, args.height, args.width), &device)?;
+    let img2 = Tensor::randn(0f32, 0.5, (1, 3, args.height, args.width), &device)?;
+    let mut runs = Vec::new();
+    // Pass 0 is the warm-up: the first pass also pays for growing the heap to its peak (page faults
+    // of fresh memory, about 0.4 s per GiB on this machine), which steady-state matching does not.
+    for _ in 0..=args.repeats.max(1) {
+        let faults_before = minor_page_faults();
+        let clock = Instant::now();
+        let (v1, v2) = backbone.forward(&img1, &img2)?;
+        let backbone_seconds = clock.elapsed().as_secs_f64();
+        let hw = (args.height, args.width);
+        let o1 = head1
+            .forward(&v1.hidden, v1.grid, hw)
+            .map_err(|e| anyhow::anyhow!("{e}"))?;
+        let o2 = head2
+            .forward(&v2.hidden, v2.grid, hw)
+            .map_err(|e| anyhow::anyhow!("{e}"))?;
+        ensure!(o1.pts3d.len() == args.height * args.width * 3 && o2.conf.len() == args.height * args.width);
+        let faults = match (faults_before, minor_page_faults()) {
+            (Some(a), Some(b)) => Some(b.saturating_sub(a)),
+            _ => None,
+        };
+        runs.push((clock.elapsed().as_secs_f64(), backbone_seconds, faults));
+    }
+    let first_seconds = runs[0].0;
+    let mut timed = runs.split_off(1);
+    timed.sort_by(|a, b| a.0.total_cmp(&b.0));
+    let (total, backbone_seconds, faults) = timed[timed.len() / 2];
+    let report = json!({
+        "bench": "mast3r",
+        "width": args.width,
+        "height": args.height,
+        "threads": std::thread::available_parallelism().map_or(1, |n| n.get()),
+        "build_seconds": build_seconds,
+        "forward_seconds": total,
+        "first_forward_seconds": first_seconds,
+        "repeats": timed.len(),
+        "backbone_seconds": backbone_seconds,
+        "heads_seconds": total - backbone_seconds,
+        "page_faults_per_forward": faults,
+    });
+    println!(
+        "MASt3R ViT-L/ViT-B, {}x{} pair, random weights: {:.1} s per forward, median of {} after a warm-up \
+         ({:.1} s encoder + decoders, {:.1} s heads); first (cold) forward {:.1} s; {} page faults per forward",
+        args.width,
+        args.height,
+        total,
+        timed.len(),
+        backbone_seconds,
+        total - backbone_seconds,
+        first_seconds,
+        faults.map_or_else(|| "?".to_string(), |f| f.to_string()),
+    );
+    if args.json {
+        print_json_line(&report)?;
+    }
+    Ok(())
+}
+
+/// Minor page faults of this process so far (Linux `/proc/self/stat`, field 10); `None` elsewhere.
+/// Each is a fresh page the kernel zeroed: the cost of memory the allocator handed back.
+fn minor_page_faults() -> Option<u64> {
+    let stat = std::fs::read_to_string("/proc/self/stat").ok()?;
+    // The command name (field 2) is in parentheses and may contain spaces: count after it.
+    let rest = &stat[stat.rfind(')')? + 1..];
+    rest.split_whitespace().nth(7)?.parse().ok()
+}
+
+#[derive(Debug, Args)]
+pub struct BenchNavArgs {
+    /// Scene the episode is set up in.
+    #[arg(long, default_value = "procedural:1:small")]
+    scene: mnav_sim::SceneSource,
+    /// Episode seed (an Imitate task: the teach route is the map).
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Frames per controller.
+    #[arg(long, default_value_t = 200)]
+    frames: usize,
+    /// Print one JSON line as the last line.
+    #[arg(long)]
+    json: bool,
+}
+
+/// The navigation loop's work per camera frame (frame → cmd_vel) at 320×240 with the oracle
+/// matcher: JPEG decode (what the robot link does), the view, localisation + WayPixel costmap,
+/// the controller. Frames are processed back to back, so the rate is what the loop could sustain.
+pub fn nav(args: BenchNavArgs) -> Result<()> {
+    use mnav_sim::episode::{Task, setup_episode};
+    use mnav_sim::navigation::NavigationMap;
+    use mnav_sim::teach::TeachConfig;
+
+    if cfg!(debug_assertions) {
+        tracing::warn!("debug build: timings are not representative; use --release");
+    }
+    let scene = std::sync::Arc::new(args.scene.build()?);
+    let config = TeachConfig::default();
+    let geodesics = mnav_sim::route::route_planner(&scene, &config.robot);
+    let setup = setup_episode(&scene, &geodesics, &config, Task::Imitate, args.seed)?;
+    let poses: Vec<_> = setup
+        .teach_trajectory
+        .iter()
+        .step_by((setup.teach_trajectory.len() / args.frames.max(1)).max(1))
+        .take(args.frames.max(1))
+        .copied()
+        .collect();
+    // A camera frame as the robot sends it.
+    let mut frame = mnav_sim::render::Frame::default();
+    mnav_sim::render::Renderer::new().render(&scene, &config.camera, &poses[0], &mut frame);
+    let jpeg = mnav_server::media::jpeg(&frame.rgb, frame.width, frame.height)?;
+    let mut results = serde_json::Map::new();
+    let mut lines = Vec::new();
+    for method in [Method::Analytic, Method::PixelReact] {
+        let nav = NavigationMap::build(&scene, &setup, &config)?;
+        let map_frames = nav.recording.frames.len();
+        let mut pipeline = Pipeline::new(Box::new(OracleLocaliser::new(nav, scene.clone())), method)?;
+        let mut stages: std::collections::BTreeMap<String, Vec<f64>> = Default::default();
+        let mut totals = Vec::with_capacity(poses.len());
+        for pose in &poses {
+            let t = Instant::now();
+            let decoded = image::load_from_memory_with_format(&jpeg, image::ImageFormat::Jpeg)?.into_rgb8();
+            let decode = t.elapsed().as_secs_f64();
+            // What the server hands the agent: the camera frame and, from the simulator, its
+            // ground-truth pose (the oracle reads the pose).
+            let sight = Sight {
+                image: Some(CameraImage {
+                    rgb: decoded.as_raw(),
+                    width: decoded.width(),
+                    height: decoded.height(),
+                    hfov: Some(f64::from(config.camera.hfov_degrees.to_radians())),
+                }),
+                ground_truth: Some(*pose),
+            };
+            let step = pipeline.step(&sight, None, 10.0, 0.0);
+            totals.push(t.elapsed().as_secs_f64());
+            stages.entry("decode".into()).or_default().push(decode);
+            for (stage, seconds) in step.timings {
+                stages.entry(stage).or_default().push(seconds);
+            }
+            std::hint::black_box(step.command);
+        }
+        let mean = totals.iter().sum::<f64>() / totals.len() as f64;
+        let medians: serde_json::Map<String, Value> = stages
+            .iter_mut()
+            .map(|(k, v)| (k.clone(), json!(median(v))))
+            .collect();
+        lines.push(format!(
+            "{method}: {:.1} frames/s back to back ({:.1} ms per frame; map of {map_frames} frames); median per stage (s): {}",
+            1.0 / mean,
+            mean * 1e3,
+            Value::Object(medians.clone())
+        ));
+        results.insert(
+            method.name().into(),
+            json!({"rate_hz": 1.0 / mean, "mean_seconds": mean, "median_seconds": median(&mut totals), "stages": medians, "map_frames": map_frames}),
+        );
+    }
+    for line in &lines {
+        println!("{line}");
+    }
+    if args.json {
+        print_json_line(&json!({
+            "bench": "nav",
+            "scene": scene.name,
+            "width": config.camera.width,
+            "height": config.camera.height,
+            "frames": poses.len(),
+            "controllers": results,
+        }))?;
+    }
+    Ok(())
+}
+
+fn median(values: &mut [f64]) -> f64 {
+    values.sort_by(f64::total_cmp);
+    values.get(values.len() / 2).copied().unwrap_or(f64::NAN)
+}

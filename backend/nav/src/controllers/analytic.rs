@@ -1,0 +1,61 @@
+//! The analytic baseline in a simulated episode (no learning).
+
+use mnav_control::waypixel_goalness;
+use mnav_protocol::api::Velocity;
+use mnav_sim::episode::{Controller, Observation};
+use mnav_sim::navigation::NavigationMap;
+use mnav_sim::scene::Scene;
+
+use super::steering::{BearingSteering, lowest_cost_bearing};
+use super::{EpisodeView, SEARCH_TURN};
+
+/// The analytic baseline (no learning): turn toward the image columns where the costmap is lowest
+/// (the top decile of goal-ness), slow down while the turn is large.
+pub struct AnalyticController<'a> {
+    view: EpisodeView<'a>,
+    steering: BearingSteering,
+    estimate: Option<f32>,
+}
+
+impl<'a> AnalyticController<'a> {
+    pub fn new(scene: &'a Scene, nav: &'a NavigationMap) -> Self {
+        Self {
+            view: EpisodeView::new(scene, nav),
+            steering: BearingSteering::default(),
+            estimate: None,
+        }
+    }
+}
+
+impl Controller for AnalyticController<'_> {
+    fn name(&self) -> &str {
+        "analytic"
+    }
+
+    fn cost_to_go(&self) -> Option<f32> {
+        self.estimate
+    }
+
+    fn act(&mut self, observation: &Observation) -> Velocity {
+        let view = self
+            .view
+            .observe(&observation.pose, observation.step as u64 + 2_000_000);
+        let hfov = self.view.nav.config().camera.hfov_degrees.to_radians();
+        let view = view.ok();
+        self.estimate = view.as_ref().and_then(|v| v.costmap.cost_to_go(&v.pointmap));
+        let (linear, angular) =
+            match view.and_then(|v| lowest_cost_bearing(&waypixel_goalness(&v.costmap), hfov)) {
+                Some(bearing) => self.steering.command(bearing, true),
+                None => (0.0, SEARCH_TURN),
+            };
+        observation.per_step(linear, angular)
+    }
+}
+
+impl std::fmt::Debug for AnalyticController<'_> {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("AnalyticController")
+            .field("estimate", &self.estimate)
+            .finish_non_exhaustive()
+    }
+}

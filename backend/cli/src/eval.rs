@@ -164,14 +164,7 @@ pub fn eval(args: EvalArgs) -> Result<()> {
                 continue;
             };
             let nav = nav.with_submap(args.map.submap);
-            let episode = Episode {
-                scene: &scene,
-                setup: &setup,
-                geodesics: &geodesics,
-                planner: None,
-                nav: Some(&nav),
-                robot,
-            };
+            let episode = Episode::new(&scene, &setup, &geodesics, robot).with_map(&nav);
             for (method, options) in &options {
                 let method = *method;
                 let mut controller = method.controller(&episode, options)?;

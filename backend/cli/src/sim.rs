@@ -237,12 +237,8 @@ pub fn episode(args: SimEpisodeArgs) -> Result<()> {
         None => None,
     };
     let episode = Episode {
-        scene: &scene,
-        setup: &setup,
-        geodesics: &geodesics,
-        planner: Some(&planner),
         nav: nav.as_ref(),
-        robot,
+        ..Episode::new(&scene, &setup, &geodesics, robot).with_planner(&planner)
     };
     let mut controller = args
         .controller

@@ -24,8 +24,8 @@
 //! let net = PixelReactNet::new(&PixelReactConfig::small(), vb)?;
 //! let input = Tensor::zeros((1, 60, 80, 8), DType::F32, &Device::Cpu)?;
 //! let rollout = net.forward_t(&input, false)?;
-//! let waypoints: Vec<[f32; 4]> = rollout.waypoints.squeeze(0)?.to_vec2::<f32>()?
-//!     .into_iter().map(|w| [w[0], w[1], w[2], w[3]]).collect();
+//! let waypoints: Vec<mnav_core::Waypoint> = rollout.waypoints.squeeze(0)?.to_vec2::<f32>()?
+//!     .into_iter().map(|w| mnav_core::Waypoint::new(w[0], w[1], w[2], w[3])).collect();
 //! let (_linear, _angular) = WaypointFollower::new(FollowerConfig::default()).command(&waypoints);
 //! # Ok::<(), candle_core::Error>(())
 //! ```

@@ -249,6 +249,41 @@ pub struct Episode<'a> {
     pub robot: RobotSpec,
 }
 
+impl<'a> Episode<'a> {
+    /// An episode without its map (enough for labels and the expert with [`Self::with_planner`]).
+    pub fn new(
+        scene: &'a Scene,
+        setup: &'a EpisodeSetup,
+        geodesics: &'a GeodesicMap,
+        robot: RobotSpec,
+    ) -> Self {
+        Self {
+            scene,
+            setup,
+            geodesics,
+            planner: None,
+            nav: None,
+            robot,
+        }
+    }
+
+    /// With the map built from the episode's teach run.
+    pub fn with_map(self, nav: &'a NavigationMap) -> Self {
+        Self {
+            nav: Some(nav),
+            ..self
+        }
+    }
+
+    /// With the route planner's geodesics (the expert).
+    pub fn with_planner(self, planner: &'a GeodesicMap) -> Self {
+        Self {
+            planner: Some(planner),
+            ..self
+        }
+    }
+}
+
 /// How a method's controller is made.
 #[derive(Clone, Default)]
 pub struct MethodOptions {

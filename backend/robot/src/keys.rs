@@ -248,6 +248,9 @@ pub struct RobotTopics {
     pub image_compressed: TopicName,
     /// `sensor_msgs/msg/CameraInfo`.
     pub camera_info: TopicName,
+    /// `nav_msgs/msg/Odometry` in the world frame, stamped like the camera frame it belongs to:
+    /// the ground truth a simulator publishes (as Gazebo's ground-truth plugins do).
+    pub ground_truth: TopicName,
 }
 
 impl RobotTopics {
@@ -261,6 +264,7 @@ impl RobotTopics {
             image_raw: TopicName::new(&ns, "camera/image_raw")?,
             image_compressed: TopicName::new(&ns, "camera/image_raw/compressed")?,
             camera_info: TopicName::new(&ns, "camera/camera_info")?,
+            ground_truth: TopicName::new(&ns, "ground_truth/odom")?,
         })
     }
 }

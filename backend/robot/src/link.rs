@@ -89,6 +89,9 @@ pub struct CameraFrame {
     pub rgb: Vec<u8>,
     /// From the newest `camera_info` of the same image size, if any arrived.
     pub intrinsics: Option<CameraIntrinsics>,
+    /// The pose `[x, y, yaw]` (world frame, ROS axes) a simulator published on `ground_truth/odom`
+    /// with this frame's stamp; `None` from a real robot.
+    pub ground_truth: Option<[f64; 3]>,
     pub received_at: Instant,
 }
 
@@ -280,8 +283,13 @@ struct LinkState {
     frame_updates: watch::Sender<u64>,
     camera_info: Mutex<Option<CameraInfo>>,
     odometry: Mutex<Option<OdometryReading>>,
+    /// The newest ground-truth poses by stamp ([`GROUND_TRUTHS_KEPT`]).
+    ground_truth: Mutex<std::collections::VecDeque<(Time, [f64; 3])>>,
     topics: Vec<Mutex<TopicCounters>>,
 }
+
+/// Ground-truth poses kept to pair with camera frames of the same stamp.
+const GROUND_TRUTHS_KEPT: usize = 16;
 
 const FRAMES: usize = 0;
 const CAMERA_INFO: usize = 1;
@@ -363,6 +371,7 @@ impl ZenohRobotLink {
             frame_updates: watch::Sender::new(0),
             camera_info: Mutex::new(None),
             odometry: Mutex::new(None),
+            ground_truth: Mutex::default(),
             topics: counters
                 .into_iter()
                 .map(|(topic, key)| {
@@ -433,6 +442,32 @@ impl ZenohRobotLink {
                         odometry,
                         received_at: r.received_at,
                     });
+                }
+            },
+        )?);
+        // A simulator's ground truth (not counted among the robot's topics: real robots have none).
+        let s = state.clone();
+        subscriptions.push(node.subscribe(
+            &topics.ground_truth,
+            MessageType::of::<Odometry>(),
+            Qos::DEFAULT,
+            move |r: Received<'_>| {
+                match Odometry::from_cdr(&r.payload)
+                    .map_err(|e| e.to_string())
+                    .and_then(|o| check_odometry(&o).map(|()| o))
+                {
+                    Ok(o) => {
+                        let reading = OdometryReading {
+                            odometry: o,
+                            received_at: r.received_at,
+                        };
+                        let mut kept = lock(&s.ground_truth);
+                        kept.push_back((reading.odometry.header.stamp, reading.pose()));
+                        while kept.len() > GROUND_TRUTHS_KEPT {
+                            kept.pop_front();
+                        }
+                    }
+                    Err(e) => tracing::debug!("ground truth refused: {e}"),
                 }
             },
         )?);
@@ -520,6 +555,11 @@ impl RobotLink for ZenohRobotLink {
             .as_ref()
             .filter(|info| info.width == width && info.height == height)
             .and_then(CameraIntrinsics::from_camera_info);
+        let ground_truth = lock(&self.state.ground_truth)
+            .iter()
+            .rev()
+            .find(|(stamp, _)| *stamp == newest.header.stamp)
+            .map(|(_, pose)| *pose);
         let frame = Arc::new(CameraFrame {
             sequence: newest.sequence,
             header: newest.header.clone(),
@@ -527,6 +567,7 @@ impl RobotLink for ZenohRobotLink {
             height,
             rgb,
             intrinsics,
+            ground_truth,
             received_at: newest.received_at,
         });
         let mut slot = lock(&self.state.frame);

@@ -1,13 +1,16 @@
 //! The simulator as a ROS 2 robot: a [`RealTimeRobot`] behind the same topics a real one has.
 //!
 //! Each simulation step (the robot's camera rate, 10 Hz by default) publishes, in this order,
+//! `ground_truth/odom` (the true pose, as Gazebo's ground-truth plugins publish it),
 //! `camera/camera_info`, `camera/image_raw/compressed` (JPEG), `camera/image_raw` (rgb8) and `odom`,
-//! all stamped with the step's time on the wall clock. The newest `cmd_vel` (`Twist` or
+//! all stamped with the step's time on the wall clock, so a subscriber pairs each camera frame with
+//! its ground truth by stamp. The newest `cmd_vel` (`Twist` or
 //! `TwistStamped`) drives the robot; the simulator's watchdog treats a command older than its
 //! timeout (250 ms) as zero, so the robot stops by itself when its driver goes away.
 //!
 //! Odometry starts at the origin where the robot starts, as wheel odometry does: x forward, y left,
-//! yaw counter-clockwise (REP 103). The simulator's ground-truth pose stays inside the simulator.
+//! yaw counter-clockwise (REP 103). The ground truth is in the world frame (`world`: the scene's
+//! floor frame in ROS axes, [`ground_truth_pose`] turns it back into the simulator's pose).
 //!
 //! The node takes any zenoh session: its own process's (`mast3r-nav sim-robot`), or the server's,
 //! to run in-process. It runs on a thread of its own (rendering is CPU work), until
@@ -96,6 +99,7 @@ struct Publishers {
     compressed: Option<TopicPublisher>,
     raw: Option<TopicPublisher>,
     odom: TopicPublisher,
+    ground_truth: TopicPublisher,
 }
 
 impl SimRobotNode {
@@ -141,6 +145,12 @@ impl SimRobotNode {
                 .transpose()?,
             odom: node.publisher(
                 &topics.odom,
+                MessageType::of::<Odometry>(),
+                Qos::DEFAULT,
+                Delivery::Urgent,
+            )?,
+            ground_truth: node.publisher(
+                &topics.ground_truth,
                 MessageType::of::<Odometry>(),
                 Qos::DEFAULT,
                 Delivery::Urgent,
@@ -318,6 +328,15 @@ impl Worker {
         let camera = *self.robot.camera();
         let frame = self.robot.frame();
         let camera_header = self.header(tick, "camera_optical_frame");
+        // First, so that a subscriber holds the pose when the frame with the same stamp arrives.
+        self.publishers.ground_truth.put(&odometry(
+            Header {
+                frame_id: "world".to_string(),
+                ..camera_header.clone()
+            },
+            &Pose2::default(),
+            tick,
+        ))?;
         // The simulator's pixel (u, v) is centred at u + 0.5 from its principal point; ROS puts
         // pixel centres at integers, so its principal point is half a pixel less.
         let [cx, cy] = camera.principal_point();
@@ -395,6 +414,12 @@ fn odometry(header: Header, start: &Pose2, tick: &Tick) -> Odometry {
     }
 }
 
+/// The simulator's world pose of a ground-truth pose `[x, y, yaw]` (ROS axes, the world frame of
+/// `ground_truth/odom`): exact for the poses the node publishes.
+pub fn ground_truth_pose(ground_truth: [f64; 3]) -> Pose2 {
+    world_pose(&Pose2::default(), ground_truth)
+}
+
 /// The simulator's world pose of an odometry pose `[x, y, yaw]` (ROS axes) that started at
 /// `start`: the inverse of what the node publishes.
 pub fn world_pose(start: &Pose2, odometry: [f64; 3]) -> Pose2 {
@@ -441,6 +466,22 @@ mod tests {
                 mnav_sim::robot::wrap_angle(back.yaw - yaw).abs() < 1e-5,
                 "{back:?}"
             );
+        }
+    }
+
+    #[test]
+    fn ground_truth_gives_the_world_pose_back_exactly() {
+        for (x, z, yaw) in [
+            (1.25, -3.5, 0.3),
+            (-7.0, 2.0, -2.9),
+            (0.0, 0.0, 0.0),
+            (4.1, 0.7, 3.1),
+        ] {
+            let o = odometry(Header::default(), &Pose2::default(), &tick(x, z, yaw));
+            let p = o.pose.pose.position;
+            let back = ground_truth_pose([p.x, p.y, o.pose.pose.orientation.yaw()]);
+            assert_eq!((back.x, back.z), (x, z));
+            assert!((back.yaw - yaw).abs() < 1e-6, "{} vs {yaw}", back.yaw);
         }
     }
 

@@ -153,6 +153,34 @@ fn in_process_robot_moves_when_driven_and_stops_without_commands() {
 }
 
 #[test]
+fn camera_frames_carry_the_ground_truth_pose_they_were_rendered_at() {
+    let start = robot(10.0).pose();
+    // In-process, and across two sessions over TCP.
+    let (a, b) = joined_sessions();
+    for (sim_session, link_session) in [(isolated_session(), None), (a, Some(b))] {
+        let sim = SimRobotNode::spawn(&sim_session, robot(10.0), SimRobotOptions::default()).unwrap();
+        let link = ZenohRobotLink::open(
+            link_session.as_ref().unwrap_or(&sim_session),
+            LinkOptions::default(),
+        )
+        .unwrap();
+        let mut frame = None;
+        assert!(
+            wait_until(Duration::from_secs(20), || {
+                frame = link.latest_frame().unwrap().filter(|f| f.ground_truth.is_some());
+                frame.is_some()
+            }),
+            "a frame with its ground truth"
+        );
+        // Standing still at the start: the ground truth is the start, exactly in position.
+        let pose = mnav_robot::sim_node::ground_truth_pose(frame.unwrap().ground_truth.unwrap());
+        assert_eq!((pose.x, pose.z), (start.x, start.z));
+        assert!((pose.yaw - start.yaw).abs() < 1e-6, "{pose:?} vs {start:?}");
+        sim.shutdown().unwrap();
+    }
+}
+
+#[test]
 fn rmw_style_across_sessions_with_attachments_and_liveliness() {
     let (robot_side, server_side) = joined_sessions();
     let style = KeyStyle::RMW;

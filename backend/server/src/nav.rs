@@ -18,6 +18,7 @@ use mnav_nav::{CameraImage, Localiser, Method, OracleLocaliser, Pipeline, Sight,
 use mnav_protocol::StageSeconds;
 use mnav_protocol::api::{CostSample, NavigationState, NavigationStatus, Settings, Velocity};
 use mnav_robot::link::{CameraFrame, RobotLink};
+use mnav_robot::sim_node::ground_truth_pose;
 use mnav_sim::navigation::NavigationMap;
 
 use crate::control::Control;
@@ -341,15 +342,12 @@ impl Worker {
                 _ => None,
             };
             last_odometry = odometry;
-            let ground_truth = match &robot.sim {
-                Some(sim) => {
-                    let Some(pose) = odometry else {
-                        continue;
-                    };
-                    Some(sim.world_pose(pose))
-                }
-                None => None,
-            };
+            // The simulator publishes each frame's ground-truth pose with it (the oracle
+            // localises there); a simulated frame that came without one is skipped.
+            let ground_truth = frame.ground_truth.map(ground_truth_pose);
+            if robot.sim.is_some() && ground_truth.is_none() {
+                continue;
+            }
             let sight = Sight {
                 image: Some(camera_image(&frame)),
                 ground_truth,

@@ -142,14 +142,7 @@ fn scene_drives(seed: u64, args: &TrainDataArgs, policy: &Policy) -> Result<(usi
             continue;
         };
         let record = DriveRecord::default();
-        let episode = Episode {
-            scene: &scene,
-            setup: &setup,
-            geodesics: &geodesics,
-            planner: None,
-            nav: Some(&nav),
-            robot,
-        };
+        let episode = Episode::new(&scene, &setup, &geodesics, robot).with_map(&nav);
         let mut controller = policy.controller(&episode, Some(record.clone()))?;
         run_episode(&scene, &geodesics, &robot, &setup, controller.as_mut());
         drop(controller);
@@ -223,14 +216,7 @@ fn scene_samples(seed: u64, args: &TrainDataArgs, policy: Option<&Policy>) -> Re
         let expert_length = path_length(&expert_path);
         let driven = match policy {
             Some(p) => {
-                let episode = Episode {
-                    scene: &scene,
-                    setup: &setup,
-                    geodesics: &geodesics,
-                    planner: None,
-                    nav: Some(&nav),
-                    robot,
-                };
+                let episode = Episode::new(&scene, &setup, &geodesics, robot).with_map(&nav);
                 let mut controller = p.controller(&episode, None)?;
                 run_episode(&scene, &geodesics, &robot, &setup, controller.as_mut()).1
             }

@@ -9,10 +9,12 @@
 //! matches agree on, while a right one does up to depth noise.
 //!
 //! Method: RANSAC over three-match samples (Horn's closed-form similarity fit, solved through the
-//! 4 × 4 symmetric eigenproblem by Jacobi rotations), a match is an inlier when its residual is
+//! 4 × 4 symmetric eigenproblem, nalgebra's `SymmetricEigen`), a match is an inlier when its residual is
 //! within `max_error + relative_error · depth`; the best sample's inliers are refitted once and
 //! re-tested. Deterministic: the samples come from a fixed-seed generator. Where no transform is
 //! supported by enough matches (too few, or a degenerate view), every match is kept.
+
+use nalgebra::{Matrix3, Matrix4, Quaternion, SymmetricEigen, UnitQuaternion, Vector3};
 
 use crate::geometry::{Pixel, Point3, Pointmap};
 use crate::rng::SplitMix64;
@@ -69,133 +71,64 @@ impl Similarity {
             return None;
         }
         let n = pairs.len() as f64;
-        let mut ca = [0f64; 3];
-        let mut cb = [0f64; 3];
+        let point = |p: &Point3| Vector3::new(f64::from(p[0]), f64::from(p[1]), f64::from(p[2]));
+        let mut ca = Vector3::zeros();
+        let mut cb = Vector3::zeros();
         for (a, b) in pairs {
-            for i in 0..3 {
-                ca[i] += f64::from(a[i]) / n;
-                cb[i] += f64::from(b[i]) / n;
-            }
+            ca += point(a) / n;
+            cb += point(b) / n;
         }
-        // Cross-covariance s[i][j] = Σ a'_i b'_j and the spreads of both sets.
-        let mut s = [[0f64; 3]; 3];
+        // Cross-covariance s = Σ a' b'ᵀ and the spreads of both sets.
+        let mut s = Matrix3::<f64>::zeros();
         let (mut spread_a, mut spread_b) = (0f64, 0f64);
         for (a, b) in pairs {
-            let da: [f64; 3] = std::array::from_fn(|i| f64::from(a[i]) - ca[i]);
-            let db: [f64; 3] = std::array::from_fn(|i| f64::from(b[i]) - cb[i]);
-            for i in 0..3 {
-                for j in 0..3 {
-                    s[i][j] += da[i] * db[j];
-                }
-            }
-            spread_a += da.iter().map(|v| v * v).sum::<f64>();
-            spread_b += db.iter().map(|v| v * v).sum::<f64>();
+            let (da, db) = (point(a) - ca, point(b) - cb);
+            s += da * db.transpose();
+            spread_a += da.norm_squared();
+            spread_b += db.norm_squared();
         }
         if spread_a < 1e-12 || spread_b < 1e-12 {
             return None;
         }
-        let [[sxx, sxy, sxz], [syx, syy, syz], [szx, szy, szz]] = s;
-        let horn = [
-            [sxx + syy + szz, syz - szy, szx - sxz, sxy - syx],
-            [syz - szy, sxx - syy - szz, sxy + syx, szx + sxz],
-            [szx - sxz, sxy + syx, -sxx + syy - szz, syz + szy],
-            [sxy - syx, szx + sxz, syz + szy, -sxx - syy + szz],
-        ];
-        let (values, vectors) = symmetric_eigen4(horn);
+        let (sxx, sxy, sxz) = (s[(0, 0)], s[(0, 1)], s[(0, 2)]);
+        let (syx, syy, syz) = (s[(1, 0)], s[(1, 1)], s[(1, 2)]);
+        let (szx, szy, szz) = (s[(2, 0)], s[(2, 1)], s[(2, 2)]);
+        #[rustfmt::skip]
+        let horn = Matrix4::new(
+            sxx + syy + szz, syz - szy,       szx - sxz,        sxy - syx,
+            syz - szy,       sxx - syy - szz, sxy + syx,        szx + sxz,
+            szx - sxz,       sxy + syx,       -sxx + syy - szz, syz + szy,
+            sxy - syx,       szx + sxz,       syz + szy,        -sxx - syy + szz,
+        );
+        let eigen = SymmetricEigen::new(horn);
         let mut order = [0usize, 1, 2, 3];
-        order.sort_by(|&i, &j| values[j].total_cmp(&values[i]));
+        order.sort_by(|&i, &j| eigen.eigenvalues[j].total_cmp(&eigen.eigenvalues[i]));
+        let (largest, second) = (eigen.eigenvalues[order[0]], eigen.eigenvalues[order[1]]);
         // Collinear or coincident points leave the rotation undetermined: the two largest
         // eigenvalues (nearly) tie.
-        if values[order[0]] - values[order[1]] <= 1e-9 * values[order[0]].abs().max(1e-12) {
+        if largest - second <= 1e-9 * largest.abs().max(1e-12) {
             return None;
         }
-        let q: [f64; 4] = std::array::from_fn(|k| vectors[k][order[0]]);
-        let [w, x, y, z] = q;
-        let rotation64 = [
-            [
-                w * w + x * x - y * y - z * z,
-                2.0 * (x * y - w * z),
-                2.0 * (x * z + w * y),
-            ],
-            [
-                2.0 * (x * y + w * z),
-                w * w - x * x + y * y - z * z,
-                2.0 * (y * z - w * x),
-            ],
-            [
-                2.0 * (x * z - w * y),
-                2.0 * (y * z + w * x),
-                w * w - x * x - y * y + z * z,
-            ],
-        ];
+        let q = eigen.eigenvectors.column(order[0]);
+        let rotation =
+            UnitQuaternion::from_quaternion(Quaternion::new(q[0], q[1], q[2], q[3])).to_rotation_matrix();
         // Scale: Σ b'·(R a') / Σ |a'|² (the least-squares scale for that rotation).
-        let mut dot = 0f64;
-        for (a, b) in pairs {
-            let da: [f64; 3] = std::array::from_fn(|i| f64::from(a[i]) - ca[i]);
-            for i in 0..3 {
-                let ra = rotation64[i][0] * da[0] + rotation64[i][1] * da[1] + rotation64[i][2] * da[2];
-                dot += (f64::from(b[i]) - cb[i]) * ra;
-            }
-        }
+        let dot: f64 = pairs
+            .iter()
+            .map(|(a, b)| (point(b) - cb).dot(&(rotation * (point(a) - ca))))
+            .sum();
         let scale = dot / spread_a;
         if !scale.is_finite() || scale <= 0.0 {
             return None;
         }
-        let translation: [f64; 3] = std::array::from_fn(|i| {
-            cb[i] - scale * (rotation64[i][0] * ca[0] + rotation64[i][1] * ca[1] + rotation64[i][2] * ca[2])
-        });
+        let translation = cb - scale * (rotation * ca);
+        let r = rotation.matrix();
         Some(Similarity {
-            rotation: rotation64.map(|row| row.map(|v| v as f32)),
-            translation: translation.map(|v| v as f32),
+            rotation: std::array::from_fn(|i| std::array::from_fn(|j| r[(i, j)] as f32)),
+            translation: std::array::from_fn(|i| translation[i] as f32),
             scale: scale as f32,
         })
     }
-}
-
-/// Eigenvalues and eigenvectors (columns) of a symmetric 4 × 4 matrix, by cyclic Jacobi rotations.
-fn symmetric_eigen4(mut a: [[f64; 4]; 4]) -> ([f64; 4], [[f64; 4]; 4]) {
-    let mut v = [[0f64; 4]; 4];
-    for (i, row) in v.iter_mut().enumerate() {
-        row[i] = 1.0;
-    }
-    for _sweep in 0..50 {
-        let off: f64 = (0..4)
-            .flat_map(|i| (0..4).filter(move |&j| j != i).map(move |j| (i, j)))
-            .map(|(i, j)| a[i][j] * a[i][j])
-            .sum();
-        let scale: f64 = (0..4).map(|i| a[i][i] * a[i][i]).sum::<f64>() + off;
-        if off <= 1e-30 * scale.max(1e-300) {
-            break;
-        }
-        for p in 0..3 {
-            for q in p + 1..4 {
-                if a[p][q].abs() < 1e-300 {
-                    continue;
-                }
-                let theta = (a[q][q] - a[p][p]) / (2.0 * a[p][q]);
-                let sign = if theta >= 0.0 { 1.0 } else { -1.0 };
-                let t = sign / (theta.abs() + (theta * theta + 1.0).sqrt());
-                let c = 1.0 / (t * t + 1.0).sqrt();
-                let s = t * c;
-                for k in 0..4 {
-                    let (akp, akq) = (a[k][p], a[k][q]);
-                    a[k][p] = c * akp - s * akq;
-                    a[k][q] = s * akp + c * akq;
-                }
-                for k in 0..4 {
-                    let (apk, aqk) = (a[p][k], a[q][k]);
-                    a[p][k] = c * apk - s * aqk;
-                    a[q][k] = s * apk + c * aqk;
-                }
-                for row in v.iter_mut() {
-                    let (vp, vq) = (row[p], row[q]);
-                    row[p] = c * vp - s * vq;
-                    row[q] = s * vp + c * vq;
-                }
-            }
-        }
-    }
-    ([a[0][0], a[1][1], a[2][2], a[3][3]], v)
 }
 
 /// Which of `matches` (pixel in view a, pixel in view b) agree with one similarity transform between
@@ -287,6 +220,185 @@ pub fn retain_verified(
 mod tests {
     use super::*;
     use crate::geometry::ImageSize;
+
+    /// The fit as it was before nalgebra (cyclic Jacobi rotations, the rotation from the
+    /// quaternion written out): the reference the nalgebra fit is held to.
+    fn reference_fit(pairs: &[(Point3, Point3)]) -> Option<Similarity> {
+        if pairs.len() < 3 {
+            return None;
+        }
+        let n = pairs.len() as f64;
+        let mut ca = [0f64; 3];
+        let mut cb = [0f64; 3];
+        for (a, b) in pairs {
+            for i in 0..3 {
+                ca[i] += f64::from(a[i]) / n;
+                cb[i] += f64::from(b[i]) / n;
+            }
+        }
+        // Cross-covariance s[i][j] = Σ a'_i b'_j and the spreads of both sets.
+        let mut s = [[0f64; 3]; 3];
+        let (mut spread_a, mut spread_b) = (0f64, 0f64);
+        for (a, b) in pairs {
+            let da: [f64; 3] = std::array::from_fn(|i| f64::from(a[i]) - ca[i]);
+            let db: [f64; 3] = std::array::from_fn(|i| f64::from(b[i]) - cb[i]);
+            for i in 0..3 {
+                for j in 0..3 {
+                    s[i][j] += da[i] * db[j];
+                }
+            }
+            spread_a += da.iter().map(|v| v * v).sum::<f64>();
+            spread_b += db.iter().map(|v| v * v).sum::<f64>();
+        }
+        if spread_a < 1e-12 || spread_b < 1e-12 {
+            return None;
+        }
+        let [[sxx, sxy, sxz], [syx, syy, syz], [szx, szy, szz]] = s;
+        let horn = [
+            [sxx + syy + szz, syz - szy, szx - sxz, sxy - syx],
+            [syz - szy, sxx - syy - szz, sxy + syx, szx + sxz],
+            [szx - sxz, sxy + syx, -sxx + syy - szz, syz + szy],
+            [sxy - syx, szx + sxz, syz + szy, -sxx - syy + szz],
+        ];
+        let (values, vectors) = reference_eigen4(horn);
+        let mut order = [0usize, 1, 2, 3];
+        order.sort_by(|&i, &j| values[j].total_cmp(&values[i]));
+        // Collinear or coincident points leave the rotation undetermined: the two largest
+        // eigenvalues (nearly) tie.
+        if values[order[0]] - values[order[1]] <= 1e-9 * values[order[0]].abs().max(1e-12) {
+            return None;
+        }
+        let q: [f64; 4] = std::array::from_fn(|k| vectors[k][order[0]]);
+        let [w, x, y, z] = q;
+        let rotation64 = [
+            [
+                w * w + x * x - y * y - z * z,
+                2.0 * (x * y - w * z),
+                2.0 * (x * z + w * y),
+            ],
+            [
+                2.0 * (x * y + w * z),
+                w * w - x * x + y * y - z * z,
+                2.0 * (y * z - w * x),
+            ],
+            [
+                2.0 * (x * z - w * y),
+                2.0 * (y * z + w * x),
+                w * w - x * x - y * y + z * z,
+            ],
+        ];
+        // Scale: Σ b'·(R a') / Σ |a'|² (the least-squares scale for that rotation).
+        let mut dot = 0f64;
+        for (a, b) in pairs {
+            let da: [f64; 3] = std::array::from_fn(|i| f64::from(a[i]) - ca[i]);
+            for i in 0..3 {
+                let ra = rotation64[i][0] * da[0] + rotation64[i][1] * da[1] + rotation64[i][2] * da[2];
+                dot += (f64::from(b[i]) - cb[i]) * ra;
+            }
+        }
+        let scale = dot / spread_a;
+        if !scale.is_finite() || scale <= 0.0 {
+            return None;
+        }
+        let translation: [f64; 3] = std::array::from_fn(|i| {
+            cb[i] - scale * (rotation64[i][0] * ca[0] + rotation64[i][1] * ca[1] + rotation64[i][2] * ca[2])
+        });
+        Some(Similarity {
+            rotation: rotation64.map(|row| row.map(|v| v as f32)),
+            translation: translation.map(|v| v as f32),
+            scale: scale as f32,
+        })
+    }
+
+    /// Eigenvalues and eigenvectors (columns) of a symmetric 4 × 4 matrix, by cyclic Jacobi rotations.
+    fn reference_eigen4(mut a: [[f64; 4]; 4]) -> ([f64; 4], [[f64; 4]; 4]) {
+        let mut v = [[0f64; 4]; 4];
+        for (i, row) in v.iter_mut().enumerate() {
+            row[i] = 1.0;
+        }
+        for _sweep in 0..50 {
+            let off: f64 = (0..4)
+                .flat_map(|i| (0..4).filter(move |&j| j != i).map(move |j| (i, j)))
+                .map(|(i, j)| a[i][j] * a[i][j])
+                .sum();
+            let scale: f64 = (0..4).map(|i| a[i][i] * a[i][i]).sum::<f64>() + off;
+            if off <= 1e-30 * scale.max(1e-300) {
+                break;
+            }
+            for p in 0..3 {
+                for q in p + 1..4 {
+                    if a[p][q].abs() < 1e-300 {
+                        continue;
+                    }
+                    let theta = (a[q][q] - a[p][p]) / (2.0 * a[p][q]);
+                    let sign = if theta >= 0.0 { 1.0 } else { -1.0 };
+                    let t = sign / (theta.abs() + (theta * theta + 1.0).sqrt());
+                    let c = 1.0 / (t * t + 1.0).sqrt();
+                    let s = t * c;
+                    for k in 0..4 {
+                        let (akp, akq) = (a[k][p], a[k][q]);
+                        a[k][p] = c * akp - s * akq;
+                        a[k][q] = s * akp + c * akq;
+                    }
+                    for k in 0..4 {
+                        let (apk, aqk) = (a[p][k], a[q][k]);
+                        a[p][k] = c * apk - s * aqk;
+                        a[q][k] = s * apk + c * aqk;
+                    }
+                    for row in v.iter_mut() {
+                        let (vp, vq) = (row[p], row[q]);
+                        row[p] = c * vp - s * vq;
+                        row[q] = s * vp + c * vq;
+                    }
+                }
+            }
+        }
+        ([a[0][0], a[1][1], a[2][2], a[3][3]], v)
+    }
+
+    proptest::proptest! {
+        #![proptest_config(proptest::prelude::ProptestConfig::with_cases(300))]
+        #[test]
+        fn the_fit_agrees_with_the_jacobi_reference(
+            points in proptest::collection::vec(proptest::array::uniform3(-5.0f32..5.0), 3..40),
+            angle in -3.1f32..3.1,
+            axis in proptest::array::uniform3(-1.0f32..1.0),
+            scale in 0.2f32..5.0,
+            shift in proptest::array::uniform3(-3.0f32..3.0),
+            noise in 0.0f32..0.05,
+        ) {
+            // b = scale · R(axis, angle) · a + shift, plus a little deterministic noise.
+            let norm = (axis[0] * axis[0] + axis[1] * axis[1] + axis[2] * axis[2]).sqrt().max(1e-3);
+            let k = axis.map(|v| v / norm);
+            let (s, c) = angle.sin_cos();
+            let rotate = |p: Point3| -> Point3 {
+                let kxp = [k[1] * p[2] - k[2] * p[1], k[2] * p[0] - k[0] * p[2], k[0] * p[1] - k[1] * p[0]];
+                let kdp = k[0] * p[0] + k[1] * p[1] + k[2] * p[2];
+                std::array::from_fn(|i| p[i] * c + kxp[i] * s + k[i] * kdp * (1.0 - c))
+            };
+            let pairs: Vec<(Point3, Point3)> = points
+                .iter()
+                .enumerate()
+                .map(|(n, &a)| {
+                    let r = rotate(a);
+                    let wobble = noise * ((n as f32 * 1.7).sin());
+                    (a, std::array::from_fn(|i| scale * r[i] + shift[i] + wobble))
+                })
+                .collect();
+            let (got, want) = (Similarity::fit(&pairs), reference_fit(&pairs));
+            proptest::prop_assert_eq!(got.is_some(), want.is_some());
+            if let (Some(g), Some(w)) = (got, want) {
+                // Both solve the same least-squares problem in f64 and round to f32.
+                proptest::prop_assert!((g.scale - w.scale).abs() <= 1e-5 * w.scale.max(1.0), "{g:?} vs {w:?}");
+                for i in 0..3 {
+                    proptest::prop_assert!((g.translation[i] - w.translation[i]).abs() <= 1e-4, "{g:?} vs {w:?}");
+                    for j in 0..3 {
+                        proptest::prop_assert!((g.rotation[i][j] - w.rotation[i][j]).abs() <= 1e-5, "{g:?} vs {w:?}");
+                    }
+                }
+            }
+        }
+    }
 
     fn rotation_about_y(angle: f32) -> [[f32; 3]; 3] {
         let (s, c) = angle.sin_cos();

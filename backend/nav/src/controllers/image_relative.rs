@@ -4,6 +4,7 @@ use mnav_protocol::api::Velocity;
 use mnav_sim::episode::{Controller, Observation};
 use mnav_sim::navigation::NavigationMap;
 use mnav_sim::scene::Scene;
+use nalgebra::{Isometry2, Point2, Rotation2, Vector2};
 
 use super::steering::BearingSteering;
 use super::{EpisodeView, SEARCH_TURN};
@@ -86,46 +87,43 @@ impl<'a> ImageRelativeController<'a> {
         let matches = config.noise.matches(exact, camera.width, camera.height, index);
         let (query_points, _) = config.noise.pointmap(&self.view.frame, &camera, index);
         let map_points = &self.view.nav.recording.run.pointmaps[subgoal];
-        let pairs: Vec<([f32; 2], [f32; 2])> = matches
+        // Floor-plane points (x right, z forward) of the subgoal view and of the current one.
+        let pairs: Vec<(Point2<f32>, Point2<f32>)> = matches
             .iter()
             .filter_map(|(q, m)| {
                 let q = query_points.get(*q)?;
                 let m = map_points.get(*m)?;
-                Some(([m[0], m[2]], [q[0], q[2]]))
+                Some((Point2::new(m[0], m[2]), Point2::new(q[0], q[2])))
             })
             .collect();
-        rigid_fit_2d(&pairs).map(|(_, t)| t)
+        rigid_fit_2d(&pairs).map(|motion| [motion.translation.x, motion.translation.y])
     }
 }
 
-/// Least-squares rotation angle and translation with `to ≈ R(θ)·from + t` (2-D Kabsch); `None`
-/// with fewer than three pairs.
-pub fn rigid_fit_2d(pairs: &[([f32; 2], [f32; 2])]) -> Option<(f32, [f32; 2])> {
+/// The least-squares rigid motion with `to ≈ motion · from` (2-D Kabsch); `None` with fewer than
+/// three pairs.
+pub fn rigid_fit_2d(pairs: &[(Point2<f32>, Point2<f32>)]) -> Option<Isometry2<f32>> {
     if pairs.len() < 3 {
         return None;
     }
     let n = pairs.len() as f32;
-    type Pick = fn(&([f32; 2], [f32; 2])) -> [f32; 2];
-    let mean = |pick: Pick| {
-        let s = pairs
-            .iter()
-            .map(pick)
-            .fold([0f32; 2], |a, p| [a[0] + p[0], a[1] + p[1]]);
-        [s[0] / n, s[1] / n]
-    };
-    let (mf, mt) = (mean(|p| p.0), mean(|p| p.1));
+    let (sum_from, sum_to) = pairs.iter().fold(
+        (Vector2::zeros(), Vector2::zeros()),
+        |(f, t): (Vector2<f32>, Vector2<f32>), (a, b)| (f + a.coords, t + b.coords),
+    );
+    let (mean_from, mean_to) = (sum_from / n, sum_to / n);
     let (mut sxx, mut sxy, mut syx, mut syy) = (0f32, 0f32, 0f32, 0f32);
     for (f, t) in pairs {
-        let (a, b) = ([f[0] - mf[0], f[1] - mf[1]], [t[0] - mt[0], t[1] - mt[1]]);
-        sxx += a[0] * b[0];
-        sxy += a[0] * b[1];
-        syx += a[1] * b[0];
-        syy += a[1] * b[1];
+        let (a, b) = (f.coords - mean_from, t.coords - mean_to);
+        sxx += a.x * b.x;
+        sxy += a.x * b.y;
+        syx += a.y * b.x;
+        syy += a.y * b.y;
     }
     let theta = (sxy - syx).atan2(sxx + syy);
-    let (c, s) = (theta.cos(), theta.sin());
-    let t = [mt[0] - (c * mf[0] - s * mf[1]), mt[1] - (s * mf[0] + c * mf[1])];
-    Some((theta, t))
+    let rotation = Rotation2::new(theta);
+    let translation = mean_to - rotation * mean_from;
+    Some(Isometry2::new(translation, theta))
 }
 
 impl Controller for ImageRelativeController<'_> {
@@ -159,13 +157,17 @@ mod tests {
     fn rigid_fit_recovers_a_motion() {
         let (theta, t) = (0.4f32, [1.5f32, -0.7f32]);
         let (c, s) = (theta.cos(), theta.sin());
-        let pairs: Vec<([f32; 2], [f32; 2])> = [[0.0, 1.0], [2.0, 3.0], [-1.0, 4.0], [0.5, 0.2]]
+        let pairs: Vec<(Point2<f32>, Point2<f32>)> = [[0.0, 1.0], [2.0, 3.0], [-1.0, 4.0], [0.5, 0.2]]
             .iter()
-            .map(|p| (*p, [c * p[0] - s * p[1] + t[0], s * p[0] + c * p[1] + t[1]]))
+            .map(|p| {
+                let to = [c * p[0] - s * p[1] + t[0], s * p[0] + c * p[1] + t[1]];
+                (Point2::new(p[0], p[1]), Point2::new(to[0], to[1]))
+            })
             .collect();
-        let (got_theta, got_t) = rigid_fit_2d(&pairs).unwrap();
-        assert!((got_theta - theta).abs() < 1e-5);
-        assert!((got_t[0] - t[0]).abs() < 1e-4 && (got_t[1] - t[1]).abs() < 1e-4);
+        let motion = rigid_fit_2d(&pairs).unwrap();
+        assert!((motion.rotation.angle() - theta).abs() < 1e-5);
+        let got_t = motion.translation;
+        assert!((got_t.x - t[0]).abs() < 1e-4 && (got_t.y - t[1]).abs() < 1e-4);
         assert!(rigid_fit_2d(&pairs[..2]).is_none());
     }
 }

@@ -342,8 +342,8 @@ pub struct Settings {
     pub max_angular: f64,
     /// Navigation stops when the estimated cost to go is below this (metres).
     pub goal_tolerance: f64,
-    /// `pixelreact` (the shipped network; the default) or `analytic` (steer toward the lowest costs).
-    pub controller: String,
+    /// What the navigation loop drives with.
+    pub controller: NavController,
     /// The control lease lapses after this many seconds without its holder's input.
     #[serde(default = "default_lease_timeout")]
     pub lease_timeout_seconds: f64,
@@ -362,8 +362,36 @@ pub struct SettingsPatch {
     pub max_linear: Option<f64>,
     pub max_angular: Option<f64>,
     pub goal_tolerance: Option<f64>,
-    pub controller: Option<String>,
+    pub controller: Option<NavController>,
     pub lease_timeout_seconds: Option<f64>,
+}
+
+/// The controllers the navigation loop drives with.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize, JsonSchema)]
+pub enum NavController {
+    /// PixelReact: the shipped network on the WayPixel costmap (the default).
+    #[default]
+    #[serde(rename = "pixelreact")]
+    PixelReact,
+    /// Steer toward the image columns of lowest cost (no learning).
+    #[serde(rename = "analytic")]
+    Analytic,
+}
+
+impl NavController {
+    /// The name on the wire (and of the method in `mast3r-nav eval`).
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::PixelReact => "pixelreact",
+            Self::Analytic => "analytic",
+        }
+    }
+}
+
+impl std::fmt::Display for NavController {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.name())
+    }
 }
 
 /// `POST /api/v1/sim/reset`: put the simulated robot somewhere (default: where it started).

@@ -5,6 +5,7 @@
 use std::path::Path;
 
 use mnav_control::{CostInput, PixelReactConfig};
+use mnav_protocol::api::NavController;
 use mnav_sim::episode::{Controller, EpisodeSetup, ExpertController};
 use mnav_sim::geodesic::GeodesicMap;
 use mnav_sim::navigation::NavigationMap;
@@ -53,10 +54,6 @@ impl Method {
         Method::Labels,
         Method::Expert,
     ];
-
-    /// The methods the per-frame pipeline (the server's navigation loop) drives with: the others
-    /// need what only a simulated episode has.
-    pub const LIVE: [Method; 2] = [Method::PixelReact, Method::Analytic];
 
     /// The name on the command line, in settings and in JSON.
     pub fn name(self) -> &'static str {
@@ -182,6 +179,16 @@ impl Method {
                 method: self,
                 reason: "drives simulated episodes only (the navigation loop runs pixelreact or analytic)",
             }),
+        }
+    }
+}
+
+/// The navigation loop's controllers ([`Method::costmap_policy`] makes them).
+impl From<NavController> for Method {
+    fn from(controller: NavController) -> Self {
+        match controller {
+            NavController::PixelReact => Method::PixelReact,
+            NavController::Analytic => Method::Analytic,
         }
     }
 }

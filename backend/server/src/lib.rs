@@ -149,7 +149,7 @@ pub fn default_settings() -> Settings {
         goal_tolerance: f64::from(mnav_sim::episode::SUCCESS_DISTANCE),
         // The shipped PixelReact weights beat the analytic baseline on every task of the held-out
         // evaluation (weights/README.md).
-        controller: "pixelreact".into(),
+        controller: mnav_protocol::api::NavController::PixelReact,
         lease_timeout_seconds: control::LEASE_TIMEOUT.as_secs_f64(),
     }
 }

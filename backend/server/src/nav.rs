@@ -187,10 +187,7 @@ impl Navigator {
                 (Box::new(localiser) as Box<dyn Localiser>, None)
             }
         };
-        let method: Method = lock_read(&run.settings)
-            .controller
-            .parse()
-            .map_err(|e: String| anyhow!(e))?;
+        let method = Method::from(lock_read(&run.settings).controller);
         let pipeline = Pipeline::new(localiser, method)?.with_compute(run.compute.clone());
         if pipeline.reachable_nodes() == 0 {
             anyhow::bail!("no map node can reach goal {}: pick another goal", run.goal_id);

@@ -1308,7 +1308,7 @@ mod tests {
             max_linear: 0.5,
             max_angular: 1.0,
             goal_tolerance: 0.8,
-            controller: "pixelreact".into(),
+            controller: mnav_protocol::api::NavController::PixelReact,
             lease_timeout_seconds: 30.0,
         };
         assert_eq!(store.settings(&defaults).unwrap(), defaults);

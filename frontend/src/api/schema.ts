@@ -2115,6 +2115,8 @@ export interface components {
                 [key: string]: number;
             };
         };
+        /** @description The controllers the navigation loop drives with. */
+        NavController: "pixelreact" | "analytic";
         /** @description The navigation loop's state. */
         NavigationState: ("idle" | "running" | "paused" | "stopped") | "reached" | "failed";
         /** @description `GET /api/v1/navigation`. */
@@ -2267,8 +2269,8 @@ export interface components {
         };
         /** @description `GET|PUT /api/v1/settings`. A `PUT` may send any subset of the fields. */
         Settings: {
-            /** @description `pixelreact` (the shipped network; the default) or `analytic` (steer toward the lowest costs). */
-            controller: string;
+            /** @description What the navigation loop drives with. */
+            controller: components["schemas"]["NavController"];
             /**
              * Format: double
              * @description Navigation stops when the estimated cost to go is below this (metres).
@@ -2300,7 +2302,7 @@ export interface components {
         };
         /** @description `PUT /api/v1/settings`: the fields to change. */
         SettingsPatch: {
-            controller?: string | null;
+            controller?: components["schemas"]["NavController"] | (null);
             /** Format: double */
             goal_tolerance?: number | null;
             /** Format: double */

@@ -88,15 +88,8 @@ pub fn apply_settings(current: &Settings, patch: &SettingsPatch) -> Result<Setti
     if let Some(v) = range("lease_timeout_seconds", patch.lease_timeout_seconds, 2.0, 3600.0)? {
         s.lease_timeout_seconds = v;
     }
-    if let Some(c) = &patch.controller {
-        let live = mnav_nav::Method::LIVE;
-        match c.parse::<mnav_nav::Method>() {
-            Ok(m) if live.contains(&m) => s.controller = m.name().to_string(),
-            _ => {
-                let names: Vec<&str> = live.iter().map(|m| m.name()).collect();
-                return Err(format!("controller must be {}, got {c:?}", names.join(" or ")));
-            }
-        }
+    if let Some(c) = patch.controller {
+        s.controller = c;
     }
     Ok(s)
 }

@@ -335,6 +335,8 @@ mod tests {
         for bad in [
             r#"{"max_linear":-1}"#,
             r#"{"controller":"magic"}"#,
+            // A method of `eval`, but not one the navigation loop runs.
+            r#"{"controller":"wayobject"}"#,
             r#"{"speed":1}"#,
             r#"{"goal_tolerance":1e309}"#,
         ] {
@@ -345,6 +347,13 @@ mod tests {
                 "{bad}: {}",
                 String::from_utf8_lossy(&body)
             );
+            if bad.contains("controller") {
+                let reason = error_body(&body).reason;
+                assert!(
+                    reason.contains("pixelreact") && reason.contains("analytic"),
+                    "the choices are named: {reason}"
+                );
+            }
         }
         let (status, body) = send(
             &app,

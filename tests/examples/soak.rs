@@ -16,7 +16,6 @@
 
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 
-use std::io::{BufRead, BufReader};
 use std::path::PathBuf;
 use std::process::{Command, Stdio};
 use std::sync::Arc;
@@ -163,35 +162,15 @@ fn main() {
         me.parent().unwrap().parent().unwrap().join("mast3r-nav")
     });
     let data = tempfile::tempdir().unwrap();
-    let mut child = Command::new(&exe)
-        .args([
-            "serve",
-            "--port",
-            "0",
-            "--zenoh-port",
-            "0",
-            "--compute",
-            "cpu",
-            "--scene",
-            &args.scene,
-        ])
-        .arg("--data")
-        .arg(data.path())
-        .stdout(Stdio::piped())
-        .stderr(Stdio::null())
-        .spawn()
-        .unwrap_or_else(|e| panic!("{}: {e}", exe.display()));
+    let (mut child, addr) = mnav_tests::spawn_server(
+        Command::new(&exe)
+            .args(mnav_tests::SERVE_ON_FREE_PORTS)
+            .args(["--scene", &args.scene])
+            .arg("--data")
+            .arg(data.path())
+            .stderr(Stdio::null()),
+    );
     let pid = child.id();
-    let mut line = String::new();
-    BufReader::new(child.stdout.take().unwrap())
-        .read_line(&mut line)
-        .unwrap();
-    let addr = line
-        .trim()
-        .strip_prefix("MASt3R-Nav dashboard: http://")
-        .and_then(|r| r.strip_suffix('/'))
-        .expect("the server's address line")
-        .to_string();
     let mut soak = Soak {
         addr: addr.clone(),
         errors_5xx: 0,

@@ -113,6 +113,31 @@ fn dechunk(mut data: &[u8]) -> Option<Vec<u8>> {
     }
 }
 
+/// `mast3r-nav` arguments for a server on free ports (HTTP and the zenoh rendezvous) computing on
+/// the CPU; the caller adds `--data DIR` and the rest.
+pub const SERVE_ON_FREE_PORTS: [&str; 7] = ["serve", "--port", "0", "--zenoh-port", "0", "--compute", "cpu"];
+
+/// Starts `command` (a `mast3r-nav serve` with stdout piped here) and reads the address (host:port)
+/// from the first line it prints.
+pub fn spawn_server(command: &mut std::process::Command) -> (std::process::Child, String) {
+    use std::io::BufRead;
+    let mut child = command
+        .stdout(std::process::Stdio::piped())
+        .spawn()
+        .unwrap_or_else(|e| panic!("starting the server: {e}"));
+    let mut line = String::new();
+    if let Some(stdout) = child.stdout.take() {
+        let _ = std::io::BufReader::new(stdout).read_line(&mut line);
+    }
+    let addr = line
+        .trim()
+        .strip_prefix("MASt3R-Nav dashboard: http://")
+        .and_then(|rest| rest.strip_suffix('/'))
+        .unwrap_or_else(|| panic!("unexpected first line {line:?}"))
+        .to_string();
+    (child, addr)
+}
+
 /// Polls `done` every `every` until it holds or `timeout` has passed; whether it held (asked once
 /// more at the deadline).
 pub fn wait_until(timeout: Duration, every: Duration, mut done: impl FnMut() -> bool) -> bool {

@@ -472,16 +472,8 @@ fn a_seeded_fuzz_of_every_operation_the_websocket_and_zenoh_gives_no_5xx_and_no_
     let data = tempfile::tempdir().unwrap();
     let mut server = Serve::spawn(
         Command::new(EXE)
-            .args([
-                "serve",
-                "--port",
-                "0",
-                "--zenoh-port",
-                "0",
-                "--compute",
-                "cpu",
-                "--data",
-            ])
+            .args(mnav_tests::SERVE_ON_FREE_PORTS)
+            .arg("--data")
             .arg(data.path())
             .stderr(Stdio::piped()),
     );

@@ -58,16 +58,8 @@ impl SmallDisk {
     fn serve(&self, extra: &[&str]) -> Serve {
         Serve::spawn(
             self.command(EXE)
-                .args([
-                    "serve",
-                    "--port",
-                    "0",
-                    "--zenoh-port",
-                    "0",
-                    "--compute",
-                    "cpu",
-                    "--data",
-                ])
+                .args(mnav_tests::SERVE_ON_FREE_PORTS)
+                .arg("--data")
                 .arg(&self.dir)
                 .args(extra),
         )

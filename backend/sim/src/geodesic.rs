@@ -22,6 +22,8 @@ use std::collections::BinaryHeap;
 use std::f64::consts::{FRAC_PI_2, TAU};
 use std::fmt;
 
+use nalgebra::{Point2, Vector2};
+
 use crate::scene::Rect;
 
 /// Distance slack (metres): free means distance >= `r - EPS` to every rectangle.
@@ -37,40 +39,31 @@ const MIN_SIDE: f64 = 1e-5;
 const MAX_ARC_STEP: f64 = 0.03;
 const ARC_SAGITTA: f64 = 1e-5;
 
-type P = [f64; 2];
-
-fn sub(a: P, b: P) -> P {
-    [a[0] - b[0], a[1] - b[1]]
-}
-
-fn dot(a: P, b: P) -> f64 {
-    a[0] * b[0] + a[1] * b[1]
-}
-
-fn norm(a: P) -> f64 {
-    dot(a, a).sqrt()
-}
+/// A point on the floor `(x, z)`.
+type P = Point2<f64>;
+/// A displacement or direction on the floor.
+type V = Vector2<f64>;
 
 fn to64(p: [f32; 2]) -> P {
-    [f64::from(p[0]), f64::from(p[1])]
+    P::new(f64::from(p[0]), f64::from(p[1]))
 }
 
 fn to32(p: P) -> [f32; 2] {
-    [p[0] as f32, p[1] as f32]
+    [p.x as f32, p.y as f32]
 }
 
 /// Squared distance from `c` to the segment `a`-`b`.
 fn segment_point_dist2(a: P, b: P, c: P) -> f64 {
-    let d = sub(b, a);
-    let len2 = dot(d, d);
+    let d = b - a;
+    let len2 = d.dot(&d);
     let t = if len2 > 0.0 {
-        (dot(sub(c, a), d) / len2).clamp(0.0, 1.0)
+        ((c - a).dot(&d) / len2).clamp(0.0, 1.0)
     } else {
         0.0
     };
-    let q = [a[0] + t * d[0], a[1] + t * d[1]];
-    let e = sub(c, q);
-    dot(e, e)
+    let q = a + d * t;
+    let e = c - q;
+    e.dot(&e)
 }
 
 /// An axis-aligned box with `min <= max` (f64).
@@ -95,13 +88,16 @@ impl Aabb {
                 max[k] = c + 0.5 * MIN_SIDE;
             }
         }
-        Some(Self { min, max })
+        Some(Self {
+            min: P::new(min[0], min[1]),
+            max: P::new(max[0], max[1]),
+        })
     }
 
     fn grown(&self, d: f64) -> Self {
         Self {
-            min: [self.min[0] - d, self.min[1] - d],
-            max: [self.max[0] + d, self.max[1] + d],
+            min: P::new(self.min[0] - d, self.min[1] - d),
+            max: P::new(self.max[0] + d, self.max[1] + d),
         }
     }
 
@@ -129,9 +125,9 @@ impl Aabb {
     fn corners(&self) -> [P; 4] {
         [
             self.min,
-            [self.max[0], self.min[1]],
+            P::new(self.max[0], self.min[1]),
             self.max,
-            [self.min[0], self.max[1]],
+            P::new(self.min[0], self.max[1]),
         ]
     }
 }
@@ -147,7 +143,7 @@ fn segment_near_box(a: P, b: P, bx: &Aabb, thr: f64) -> bool {
     // Does the segment cross the closed box? Its bounding box overlaps the box and the box's corners
     // are not all strictly on one side of its line.
     if x1 >= bx.min[0] && x0 <= bx.max[0] && z1 >= bx.min[1] && z0 <= bx.max[1] {
-        let d = sub(b, a);
+        let d = b - a;
         let side = |c: P| d[0] * (c[1] - a[1]) - d[1] * (c[0] - a[0]);
         let s = corners.map(side);
         if !(s.iter().all(|&v| v > 0.0) || s.iter().all(|&v| v < 0.0)) {
@@ -275,16 +271,16 @@ impl Grid {
 #[derive(Debug, Clone, Copy)]
 struct Circle {
     centre: P,
-    sign: P,
+    sign: V,
     intervals: [u32; 2],
 }
 
 impl Circle {
     fn point(&self, phi: f64, r: f64) -> P {
-        [
+        P::new(
             self.centre[0] + self.sign[0] * r * phi.cos(),
             self.centre[1] + self.sign[1] * r * phi.sin(),
-        ]
+        )
     }
 }
 
@@ -462,8 +458,8 @@ impl GeodesicMap {
     pub fn new(bounds: Rect, obstacles: &[Rect], radius: f32) -> Self {
         let r = f64::from(radius).max(MIN_RADIUS);
         let outer = Aabb::from_rect(&bounds).unwrap_or(Aabb {
-            min: [0.0, 0.0],
-            max: [0.0, 0.0],
+            min: P::new(0.0, 0.0),
+            max: P::new(0.0, 0.0),
         });
         let free_box = outer.grown(-r);
         let boxes: Vec<Aabb> = obstacles
@@ -564,7 +560,7 @@ impl GeodesicMap {
                     tangents.push(GoalTangent {
                         interval,
                         phi,
-                        dist: norm(sub(pos, g)),
+                        dist: (pos - g).norm(),
                     });
                 }
             }
@@ -720,7 +716,7 @@ impl GeodesicMap {
     }
 
     /// The free quarter-arc intervals of the corner circle of box `own` at `centre`.
-    fn free_arc(&self, own: usize, centre: P, sign: P) -> Vec<(f64, f64)> {
+    fn free_arc(&self, own: usize, centre: P, sign: V) -> Vec<(f64, f64)> {
         let r = self.radius;
         let local = |b: &Aabb| -> [f64; 4] {
             let (x0, x1) = if sign[0] > 0.0 {
@@ -760,8 +756,8 @@ impl GeodesicMap {
                     blocked.push((l, h));
                 }
             }
-            for c in [[x0, z0], [x0, z1], [x1, z0], [x1, z1]] {
-                let m = norm(c);
+            for c in [V::new(x0, z0), V::new(x0, z1), V::new(x1, z0), V::new(x1, z1)] {
+                let m = c.norm();
                 if m < 1e-12 {
                     continue;
                 }
@@ -792,10 +788,10 @@ impl GeodesicMap {
             let b = self.boxes[k];
             let first_circle = self.circles.len() as u32;
             for (centre, sign) in [
-                (b.max, [1.0, 1.0]),
-                ([b.min[0], b.max[1]], [-1.0, 1.0]),
-                (b.min, [-1.0, -1.0]),
-                ([b.max[0], b.min[1]], [1.0, -1.0]),
+                (b.max, V::new(1.0, 1.0)),
+                (P::new(b.min[0], b.max[1]), V::new(-1.0, 1.0)),
+                (b.min, V::new(-1.0, -1.0)),
+                (P::new(b.max[0], b.min[1]), V::new(1.0, -1.0)),
             ] {
                 let arcs = self.free_arc(k, centre, sign);
                 if arcs.is_empty() {
@@ -823,7 +819,7 @@ impl GeodesicMap {
 
     /// The tangent point of circle `ci` with outward normal `n` (world frame, unit), if it lies on a
     /// free arc (within `ANG_TOL`, then clamped onto it): (interval, angle, position).
-    fn touch(&self, ci: usize, n: P) -> Option<(u32, f64, P)> {
+    fn touch(&self, ci: usize, n: V) -> Option<(u32, f64, P)> {
         let c = &self.circles[ci];
         let (lx, lz) = (c.sign[0] * n[0], c.sign[1] * n[1]);
         if lx < -ANG_TOL || lz < -ANG_TOL {
@@ -841,16 +837,21 @@ impl GeodesicMap {
 
     /// The two tangent points from the free point `p` to circle `ci` that lie on free arcs.
     fn tangents_from(&self, p: P, ci: usize) -> [Option<(u32, f64, P)>; 2] {
-        let v = sub(p, self.circles[ci].centre);
-        let d = norm(v);
+        let v = p - self.circles[ci].centre;
+        let d = v.norm();
         if d < 1e-12 {
             return [None, None];
         }
-        let u = [v[0] / d, v[1] / d];
+        let u = v / d;
         let c = (self.radius / d).min(1.0);
         let s = (1.0 - c * c).max(0.0).sqrt();
-        let perp = [-u[1], u[0]];
-        [1.0, -1.0].map(|sg| self.touch(ci, [c * u[0] + sg * s * perp[0], c * u[1] + sg * s * perp[1]]))
+        let perp = V::new(-u[1], u[0]);
+        [1.0, -1.0].map(|sg| {
+            self.touch(
+                ci,
+                V::new(c * u[0] + sg * s * perp[0], c * u[1] + sg * s * perp[1]),
+            )
+        })
     }
 
     /// Why this graph holds a shortest path: free space is closed and bounded by straight edges (the
@@ -870,17 +871,17 @@ impl GeodesicMap {
         for i in 0..nc {
             let oi = self.circles[i].centre;
             for j in i + 1..nc {
-                let w = sub(self.circles[j].centre, oi);
-                let d = norm(w);
+                let w = self.circles[j].centre - oi;
+                let d = w.norm();
                 if d < 1e-9 {
                     continue;
                 }
-                let u = [w[0] / d, w[1] / d];
-                let perp = [-u[1], u[0]];
-                let mut normals = [([0.0; 2], [0.0; 2]); 4];
+                let u = w / d;
+                let perp = V::new(-u[1], u[0]);
+                let mut normals = [(V::zeros(), V::zeros()); 4];
                 let mut count = 0;
                 for sg in [1.0, -1.0] {
-                    let n = [sg * perp[0], sg * perp[1]];
+                    let n = V::new(sg * perp[0], sg * perp[1]);
                     normals[count] = (n, n);
                     count += 1;
                 }
@@ -889,8 +890,8 @@ impl GeodesicMap {
                     let c = c.min(1.0);
                     let s = (1.0 - c * c).max(0.0).sqrt();
                     for sg in [1.0, -1.0] {
-                        let n = [c * u[0] + sg * s * perp[0], c * u[1] + sg * s * perp[1]];
-                        normals[count] = (n, [-n[0], -n[1]]);
+                        let n = V::new(c * u[0] + sg * s * perp[0], c * u[1] + sg * s * perp[1]);
+                        normals[count] = (n, -n);
                         count += 1;
                     }
                 }
@@ -912,7 +913,7 @@ impl GeodesicMap {
                             pos: t.2,
                         });
                     }
-                    edges.push((a, a + 1, norm(sub(tj.2, ti.2))));
+                    edges.push((a, a + 1, (tj.2 - ti.2).norm()));
                 }
             }
         }
@@ -1147,7 +1148,7 @@ impl DistanceField<'_> {
         }
         let mut cache = Blockers::default();
         if !m.blocked(p, self.goal, &mut cache) {
-            return Some(Best::Direct(norm(sub(self.goal, p))));
+            return Some(Best::Direct((self.goal - p).norm()));
         }
         // Lower bound per box: a tangent from p to one of its corner circles is at least as long as
         // sqrt(dist(p, box)^2 - r^2) (less a clamping slack), then the best goal distance on the box.
@@ -1195,7 +1196,7 @@ impl DistanceField<'_> {
             for ci in first..end {
                 for (interval, phi, pos) in m.tangents_from(p, ci as usize).into_iter().flatten() {
                     if let Some((rest, target)) = self.continue_on(interval, phi) {
-                        let key = norm(sub(pos, p)) + rest;
+                        let key = (pos - p).norm() + rest;
                         heap.push(MinItem {
                             key,
                             id: cands.len() as u32,
@@ -1220,7 +1221,7 @@ mod tests {
     use proptest::prelude::*;
 
     fn path_length(path: &[[f32; 2]]) -> f64 {
-        path.windows(2).map(|w| norm(sub(to64(w[1]), to64(w[0])))).sum()
+        path.windows(2).map(|w| (to64(w[1]) - to64(w[0])).norm()).sum()
     }
 
     /// The path starts at `a`, ends at `b`, stays free (1e-4 m) and is as long as `d`.
@@ -1239,7 +1240,7 @@ mod tests {
         );
         for w in path.windows(2) {
             let (p, q) = (to64(w[0]), to64(w[1]));
-            let steps = (norm(sub(q, p)) / 0.005).ceil().max(1.0) as usize;
+            let steps = ((q - p).norm() / 0.005).ceil().max(1.0) as usize;
             for k in 0..=steps {
                 let t = k as f64 / steps as f64;
                 let s = [
@@ -1260,7 +1261,7 @@ mod tests {
         let map = GeodesicMap::new(Rect::new(0.0, 0.0, 5.0, 4.0), &[], 0.2);
         let (a, b) = ([0.3, 0.4], [4.6, 3.7]);
         let d = map.distance(a, b).unwrap();
-        assert!((f64::from(d) - norm(sub(to64(b), to64(a)))).abs() < 1e-5);
+        assert!((f64::from(d) - (to64(b) - to64(a)).norm()).abs() < 1e-5);
         assert_eq!(map.path(a, b).unwrap(), vec![a, b]);
         assert_eq!(map.distance(a, a), Some(0.0));
         // Too close to the outer wall.
@@ -1279,8 +1280,8 @@ mod tests {
         // From a = (-2, 0) to the top-left corner o = (-0.5, 0.5): tangent length sqrt(d^2 - r^2);
         // the tangent point's normal is at angle atan2(a - o) - acos(r / d) (measured from +x, turned
         // towards the top), and the arc runs from there down to the top normal at 90 degrees.
-        let v = [-2.0 - -0.5, 0.0 - 0.5];
-        let d = norm(v);
+        let v = V::new(-2.0 - -0.5, 0.0 - 0.5);
+        let d = v.norm();
         let normal_angle = v[1].atan2(v[0]).rem_euclid(TAU) - (r / d).acos();
         let arc = normal_angle - FRAC_PI_2;
         assert!(arc > 0.0 && arc < FRAC_PI_2);
@@ -1339,7 +1340,7 @@ mod tests {
             }
         }));
         // Lower bound: via the door's corner discs, the path is longer than the straight line.
-        assert!(f64::from(d) > norm(sub(to64(b), to64(a))));
+        assert!(f64::from(d) > (to64(b) - to64(a)).norm());
     }
 
     #[test]
@@ -1500,7 +1501,7 @@ mod tests {
         // Liang-Barsky clipping of the segment to each box's x- and z-grown boxes, plus the corner
         // discs: a different formulation from the one under test.
         let clip = |p: P, q: P, bx: &Aabb| -> bool {
-            let d = sub(q, p);
+            let d = q - p;
             let (mut t0, mut t1) = (0.0_f64, 1.0_f64);
             for k in 0..2 {
                 if d[k].abs() < 1e-15 {
@@ -1521,12 +1522,12 @@ mod tests {
         let seg_free = |p: P, q: P| {
             boxes.iter().all(|bx| {
                 let gx = Aabb {
-                    min: [bx.min[0] - r, bx.min[1]],
-                    max: [bx.max[0] + r, bx.max[1]],
+                    min: P::new(bx.min[0] - r, bx.min[1]),
+                    max: P::new(bx.max[0] + r, bx.max[1]),
                 };
                 let gz = Aabb {
-                    min: [bx.min[0], bx.min[1] - r],
-                    max: [bx.max[0], bx.max[1] + r],
+                    min: P::new(bx.min[0], bx.min[1] - r),
+                    max: P::new(bx.max[0], bx.max[1] + r),
                 };
                 !clip(p, q, &gx)
                     && !clip(p, q, &gz)
@@ -1540,12 +1541,12 @@ mod tests {
             return None;
         }
         if seg_free(a, b) {
-            return Some(norm(sub(b, a)));
+            return Some((b - a).norm());
         }
         let nx = ((bounds.width() as f64) / h) as usize;
         let nz = ((bounds.depth() as f64) / h) as usize;
         let o = [f64::from(bounds.min[0]), f64::from(bounds.min[1])];
-        let centre = |i: usize, j: usize| [o[0] + (i as f64 + 0.5) * h, o[1] + (j as f64 + 0.5) * h];
+        let centre = |i: usize, j: usize| P::new(o[0] + (i as f64 + 0.5) * h, o[1] + (j as f64 + 0.5) * h);
         let free: Vec<bool> = (0..nx * nz).map(|c| point_free(centre(c % nx, c / nx))).collect();
         let near = |p: P| -> Vec<(usize, f64)> {
             let (ci, cj) = (((p[0] - o[0]) / h) as i64, ((p[1] - o[1]) / h) as i64);
@@ -1556,7 +1557,7 @@ mod tests {
                         let c = j as usize * nx + i as usize;
                         let q = centre(i as usize, j as usize);
                         if free[c] && seg_free(p, q) {
-                            out.push((c, norm(sub(q, p))));
+                            out.push((c, (q - p).norm()));
                         }
                     }
                 }
@@ -1651,7 +1652,7 @@ mod tests {
                     if i.abs().max(j.abs()) == ring {
                         let q = [p[0] + 0.05 * i as f32, p[1] + 0.05 * j as f32];
                         if map.clearance(q) >= 1e-4
-                            && found.is_none_or(|f| norm(sub(to64(q), to64(p))) < norm(sub(to64(f), to64(p))))
+                            && found.is_none_or(|f| (to64(q) - to64(p)).norm() < (to64(f) - to64(p)).norm())
                         {
                             found = Some(q);
                         }

@@ -27,7 +27,7 @@ pub struct DriveArgs {
 
 impl DriveArgs {
     /// The controller options, with a learnt method's `weights` (default: the shipped ones).
-    pub fn options(&self, weights: Option<Vec<u8>>) -> MethodOptions {
+    pub fn options(&self, weights: Option<std::sync::Arc<[u8]>>) -> MethodOptions {
         MethodOptions {
             network: self.network,
             weights,

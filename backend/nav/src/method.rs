@@ -3,6 +3,7 @@
 //! pipeline ([`Method::costmap_policy`]).
 
 use std::path::Path;
+use std::sync::Arc;
 
 use mnav_control::{CostInput, PixelReactConfig};
 use mnav_protocol::api::NavController;
@@ -82,24 +83,27 @@ impl Method {
     }
 
     /// The method's weights: the file at `path`, or the ones shipped in the binary.
-    pub fn weights(self, network: NetworkSize, path: Option<&Path>) -> Result<Vec<u8>, NavError> {
+    pub fn weights(self, network: NetworkSize, path: Option<&Path>) -> Result<Arc<[u8]>, NavError> {
         if self.cost_input().is_none() {
             return Err(NavError::NotLearnt { method: self });
         }
         match path {
-            Some(p) => std::fs::read(p).map_err(|source| NavError::ReadWeights {
-                path: p.to_path_buf(),
-                source,
-            }),
-            None => {
-                crate::weights::shipped(self, network)
-                    .map(<[u8]>::to_vec)
-                    .ok_or(NavError::NoShippedWeights {
-                        method: self,
-                        network,
-                    })
-            }
+            Some(p) => std::fs::read(p)
+                .map(Arc::from)
+                .map_err(|source| NavError::ReadWeights {
+                    path: p.to_path_buf(),
+                    source,
+                }),
+            None => self.shipped_weights(network).map(Arc::from),
         }
+    }
+
+    /// The weights shipped in the binary for `network` (no copy).
+    fn shipped_weights(self, network: NetworkSize) -> Result<&'static [u8], NavError> {
+        crate::weights::shipped(self, network).ok_or(NavError::NoShippedWeights {
+            method: self,
+            network,
+        })
     }
 
     /// The controller that drives `episode` by this method. `Labels` and `Expert` need no map;
@@ -135,15 +139,15 @@ impl Method {
             Method::ImageRelative => Box::new(ImageRelativeController::new(episode.scene, nav()?)),
             Method::PixelReact | Method::WayObject => {
                 let weights = match &options.weights {
-                    Some(w) => w.clone(),
-                    None => self.weights(options.network, None)?,
+                    Some(w) => w,
+                    None => self.shipped_weights(options.network)?,
                 };
                 let input = self.cost_input().unwrap_or(CostInput::WayPixel);
                 let mut learnt = LearntController::new(
                     options.name.as_deref().unwrap_or(self.name()),
                     episode.scene,
                     nav()?,
-                    &weights,
+                    weights,
                     &options.network.config(),
                     input,
                 )?
@@ -164,7 +168,7 @@ impl Method {
             Method::PixelReact => {
                 let network = NetworkSize::Small;
                 let predictor = WaypointPredictor::load(
-                    &self.weights(network, None)?,
+                    self.shipped_weights(network)?,
                     &network.config(),
                     CostInput::WayPixel,
                 )?;
@@ -296,7 +300,7 @@ impl<'a> Episode<'a> {
 pub struct MethodOptions {
     pub network: NetworkSize,
     /// Weights of a learnt method (default: the shipped ones).
-    pub weights: Option<Vec<u8>>,
+    pub weights: Option<Arc<[u8]>>,
     /// Earlier views a learnt method averages (default: what its weights were trained for).
     pub context: Option<usize>,
     /// The stall recovery on top (every method but the expert; `eval`'s default).
@@ -311,7 +315,7 @@ impl std::fmt::Debug for MethodOptions {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         f.debug_struct("MethodOptions")
             .field("network", &self.network)
-            .field("weights", &self.weights.as_ref().map(Vec::len))
+            .field("weights", &self.weights.as_ref().map(|w| w.len()))
             .field("context", &self.context)
             .field("recovery", &self.recovery)
             .finish()

@@ -313,7 +313,11 @@ pub fn data(args: TrainDataArgs) -> Result<()> {
             },
             options: MethodOptions {
                 network: args.policy_network,
-                weights: Some(std::fs::read(path).with_context(|| format!("reading {}", path.display()))?),
+                weights: Some(
+                    std::fs::read(path)
+                        .with_context(|| format!("reading {}", path.display()))?
+                        .into(),
+                ),
                 context: args.policy_context,
                 recovery: true,
                 name: Some("policy".into()),

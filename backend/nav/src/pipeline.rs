@@ -5,13 +5,13 @@
 
 use std::time::Instant;
 
-use mnav_control::{FollowerConfig, RecoveryConfig, StallRecovery, WaypointFollower, waypixel_goalness};
+use mnav_control::{FollowerConfig, RecoveryConfig, StallRecovery, WaypointFollower};
 use mnav_core::{CpuMinPlus, MinPlusBackend, WayPixelCostmap, Waypoint};
 use mnav_protocol::StageSeconds;
 use mnav_protocol::api::Velocity;
 
 use crate::NavError;
-use crate::controllers::{BearingSteering, SEARCH_TURN, lowest_cost_bearing};
+use crate::controllers::{BearingSteering, SEARCH_TURN};
 use crate::localiser::{Localiser, Sight};
 use crate::method::Method;
 use crate::predictor::WaypointPredictor;
@@ -59,10 +59,7 @@ impl CostmapPolicy {
                     ((0.0, 0.0), Vec::new())
                 }
             },
-            Self::Analytic { steering } => match lowest_cost_bearing(&waypixel_goalness(costmap), hfov) {
-                Some(bearing) => (steering.command(bearing, true), Vec::new()),
-                None => ((0.0, SEARCH_TURN), Vec::new()),
-            },
+            Self::Analytic { steering } => (steering.toward_lowest_costs(costmap, hfov), Vec::new()),
         }
     }
 }

@@ -1,12 +1,11 @@
 //! The analytic baseline in a simulated episode (no learning).
 
-use mnav_control::waypixel_goalness;
 use mnav_protocol::api::Velocity;
 use mnav_sim::episode::{Controller, Observation};
 use mnav_sim::navigation::NavigationMap;
 use mnav_sim::scene::Scene;
 
-use super::steering::{BearingSteering, lowest_cost_bearing};
+use super::steering::BearingSteering;
 use super::{EpisodeView, SEARCH_TURN};
 
 /// The analytic baseline (no learning): turn toward the image columns where the costmap is lowest
@@ -43,11 +42,10 @@ impl Controller for AnalyticController<'_> {
         let hfov = self.view.nav.config().camera.hfov_degrees.to_radians();
         let view = view.ok();
         self.estimate = view.as_ref().and_then(|v| v.costmap.cost_to_go(&v.pointmap));
-        let (linear, angular) =
-            match view.and_then(|v| lowest_cost_bearing(&waypixel_goalness(&v.costmap), hfov)) {
-                Some(bearing) => self.steering.command(bearing, true),
-                None => (0.0, SEARCH_TURN),
-            };
+        let (linear, angular) = match view {
+            Some(v) => self.steering.toward_lowest_costs(&v.costmap, hfov),
+            None => (0.0, SEARCH_TURN),
+        };
         observation.per_step(linear, angular)
     }
 }

@@ -1,6 +1,9 @@
 //! The baselines' shared steering: toward a bearing, and the bearing of a costmap's lowest costs.
 
-use mnav_control::FollowerConfig;
+use mnav_control::{FollowerConfig, waypixel_goalness};
+use mnav_core::WayPixelCostmap;
+
+use super::SEARCH_TURN;
 use mnav_control::encoding::INPUT_HW;
 
 /// Turn toward a bearing (radians, positive left) within the follower's per-step limits, moving
@@ -31,6 +34,15 @@ impl BearingSteering {
             0.0
         };
         (linear, angular)
+    }
+
+    /// The analytic baseline's step: toward the lowest costs of `costmap` (a camera of horizontal
+    /// field of view `hfov`), or a turn in place to look around when nothing there is reachable.
+    pub fn toward_lowest_costs(&self, costmap: &WayPixelCostmap, hfov: f32) -> (f32, f32) {
+        match lowest_cost_bearing(&waypixel_goalness(costmap), hfov) {
+            Some(bearing) => self.command(bearing, true),
+            None => (0.0, SEARCH_TURN),
+        }
     }
 }
 

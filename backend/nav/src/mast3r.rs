@@ -9,8 +9,8 @@ use std::sync::Arc;
 use std::time::Instant;
 
 use mnav_core::{
-    ImageGeometry, Matcher, MinPlusBackend, NodeCosts, PairCorrespondences, PixelMap, Query,
-    ReferenceMatches, TeachRun, VerifyOptions,
+    ImageGeometry, Matcher, MinPlusBackend, NodeCosts, PairCorrespondences, PixelMap, Pointmap, Query,
+    QueryCostmap, ReferenceMatches, TeachRun, VerifyOptions,
 };
 use mnav_matcher::matching::DescriptorSearch;
 use mnav_matcher::{
@@ -19,7 +19,7 @@ use mnav_matcher::{
 use mnav_protocol::StageSeconds;
 
 use crate::NavError;
-use crate::localiser::{Localised, Localiser, Sight};
+use crate::localiser::{CameraImage, Localised, Localiser, Sight};
 
 /// Where the weights are and how images are prepared.
 #[derive(Debug, Clone)]
@@ -145,6 +145,43 @@ impl Mast3rLocaliser {
     }
 }
 
+impl Mast3rLocaliser {
+    /// The costmap of a camera image through the submap, and the image's pointmap.
+    fn costmap(
+        &mut self,
+        camera: &CameraImage,
+        compute: &dyn MinPlusBackend,
+    ) -> Result<(QueryCostmap, Pointmap), NavError> {
+        let image = self.service.prepare(camera.rgb, camera.width, camera.height)?;
+        let geometry = self.service.geometry(&image)?;
+        let mut references = Vec::new();
+        for c in self.submap() {
+            let found = self.service.correspondences(&image, &self.images[c])?;
+            references.push(ReferenceMatches {
+                frame: c as u32,
+                matches: found.matches,
+            });
+        }
+        self.last = references
+            .iter()
+            .max_by_key(|r| r.matches.len())
+            .filter(|r| !r.matches.is_empty())
+            .map(|r| r.frame as usize)
+            .or(self.last);
+        let query = Query {
+            pointmap: geometry.pointmap,
+            references,
+        };
+        Ok(query.costmap(
+            &self.map,
+            &self.run.pointmaps,
+            &self.costs,
+            Some(&VerifyOptions::default()),
+            compute,
+        )?)
+    }
+}
+
 impl Localiser for Mast3rLocaliser {
     fn localise(
         &mut self,
@@ -156,35 +193,7 @@ impl Localiser for Mast3rLocaliser {
             .image
             .ok_or(NavError::Sight("MASt3R localises camera images"))?;
         let t = Instant::now();
-        let result = (|| {
-            let image = self.service.prepare(camera.rgb, camera.width, camera.height)?;
-            let geometry = self.service.geometry(&image)?;
-            let mut references = Vec::new();
-            for c in self.submap() {
-                let found = self.service.correspondences(&image, &self.images[c])?;
-                references.push(ReferenceMatches {
-                    frame: c as u32,
-                    matches: found.matches,
-                });
-            }
-            self.last = references
-                .iter()
-                .max_by_key(|r| r.matches.len())
-                .filter(|r| !r.matches.is_empty())
-                .map(|r| r.frame as usize)
-                .or(self.last);
-            let query = Query {
-                pointmap: geometry.pointmap,
-                references,
-            };
-            Ok::<_, NavError>(query.costmap(
-                &self.map,
-                &self.run.pointmaps,
-                &self.costs,
-                Some(&VerifyOptions::default()),
-                compute,
-            )?)
-        })();
+        let result = self.costmap(&camera, compute);
         timings.insert("localise_and_costmap".into(), t.elapsed().as_secs_f64());
         let (result, pointmap) = result?;
         Ok(Localised {

@@ -77,6 +77,12 @@ impl CameraIntrinsics {
     }
 }
 
+/// Position (m) and heading (rad, counter-clockwise) of an odometry message, `[x, y, yaw]`.
+fn planar_pose(odometry: &Odometry) -> [f64; 3] {
+    let p = &odometry.pose.pose;
+    [p.position.x, p.position.y, p.orientation.yaw()]
+}
+
 /// A decoded camera frame.
 #[derive(Debug, Clone, PartialEq)]
 pub struct CameraFrame {
@@ -122,8 +128,7 @@ pub struct OdometryReading {
 impl OdometryReading {
     /// Position (m) and heading (rad, counter-clockwise) in the odometry frame.
     pub fn pose(&self) -> [f64; 3] {
-        let p = &self.odometry.pose.pose;
-        [p.position.x, p.position.y, p.orientation.yaw()]
+        planar_pose(&self.odometry)
     }
 
     /// Forward speed (m/s).
@@ -457,12 +462,8 @@ impl ZenohRobotLink {
                     .and_then(|o| check_odometry(&o).map(|()| o))
                 {
                     Ok(o) => {
-                        let reading = OdometryReading {
-                            odometry: o,
-                            received_at: r.received_at,
-                        };
                         let mut kept = lock(&s.ground_truth);
-                        kept.push_back((reading.odometry.header.stamp, reading.pose()));
+                        kept.push_back((o.header.stamp, planar_pose(&o)));
                         while kept.len() > GROUND_TRUTHS_KEPT {
                             kept.pop_front();
                         }

@@ -103,13 +103,10 @@ impl Cell {
 }
 
 pub fn eval(args: EvalArgs) -> Result<()> {
-    if let Some(m) = args
-        .methods
-        .iter()
-        .find(|m| !m.needs_map() && **m != Method::Labels)
-    {
-        bail!("{m} is not evaluated (the labels are the privileged reference)");
-    }
+    ensure!(
+        !args.methods.contains(&Method::Expert),
+        "expert is not evaluated (the labels are the privileged reference)"
+    );
     ensure!(args.scenes > 0, "--scenes must be at least 1");
     if args.scene.is_none() && args.seed < FIRST_EVALUATION_SEED {
         bail!("held-out procedural seeds start at {FIRST_EVALUATION_SEED} (training uses the seeds below)");

@@ -356,16 +356,22 @@ mod tests {
         ([a[0][0], a[1][1], a[2][2], a[3][3]], v)
     }
 
+    /// Thousandths in `range`, as f32: proptest's own f32 range sampler can trip its debug
+    /// assertion on some seeds (proptest-rs float_samplers), integers cannot.
+    fn milli(range: std::ops::Range<i32>) -> impl proptest::strategy::Strategy<Value = f32> {
+        proptest::strategy::Strategy::prop_map(range, |v| v as f32 / 1000.0)
+    }
+
     proptest::proptest! {
         #![proptest_config(proptest::prelude::ProptestConfig::with_cases(300))]
         #[test]
         fn the_fit_agrees_with_the_jacobi_reference(
-            points in proptest::collection::vec(proptest::array::uniform3(-5.0f32..5.0), 3..40),
-            angle in -3.1f32..3.1,
-            axis in proptest::array::uniform3(-1.0f32..1.0),
-            scale in 0.2f32..5.0,
-            shift in proptest::array::uniform3(-3.0f32..3.0),
-            noise in 0.0f32..0.05,
+            points in proptest::collection::vec(proptest::array::uniform3(milli(-5000..5000)), 3..40),
+            angle in milli(-3100..3100),
+            axis in proptest::array::uniform3(milli(-1000..1000)),
+            scale in milli(200..5000),
+            shift in proptest::array::uniform3(milli(-3000..3000)),
+            noise in milli(0..50),
         ) {
             // b = scale · R(axis, angle) · a + shift, plus a little deterministic noise.
             let norm = (axis[0] * axis[0] + axis[1] * axis[1] + axis[2] * axis[2]).sqrt().max(1e-3);

@@ -121,13 +121,13 @@ fn sim_robot_moves_when_driven_and_stops_when_the_driver_vanishes() {
         std::thread::sleep(Duration::from_millis(50));
     }
     let moved = link.odometry().unwrap();
-    let distance = (moved.pose()[0] - start[0]).hypot(moved.pose()[1] - start[1]);
+    let distance = (moved.pose().translation.vector - start.translation.vector).norm();
     assert!(
         distance > 0.15,
         "the robot moved {distance:.3} m in 1.5 s at 0.3 m/s"
     );
     assert!(
-        moved.pose()[2] - start[2] > 0.1,
+        start.rotation.angle_to(&moved.pose().rotation) > 0.1,
         "and turned left: {:?} -> {:?}",
         start,
         moved.pose()

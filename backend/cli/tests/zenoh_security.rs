@@ -86,7 +86,7 @@ fn position(link: &ZenohRobotLink) -> [f64; 2] {
     loop {
         if let Some(o) = link.odometry() {
             let p = o.pose();
-            return [p[0], p[1]];
+            return [p.translation.x, p.translation.y];
         }
         assert!(
             start.elapsed() < Duration::from_secs(20),

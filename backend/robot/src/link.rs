@@ -14,6 +14,7 @@
 use std::sync::{Arc, Condvar, Mutex};
 use std::time::{Duration, Instant};
 
+use nalgebra::{Isometry2, Vector2};
 use tokio::sync::watch;
 use tracing::warn;
 
@@ -77,10 +78,11 @@ impl CameraIntrinsics {
     }
 }
 
-/// Position (m) and heading (rad, counter-clockwise) of an odometry message, `[x, y, yaw]`.
-fn planar_pose(odometry: &Odometry) -> [f64; 3] {
+/// The planar pose of an odometry message: position (m) on the floor and heading (rad,
+/// counter-clockwise), ROS axes.
+fn planar_pose(odometry: &Odometry) -> Isometry2<f64> {
     let p = &odometry.pose.pose;
-    [p.position.x, p.position.y, p.orientation.yaw()]
+    Isometry2::new(Vector2::new(p.position.x, p.position.y), p.orientation.yaw())
 }
 
 /// A decoded camera frame.
@@ -95,9 +97,9 @@ pub struct CameraFrame {
     pub rgb: Vec<u8>,
     /// From the newest `camera_info` of the same image size, if any arrived.
     pub intrinsics: Option<CameraIntrinsics>,
-    /// The pose `[x, y, yaw]` (world frame, ROS axes) a simulator published on `ground_truth/odom`
-    /// with this frame's stamp; `None` from a real robot.
-    pub ground_truth: Option<[f64; 3]>,
+    /// The planar pose (world frame, ROS axes) a simulator published on `ground_truth/odom` with
+    /// this frame's stamp; `None` from a real robot.
+    pub ground_truth: Option<Isometry2<f64>>,
     pub received_at: Instant,
 }
 
@@ -127,7 +129,7 @@ pub struct OdometryReading {
 
 impl OdometryReading {
     /// Position (m) and heading (rad, counter-clockwise) in the odometry frame.
-    pub fn pose(&self) -> [f64; 3] {
+    pub fn pose(&self) -> Isometry2<f64> {
         planar_pose(&self.odometry)
     }
 
@@ -289,7 +291,7 @@ struct LinkState {
     camera_info: Mutex<Option<CameraInfo>>,
     odometry: Mutex<Option<OdometryReading>>,
     /// The newest ground-truth poses by stamp ([`GROUND_TRUTHS_KEPT`]).
-    ground_truth: Mutex<std::collections::VecDeque<(Time, [f64; 3])>>,
+    ground_truth: Mutex<std::collections::VecDeque<(Time, Isometry2<f64>)>>,
     topics: Vec<Mutex<TopicCounters>>,
 }
 

@@ -23,6 +23,7 @@ use std::time::{Duration, Instant};
 
 use mnav_sim::realtime::{RealTimeRobot, Tick};
 use mnav_sim::render::Pose2;
+use nalgebra::{Isometry2, Vector2};
 use tracing::{debug, warn};
 
 use crate::RobotError;
@@ -384,15 +385,11 @@ impl Worker {
     }
 }
 
-/// Odometry of `tick` relative to `start`, in ROS axes: the simulator's floor frame turns clockwise
-/// with growing yaw (y up, see `mnav_sim::robot`), ROS's counter-clockwise (z up), so y and yaw flip.
+/// Odometry of `tick` relative to `start`, in ROS axes (see [`ros_pose`]).
 fn odometry(header: Header, start: &Pose2, tick: &Tick) -> Odometry {
-    let (dx, dz) = (f64::from(tick.pose.x - start.x), f64::from(tick.pose.z - start.z));
-    let (s, c) = f64::from(start.yaw).sin_cos();
-    let forward = dx * c + dz * s;
-    // Sim "right" is (-sin, cos); ROS's y points left.
-    let left = dx * s - dz * c;
-    let yaw = f64::from(mnav_sim::robot::wrap_angle(start.yaw - tick.pose.yaw));
+    let relative = ros_pose(start).inv_mul(&ros_pose(&tick.pose));
+    let (forward, left) = (relative.translation.x, relative.translation.y);
+    let yaw = relative.rotation.angle();
     Odometry {
         header,
         child_frame_id: "base_link".to_string(),
@@ -414,24 +411,35 @@ fn odometry(header: Header, start: &Pose2, tick: &Tick) -> Odometry {
     }
 }
 
-/// The simulator's world pose of a ground-truth pose `[x, y, yaw]` (ROS axes, the world frame of
-/// `ground_truth/odom`): exact for the poses the node publishes.
-pub fn ground_truth_pose(ground_truth: [f64; 3]) -> Pose2 {
-    world_pose(&Pose2::default(), ground_truth)
+/// A simulator floor pose in ROS axes (z up): the simulator's floor frame turns clockwise with
+/// growing yaw (y up, see `mnav_sim::robot`), ROS's counter-clockwise, so its z is ROS's −y and
+/// the yaw flips.
+pub fn ros_pose(pose: &Pose2) -> Isometry2<f64> {
+    Isometry2::new(
+        Vector2::new(f64::from(pose.x), -f64::from(pose.z)),
+        -f64::from(pose.yaw),
+    )
 }
 
-/// The simulator's world pose of an odometry pose `[x, y, yaw]` (ROS axes) that started at
-/// `start`: the inverse of what the node publishes.
-pub fn world_pose(start: &Pose2, odometry: [f64; 3]) -> Pose2 {
-    let [forward, left, yaw] = odometry;
-    let (s, c) = f64::from(start.yaw).sin_cos();
-    let dx = forward * c + left * s;
-    let dz = forward * s - left * c;
+/// The inverse of [`ros_pose`].
+pub fn sim_pose(pose: &Isometry2<f64>) -> Pose2 {
     Pose2 {
-        x: start.x + dx as f32,
-        z: start.z + dz as f32,
-        yaw: mnav_sim::robot::wrap_angle(start.yaw - yaw as f32),
+        x: pose.translation.x as f32,
+        z: (-pose.translation.y) as f32,
+        yaw: mnav_sim::robot::wrap_angle(-pose.rotation.angle() as f32),
     }
+}
+
+/// The simulator's world pose of a ground-truth pose (ROS axes, the world frame of
+/// `ground_truth/odom`): exact for the poses the node publishes.
+pub fn ground_truth_pose(ground_truth: &Isometry2<f64>) -> Pose2 {
+    sim_pose(ground_truth)
+}
+
+/// The simulator's world pose of an odometry pose (ROS axes) that started at `start`: the inverse
+/// of what the node publishes.
+pub fn world_pose(start: &Pose2, odometry: &Isometry2<f64>) -> Pose2 {
+    sim_pose(&(ros_pose(start) * odometry))
 }
 
 #[cfg(test)]
@@ -460,7 +468,10 @@ mod tests {
         for (x, z, yaw) in [(3.0, 0.5, 1.2), (2.0, -1.0, 0.7), (-4.0, 2.0, -2.5)] {
             let o = odometry(Header::default(), &start, &tick(x, z, yaw));
             let p = o.pose.pose.position;
-            let back = world_pose(&start, [p.x, p.y, o.pose.pose.orientation.yaw()]);
+            let back = world_pose(
+                &start,
+                &Isometry2::new(Vector2::new(p.x, p.y), o.pose.pose.orientation.yaw()),
+            );
             assert!((back.x - x).abs() < 1e-5 && (back.z - z).abs() < 1e-5, "{back:?}");
             assert!(
                 mnav_sim::robot::wrap_angle(back.yaw - yaw).abs() < 1e-5,
@@ -479,7 +490,10 @@ mod tests {
         ] {
             let o = odometry(Header::default(), &Pose2::default(), &tick(x, z, yaw));
             let p = o.pose.pose.position;
-            let back = ground_truth_pose([p.x, p.y, o.pose.pose.orientation.yaw()]);
+            let back = ground_truth_pose(&Isometry2::new(
+                Vector2::new(p.x, p.y),
+                o.pose.pose.orientation.yaw(),
+            ));
             assert_eq!((back.x, back.z), (x, z));
             assert!((back.yaw - yaw).abs() < 1e-6, "{} vs {yaw}", back.yaw);
         }

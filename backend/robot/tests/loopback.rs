@@ -105,7 +105,7 @@ fn drive_then_vanish(link: &ZenohRobotLink, log: &OdometryLog, drive: Duration) 
         std::thread::sleep(Duration::from_millis(50));
     }
     let moved = link.odometry().unwrap().pose();
-    let distance = (moved[0] - start[0]).hypot(moved[1] - start[1]);
+    let distance = (moved.translation.vector - start.translation.vector).norm();
     assert!(
         distance > 0.1,
         "driving at 0.3 m/s for {drive:?} moved only {distance:.3} m"
@@ -173,7 +173,7 @@ fn camera_frames_carry_the_ground_truth_pose_they_were_rendered_at() {
             "a frame with its ground truth"
         );
         // Standing still at the start: the ground truth is the start, exactly in position.
-        let pose = mnav_robot::sim_node::ground_truth_pose(frame.unwrap().ground_truth.unwrap());
+        let pose = mnav_robot::sim_node::ground_truth_pose(&frame.unwrap().ground_truth.unwrap());
         assert_eq!((pose.x, pose.z), (start.x, start.z));
         assert!((pose.yaw - start.yaw).abs() < 1e-6, "{pose:?} vs {start:?}");
         sim.shutdown().unwrap();

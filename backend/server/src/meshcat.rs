@@ -16,7 +16,9 @@ use axum::extract::ws::{Message, WebSocket, WebSocketUpgrade};
 use axum::extract::{Query, State};
 use axum::response::{IntoResponse, Response};
 use futures_util::{SinkExt, StreamExt};
+use mnav_robot::sim_node::ros_pose;
 use mnav_sim::render::{Pose2, camera_to_world};
+use nalgebra::{Isometry2, Isometry3, Point2, Vector2, Vector3};
 
 use crate::App;
 use crate::api::error::ApiError;
@@ -135,12 +137,17 @@ fn float_attribute(values: &[f32]) -> Mp {
     ])
 }
 
-/// Column-major 4×4: a turn of `yaw` about Z, then a translation.
-pub fn transform(yaw: f64, t: [f64; 3]) -> Vec<f64> {
-    let (s, c) = yaw.sin_cos();
-    vec![
-        c, s, 0.0, 0.0, -s, c, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0, t[0], t[1], t[2], 1.0,
-    ]
+/// A pose as meshcat's column-major 4×4 matrix (nalgebra stores matrices column-major).
+pub fn transform(pose: &Isometry3<f64>) -> Vec<f64> {
+    pose.to_homogeneous().as_slice().to_vec()
+}
+
+/// A planar pose (Z up) lifted to 3-D: a turn about Z, then a translation on the floor at `height`.
+fn planar(pose: &Isometry2<f64>, height: f64) -> Isometry3<f64> {
+    Isometry3::new(
+        Vector3::new(pose.translation.x, pose.translation.y, height),
+        Vector3::z() * pose.rotation.angle(),
+    )
 }
 
 fn object(path: &str, kind: &str, geometry: Mp, material: Mp, matrix: Vec<f64>) -> Mp {
@@ -200,7 +207,13 @@ pub fn point_cloud(path: &str, positions: &[f32], colours: &[f32], size: f64) ->
         ("size", Mp::Float(size)),
         ("vertexColors", Mp::Int(2)),
     ]);
-    object(path, "Points", geometry, material, transform(0.0, [0.0; 3]))
+    object(
+        path,
+        "Points",
+        geometry,
+        material,
+        transform(&Isometry3::identity()),
+    )
 }
 
 /// Line segments between consecutive pairs of `positions`.
@@ -218,7 +231,13 @@ pub fn segments(path: &str, positions: &[f32], colour: i64) -> Mp {
         ("linewidth", Mp::Float(1.0)),
         ("vertexColors", Mp::Int(0)),
     ]);
-    object(path, "LineSegments", geometry, material, transform(0.0, [0.0; 3]))
+    object(
+        path,
+        "LineSegments",
+        geometry,
+        material,
+        transform(&Isometry3::identity()),
+    )
 }
 
 /// The robot: a box 0.4 × 0.3 × 0.25 m, its origin on the floor.
@@ -239,7 +258,7 @@ pub fn robot_box(path: &str) -> Mp {
         "Mesh",
         geometry,
         material,
-        transform(0.0, [0.0, 0.0, 0.125]),
+        transform(&Isometry3::translation(0.0, 0.0, 0.125)),
     )
 }
 
@@ -256,7 +275,7 @@ pub fn delete(path: &str) -> Mp {
 }
 
 /// Where map frame `i` is drawn: a function from its camera-frame points to Z-up display points.
-fn placer(loaded: &LoadedMap, odometry: &[[f64; 3]]) -> impl Fn(usize, [f32; 3]) -> [f32; 3] + use<> {
+fn placer(loaded: &LoadedMap, odometry: &[Isometry2<f64>]) -> impl Fn(usize, [f32; 3]) -> [f32; 3] + use<> {
     let sim = match &loaded.source {
         MapSource::Sim {
             recording, config, ..
@@ -270,11 +289,11 @@ fn placer(loaded: &LoadedMap, odometry: &[[f64; 3]]) -> impl Fn(usize, [f32; 3])
             [w[0], -w[2], w[1]]
         }
         None => {
-            let [ox, oy, yaw] = odometry.get(i).copied().unwrap_or([0.0; 3]);
+            let pose = odometry.get(i).copied().unwrap_or_else(Isometry2::identity);
             // Camera (x right, y down, z forward) to the robot (x forward, y left, z up), 0.4 m up.
             let (f, l, u) = (f64::from(p[2]), -f64::from(p[0]), 0.4 - f64::from(p[1]));
-            let (s, c) = yaw.sin_cos();
-            [(ox + f * c - l * s) as f32, (oy + f * s + l * c) as f32, u as f32]
+            let w = pose * Point2::new(f, l);
+            [w.x as f32, w.y as f32, u as f32]
         }
     }
 }
@@ -287,7 +306,7 @@ const MAX_EDGES: usize = 60_000;
 /// The commands that draw a map: one point cloud per frame, then the graph's edges. Everything is
 /// shifted by the returned offset so that the first frame's camera is at the origin, where the
 /// viewer looks.
-pub fn map_scene(loaded: &LoadedMap, odometry: &[[f64; 3]]) -> (Vec<Mp>, [f32; 2]) {
+pub fn map_scene(loaded: &LoadedMap, odometry: &[Isometry2<f64>]) -> (Vec<Mp>, [f32; 2]) {
     let absolute = placer(loaded, odometry);
     let first = absolute(0, [0.0; 3]);
     let offset = [first[0], first[1]];
@@ -360,18 +379,13 @@ pub fn map_scene(loaded: &LoadedMap, odometry: &[[f64; 3]]) -> (Vec<Mp>, [f32; 2
     (commands, offset)
 }
 
-/// The robot's display pose `(yaw, [x, y, 0])`: the simulator's truth, else odometry.
-fn robot_pose(app: &App) -> Option<(f64, [f64; 3])> {
+/// The robot's display pose (Z up): the simulator's truth, else odometry.
+fn robot_pose(app: &App) -> Option<Isometry2<f64>> {
     if let Some(sim) = crate::api::sim::sim_pose(app) {
-        let p = Pose2 {
-            x: sim.pose[0],
-            z: sim.pose[1],
-            yaw: sim.pose[2],
-        };
-        return Some((-f64::from(p.yaw), [f64::from(p.x), -f64::from(p.z), 0.0]));
+        let [x, z, yaw] = sim.pose;
+        return Some(ros_pose(&Pose2 { x, z, yaw }));
     }
-    let o = mnav_robot::link::RobotLink::odometry(app.robot.link.as_ref())?.pose();
-    Some((o[2], [o[0], o[1], 0.0]))
+    Some(mnav_robot::link::RobotLink::odometry(app.robot.link.as_ref())?.pose())
 }
 
 /// Maps whose encoded scenes are kept.
@@ -419,10 +433,17 @@ impl SceneCache {
         self.builds.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
         let worker = app.clone();
         let built = tokio::task::spawn_blocking(move || {
-            let odometry: Vec<[f64; 3]> = worker
+            let odometry: Vec<Isometry2<f64>> = worker
                 .store
                 .frames(row.public.recording)
-                .map(|f| f.iter().map(|f| f.odometry).collect())
+                .map(|f| {
+                    f.iter()
+                        .map(|f| {
+                            let [x, y, yaw] = f.odometry;
+                            Isometry2::new(Vector2::new(x, y), yaw)
+                        })
+                        .collect()
+                })
                 .unwrap_or_default();
             LoadedMap::load(row, &worker.scenes).map(|loaded| {
                 let (commands, offset) = map_scene(&loaded, &odometry);
@@ -507,9 +528,10 @@ async fn session(app: Arc<App>, socket: WebSocket, row: Option<crate::store::Map
     loop {
         tokio::select! {
             _ = ticker.tick() => {
-                if let Some((yaw, t)) = robot_pose(&app) {
-                    let t = [t[0] - f64::from(offset[0]), t[1] - f64::from(offset[1]), t[2]];
-                    let message = set_transform("/meshcat/robot", transform(yaw, t)).encode();
+                if let Some(pose) = robot_pose(&app) {
+                    let shift = Isometry2::translation(-f64::from(offset[0]), -f64::from(offset[1]));
+                    let shown = planar(&(shift * pose), 0.0);
+                    let message = set_transform("/meshcat/robot", transform(&shown)).encode();
                     if tx.send(Message::Binary(message.into())).await.is_err() {
                         break;
                     }
@@ -569,7 +591,8 @@ mod tests {
 
     #[test]
     fn transforms_are_column_major() {
-        let m = transform(std::f64::consts::FRAC_PI_2, [1.0, 2.0, 3.0]);
+        let pose = Isometry2::new(Vector2::new(1.0, 2.0), std::f64::consts::FRAC_PI_2);
+        let m = transform(&planar(&pose, 3.0));
         // The x axis turns into y; the translation is the last column.
         assert!((m[0]).abs() < 1e-12 && (m[1] - 1.0).abs() < 1e-12);
         assert_eq!(&m[12..], &[1.0, 2.0, 3.0, 1.0]);

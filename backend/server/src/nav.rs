@@ -20,6 +20,7 @@ use mnav_protocol::api::{CostSample, NavigationState, NavigationStatus, Settings
 use mnav_robot::link::{CameraFrame, RobotLink};
 use mnav_robot::sim_node::ground_truth_pose;
 use mnav_sim::navigation::NavigationMap;
+use nalgebra::Isometry2;
 
 use crate::control::Control;
 use crate::maps::{LoadedMap, MapSource};
@@ -310,7 +311,7 @@ impl Worker {
         let mut recent: std::collections::VecDeque<Instant> = Default::default();
         let mut best = f64::INFINITY;
         let mut improved_at = Instant::now();
-        let mut last_odometry: Option<[f64; 3]> = None;
+        let mut last_odometry: Option<Isometry2<f64>> = None;
         while !self.stop.load(Ordering::Relaxed) {
             let frame = match self
                 .robot
@@ -335,13 +336,15 @@ impl Worker {
             let settings = lock_read(&self.settings);
             let odometry = self.robot.link.odometry().map(|o| o.pose());
             let moved = match (odometry, last_odometry) {
-                (Some(now), Some(before)) => Some((now[0] - before[0]).hypot(now[1] - before[1])),
+                (Some(now), Some(before)) => {
+                    Some((now.translation.vector - before.translation.vector).norm())
+                }
                 _ => None,
             };
             last_odometry = odometry;
             // The simulator publishes each frame's ground-truth pose with it (the oracle
             // localises there); a simulated frame that came without one is skipped.
-            let ground_truth = frame.ground_truth.map(ground_truth_pose);
+            let ground_truth = frame.ground_truth.as_ref().map(ground_truth_pose);
             if robot.sim.is_some() && ground_truth.is_none() {
                 continue;
             }

@@ -14,6 +14,8 @@ use std::time::{Duration, Instant};
 use anyhow::{Context, Result, bail};
 use mnav_protocol::api::{ImageSize, RecordedFrame, Settings};
 use mnav_robot::link::{CameraFrame, OdometryReading, RobotLink, ZenohRobotLink};
+use mnav_robot::sim_node::ground_truth_pose;
+use nalgebra::Isometry2;
 use tokio::sync::watch;
 
 use crate::robot::RobotHub;
@@ -39,18 +41,14 @@ pub async fn frame_with_odometry(link: &ZenohRobotLink) -> Option<(Arc<CameraFra
     }
 }
 
-/// Whether the robot moved far enough from `last` (odometry `[x, y, yaw]`) to store a frame.
-pub fn should_store(last: Option<[f64; 3]>, pose: [f64; 3], settings: &Settings) -> bool {
+/// Whether the robot moved far enough from `last` (odometry) to store a frame.
+pub fn should_store(last: Option<&Isometry2<f64>>, pose: &Isometry2<f64>, settings: &Settings) -> bool {
     let Some(last) = last else {
         return true;
     };
-    let moved = (pose[0] - last[0]).hypot(pose[1] - last[1]);
-    let turned = wrap(pose[2] - last[2]).abs();
+    let moved = (pose.translation.vector - last.translation.vector).norm();
+    let turned = last.rotation.angle_to(&pose.rotation).abs();
     moved >= settings.record_distance || turned >= settings.record_angle_degrees.to_radians()
-}
-
-fn wrap(a: f64) -> f64 {
-    (a + std::f64::consts::PI).rem_euclid(std::f64::consts::TAU) - std::f64::consts::PI
 }
 
 struct Active {
@@ -193,7 +191,7 @@ async fn record(
 ) {
     let events = |m: String| (setup.events)("warn", m);
     let mut updates = robot.link.frame_updates();
-    let mut last: Option<[f64; 3]> = None;
+    let mut last: Option<Isometry2<f64>> = None;
     let mut size: Option<ImageSize> = None;
     let mut index = 0u32;
     loop {
@@ -216,7 +214,7 @@ async fn record(
             .read()
             .map(|s| s.clone())
             .unwrap_or_else(|p| p.into_inner().clone());
-        if !should_store(last, pose, &current) {
+        if !should_store(last.as_ref(), &pose, &current) {
             continue;
         }
         let frame_size = ImageSize {
@@ -249,9 +247,14 @@ async fn record(
         let row = RecordedFrame {
             index,
             stamp: frame.header.stamp.as_seconds(),
-            odometry: pose,
+            odometry: [pose.translation.x, pose.translation.y, pose.rotation.angle()],
+            // The simulator's truth for the frame itself (it publishes one per frame, stamped
+            // alike); from odometry only if that message was lost.
             world: robot.sim.as_ref().map(|s| {
-                let p = s.world_pose(pose);
+                let p = frame
+                    .ground_truth
+                    .as_ref()
+                    .map_or_else(|| s.world_pose(&pose), ground_truth_pose);
                 [p.x, p.z, p.yaw]
             }),
         };
@@ -289,20 +292,29 @@ mod tests {
         crate::default_settings()
     }
 
+    fn pose(x: f64, y: f64, yaw: f64) -> Isometry2<f64> {
+        Isometry2::new(nalgebra::Vector2::new(x, y), yaw)
+    }
+
     #[test]
     fn frames_are_stored_every_step_of_distance_or_angle() {
         let s = settings();
-        assert!(should_store(None, [0.0; 3], &s));
-        assert!(!should_store(Some([0.0; 3]), [0.1, 0.1, 0.1], &s));
-        assert!(should_store(Some([0.0; 3]), [s.record_distance, 0.0, 0.0], &s));
+        let origin = Isometry2::identity();
+        assert!(should_store(None, &origin, &s));
+        assert!(!should_store(Some(&origin), &pose(0.1, 0.1, 0.1), &s));
+        assert!(should_store(
+            Some(&origin),
+            &pose(s.record_distance, 0.0, 0.0),
+            &s
+        ));
         let turn = s.record_angle_degrees.to_radians();
         assert!(should_store(
-            Some([0.0, 0.0, 3.1]),
-            [0.0, 0.0, 3.1 + turn + 0.01 - std::f64::consts::TAU],
+            Some(&pose(0.0, 0.0, 3.1)),
+            &pose(0.0, 0.0, 3.1 + turn + 0.01 - std::f64::consts::TAU),
             &s
         ));
         assert!(
-            !should_store(Some([0.0, 0.0, 3.1]), [0.0, 0.0, -3.1], &s),
+            !should_store(Some(&pose(0.0, 0.0, 3.1)), &pose(0.0, 0.0, -3.1), &s),
             "wraps at ±π"
         );
     }

@@ -17,6 +17,7 @@ use mnav_sim::realtime::{RealTimeConfig, RealTimeRobot};
 use mnav_sim::render::{CameraSpec, Pose2};
 use mnav_sim::robot::RobotSpec;
 use mnav_sim::scene::Scene;
+use nalgebra::Isometry2;
 
 /// The built-in simulator as the server runs it.
 pub struct SimWorld {
@@ -132,7 +133,7 @@ impl SimWorld {
     }
 
     /// The ground-truth world pose of an odometry pose reported by the current node.
-    pub fn world_pose(&self, odometry: [f64; 3]) -> Pose2 {
+    pub fn world_pose(&self, odometry: &Isometry2<f64>) -> Pose2 {
         world_pose(&self.running().start, odometry)
     }
 
@@ -249,7 +250,10 @@ impl RobotHub {
             }),
             camera_height: self.sim.as_ref().map(|s| f64::from(s.camera.mount_height)),
             odometry: self.link.odometry().map(|o| Odometry {
-                pose: o.pose(),
+                pose: {
+                    let p = o.pose();
+                    [p.translation.x, p.translation.y, p.rotation.angle()]
+                },
                 velocity: [o.linear(), o.angular()],
             }),
             scene: self.sim.as_ref().map(|s| s.source.clone()),

@@ -17,7 +17,7 @@ use crate::App;
 pub fn sim_pose(app: &App) -> Option<SimPose> {
     let sim = app.robot.sim.as_ref()?;
     let odometry = mnav_robot::link::RobotLink::odometry(app.robot.link.as_ref())?;
-    let pose = sim.world_pose(odometry.pose());
+    let pose = sim.world_pose(&odometry.pose());
     let start = sim.start();
     Some(SimPose {
         pose: [pose.x, pose.z, pose.yaw],

@@ -66,70 +66,26 @@ fn segment_point_dist2(a: P, b: P, c: P) -> f64 {
     e.dot(&e)
 }
 
-/// An axis-aligned box with `min <= max` (f64).
-#[derive(Debug, Clone, Copy, PartialEq)]
-struct Aabb {
-    min: P,
-    max: P,
-}
+/// An axis-aligned box in double precision, `min <= max`.
+type Aabb = Rect<f64>;
 
-impl Aabb {
-    fn from_rect(r: &Rect) -> Option<Self> {
-        let v = [r.min[0], r.min[1], r.max[0], r.max[1]];
-        if v.iter().any(|x| !x.is_finite()) {
-            return None;
-        }
-        let mut min = [f64::from(v[0].min(v[2])), f64::from(v[1].min(v[3]))];
-        let mut max = [f64::from(v[0].max(v[2])), f64::from(v[1].max(v[3]))];
-        for k in 0..2 {
-            if max[k] - min[k] < MIN_SIDE {
-                let c = 0.5 * (min[k] + max[k]);
-                min[k] = c - 0.5 * MIN_SIDE;
-                max[k] = c + 0.5 * MIN_SIDE;
-            }
-        }
-        Some(Self {
-            min: P::new(min[0], min[1]),
-            max: P::new(max[0], max[1]),
-        })
+/// `r` in double precision with `min <= max` and sides of at least [`MIN_SIDE`]; `None` if not
+/// finite.
+fn normalised_box(r: &Rect) -> Option<Aabb> {
+    let v = [r.min[0], r.min[1], r.max[0], r.max[1]];
+    if v.iter().any(|x| !x.is_finite()) {
+        return None;
     }
-
-    fn grown(&self, d: f64) -> Self {
-        Self {
-            min: P::new(self.min[0] - d, self.min[1] - d),
-            max: P::new(self.max[0] + d, self.max[1] + d),
+    let mut min = [f64::from(v[0].min(v[2])), f64::from(v[1].min(v[3]))];
+    let mut max = [f64::from(v[0].max(v[2])), f64::from(v[1].max(v[3]))];
+    for k in 0..2 {
+        if max[k] - min[k] < MIN_SIDE {
+            let c = 0.5 * (min[k] + max[k]);
+            min[k] = c - 0.5 * MIN_SIDE;
+            max[k] = c + 0.5 * MIN_SIDE;
         }
     }
-
-    fn is_empty(&self) -> bool {
-        !(self.min[0] <= self.max[0] && self.min[1] <= self.max[1])
-    }
-
-    fn overlaps(&self, o: &Aabb) -> bool {
-        self.min[0] <= o.max[0]
-            && o.min[0] <= self.max[0]
-            && self.min[1] <= o.max[1]
-            && o.min[1] <= self.max[1]
-    }
-
-    fn contains(&self, p: P) -> bool {
-        p[0] >= self.min[0] && p[0] <= self.max[0] && p[1] >= self.min[1] && p[1] <= self.max[1]
-    }
-
-    fn dist2(&self, p: P) -> f64 {
-        let dx = (self.min[0] - p[0]).max(0.0).max(p[0] - self.max[0]);
-        let dz = (self.min[1] - p[1]).max(0.0).max(p[1] - self.max[1]);
-        dx * dx + dz * dz
-    }
-
-    fn corners(&self) -> [P; 4] {
-        [
-            self.min,
-            P::new(self.max[0], self.min[1]),
-            self.max,
-            P::new(self.min[0], self.max[1]),
-        ]
-    }
+    Some(Aabb { min, max })
 }
 
 /// Whether the segment `a`-`b` comes closer than `thr` (> 0) to the box.
@@ -139,7 +95,7 @@ fn segment_near_box(a: P, b: P, bx: &Aabb, thr: f64) -> bool {
     if x1 <= bx.min[0] - thr || x0 >= bx.max[0] + thr || z1 <= bx.min[1] - thr || z0 >= bx.max[1] + thr {
         return false;
     }
-    let corners = bx.corners();
+    let corners = bx.corners().map(P::from);
     // Does the segment cross the closed box? Its bounding box overlaps the box and the box's corners
     // are not all strictly on one side of its line.
     if x1 >= bx.min[0] && x0 <= bx.max[0] && z1 >= bx.min[1] && z0 <= bx.max[1] {
@@ -152,7 +108,9 @@ fn segment_near_box(a: P, b: P, bx: &Aabb, thr: f64) -> bool {
     }
     // Disjoint convex sets: the distance is reached at a segment end or a box corner.
     let t2 = thr * thr;
-    bx.dist2(a) < t2 || bx.dist2(b) < t2 || corners.iter().any(|&c| segment_point_dist2(a, b, c) < t2)
+    bx.distance_squared_to(a.into()) < t2
+        || bx.distance_squared_to(b.into()) < t2
+        || corners.iter().any(|&c| segment_point_dist2(a, b, c) < t2)
 }
 
 /// Whether the segment `a`-`b` meets the closed box (slab test).
@@ -197,7 +155,7 @@ impl Grid {
         let nx = ((w / cell).ceil() as usize).max(1);
         let nz = ((d / cell).ceil() as usize).max(1);
         let mut grid = Self {
-            origin: area.min,
+            origin: P::from(area.min),
             cell,
             inv: 1.0 / cell,
             nx,
@@ -208,7 +166,7 @@ impl Grid {
         let spans: Vec<[usize; 4]> = boxes
             .iter()
             .map(|b| {
-                let g = b.grown(pad + EPS);
+                let g = b.inflated(pad + EPS);
                 [
                     grid.ix(g.min[0]),
                     grid.iz(g.min[1]),
@@ -457,15 +415,12 @@ impl GeodesicMap {
     /// obstacle sides under 10 µm are widened to 10 µm).
     pub fn new(bounds: Rect, obstacles: &[Rect], radius: f32) -> Self {
         let r = f64::from(radius).max(MIN_RADIUS);
-        let outer = Aabb::from_rect(&bounds).unwrap_or(Aabb {
-            min: P::new(0.0, 0.0),
-            max: P::new(0.0, 0.0),
-        });
-        let free_box = outer.grown(-r);
+        let outer = normalised_box(&bounds).unwrap_or(Aabb::new(0.0, 0.0, 0.0, 0.0));
+        let free_box = outer.inflated(-r);
         let boxes: Vec<Aabb> = obstacles
             .iter()
-            .filter_map(Aabb::from_rect)
-            .filter(|b| b.grown(r).overlaps(&outer))
+            .filter_map(normalised_box)
+            .filter(|b| b.inflated(r).overlaps(&outer))
             .collect();
         let grid = Grid::new(&outer, &boxes, r);
         let mut map = Self {
@@ -523,7 +478,7 @@ impl GeodesicMap {
             .min(p[1] - fb.min[1])
             .min(fb.max[1] - p[1]);
         for b in &self.boxes {
-            c = c.min(b.dist2(p).sqrt() - self.radius);
+            c = c.min(b.distance_squared_to(p.into()).sqrt() - self.radius);
         }
         c as f32
     }
@@ -647,7 +602,7 @@ impl GeodesicMap {
     }
 
     fn is_free64(&self, p: P) -> bool {
-        if !self.free_box.grown(EPS).contains(p) {
+        if !self.free_box.inflated(EPS).contains(p.into()) {
             return false;
         }
         let thr = self.radius - EPS;
@@ -655,7 +610,7 @@ impl GeodesicMap {
         self.grid
             .items(self.grid.ix(p[0]), self.grid.iz(p[1]))
             .iter()
-            .all(|&k| self.boxes[k as usize].dist2(p) >= t2)
+            .all(|&k| self.boxes[k as usize].distance_squared_to(p.into()) >= t2)
     }
 
     /// The first box (in grid order along the segment) closer than `r - EPS` to the segment.
@@ -731,7 +686,7 @@ impl GeodesicMap {
             };
             [x0 / r, x1 / r, z0 / r, z1 / r]
         };
-        let s = local(&self.free_box.grown(EPS));
+        let s = local(&self.free_box.inflated(EPS));
         let (lo, hi) = arc_in_box(s[0], s[1], s[2], s[3]);
         if lo > hi {
             return Vec::new();
@@ -739,11 +694,7 @@ impl GeodesicMap {
         // Blocked where the distance to another box is below r' = r - EPS: the box grown by r' along
         // x, along z, and the four corner discs of radius r' (all open), in units of r.
         let rr = (r - EPS) / r;
-        let near = Aabb {
-            min: centre,
-            max: centre,
-        }
-        .grown(2.0 * r);
+        let near = Aabb::new(centre[0], centre[1], centre[0], centre[1]).inflated(2.0 * r);
         let mut blocked = Vec::new();
         for (k, b) in self.boxes.iter().enumerate() {
             if k == own || !b.overlaps(&near) {
@@ -788,9 +739,9 @@ impl GeodesicMap {
             let b = self.boxes[k];
             let first_circle = self.circles.len() as u32;
             for (centre, sign) in [
-                (b.max, V::new(1.0, 1.0)),
+                (P::from(b.max), V::new(1.0, 1.0)),
                 (P::new(b.min[0], b.max[1]), V::new(-1.0, 1.0)),
-                (b.min, V::new(-1.0, -1.0)),
+                (P::from(b.min), V::new(-1.0, -1.0)),
                 (P::new(b.max[0], b.min[1]), V::new(1.0, -1.0)),
             ] {
                 let arcs = self.free_arc(k, centre, sign);
@@ -1161,7 +1112,7 @@ impl DistanceField<'_> {
             .enumerate()
             .filter(|(_, (bm, _))| bm.is_finite())
             .map(|(k, (bm, b))| MinItem {
-                key: (b.dist2(p) - r2).max(0.0).sqrt() + bm - slack,
+                key: (b.distance_squared_to(p.into()) - r2).max(0.0).sqrt() + bm - slack,
                 id: k as u32,
             })
             .collect();
@@ -1182,13 +1133,13 @@ impl DistanceField<'_> {
             let k = boxes.pop()?.id as usize;
             // Skip a box whose grown box lies in the shadow of a recent blocker seen from p: the
             // shadow of a convex set is convex, so its four corners decide.
-            let grown = m.boxes[k].grown(m.radius);
+            let grown = m.boxes[k].inflated(m.radius);
             if cache.items[..cache.len].iter().any(|&w| {
                 w as usize != k
                     && grown
                         .corners()
                         .iter()
-                        .all(|&c| segment_meets_box(p, c, &m.boxes[w as usize]))
+                        .all(|&c| segment_meets_box(p, c.into(), &m.boxes[w as usize]))
             }) {
                 continue;
             }
@@ -1495,9 +1446,10 @@ mod tests {
     /// links of the end points to nearby cells checked exactly. Every grid path is a true free path, so
     /// the reference is >= the geodesic; 16-connected moves overestimate by at most ~2.7%.
     fn grid_reference(bounds: Rect, boxes: &[Rect], r: f64, a: P, b: P, h: f64) -> Option<f64> {
-        let boxes: Vec<Aabb> = boxes.iter().filter_map(Aabb::from_rect).collect();
-        let inner = Aabb::from_rect(&bounds).unwrap().grown(-r);
-        let point_free = |p: P| inner.contains(p) && boxes.iter().all(|bx| bx.dist2(p).sqrt() >= r);
+        let boxes: Vec<Aabb> = boxes.iter().filter_map(normalised_box).collect();
+        let inner = normalised_box(&bounds).unwrap().inflated(-r);
+        let point_free =
+            |p: P| inner.contains(p.into()) && boxes.iter().all(|bx| bx.distance_to(p.into()) >= r);
         // Liang-Barsky clipping of the segment to each box's x- and z-grown boxes, plus the corner
         // discs: a different formulation from the one under test.
         let clip = |p: P, q: P, bx: &Aabb| -> bool {
@@ -1521,20 +1473,14 @@ mod tests {
         };
         let seg_free = |p: P, q: P| {
             boxes.iter().all(|bx| {
-                let gx = Aabb {
-                    min: P::new(bx.min[0] - r, bx.min[1]),
-                    max: P::new(bx.max[0] + r, bx.max[1]),
-                };
-                let gz = Aabb {
-                    min: P::new(bx.min[0], bx.min[1] - r),
-                    max: P::new(bx.max[0], bx.max[1] + r),
-                };
+                let gx = Aabb::new(bx.min[0] - r, bx.min[1], bx.max[0] + r, bx.max[1]);
+                let gz = Aabb::new(bx.min[0], bx.min[1] - r, bx.max[0], bx.max[1] + r);
                 !clip(p, q, &gx)
                     && !clip(p, q, &gz)
                     && bx
                         .corners()
                         .iter()
-                        .all(|&c| segment_point_dist2(p, q, c).sqrt() >= r - 1e-9)
+                        .all(|&c| segment_point_dist2(p, q, c.into()).sqrt() >= r - 1e-9)
             })
         };
         if !point_free(a) || !point_free(b) {

@@ -4,52 +4,98 @@
 //! Walls, door frames and furniture are all [`SceneBox`]es, which keeps rendering, collision and
 //! geodesics exact and fast.
 
+use nalgebra::RealField;
 use serde::{Deserialize, Serialize};
 
-/// An axis-aligned rectangle on the floor plane (x, z).
+/// An axis-aligned rectangle on the floor plane (x, z): scenes use `f32`, the geodesic planner
+/// `f64` (it works in double precision).
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
-pub struct Rect {
-    pub min: [f32; 2],
-    pub max: [f32; 2],
+pub struct Rect<T = f32> {
+    pub min: [T; 2],
+    pub max: [T; 2],
 }
 
-impl Rect {
-    pub const fn new(x0: f32, z0: f32, x1: f32, z1: f32) -> Self {
+impl<T: Copy> Rect<T> {
+    pub const fn new(x0: T, z0: T, x1: T, z1: T) -> Self {
         Self {
             min: [x0, z0],
             max: [x1, z1],
         }
     }
+}
 
-    pub fn width(&self) -> f32 {
+impl<T: RealField + Copy> Rect<T> {
+    pub fn width(&self) -> T {
         self.max[0] - self.min[0]
     }
 
-    pub fn depth(&self) -> f32 {
+    pub fn depth(&self) -> T {
         self.max[1] - self.min[1]
     }
 
-    pub fn centre(&self) -> [f32; 2] {
+    pub fn centre(&self) -> [T; 2] {
+        let half = nalgebra::convert::<f64, T>(0.5);
         [
-            0.5 * (self.min[0] + self.max[0]),
-            0.5 * (self.min[1] + self.max[1]),
+            half * (self.min[0] + self.max[0]),
+            half * (self.min[1] + self.max[1]),
         ]
     }
 
-    pub fn contains(&self, p: [f32; 2]) -> bool {
+    pub fn contains(&self, p: [T; 2]) -> bool {
         p[0] >= self.min[0] && p[0] <= self.max[0] && p[1] >= self.min[1] && p[1] <= self.max[1]
     }
 
-    /// The rectangle grown by `d` on every side.
-    pub fn inflated(&self, d: f32) -> Rect {
-        Rect::new(self.min[0] - d, self.min[1] - d, self.max[0] + d, self.max[1] + d)
+    /// The rectangle grown by `d` on every side (shrunk for a negative `d`).
+    pub fn inflated(&self, d: T) -> Self {
+        Self::new(self.min[0] - d, self.min[1] - d, self.max[0] + d, self.max[1] + d)
+    }
+
+    /// Whether `min <= max` fails on an axis (a rectangle shrunk past nothing).
+    pub fn is_empty(&self) -> bool {
+        !(self.min[0] <= self.max[0] && self.min[1] <= self.max[1])
+    }
+
+    /// Whether the two closed rectangles share a point.
+    pub fn overlaps(&self, o: &Self) -> bool {
+        self.min[0] <= o.max[0]
+            && o.min[0] <= self.max[0]
+            && self.min[1] <= o.max[1]
+            && o.min[1] <= self.max[1]
+    }
+
+    /// Squared distance from a point to the rectangle (0 inside).
+    pub fn distance_squared_to(&self, p: [T; 2]) -> T {
+        let zero = T::zero();
+        let dx = (self.min[0] - p[0]).max(zero).max(p[0] - self.max[0]);
+        let dz = (self.min[1] - p[1]).max(zero).max(p[1] - self.max[1]);
+        dx * dx + dz * dz
     }
 
     /// Distance from a point to the rectangle (0 inside).
-    pub fn distance_to(&self, p: [f32; 2]) -> f32 {
-        let dx = (self.min[0] - p[0]).max(0.0).max(p[0] - self.max[0]);
-        let dz = (self.min[1] - p[1]).max(0.0).max(p[1] - self.max[1]);
-        (dx * dx + dz * dz).sqrt()
+    pub fn distance_to(&self, p: [T; 2]) -> T {
+        self.distance_squared_to(p).sqrt()
+    }
+
+    /// The corners, counter-clockwise from `min` (x then z).
+    pub fn corners(&self) -> [[T; 2]; 4] {
+        [
+            self.min,
+            [self.max[0], self.min[1]],
+            self.max,
+            [self.min[0], self.max[1]],
+        ]
+    }
+}
+
+impl Rect<f32> {
+    /// The same rectangle in double precision.
+    pub fn to_f64(&self) -> Rect<f64> {
+        Rect::new(
+            f64::from(self.min[0]),
+            f64::from(self.min[1]),
+            f64::from(self.max[0]),
+            f64::from(self.max[1]),
+        )
     }
 }
 

@@ -116,6 +116,14 @@ fn teach_by_teleop_map_click_a_goal_and_navigate_there() {
     let stopped = server.ok("POST", &format!("/api/v1/recordings/{recording_id}/stop"), None);
     let frames = stopped["frames"].as_u64().unwrap();
     assert!(frames >= 6, "{stopped}");
+    // The simulated RGB-D camera's depth is kept beside each colour frame, losslessly.
+    let recording_dir = server.app.store.recording_dir(recording_id);
+    for i in 0..frames as u32 {
+        let depth = mnav_bundle::read_depth_png(&recording_dir, i)
+            .unwrap()
+            .unwrap_or_else(|| panic!("frame {i} has its depth"));
+        assert!(depth.valid_count() > depth.size().pixel_count() / 2, "frame {i}");
+    }
     // A frame is stored each `record_distance` of odometry, so the stored route ends up to one
     // step (plus one camera frame of driving) short of where the robot stopped: the route length
     // is at least the distance driven less that, and never more than the route driven

@@ -49,7 +49,9 @@ mod teach;
 mod test_support;
 
 pub use error::BundleError;
-pub use frames::{FRAMES_FOLDER, frame_image_name, write_frame_png};
+pub use frames::{
+    DEPTH_FOLDER, FRAMES_FOLDER, frame_image_name, read_depth_png, write_depth_png, write_frame_png,
+};
 pub use goal::{check_goal, load_goal, write_goal};
 pub use layout::{
     CONFIDENCE_FOLDER, GOAL_FILE, MATCH_FOLDER, META_FILE, POINTMAP_FOLDER, QUERY_FOLDER,

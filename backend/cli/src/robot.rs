@@ -150,6 +150,10 @@ pub struct SimRobotArgs {
     /// Do not publish camera/image_raw/compressed (JPEG).
     #[arg(long)]
     no_compressed: bool,
+    /// Do not publish camera/depth/image_raw (16UC1 millimetres) and its camera_info: a
+    /// colour-only camera.
+    #[arg(long)]
+    no_depth: bool,
     /// Exit after this long (e.g. 30s); default: run until interrupted.
     #[arg(long = "for", value_name = "DURATION")]
     run_for: Option<DurationArg>,
@@ -181,6 +185,7 @@ pub fn sim_robot(args: SimRobotArgs) -> Result<()> {
         style,
         jpeg_quality: args.jpeg_quality,
         publish_raw: !args.no_raw,
+        publish_depth: !args.no_depth,
         publish_compressed: !args.no_compressed,
         ..SimRobotOptions::default()
     };

@@ -26,6 +26,7 @@
 pub mod atomic_write;
 pub mod costmap;
 pub mod delaunay;
+pub mod depth;
 pub mod emst;
 mod error;
 pub mod geometry;
@@ -45,6 +46,7 @@ pub use costmap::{
     CostSources, CpuMinPlus, MinPlusBackend, QueryCostmap, REFERENCE_MATCH_SHARE, WayPixelCostmap,
     dense_costmap,
 };
+pub use depth::DepthImage;
 pub use error::CoreError;
 pub use geometry::{ImageSize, PairMatches, Pixel, Point3, Pointmap, TeachRun};
 pub use goal::Goal;

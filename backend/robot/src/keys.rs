@@ -248,14 +248,23 @@ pub struct RobotTopics {
     pub image_compressed: TopicName,
     /// `sensor_msgs/msg/CameraInfo`.
     pub camera_info: TopicName,
+    /// `sensor_msgs/msg/Image`, depth registered to the colour camera (`16UC1` millimetres or
+    /// `32FC1` metres), as Gazebo's RGB-D camera and OpenNI-style drivers publish it.
+    pub depth_image: TopicName,
+    /// `sensor_msgs/msg/CameraInfo` of the depth camera.
+    pub depth_camera_info: TopicName,
+    /// `sensor_msgs/msg/Image`, depth aligned to the colour image (RealSense's
+    /// `align_depth.enable`): its pixels index the colour image's, with the colour intrinsics.
+    pub aligned_depth: TopicName,
     /// `nav_msgs/msg/Odometry` in the world frame, stamped like the camera frame it belongs to:
     /// the ground truth a simulator publishes (as Gazebo's ground-truth plugins do).
     pub ground_truth: TopicName,
 }
 
 impl RobotTopics {
-    /// `cmd_vel`, `odom`, `camera/image_raw`, `camera/image_raw/compressed` and `camera/camera_info`
-    /// under `namespace` (`""` or `/` for none).
+    /// `cmd_vel`, `odom`, `camera/image_raw`, `camera/image_raw/compressed`, `camera/camera_info`,
+    /// `camera/depth/image_raw`, `camera/depth/camera_info` and
+    /// `camera/aligned_depth_to_color/image_raw` under `namespace` (`""` or `/` for none).
     pub fn new(namespace: &str) -> Result<Self, NameError> {
         let ns = normalise_namespace(namespace)?;
         Ok(Self {
@@ -264,6 +273,9 @@ impl RobotTopics {
             image_raw: TopicName::new(&ns, "camera/image_raw")?,
             image_compressed: TopicName::new(&ns, "camera/image_raw/compressed")?,
             camera_info: TopicName::new(&ns, "camera/camera_info")?,
+            depth_image: TopicName::new(&ns, "camera/depth/image_raw")?,
+            depth_camera_info: TopicName::new(&ns, "camera/depth/camera_info")?,
+            aligned_depth: TopicName::new(&ns, "camera/aligned_depth_to_color/image_raw")?,
             ground_truth: TopicName::new(&ns, "ground_truth/odom")?,
         })
     }

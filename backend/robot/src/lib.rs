@@ -41,6 +41,7 @@
 
 pub mod cdr;
 pub mod config;
+pub mod depth;
 pub mod keys;
 pub mod link;
 pub mod msgs;

@@ -11,14 +11,17 @@
 //! [`PUBLISHER_WINDOW`] ([`TopicStatus::publishers`]): two robots on one topic would interleave
 //! their frames and odometry, which the server refuses to record.
 
+use std::collections::VecDeque;
 use std::sync::{Arc, Condvar, Mutex};
 use std::time::{Duration, Instant};
 
+use mnav_core::{DepthImage, ImageSize};
 use nalgebra::{Isometry2, Vector2};
 use tokio::sync::watch;
 use tracing::warn;
 
 use crate::RobotError;
+use crate::depth::depth_from_image;
 use crate::keys::{KeyStyle, MessageType, RobotTopics, TopicName};
 use crate::msgs::{
     CameraInfo, CompressedImage, Header, Image, Odometry, RosMessage, Time, Twist, TwistStamped,
@@ -97,6 +100,10 @@ pub struct CameraFrame {
     pub rgb: Vec<u8>,
     /// From the newest `camera_info` of the same image size, if any arrived.
     pub intrinsics: Option<CameraIntrinsics>,
+    /// Metric depth registered to this frame (same stamp and size) from
+    /// `camera/aligned_depth_to_color/image_raw` or `camera/depth/image_raw`; `None` from a
+    /// colour-only camera.
+    pub depth: Option<Arc<DepthImage>>,
     /// The planar pose (world frame, ROS axes) a simulator published on `ground_truth/odom` with
     /// this frame's stamp; `None` from a real robot.
     pub ground_truth: Option<Isometry2<f64>>,
@@ -164,6 +171,8 @@ pub struct TopicStatus {
     pub publishers: usize,
     /// Why the newest refused sample was refused, while it is recent.
     pub last_rejection: Option<String>,
+    /// Whether the link needs it (camera, camera info, odometry) or uses it when it comes (depth).
+    pub required: bool,
 }
 
 /// The link's view of the robot's topics.
@@ -173,10 +182,11 @@ pub struct ConnectionState {
 }
 
 impl ConnectionState {
-    /// Whether every topic had a message within `max_age`.
+    /// Whether every required topic had a message within `max_age`.
     pub fn all_fresh(&self, max_age: Duration) -> bool {
         self.topics
             .iter()
+            .filter(|t| t.required)
             .all(|t| t.last_message_age.is_some_and(|age| age <= max_age))
     }
 }
@@ -291,16 +301,26 @@ struct LinkState {
     camera_info: Mutex<Option<CameraInfo>>,
     odometry: Mutex<Option<OdometryReading>>,
     /// The newest ground-truth poses by stamp ([`GROUND_TRUTHS_KEPT`]).
-    ground_truth: Mutex<std::collections::VecDeque<(Time, Isometry2<f64>)>>,
+    ground_truth: Mutex<VecDeque<(Time, Isometry2<f64>)>>,
+    /// The newest depth images by stamp ([`DEPTHS_KEPT`]), and whether each came aligned to the
+    /// colour camera.
+    depth: Mutex<VecDeque<(Time, bool, Arc<DepthImage>)>>,
     topics: Vec<Mutex<TopicCounters>>,
 }
 
 /// Ground-truth poses kept to pair with camera frames of the same stamp.
 const GROUND_TRUTHS_KEPT: usize = 16;
 
+/// Depth images kept to pair with camera frames of the same stamp.
+const DEPTHS_KEPT: usize = 8;
+
 const FRAMES: usize = 0;
 const CAMERA_INFO: usize = 1;
 const ODOMETRY: usize = 2;
+const DEPTH: usize = 3;
+const ALIGNED_DEPTH: usize = 4;
+/// The topics the link needs; the rest (depth) it uses when they come.
+const REQUIRED_TOPICS: usize = 3;
 
 impl LinkState {
     /// Counts a sample; a malformed or refused one is logged (the first and then every hundredth)
@@ -371,6 +391,14 @@ impl ZenohRobotLink {
                 keyed(&topics.camera_info, MessageType::of::<CameraInfo>()),
             ),
             (&topics.odom, keyed(&topics.odom, MessageType::of::<Odometry>())),
+            (
+                &topics.depth_image,
+                keyed(&topics.depth_image, MessageType::of::<Image>()),
+            ),
+            (
+                &topics.aligned_depth,
+                keyed(&topics.aligned_depth, MessageType::of::<Image>()),
+            ),
         ];
         let state = Arc::new(LinkState {
             frame: Mutex::new(FrameSlot::default()),
@@ -379,6 +407,7 @@ impl ZenohRobotLink {
             camera_info: Mutex::new(None),
             odometry: Mutex::new(None),
             ground_truth: Mutex::default(),
+            depth: Mutex::default(),
             topics: counters
                 .into_iter()
                 .map(|(topic, key)| {
@@ -474,6 +503,32 @@ impl ZenohRobotLink {
                 }
             },
         )?);
+        for (index, topic, aligned) in [
+            (DEPTH, &topics.depth_image, false),
+            (ALIGNED_DEPTH, &topics.aligned_depth, true),
+        ] {
+            let s = state.clone();
+            subscriptions.push(node.subscribe(
+                topic,
+                MessageType::of::<Image>(),
+                Qos::SENSOR_DATA,
+                move |r: Received<'_>| {
+                    let decoded = Image::from_cdr(&r.payload)
+                        .map_err(|e| e.to_string())
+                        .and_then(|m| {
+                            check_size(m.width, m.height, max_pixels)?;
+                            Ok((m.header.stamp, depth_from_image(&m)?))
+                        });
+                    if let Some((stamp, depth)) = s.count(index, &r, decoded) {
+                        let mut kept = lock(&s.depth);
+                        kept.push_back((stamp, aligned, Arc::new(depth)));
+                        while kept.len() > DEPTHS_KEPT {
+                            kept.pop_front();
+                        }
+                    }
+                },
+            )?);
+        }
         let command_type = match options.velocity {
             VelocityMessage::Twist => MessageType::of::<Twist>(),
             VelocityMessage::TwistStamped => MessageType::of::<TwistStamped>(),
@@ -563,6 +618,7 @@ impl RobotLink for ZenohRobotLink {
             .rev()
             .find(|(stamp, _)| *stamp == newest.header.stamp)
             .map(|(_, pose)| *pose);
+        let depth = registered_depth(&lock(&self.state.depth), &newest.header.stamp, width, height);
         let frame = Arc::new(CameraFrame {
             sequence: newest.sequence,
             header: newest.header.clone(),
@@ -570,6 +626,7 @@ impl RobotLink for ZenohRobotLink {
             height,
             rgb,
             intrinsics,
+            depth,
             ground_truth,
             received_at: newest.received_at,
         });
@@ -606,9 +663,11 @@ impl RobotLink for ZenohRobotLink {
                 .state
                 .topics
                 .iter()
-                .map(|c| {
+                .enumerate()
+                .map(|(index, c)| {
                     let c = lock(c);
                     TopicStatus {
+                        required: index < REQUIRED_TOPICS,
                         topic: c.topic.clone(),
                         key: c.key.clone(),
                         messages: c.messages,
@@ -625,6 +684,24 @@ impl RobotLink for ZenohRobotLink {
                 .collect(),
         }
     }
+}
+
+/// The depth image of the colour frame stamped `stamp`, of its size: the aligned one if both came.
+fn registered_depth(
+    kept: &VecDeque<(Time, bool, Arc<DepthImage>)>,
+    stamp: &Time,
+    width: u32,
+    height: u32,
+) -> Option<Arc<DepthImage>> {
+    let size = ImageSize::new(width, height);
+    let mut same = kept.iter().filter(|(t, _, d)| t == stamp && d.size() == size);
+    let first = same.next()?;
+    let chosen = if first.1 {
+        first
+    } else {
+        same.find(|d| d.1).unwrap_or(first)
+    };
+    Some(chosen.2.clone())
 }
 
 /// A refusal stays in the topic's status this long after the last refused sample.

@@ -2,7 +2,9 @@
 //!
 //! Each simulation step (the robot's camera rate, 10 Hz by default) publishes, in this order,
 //! `ground_truth/odom` (the true pose, as Gazebo's ground-truth plugins publish it),
-//! `camera/camera_info`, `camera/image_raw/compressed` (JPEG), `camera/image_raw` (rgb8) and `odom`,
+//! `camera/depth/camera_info` and `camera/depth/image_raw` (16UC1 millimetres, registered to the
+//! colour camera), `camera/camera_info`, `camera/image_raw/compressed` (JPEG), `camera/image_raw`
+//! (rgb8) and `odom`,
 //! all stamped with the step's time on the wall clock, so a subscriber pairs each camera frame with
 //! its ground truth by stamp. The newest `cmd_vel` (`Twist` or
 //! `TwistStamped`) drives the robot; the simulator's watchdog treats a command older than its
@@ -27,6 +29,7 @@ use nalgebra::{Isometry2, Vector2};
 use tracing::{debug, warn};
 
 use crate::RobotError;
+use crate::depth::depth_to_image;
 use crate::keys::{KeyStyle, MessageType, RobotTopics};
 use crate::msgs::{
     CameraInfo, CompressedImage, Header, Image, Odometry, Point, Pose, PoseWithCovariance, Quaternion, Time,
@@ -47,6 +50,9 @@ pub struct SimRobotOptions {
     pub jpeg_quality: u8,
     pub publish_compressed: bool,
     pub publish_raw: bool,
+    /// `camera/depth/image_raw` (16UC1 millimetres, registered to the colour camera, as Gazebo's
+    /// RGB-D camera publishes it) and `camera/depth/camera_info`.
+    pub publish_depth: bool,
     /// Whom its topics reach: [`Reach::Process`] keeps the robot private to the session's process
     /// (no other peer sees it or drives it).
     pub reach: crate::node::Reach,
@@ -61,6 +67,7 @@ impl Default for SimRobotOptions {
             jpeg_quality: 80,
             publish_compressed: true,
             publish_raw: true,
+            publish_depth: true,
             reach: crate::node::Reach::Network,
         }
     }
@@ -99,6 +106,8 @@ struct Publishers {
     camera_info: TopicPublisher,
     compressed: Option<TopicPublisher>,
     raw: Option<TopicPublisher>,
+    /// Depth image and its camera info.
+    depth: Option<(TopicPublisher, TopicPublisher)>,
     odom: TopicPublisher,
     ground_truth: TopicPublisher,
 }
@@ -142,6 +151,25 @@ impl SimRobotNode {
                         Qos::SENSOR_DATA,
                         Delivery::Latest,
                     )
+                })
+                .transpose()?,
+            depth: options
+                .publish_depth
+                .then(|| -> Result<_, RobotError> {
+                    Ok((
+                        node.publisher(
+                            &topics.depth_image,
+                            MessageType::of::<Image>(),
+                            Qos::SENSOR_DATA,
+                            Delivery::Latest,
+                        )?,
+                        node.publisher(
+                            &topics.depth_camera_info,
+                            MessageType::of::<CameraInfo>(),
+                            Qos::DEFAULT,
+                            Delivery::Urgent,
+                        )?,
+                    ))
                 })
                 .transpose()?,
             odom: node.publisher(
@@ -341,14 +369,27 @@ impl Worker {
         // The simulator's pixel (u, v) is centred at u + 0.5 from its principal point; ROS puts
         // pixel centres at integers, so its principal point is half a pixel less.
         let [cx, cy] = camera.principal_point();
-        self.publishers.camera_info.put(&CameraInfo::pinhole(
+        let info = CameraInfo::pinhole(
             camera_header.clone(),
             frame.width,
             frame.height,
             f64::from(camera.focal()),
             f64::from(cx) - 0.5,
             f64::from(cy) - 0.5,
-        ))?;
+        );
+        // Depth before colour, so that a subscriber holds it when the colour frame arrives.
+        if let Some((image, depth_info)) = &self.publishers.depth {
+            let size = mnav_core::ImageSize::new(frame.width, frame.height);
+            let depth = mnav_core::DepthImage::from_metres(size, frame.depth.clone()).map_err(|e| {
+                RobotError::Image {
+                    topic: image.topic().to_string(),
+                    reason: e.to_string(),
+                }
+            })?;
+            depth_info.put(&info)?;
+            image.put(&depth_to_image(camera_header.clone(), &depth))?;
+        }
+        self.publishers.camera_info.put(&info)?;
         if let Some(publisher) = &self.publishers.compressed {
             let mut jpeg = Vec::with_capacity(frame.rgb.len() / 8);
             image::codecs::jpeg::JpegEncoder::new_with_quality(&mut jpeg, self.jpeg_quality)

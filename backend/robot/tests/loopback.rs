@@ -181,6 +181,62 @@ fn camera_frames_carry_the_ground_truth_pose_they_were_rendered_at() {
 }
 
 #[test]
+fn camera_frames_carry_their_depth_to_the_millimetre_and_none_when_it_is_off() {
+    let at_start = robot(10.0);
+    let mut rendered = mnav_sim::render::Frame::default();
+    mnav_sim::render::Renderer::new().render(
+        at_start.scene(),
+        at_start.camera(),
+        &at_start.pose(),
+        &mut rendered,
+    );
+    let size = mnav_core::ImageSize::new(rendered.width, rendered.height);
+    let expected = mnav_core::DepthImage::from_metres(size, rendered.depth.clone())
+        .unwrap()
+        .to_millimetres();
+    assert!(expected.iter().filter(|&&mm| mm > 0).count() > expected.len() / 2);
+    for publish_depth in [true, false] {
+        let session = isolated_session();
+        let options = SimRobotOptions {
+            publish_depth,
+            ..SimRobotOptions::default()
+        };
+        let sim = SimRobotNode::spawn(&session, robot(10.0), options).unwrap();
+        let link = ZenohRobotLink::open(&session, LinkOptions::default()).unwrap();
+        let mut frame = None;
+        assert!(
+            wait_until(Duration::from_secs(20), || {
+                frame = link.latest_frame().unwrap().filter(|f| f.ground_truth.is_some());
+                frame.is_some()
+            }),
+            "a frame"
+        );
+        let frame = frame.unwrap();
+        let depth_topic = link
+            .connection()
+            .topics
+            .into_iter()
+            .find(|t| t.topic == "/camera/depth/image_raw")
+            .expect("the depth topic is listed");
+        assert!(!depth_topic.required);
+        if publish_depth {
+            // Standing still at the start: the depth of the frame rendered there.
+            let depth = frame.depth.as_ref().expect("the frame's depth");
+            assert_eq!(depth.to_millimetres(), expected);
+            assert!(depth_topic.messages > 0);
+        } else {
+            assert!(frame.depth.is_none());
+            assert_eq!(depth_topic.messages, 0);
+            assert!(
+                link.connection().all_fresh(Duration::from_secs(2)),
+                "a camera without depth is still connected"
+            );
+        }
+        sim.shutdown().unwrap();
+    }
+}
+
+#[test]
 fn rmw_style_across_sessions_with_attachments_and_liveliness() {
     let (robot_side, server_side) = joined_sessions();
     let style = KeyStyle::RMW;

@@ -259,8 +259,10 @@ async fn record(
             }),
         };
         let writer = store.clone();
-        let written =
-            tokio::task::spawn_blocking(move || writer.add_frame(id, &row, &frame.rgb, frame_size)).await;
+        let written = tokio::task::spawn_blocking(move || {
+            writer.add_frame(id, &row, &frame.rgb, frame_size, frame.depth.as_deref())
+        })
+        .await;
         match written {
             Ok(Ok(())) => {
                 index += 1;

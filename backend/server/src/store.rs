@@ -20,6 +20,7 @@
 use std::path::{Path, PathBuf};
 use std::sync::{Mutex, MutexGuard};
 
+use mnav_core::DepthImage;
 use mnav_protocol::api::{GoalInfo, ImageSize, Job, MapInfo, RecordedFrame, Recording, Settings};
 use rusqlite::{Connection, OptionalExtension, params};
 
@@ -556,16 +557,13 @@ impl Store {
         frame: &RecordedFrame,
         rgb: &[u8],
         size: ImageSize,
+        depth: Option<&DepthImage>,
     ) -> Result<()> {
         let index = frame.index;
-        mnav_bundle::write_frame_png(
-            &self.recording_dir(recording),
-            index,
-            size.width,
-            size.height,
-            rgb,
-        )
-        .map_err(|e| StoreError::Io {
+        let dir = self.recording_dir(recording);
+        let written = mnav_bundle::write_frame_png(&dir, index, size.width, size.height, rgb)
+            .and_then(|()| depth.map_or(Ok(()), |d| mnav_bundle::write_depth_png(&dir, index, d)));
+        written.map_err(|e| StoreError::Io {
             path: self.frame_image_path(recording, index),
             source: std::io::Error::other(e.to_string()),
         })?;
@@ -1192,8 +1190,8 @@ mod tests {
             let store = Store::open(dir.path()).unwrap();
             let id = store.create_recording("hall", Some(&sim)).unwrap();
             store.set_recording_camera(id, size, None).unwrap();
-            store.add_frame(id, &frame(0, 0.0), &rgb, size).unwrap();
-            store.add_frame(id, &frame(1, 0.5), &rgb, size).unwrap();
+            store.add_frame(id, &frame(0, 0.0), &rgb, size, None).unwrap();
+            store.add_frame(id, &frame(1, 0.5), &rgb, size, None).unwrap();
             id
             // Dropped without stop: as after a crash.
         };

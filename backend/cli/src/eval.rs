@@ -135,6 +135,7 @@ pub fn eval(args: EvalArgs) -> Result<()> {
                 SceneSource::Procedural {
                     seed: args.seed + k,
                     size: mnav_sim::house::HouseSize::Medium,
+                    textures: mnav_sim::texture::TextureStyle::default(),
                 }
                 .build()?,
                 0,

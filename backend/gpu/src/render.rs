@@ -13,7 +13,8 @@ use std::sync::Arc;
 
 use mnav_sim::mesh::MeshGeometry;
 use mnav_sim::render::{CameraSpec, Frame, FrameRenderer, Pose2, Renderer};
-use mnav_sim::scene::{CEILING_INSTANCE, FLOOR_INSTANCE, Scene};
+use mnav_sim::scene::{CEILING_INSTANCE, Category, FLOOR_INSTANCE, Scene};
+use mnav_sim::texture::Look;
 
 use crate::{GpuCompute, GpuError, Result};
 
@@ -37,10 +38,26 @@ const MESH_TRIANGLE: u32 = 1;
 const FLOOR: u32 = 2;
 const CEILING: u32 = 3;
 
-/// Materials (`info[2]`), as in the shader.
+/// Materials (`info[2]`), as in the shader: the procedural looks of `mnav_sim::texture`, and a
+/// mesh's vertex colours or texture.
 const PROCEDURAL: u32 = 0;
 const VERTEX_COLOUR: u32 = 1;
 const TEXTURED: u32 = 2;
+const INTERIOR_FLOOR: u32 = 3;
+const INTERIOR_CEILING: u32 = 4;
+const INTERIOR_WALL: u32 = 5;
+const INTERIOR_FURNITURE: u32 = 6;
+
+/// The material code of a procedural look.
+fn material(look: Look) -> u32 {
+    match look {
+        Look::Smooth => PROCEDURAL,
+        Look::Floor => INTERIOR_FLOOR,
+        Look::Ceiling => INTERIOR_CEILING,
+        Look::Wall => INTERIOR_WALL,
+        Look::Furniture => INTERIOR_FURNITURE,
+    }
+}
 
 /// How much larger than its surface every triangle is drawn (metres, in its plane): far more than
 /// the rasteriser's sub-pixel snapping at any distance a camera sees in a building, so every pixel
@@ -513,12 +530,18 @@ impl Geometry {
             hi[0] + PLANE_MARGIN,
             hi[1] + PLANE_MARGIN,
         );
-        for (y, kind, instance, seed) in [
-            (0.0, FLOOR, FLOOR_INSTANCE, scene.floor_texture),
-            (scene.height, CEILING, CEILING_INSTANCE, scene.ceiling_texture),
+        for (y, kind, instance, seed, category) in [
+            (0.0, FLOOR, FLOOR_INSTANCE, scene.floor_texture, Category::Floor),
+            (
+                scene.height,
+                CEILING,
+                CEILING_INSTANCE,
+                scene.ceiling_texture,
+                Category::Ceiling,
+            ),
         ] {
             let surface = Surface {
-                info: [kind, instance, PROCEDURAL, seed],
+                info: [kind, instance, material(Look::of(scene.textures, category)), seed],
                 a: [y, 0.0, 0.0, 0.0],
                 ..Surface::default()
             };
@@ -528,7 +551,12 @@ impl Geometry {
         for bx in &scene.boxes {
             let ([x0, z0], [x1, z1]) = (bx.footprint.min, bx.footprint.max);
             let surface = Surface {
-                info: [BOX, bx.instance, PROCEDURAL, bx.texture],
+                info: [
+                    BOX,
+                    bx.instance,
+                    material(Look::of(scene.textures, bx.category)),
+                    bx.texture,
+                ],
                 a: [x0, z0, x1, z1],
                 b: [bx.y0, bx.y1, 0.0, 0.0],
                 ..Surface::default()

@@ -140,7 +140,12 @@ fn procedural_houses_render_alike_on_gpu_and_cpu() {
     let mut cpu = Renderer::new();
     let (mut want, mut got) = (Frame::default(), Frame::default());
     let mut views = 0;
-    for name in ["procedural:3:medium", "procedural:10004:small"] {
+    // Both texture styles: the interior (default) and the smooth one.
+    for name in [
+        "procedural:3:medium",
+        "procedural:10004:small",
+        "procedural:7:small?textures=smooth",
+    ] {
         let scene = name.parse::<SceneSource>().unwrap().build().unwrap();
         let mut renderer = GpuSceneRenderer::new(gpu(), &scene).unwrap();
         for pose in poses(&scene) {
@@ -303,6 +308,7 @@ fn mesh_scene() -> Scene {
         doors: Vec::new(),
         floor_texture: 0,
         ceiling_texture: 0,
+        textures: mnav_sim::texture::TextureStyle::default(),
         mesh: Some(Arc::new(MeshGeometry::new(triangles, vec![checker], instances))),
         collision: Vec::new(),
     }

@@ -179,6 +179,7 @@ pub fn procedural_house(seed: u64, size: HouseSize) -> Scene {
         doors,
         floor_texture: rng.next_u64() as u32,
         ceiling_texture: rng.next_u64() as u32,
+        textures: crate::texture::TextureStyle::default(),
         mesh: None,
         collision: Vec::new(),
     };

@@ -38,6 +38,7 @@ pub mod robot;
 pub mod route;
 pub mod scene;
 pub mod teach;
+pub mod texture;
 pub mod topdown;
 
 use std::path::PathBuf;
@@ -72,14 +73,22 @@ pub enum SimError {
 
 /// Where a scene comes from, as written on the command line:
 ///
-/// - `procedural:SEED[:small|medium|large]`: a procedural house (medium by default);
+/// - `procedural:SEED[:small|medium|large][?textures=interior|smooth]`: a procedural house (medium
+///   by default; [`texture::TextureStyle`], interior by default);
 /// - `mesh:PATH`: an OBJ (with its MTL), glTF or GLB file in metres, Y up;
 /// - `mesh:PATH?up=z&scale=0.01`: the same with options, in any order: `up=y|z` (which file axis
 ///   points up) and `scale=S` (metres per file unit, e.g. 0.01 for centimetres).
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub enum SceneSource {
-    Procedural { seed: u64, size: HouseSize },
-    Mesh { path: PathBuf, options: MeshOptions },
+    Procedural {
+        seed: u64,
+        size: HouseSize,
+        textures: texture::TextureStyle,
+    },
+    Mesh {
+        path: PathBuf,
+        options: MeshOptions,
+    },
 }
 
 impl FromStr for SceneSource {
@@ -87,6 +96,14 @@ impl FromStr for SceneSource {
     fn from_str(s: &str) -> Result<Self, Self::Err> {
         let syntax = || SimError::SceneSyntax(s.to_string());
         if let Some(rest) = s.strip_prefix("procedural:") {
+            let (rest, query) = rest.split_once('?').unwrap_or((rest, ""));
+            let mut textures = texture::TextureStyle::default();
+            for pair in query.split('&').filter(|p| !p.is_empty()) {
+                match pair.split_once('=').ok_or_else(syntax)? {
+                    ("textures", value) => textures = value.parse().map_err(|_| syntax())?,
+                    _ => return Err(syntax()),
+                }
+            }
             let mut parts = rest.split(':');
             let seed = parts
                 .next()
@@ -99,7 +116,7 @@ impl FromStr for SceneSource {
             if parts.next().is_some() {
                 return Err(syntax());
             }
-            return Ok(SceneSource::Procedural { seed, size });
+            return Ok(SceneSource::Procedural { seed, size, textures });
         }
         if let Some(rest) = s.strip_prefix("mesh:") {
             let (path, query) = rest.split_once('?').unwrap_or((rest, ""));
@@ -133,7 +150,9 @@ impl FromStr for SceneSource {
 impl SceneSource {
     pub fn build(&self) -> Result<scene::Scene, SimError> {
         match self {
-            SceneSource::Procedural { seed, size } => Ok(procedural_house(*seed, *size)),
+            SceneSource::Procedural { seed, size, textures } => {
+                Ok(procedural_house(*seed, *size).with_textures(*textures))
+            }
             SceneSource::Mesh { path, options } => load_mesh_scene(path, options),
         }
     }
@@ -149,21 +168,35 @@ mod tests {
             "procedural:12".parse::<SceneSource>().unwrap(),
             SceneSource::Procedural {
                 seed: 12,
-                size: HouseSize::Medium
+                size: HouseSize::Medium,
+                textures: texture::TextureStyle::Interior,
             }
         );
         assert_eq!(
             "procedural:3:large".parse::<SceneSource>().unwrap(),
             SceneSource::Procedural {
                 seed: 3,
-                size: HouseSize::Large
+                size: HouseSize::Large,
+                textures: texture::TextureStyle::Interior,
             }
         );
+        let smooth = "procedural:3:small?textures=smooth"
+            .parse::<SceneSource>()
+            .unwrap();
+        let scene = smooth.build().unwrap();
+        assert_eq!(scene.textures, texture::TextureStyle::Smooth);
+        assert_eq!(
+            scene.name, "procedural:3:small?textures=smooth",
+            "the name says it"
+        );
+        assert_eq!(scene.name.parse::<SceneSource>().unwrap(), smooth);
         for bad in [
             "procedural:",
             "procedural:x",
             "procedural:1:huge",
             "procedural:1:small:2",
+            "procedural:1?textures=shiny",
+            "procedural:1?up=z",
             "house",
             "mesh:",
             "mesh:?up=z",

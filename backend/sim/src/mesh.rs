@@ -1087,6 +1087,7 @@ fn assemble(path: &Path, mut raw: RawMesh, options: &MeshOptions) -> Result<Scen
         doors: Vec::new(),
         floor_texture: 0,
         ceiling_texture: 0,
+        textures: crate::texture::TextureStyle::default(),
         mesh: Some(Arc::new(geometry)),
         collision,
     })

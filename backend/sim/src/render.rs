@@ -3,17 +3,17 @@
 //! Every surface is an axis-aligned box face, the floor or the ceiling, and the camera is level, so
 //! an image column is one vertical plane: per column the boxes it crosses are found once (a slab
 //! test each, cut off at the first full-height wall), then each pixel takes the nearest of the
-//! crossed boxes' faces (front, top or underside), the floor and the ceiling. Colours come from a
-//! procedural texture that is a pure function of the surface's seed and the world position, so the
-//! same point looks the same from every view (what a feature matcher needs) and no two surfaces
-//! share a pattern.
+//! crossed boxes' faces (front, top or underside), the floor and the ceiling. Colours come from
+//! [`crate::texture`]: pure functions of the surface's seed, kind and world position, so the same
+//! point looks the same from every view (what a feature matcher needs).
 //!
 //! A mesh scene ([`Scene::mesh`]) is ray-cast instead: one ray per pixel through the mesh's BVH
 //! (nearest hit, both triangle sides), coloured by its materials, vertex colours and textures; its
 //! invisible collision boxes are not drawn. Rows are split over a few threads.
 
 use crate::mesh::MeshGeometry;
-use crate::scene::{CEILING_INSTANCE, FLOOR_INSTANCE, Scene};
+use crate::scene::{CEILING_INSTANCE, Category, FLOOR_INSTANCE, Scene};
+use crate::texture::{Look, Texture};
 
 /// The camera: image size, horizontal field of view and height above the floor.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -138,8 +138,11 @@ struct Surface {
     t: f32,
     instance: u32,
     texture: u32,
+    look: Look,
     /// Texture coordinates on the surface (metres).
     uv: [f32; 2],
+    /// A box's side (uv is `[along, height]`) rather than a horizontal face.
+    vertical: bool,
 }
 
 /// Draws the frames of one scene: the CPU [`Renderer`], or a GPU one (`mnav_gpu`) that uploaded the
@@ -190,7 +193,7 @@ impl Renderer {
         let [cx, cy] = camera.principal_point();
         let (fw, rt) = (pose.forward(), pose.right());
         let eye = camera.mount_height;
-        let mut texture = Texture::new(scene.floor_texture);
+        let mut texture = Texture::new(scene.floor_texture, Look::of(scene.textures, Category::Floor));
         for u in 0..w {
             let a = (u as f32 + 0.5 - cx) / f;
             // Not normalised: the ray parameter t is then the camera depth z.
@@ -203,10 +206,10 @@ impl Renderer {
                 frame.depth[i] = s.t;
                 frame.instance[i] = s.instance;
                 // Neighbouring pixels mostly see the same surface: keep its texture parameters.
-                if texture.seed() != s.texture {
-                    texture = Texture::new(s.texture);
+                if texture.seed() != s.texture || texture.look() != s.look {
+                    texture = Texture::new(s.texture, s.look);
                 }
-                let rgb = texture.rgb(s.uv);
+                let rgb = texture.rgb(s.uv, s.vertical);
                 frame.rgb[3 * i..3 * i + 3].copy_from_slice(&rgb);
             }
         }
@@ -246,7 +249,9 @@ impl Renderer {
                 t,
                 instance: FLOOR_INSTANCE,
                 texture: scene.floor_texture,
+                look: Look::of(scene.textures, Category::Floor),
                 uv: at(origin, dir, t),
+                vertical: false,
             }
         } else if b < 0.0 {
             let t = (scene.height - eye) / -b;
@@ -254,14 +259,18 @@ impl Renderer {
                 t,
                 instance: CEILING_INSTANCE,
                 texture: scene.ceiling_texture,
+                look: Look::of(scene.textures, Category::Ceiling),
                 uv: at(origin, dir, t),
+                vertical: false,
             }
         } else {
             Surface {
                 t: f32::INFINITY,
                 instance: 0,
                 texture: 0,
+                look: Look::Smooth,
                 uv: [0.0; 2],
+                vertical: false,
             }
         };
         for hit in &self.hits {
@@ -271,23 +280,23 @@ impl Renderer {
             let bx = &scene.boxes[hit.index as usize];
             let t_enter = hit.t_in.max(0.0);
             let y_enter = eye - b * t_enter;
-            let (t, uv) = if hit.t_in > 0.0 && y_enter >= bx.y0 && y_enter <= bx.y1 {
+            let (t, uv, vertical) = if hit.t_in > 0.0 && y_enter >= bx.y0 && y_enter <= bx.y1 {
                 // The vertical face the ray entered through.
                 let p = at(origin, dir, t_enter);
                 let along = if hit.entry_axis == 0 { p[1] } else { p[0] };
-                (t_enter, [along, y_enter])
+                (t_enter, [along, y_enter], true)
             } else if y_enter > bx.y1 && b > 0.0 {
                 let t = (eye - bx.y1) / b;
                 if t > hit.t_out {
                     continue;
                 }
-                (t, at(origin, dir, t))
+                (t, at(origin, dir, t), false)
             } else if y_enter < bx.y0 && b < 0.0 {
                 let t = (bx.y0 - eye) / -b;
                 if t > hit.t_out {
                     continue;
                 }
-                (t, at(origin, dir, t))
+                (t, at(origin, dir, t), false)
             } else {
                 continue;
             };
@@ -296,7 +305,9 @@ impl Renderer {
                     t,
                     instance: bx.instance,
                     texture: bx.texture,
+                    look: Look::of(scene.textures, bx.category),
                     uv,
+                    vertical,
                 };
             }
         }
@@ -385,110 +396,6 @@ fn slab(origin: [f32; 2], dir: [f32; 2], lo: [f32; 2], hi: [f32; 2]) -> Option<(
     (t0 <= t1 && t1 > 0.0).then_some((t0, t1, axis))
 }
 
-/// 32-bit integer hash (lowbias32).
-#[inline]
-fn hash(mut x: u32) -> u32 {
-    x ^= x >> 16;
-    x = x.wrapping_mul(0x7feb_352d);
-    x ^= x >> 15;
-    x = x.wrapping_mul(0x846c_a68b);
-    x ^= x >> 16;
-    x
-}
-
-#[inline]
-fn lattice(seed: u32, i: i32, j: i32) -> f32 {
-    let h = hash(seed ^ (i as u32).wrapping_mul(0x9e37_79b9) ^ (j as u32).wrapping_mul(0x85eb_ca6b));
-    (h >> 8) as f32 / (1u32 << 24) as f32
-}
-
-/// `floor` without a libm call (the default x86-64 target has no SSE4.1 `roundss`).
-#[inline]
-fn floor_i32(x: f32) -> i32 {
-    let t = x as i32;
-    t - i32::from(x < t as f32)
-}
-
-/// Smooth value noise in [0, 1].
-#[inline]
-fn value_noise(seed: u32, x: f32, y: f32) -> f32 {
-    let (i, j) = (floor_i32(x), floor_i32(y));
-    let (fx, fy) = (x - i as f32, y - j as f32);
-    let (sx, sy) = (fx * fx * (3.0 - 2.0 * fx), fy * fy * (3.0 - 2.0 * fy));
-    let a = lattice(seed, i, j);
-    let b = lattice(seed, i + 1, j);
-    let c = lattice(seed, i, j + 1);
-    let d = lattice(seed, i + 1, j + 1);
-    let top = a + (b - a) * sx;
-    let bottom = c + (d - c) * sx;
-    top + (bottom - top) * sy
-}
-
-/// A surface's procedural texture: two colours mixed by smooth noise, fine grain on a 2 cm lattice,
-/// and for some seeds stripes or tiles. Deterministic in (seed, uv).
-#[derive(Debug, Clone, Copy)]
-pub struct Texture {
-    seed: u32,
-    hashed: u32,
-    c0: [f32; 3],
-    c1: [f32; 3],
-    scale: f32,
-}
-
-impl Texture {
-    pub fn new(seed: u32) -> Self {
-        let hashed = hash(seed.wrapping_add(0x51ed_270b));
-        let colour = |v: u32| {
-            [
-                (v & 0xff) as f32,
-                ((v >> 8) & 0xff) as f32,
-                ((v >> 16) & 0xff) as f32,
-            ]
-        };
-        Self {
-            seed,
-            hashed,
-            c0: colour(hash(hashed ^ 1)),
-            c1: colour(hash(hashed ^ 2)),
-            scale: 1.5 + (hashed >> 24) as f32 / 64.0,
-        }
-    }
-
-    pub fn seed(&self) -> u32 {
-        self.seed
-    }
-
-    pub fn rgb(&self, uv: [f32; 2]) -> [u8; 3] {
-        let h = self.hashed;
-        let mut t = value_noise(h, uv[0] * self.scale, uv[1] * self.scale);
-        let grain = lattice(h ^ 0xabcd, floor_i32(uv[0] * 50.0), floor_i32(uv[1] * 50.0));
-        match h % 3 {
-            1 => {
-                let s = (uv[0] + uv[1] * 0.3) * (4.0 + (h % 7) as f32);
-                let stripes = s - floor_i32(s) as f32;
-                t = 0.7 * t + 0.3 * f32::from(stripes > 0.5);
-            }
-            2 => {
-                let tile = (floor_i32(uv[0] * 3.0) + floor_i32(uv[1] * 3.0)) & 1;
-                t = 0.75 * t + 0.25 * tile as f32;
-            }
-            _ => {}
-        }
-        let k = (t * 0.85 + grain * 0.15).clamp(0.0, 1.0);
-        let mix = |a: f32, b: f32| (a + (b - a) * k).clamp(0.0, 255.0) as u8;
-        [
-            mix(self.c0[0], self.c1[0]),
-            mix(self.c0[1], self.c1[1]),
-            mix(self.c0[2], self.c1[2]),
-        ]
-    }
-}
-
-/// The colour of a surface point (see [`Texture`]).
-pub fn texture_rgb(seed: u32, uv: [f32; 2]) -> [u8; 3] {
-    Texture::new(seed).rgb(uv)
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -555,6 +462,7 @@ mod tests {
             doors: vec![],
             floor_texture: 9,
             ceiling_texture: 10,
+            textures: crate::texture::TextureStyle::default(),
             mesh: None,
             collision: Vec::new(),
         }
@@ -683,19 +591,5 @@ mod tests {
                 "points stay between floor and ceiling"
             );
         }
-    }
-
-    #[test]
-    fn textures_are_deterministic_and_distinct() {
-        assert_eq!(texture_rgb(7, [1.25, 0.5]), texture_rgb(7, [1.25, 0.5]));
-        let differs = (0..50)
-            .filter(|&s| texture_rgb(s, [0.3, 0.7]) != texture_rgb(s + 1, [0.3, 0.7]))
-            .count();
-        assert!(differs > 45);
-        // Texture varies within a surface (matchers need texture, not flat colour).
-        let values: std::collections::HashSet<[u8; 3]> = (0..100)
-            .map(|i| texture_rgb(11, [i as f32 * 0.037, i as f32 * 0.011]))
-            .collect();
-        assert!(values.len() > 50);
     }
 }

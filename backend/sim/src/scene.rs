@@ -200,6 +200,9 @@ pub struct Scene {
     pub doors: Vec<Door>,
     pub floor_texture: u32,
     pub ceiling_texture: u32,
+    /// How the procedural surfaces are textured (mesh scenes keep their own materials).
+    #[serde(default)]
+    pub textures: crate::texture::TextureStyle,
     /// Triangles of an imported mesh scene ([`crate::mesh`]); `None` for procedural scenes. When set,
     /// the renderer draws these instead of `boxes` and the floor and ceiling planes. Not serialised.
     #[serde(skip)]
@@ -210,6 +213,16 @@ pub struct Scene {
 }
 
 impl Scene {
+    /// The scene with its procedural surfaces in `style`; a smooth scene's name says so, so that
+    /// the name parses back to the same scene.
+    pub fn with_textures(mut self, style: crate::texture::TextureStyle) -> Self {
+        self.textures = style;
+        if style != crate::texture::TextureStyle::default() && self.mesh.is_none() {
+            self.name = format!("{}?textures={}", self.name, style.name());
+        }
+        self
+    }
+
     /// Boxes a robot of height `robot_height` can collide with (everything that reaches below it),
     /// the invisible collision proxies of a mesh scene included.
     pub fn obstacles(&self, robot_height: f32) -> impl Iterator<Item = &SceneBox> {

@@ -69,10 +69,14 @@ struct VertexOut {
     @location(0) @interpolate(flat) surface: u32,
 }
 
-// Materials.
+// Materials: mnav_sim::texture's looks (smooth, then the interior ones) and a mesh's colours.
 const PROCEDURAL: u32 = 0u;
 const VERTEX_COLOUR: u32 = 1u;
 const TEXTURED: u32 = 2u;
+const INTERIOR_FLOOR: u32 = 3u;
+const INTERIOR_CEILING: u32 = 4u;
+const INTERIOR_WALL: u32 = 5u;
+const INTERIOR_FURNITURE: u32 = 6u;
 
 @vertex
 fn vs_main(@builtin(vertex_index) index: u32, @location(0) position: vec3<f32>) -> VertexOut {
@@ -99,7 +103,7 @@ struct FragmentOut {
     @builtin(frag_depth) order: f32,
 }
 
-// The CPU renderer's procedural texture (render.rs: hash, lattice, value_noise, Texture::rgb).
+// The CPU renderer's procedural textures (mnav_sim texture.rs, formula for formula).
 fn hash(x0: u32) -> u32 {
     var x = x0;
     x = x ^ (x >> 16u);
@@ -140,10 +144,26 @@ fn colour_of(v: u32) -> vec3<f32> {
     return vec3<f32>(f32(v & 0xffu), f32((v >> 8u) & 0xffu), f32((v >> 16u) & 0xffu));
 }
 
-fn procedural_rgb(seed: u32, uv: vec2<f32>) -> vec3<u32> {
-    let h = hash(seed + 0x51ed270bu);
-    let c0 = colour_of(hash(h ^ 1u));
-    let c1 = colour_of(hash(h ^ 2u));
+fn fract_f(x: f32) -> f32 {
+    return x - f32(floor_i32(x));
+}
+
+// a + (b - a) k, as texture.rs `mix` (WGSL's mix is written differently).
+fn blend(a: vec3<f32>, b: vec3<f32>, k: f32) -> vec3<f32> {
+    return a + (b - a) * k;
+}
+
+fn grey(v: f32) -> vec3<f32> {
+    return vec3<f32>(v, v, v);
+}
+
+const WOOD_LIGHT = vec3<f32>(196.0, 150.0, 98.0);
+const WOOD_DARK = vec3<f32>(104.0, 66.0, 38.0);
+const GROUT = vec3<f32>(188.0, 186.0, 180.0);
+const FRAME = vec3<f32>(42.0, 36.0, 30.0);
+const LAMP = vec3<f32>(252.0, 248.0, 230.0);
+
+fn smooth_rgb(h: u32, c0: vec3<f32>, c1: vec3<f32>, uv: vec2<f32>) -> vec3<f32> {
     let scale = 1.5 + f32(h >> 24u) / 64.0;
     var t = value_noise(h, uv.x * scale, uv.y * scale);
     let grain = lattice(h ^ 0xabcdu, floor_i32(uv.x * 50.0), floor_i32(uv.y * 50.0));
@@ -157,7 +177,135 @@ fn procedural_rgb(seed: u32, uv: vec2<f32>) -> vec3<u32> {
         t = 0.75 * t + 0.25 * f32(tile);
     }
     let k = clamp(t * 0.85 + grain * 0.15, 0.0, 1.0);
-    return vec3<u32>(clamp(c0 + (c1 - c0) * k, vec3<f32>(0.0), vec3<f32>(255.0)));
+    return blend(c0, c1, k);
+}
+
+fn floor_rgb(h: u32, c0: vec3<f32>, c1: vec3<f32>, uv: vec2<f32>) -> vec3<f32> {
+    let u = uv.x;
+    let v = uv.y;
+    let fine = lattice(h ^ 0xabcdu, floor_i32(u * 100.0), floor_i32(v * 25.0));
+    if (h & 1u) == 0u {
+        let width = 0.14 + f32((h >> 4u) & 7u) * 0.01;
+        let length = 1.0 + f32((h >> 7u) & 3u) * 0.3;
+        let i = floor_i32(u / width);
+        let across = u / width - f32(i);
+        let shifted = (v + lattice(h ^ 3u, i, 0) * length) / length;
+        let j = floor_i32(shifted);
+        let along = (shifted - f32(j)) * length;
+        let tone = lattice(h ^ 5u, i, j);
+        let streaks = value_noise(h ^ 0x1234u, u * 40.0, v * 2.0);
+        let t = 0.35 * tone + 0.45 * streaks + 0.2 * fine;
+        let wood = blend(blend(WOOD_DARK, WOOD_LIGHT, 0.3 + 0.5 * lattice(h, 0, 0)), c0, 0.15);
+        let c = blend(wood * 0.7, wood, t);
+        if across < 0.03 || along < 0.004 {
+            return c * 0.45;
+        }
+        return c;
+    }
+    let size = 0.3 + f32((h >> 4u) & 3u) * 0.1;
+    let iu = floor_i32(u / size);
+    let iv = floor_i32(v / size);
+    let du = u - f32(iu) * size;
+    let dv = v - f32(iv) * size;
+    if du < 0.006 || dv < 0.006 {
+        return GROUT * (0.9 + 0.1 * fine);
+    }
+    let base = blend(blend(c0, c1, 0.5), grey(200.0), 0.4);
+    let tone = 0.9 + 0.2 * lattice(h ^ 9u, iu, iv);
+    let marble = value_noise(h, u * 6.0, v * 6.0);
+    let speckle = lattice(h ^ 0x77u, floor_i32(u * 120.0), floor_i32(v * 120.0));
+    return base * (tone * (0.8 + 0.15 * marble + 0.1 * speckle));
+}
+
+fn ceiling_rgb(h: u32, c0: vec3<f32>, uv: vec2<f32>) -> vec3<f32> {
+    let u = uv.x;
+    let v = uv.y;
+    let du = fract_f(u / 2.5) * 2.5 - 1.25;
+    let dv = fract_f(v / 2.5) * 2.5 - 1.25;
+    let r2 = du * du + dv * dv;
+    if r2 < 0.04 {
+        return LAMP;
+    }
+    let paint = blend(c0, grey(240.0), 0.75);
+    if r2 < 0.0484 {
+        return paint * 0.6;
+    }
+    let fine = lattice(h ^ 0xabcdu, floor_i32(u * 200.0), floor_i32(v * 200.0));
+    return paint * (0.95 + 0.04 * value_noise(h, u * 2.0, v * 2.0) + 0.03 * fine);
+}
+
+fn wall_rgb(h: u32, c0: vec3<f32>, uv: vec2<f32>, vertical: bool) -> vec3<f32> {
+    let u = uv.x;
+    let v = uv.y;
+    let fine = lattice(h ^ 0xabcdu, floor_i32(u * 200.0), floor_i32(v * 200.0));
+    let paint = blend(c0, grey(235.0), 0.55);
+    let plaster = paint * (0.9 + 0.07 * value_noise(h, u * 3.0, v * 3.0) + 0.05 * fine);
+    if !vertical {
+        return plaster;
+    }
+    if v < 0.1 {
+        let board = select(WOOD_DARK, grey(238.0), ((h >> 3u) & 1u) == 0u);
+        let shade = select(0.92 + 0.08 * fine, 0.7, v >= 0.09);
+        return board * shade;
+    }
+    let k = floor_i32(u / 1.7);
+    let x = u - f32(k) * 1.7;
+    if lattice(h ^ 21u, k, 0) > 0.5 && x >= 0.45 && x < 1.25 && v >= 1.15 && v < 1.75 {
+        if x < 0.48 || x >= 1.22 || v < 1.18 || v >= 1.72 {
+            return FRAME;
+        }
+        let cell = hash(h ^ (bitcast<u32>(k) * 0x2545f491u));
+        let t = value_noise(cell, x * 8.0, v * 8.0);
+        let bands = f32(floor_i32(t * 4.0)) * 0.25;
+        return blend(colour_of(hash(cell ^ 11u)), colour_of(hash(cell ^ 12u)), bands);
+    }
+    return plaster;
+}
+
+fn furniture_rgb(h: u32, c0: vec3<f32>, uv: vec2<f32>, vertical: bool) -> vec3<f32> {
+    let u = uv.x;
+    let v = uv.y;
+    let pattern = h % 3u;
+    if pattern == 0u {
+        let rings = (v * 0.5 + value_noise(h, u * 1.5, v * 0.4) * 2.5) * 7.0;
+        let band = fract_f(rings);
+        let fine = lattice(h ^ 0xabcdu, floor_i32(u * 300.0), floor_i32(v * 60.0));
+        let wood = blend(blend(WOOD_DARK, WOOD_LIGHT, lattice(h, 1, 0)), c0, 0.2);
+        return wood * (0.6 + 0.3 * band * band + 0.1 * fine);
+    }
+    if pattern == 1u {
+        let weave = (floor_i32(u * 250.0) + floor_i32(v * 250.0)) & 1;
+        let folds = value_noise(h, u * 4.0, v * 4.0);
+        let cloth = blend(c0, grey(128.0), 0.3);
+        return cloth * (0.7 + 0.25 * folds + 0.06 * f32(weave));
+    }
+    let fine = lattice(h ^ 0xabcdu, floor_i32(u * 200.0), floor_i32(v * 200.0));
+    let groove = fract_f(u / 0.45) < 0.025 || (vertical && fract_f(v / 0.4) < 0.03);
+    let panel = c0 * (0.85 + 0.1 * fine);
+    if groove {
+        return panel * 0.5;
+    }
+    return panel;
+}
+
+// texture.rs `Texture::rgb` for a procedural material.
+fn procedural_rgb(material: u32, seed: u32, uv: vec2<f32>, vertical: bool) -> vec3<u32> {
+    let h = hash(seed + 0x51ed270bu);
+    let c0 = colour_of(hash(h ^ 1u));
+    let c1 = colour_of(hash(h ^ 2u));
+    var c: vec3<f32>;
+    if material == INTERIOR_FLOOR {
+        c = floor_rgb(h, c0, c1, uv);
+    } else if material == INTERIOR_CEILING {
+        c = ceiling_rgb(h, c0, uv);
+    } else if material == INTERIOR_WALL {
+        c = wall_rgb(h, c0, uv, vertical);
+    } else if material == INTERIOR_FURNITURE {
+        c = furniture_rgb(h, c0, uv, vertical);
+    } else {
+        c = smooth_rgb(h, c0, c1, uv);
+    }
+    return vec3<u32>(clamp(c, vec3<f32>(0.0), vec3<f32>(255.0)));
 }
 
 fn texel(slot: TextureSlot, i: i32, j: i32) -> vec3<f32> {
@@ -197,10 +345,12 @@ struct Hit {
     hit: bool,
     t: f32,
     uv: vec2<f32>,
+    // A box's side (uv is (along, height)).
+    vertical: bool,
 }
 
 fn miss() -> Hit {
-    return Hit(false, 0.0, vec2<f32>(0.0));
+    return Hit(false, 0.0, vec2<f32>(0.0), false);
 }
 
 // render.rs `slab` and the box branch of `nearest_surface`, for the ray origin + t (dir.x, ·, dir.y)
@@ -239,10 +389,12 @@ fn hit_box(s: Surface, origin: vec2<f32>, dir: vec2<f32>, b: f32) -> Hit {
     let y_enter = eye - b * t_enter;
     var t: f32;
     var uv: vec2<f32>;
+    var vertical = false;
     if t0 > 0.0 && y_enter >= y0 && y_enter <= y1 {
         let p = origin + dir * t_enter;
         t = t_enter;
         uv = vec2<f32>(select(p.x, p.y, axis == 0u), y_enter);
+        vertical = true;
     } else if y_enter > y1 && b > 0.0 {
         t = (eye - y1) / b;
         if t > t1 {
@@ -261,7 +413,7 @@ fn hit_box(s: Surface, origin: vec2<f32>, dir: vec2<f32>, b: f32) -> Hit {
     if !(t > 0.0) {
         return miss();
     }
-    return Hit(true, t, uv);
+    return Hit(true, t, uv, vertical);
 }
 
 // mesh.rs `moller_trumbore` (both sides, the same barycentric slack) with t > 1e-4.
@@ -289,7 +441,7 @@ fn hit_triangle(s: Surface, origin: vec3<f32>, dir: vec3<f32>) -> Hit {
     if !(t > 1e-4) {
         return miss();
     }
-    return Hit(true, t, vec2<f32>(b1, b2));
+    return Hit(true, t, vec2<f32>(b1, b2), false);
 }
 
 @fragment
@@ -309,10 +461,10 @@ fn fs_main(in: VertexOut) -> FragmentOut {
         hit = hit_triangle(s, origin, vec3<f32>(dir2.x, -b, dir2.y));
     } else if kind == FLOOR && b > 0.0 {
         let t = camera.eye / b;
-        hit = Hit(true, t, origin2 + dir2 * t);
+        hit = Hit(true, t, origin2 + dir2 * t, false);
     } else if kind == CEILING && b < 0.0 {
         let t = (s.a.x - camera.eye) / -b;
-        hit = Hit(true, t, origin2 + dir2 * t);
+        hit = Hit(true, t, origin2 + dir2 * t, false);
     } else {
         hit = miss();
     }
@@ -322,8 +474,8 @@ fn fs_main(in: VertexOut) -> FragmentOut {
 
     var rgb: vec3<u32>;
     let material = s.info.z;
-    if material == PROCEDURAL {
-        rgb = procedural_rgb(s.info.w, hit.uv);
+    if material == PROCEDURAL || material >= INTERIOR_FLOOR {
+        rgb = procedural_rgb(material, s.info.w, hit.uv, hit.vertical);
     } else {
         // mesh.rs `shade`: vertex colours interpolated, times the texture.
         let b1 = hit.uv.x;

@@ -1,0 +1,242 @@
+//! Sparse features: ORB keypoints and 256-bit descriptors (kornia-imgproc's ORB-SLAM3-style
+//! extractor), kept only where the depth image has a reading, since a keypoint without depth cannot
+//! be lifted to 3-D and would only make the descriptor matching more ambiguous.
+
+use kornia_imgproc::features::OrbDetector;
+
+use crate::RgbdError;
+use crate::image::RgbdImage;
+
+/// One keypoint: image coordinates (pixel centres at integers, like [`crate::Intrinsics`]), the
+/// ORB orientation (radians) and the pyramid level it was found on (0: full resolution).
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct Keypoint {
+    pub x: f32,
+    pub y: f32,
+    pub angle: f32,
+    pub octave: u8,
+}
+
+/// A 256-bit binary descriptor, compared by Hamming distance.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, serde::Serialize, serde::Deserialize)]
+pub struct Descriptor(pub [u8; 32]);
+
+impl Descriptor {
+    /// The number of differing bits.
+    #[inline]
+    pub fn hamming(&self, other: &Descriptor) -> u32 {
+        let mut d = 0;
+        for (a, b) in self.0.chunks_exact(8).zip(other.0.chunks_exact(8)) {
+            let a = u64::from_le_bytes(std::array::from_fn(|k| a[k]));
+            let b = u64::from_le_bytes(std::array::from_fn(|k| b[k]));
+            d += (a ^ b).count_ones();
+        }
+        d
+    }
+}
+
+/// The features of one image: keypoints and their descriptors, index for index. Computed once per
+/// image ([`extract`]) and reusable against any number of other images; serialisable so that a
+/// map's frames can keep theirs.
+#[derive(Debug, Clone, PartialEq, Default, serde::Serialize, serde::Deserialize)]
+#[serde(try_from = "FeaturesData")]
+pub struct Features {
+    keypoints: Vec<Keypoint>,
+    descriptors: Vec<Descriptor>,
+}
+
+/// What [`Features`] deserialises through, so that the equal-length invariant is checked.
+#[derive(serde::Deserialize)]
+struct FeaturesData {
+    keypoints: Vec<Keypoint>,
+    descriptors: Vec<Descriptor>,
+}
+
+impl TryFrom<FeaturesData> for Features {
+    type Error = RgbdError;
+    fn try_from(data: FeaturesData) -> Result<Self, Self::Error> {
+        Features::new(data.keypoints, data.descriptors)
+    }
+}
+
+impl Features {
+    /// Keypoints and descriptors of equal count.
+    pub fn new(keypoints: Vec<Keypoint>, descriptors: Vec<Descriptor>) -> Result<Self, RgbdError> {
+        if keypoints.len() != descriptors.len() {
+            return Err(RgbdError::FeatureCount {
+                keypoints: keypoints.len(),
+                descriptors: descriptors.len(),
+            });
+        }
+        Ok(Self {
+            keypoints,
+            descriptors,
+        })
+    }
+
+    pub fn len(&self) -> usize {
+        self.keypoints.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.keypoints.is_empty()
+    }
+
+    pub fn keypoints(&self) -> &[Keypoint] {
+        &self.keypoints
+    }
+
+    pub fn descriptors(&self) -> &[Descriptor] {
+        &self.descriptors
+    }
+}
+
+/// Settings of the ORB extractor.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct FeatureOptions {
+    /// Keypoints wanted over all pyramid levels (before those without depth are dropped).
+    pub max_keypoints: usize,
+    /// Pyramid levels. ORB-SLAM uses 8 at 640×480; at 320×240 five levels (1.2⁴ ≈ 2× scale)
+    /// keep the coarsest level large enough for the 31-px descriptor patch (docs/rgbd-matcher.md).
+    pub levels: usize,
+    /// Scale between pyramid levels.
+    pub scale_factor: f32,
+    /// FAST thresholds (0–255 intensity steps): each grid cell tries the first, and falls back to
+    /// the second where it finds nothing (ORB-SLAM's 20 / 7).
+    pub fast_threshold: u8,
+    pub min_fast_threshold: u8,
+}
+
+impl Default for FeatureOptions {
+    fn default() -> Self {
+        Self {
+            max_keypoints: 500,
+            levels: 5,
+            scale_factor: 1.2,
+            fast_threshold: 20,
+            min_fast_threshold: 7,
+        }
+    }
+}
+
+/// Smallest side the extractor is run on: below this the descriptor patch (31 px) and the
+/// extractor's border leave no room for a keypoint.
+const MIN_SIDE: u32 = 48;
+
+/// ORB features of an image, keeping those whose pixel has a valid depth reading.
+pub fn extract(image: &RgbdImage, options: &FeatureOptions) -> Result<Features, RgbdError> {
+    let size = image.size();
+    if size.width < MIN_SIDE || size.height < MIN_SIDE {
+        return Ok(Features::default());
+    }
+    let detector = OrbDetector {
+        n_keypoints: options.max_keypoints,
+        n_scales: options.levels.max(1),
+        downscale: options.scale_factor,
+        ini_fast_threshold: f32::from(options.fast_threshold) / 255.0,
+        min_fast_threshold: f32::from(options.min_fast_threshold) / 255.0,
+        ..OrbDetector::default()
+    };
+    let gray = kornia_image::Image::<u8, 1>::new(
+        kornia_image::ImageSize {
+            width: size.width as usize,
+            height: size.height as usize,
+        },
+        image.gray(),
+    )?;
+    let orb = detector.detect_and_extract_u8(&gray)?;
+    let mut keypoints = Vec::with_capacity(orb.len());
+    let mut descriptors = Vec::with_capacity(orb.len());
+    for (((xy, &angle), &octave), descriptor) in orb
+        .keypoints_xy
+        .iter()
+        .zip(&orb.orientations)
+        .zip(&orb.octaves)
+        .zip(&orb.descriptors)
+    {
+        let keypoint = Keypoint {
+            x: xy[0],
+            y: xy[1],
+            angle,
+            octave,
+        };
+        let has_depth = image
+            .pixel_near([keypoint.x, keypoint.y])
+            .and_then(|p| image.depth_at(p))
+            .is_some();
+        if has_depth {
+            keypoints.push(keypoint);
+            descriptors.push(Descriptor(*descriptor));
+        }
+    }
+    Ok(Features {
+        keypoints,
+        descriptors,
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::image::Intrinsics;
+    use mnav_core::ImageSize;
+
+    /// A 160×120 image of a smooth random-looking texture (no two patches alike), with the depth
+    /// of its left half missing.
+    fn textured(width: u32, height: u32) -> RgbdImage {
+        let mut rgb = Vec::new();
+        let mut depth = Vec::new();
+        for v in 0..height {
+            for u in 0..width {
+                let (x, y) = (u as f32, v as f32);
+                let t = (x * 0.31).sin() * (y * 0.23).cos()
+                    + (x * 0.07 + y * 0.11).sin()
+                    + ((x * y) * 0.002).sin();
+                let g = (128.0 + 60.0 * t).clamp(0.0, 255.0) as u8;
+                rgb.extend_from_slice(&[g, g.wrapping_add(17), 255 - g]);
+                depth.push(if u < width / 2 { f32::NAN } else { 2.0 });
+            }
+        }
+        let k = Intrinsics::new(100.0, 100.0, width as f32 / 2.0, height as f32 / 2.0).unwrap();
+        RgbdImage::new(ImageSize::new(width, height), rgb, depth, k).unwrap()
+    }
+
+    #[test]
+    fn keypoints_have_depth_and_descriptors() {
+        let image = textured(160, 120);
+        let features = extract(&image, &FeatureOptions::default()).unwrap();
+        assert!(features.len() > 20, "{} features", features.len());
+        assert_eq!(features.keypoints().len(), features.descriptors().len());
+        for k in features.keypoints() {
+            assert!(k.x >= 79.5, "keypoint at {k:?} where there is no depth");
+        }
+        // Deterministic.
+        assert_eq!(features, extract(&image, &FeatureOptions::default()).unwrap());
+    }
+
+    #[test]
+    fn tiny_images_have_no_features() {
+        let features = extract(&textured(40, 30), &FeatureOptions::default()).unwrap();
+        assert!(features.is_empty());
+    }
+
+    #[test]
+    fn features_round_trip_through_serde_and_keep_their_invariant() {
+        let features = extract(&textured(160, 120), &FeatureOptions::default()).unwrap();
+        let json = serde_json::to_string(&features).unwrap();
+        let back: Features = serde_json::from_str(&json).unwrap();
+        assert_eq!(back, features);
+        let broken = r#"{"keypoints":[{"x":1.0,"y":2.0,"angle":0.0,"octave":0}],"descriptors":[]}"#;
+        assert!(serde_json::from_str::<Features>(broken).is_err());
+    }
+
+    #[test]
+    fn hamming_counts_differing_bits() {
+        let a = Descriptor([0; 32]);
+        let mut b = [0u8; 32];
+        b[0] = 0b1011;
+        b[31] = 0xff;
+        assert_eq!(a.hamming(&Descriptor(b)), 11);
+        assert_eq!(Descriptor(b).hamming(&Descriptor(b)), 0);
+    }
+}

@@ -1,0 +1,235 @@
+//! An RGB-D image matcher: correspondences between two colour + metric-depth images from sparse
+//! ORB features, a rigid relative pose and a depth-tested dense warp. Pure algorithms, no I/O; it
+//! implements [`mnav_core::Matcher`] so the map builder and the localiser can use it in place of
+//! MASt3R on a robot whose camera measures depth.
+//!
+//! The pipeline of one pair ([`RgbdMatcher::match_pair`]):
+//! 1. [`features::extract`]: ORB keypoints and 256-bit descriptors where depth is valid, once per
+//!    image ([`PreparedImage`] keeps them; [`Features`] serialises).
+//! 2. [`matching::mutual_matches`]: mutual nearest neighbours by Hamming distance, ratio test and
+//!    a distance cap.
+//! 3. [`pose::estimate_pose`]: both ends lifted with depth, Horn + RANSAC for the rigid pose
+//!    (metric depth: scale 1); too few inliers and the pair is refused.
+//! 4. [`densify`]: ICP on the depth points refines the pose, then every `stride`-th pixel of the
+//!    first image is warped into the second and kept where the second's depth agrees.
+//!
+//! Images are [`RgbdImage`]s (RGB8, depth in metres with 0 / NaN / ±inf for "no reading", pinhole
+//! [`Intrinsics`]); [`RgbdMatcher::geometry`](mnav_core::Matcher::geometry) is the pointmap straight
+//! from depth.
+//!
+//! ```
+//! use mnav_core::{ImageSize, Matcher};
+//! use mnav_rgbd::{Intrinsics, RgbdImage, RgbdMatcher};
+//!
+//! let size = ImageSize::new(64, 48);
+//! let k = Intrinsics::new(50.0, 50.0, 31.5, 23.5)?;
+//! let image = RgbdImage::new(size, vec![128; 64 * 48 * 3], vec![2.0; 64 * 48], k)?;
+//! let matcher = RgbdMatcher::default();
+//! let prepared = matcher.prepare(image)?;              // features once per image
+//! let geometry = matcher.geometry(&prepared)?;         // pointmap from depth
+//! assert_eq!(geometry.pointmap.points()[0][2], 2.0);
+//! // A flat grey image has no features: the pair is refused, with the reason.
+//! let pair = matcher.match_pair(&prepared, &prepared);
+//! assert!(pair.matches().is_empty() && pair.refusal().is_some());
+//! # Ok::<(), mnav_rgbd::RgbdError>(())
+//! ```
+
+pub mod densify;
+mod error;
+pub mod features;
+pub mod image;
+pub mod matching;
+pub mod pose;
+
+use mnav_core::{ImageGeometry, Pixel};
+use nalgebra::Isometry3;
+
+pub use densify::DenseOptions;
+pub use error::RgbdError;
+pub use features::{FeatureOptions, Features};
+pub use image::{Intrinsics, RgbdImage};
+pub use matching::MatchOptions;
+pub use pose::{PointPair, PoseEstimate, RansacOptions};
+
+/// Confidence reported for pixels with valid depth: measured depth is as sure as MASt3R's most
+/// confident pixels (the oracle's scale, 1 to 10). Pixels without depth get 1, the floor of that
+/// convention, and a NaN point.
+pub const VALID_DEPTH_CONFIDENCE: f32 = 10.0;
+pub const INVALID_DEPTH_CONFIDENCE: f32 = 1.0;
+
+/// Every setting of the matcher, by stage.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct RgbdOptions {
+    pub features: FeatureOptions,
+    pub matching: MatchOptions,
+    pub ransac: RansacOptions,
+    pub dense: DenseOptions,
+}
+
+/// An image with its features, computed once ([`RgbdMatcher::prepare`]) and matched against any
+/// number of others.
+#[derive(Debug, Clone, PartialEq)]
+pub struct PreparedImage {
+    pub image: RgbdImage,
+    pub features: Features,
+}
+
+/// Why a pair gave no correspondences.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Refusal {
+    /// Too few descriptor matches to estimate a pose from.
+    FeatureMatches { found: usize, needed: usize },
+    /// No rigid pose is supported by enough feature matches.
+    PoseInliers { needed: usize },
+    /// The pose explains too few pixels.
+    DenseMatches { found: usize, needed: usize },
+}
+
+/// The outcome of matching one pair.
+#[derive(Debug, Clone, PartialEq)]
+pub enum PairMatch {
+    Matched {
+        /// The refined pose: first camera frame → second.
+        second_from_first: Isometry3<f32>,
+        /// Feature matches that support the RANSAC pose.
+        feature_inliers: usize,
+        /// Dense, depth-tested pixel pairs (first → second).
+        matches: Vec<(Pixel, Pixel)>,
+    },
+    Refused(Refusal),
+}
+
+impl PairMatch {
+    /// The pixel pairs (none when refused).
+    pub fn matches(&self) -> &[(Pixel, Pixel)] {
+        match self {
+            PairMatch::Matched { matches, .. } => matches,
+            PairMatch::Refused(_) => &[],
+        }
+    }
+
+    pub fn refusal(&self) -> Option<Refusal> {
+        match self {
+            PairMatch::Refused(r) => Some(*r),
+            PairMatch::Matched { .. } => None,
+        }
+    }
+
+    pub fn second_from_first(&self) -> Option<Isometry3<f32>> {
+        match self {
+            PairMatch::Matched {
+                second_from_first, ..
+            } => Some(*second_from_first),
+            PairMatch::Refused(_) => None,
+        }
+    }
+}
+
+/// The RGB-D matcher (see the crate docs).
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct RgbdMatcher {
+    pub options: RgbdOptions,
+}
+
+impl RgbdMatcher {
+    pub fn new(options: RgbdOptions) -> Self {
+        Self { options }
+    }
+
+    /// Extracts the image's features.
+    pub fn prepare(&self, image: RgbdImage) -> Result<PreparedImage, RgbdError> {
+        let features = features::extract(&image, &self.options.features)?;
+        Ok(PreparedImage { image, features })
+    }
+
+    /// Matches `first` to `second` (see the crate docs for the stages).
+    pub fn match_pair(&self, first: &PreparedImage, second: &PreparedImage) -> PairMatch {
+        let o = &self.options;
+        let needed = o.ransac.min_inliers.max(3);
+        let feature_matches = matching::mutual_matches(
+            first.features.descriptors(),
+            second.features.descriptors(),
+            &o.matching,
+        );
+        // Keypoints were kept only where depth is valid, so every match lifts.
+        let lift = |image: &PreparedImage, index: usize| {
+            let k = image.features.keypoints()[index];
+            image
+                .image
+                .pixel_near([k.x, k.y])
+                .and_then(|p| image.image.point_at(p))
+        };
+        let pairs: Vec<PointPair> = feature_matches
+            .iter()
+            .filter_map(|m| {
+                Some(PointPair {
+                    first: lift(first, m.first)?,
+                    second: lift(second, m.second)?,
+                })
+            })
+            .collect();
+        if pairs.len() < needed {
+            return PairMatch::Refused(Refusal::FeatureMatches {
+                found: pairs.len(),
+                needed,
+            });
+        }
+        let Some(estimate) = pose::estimate_pose(&pairs, &o.ransac) else {
+            return PairMatch::Refused(Refusal::PoseInliers { needed });
+        };
+        let anchors: Vec<PointPair> = estimate.inliers.iter().map(|&k| pairs[k]).collect();
+        let pose = densify::refine_pose(
+            &first.image,
+            &second.image,
+            &estimate.second_from_first,
+            &anchors,
+            &o.dense,
+        );
+        let matches = densify::dense_matches(&first.image, &second.image, &pose, &o.dense);
+        if matches.len() < o.dense.min_matches {
+            return PairMatch::Refused(Refusal::DenseMatches {
+                found: matches.len(),
+                needed: o.dense.min_matches,
+            });
+        }
+        PairMatch::Matched {
+            second_from_first: pose,
+            feature_inliers: estimate.inliers.len(),
+            matches,
+        }
+    }
+}
+
+impl mnav_core::Matcher for RgbdMatcher {
+    type Image = PreparedImage;
+    type Error = RgbdError;
+
+    fn geometry(&self, image: &PreparedImage) -> Result<ImageGeometry, RgbdError> {
+        let confidence = image
+            .image
+            .depth()
+            .iter()
+            .map(|&z| {
+                if image::is_valid_depth(z) {
+                    VALID_DEPTH_CONFIDENCE
+                } else {
+                    INVALID_DEPTH_CONFIDENCE
+                }
+            })
+            .collect();
+        Ok(ImageGeometry {
+            pointmap: image.image.pointmap(),
+            confidence,
+        })
+    }
+
+    fn correspondences(
+        &self,
+        first: &PreparedImage,
+        second: &PreparedImage,
+    ) -> Result<mnav_core::PairCorrespondences, RgbdError> {
+        Ok(mnav_core::PairCorrespondences {
+            matches: self.match_pair(first, second).matches().to_vec(),
+        })
+    }
+}

@@ -94,7 +94,8 @@ impl Features {
 /// Settings of the ORB extractor.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct FeatureOptions {
-    /// Keypoints wanted over all pyramid levels (before those without depth are dropped).
+    /// Keypoints asked for over all pyramid levels (before those without depth are dropped). The
+    /// extractor's grid cells usually deliver about half of 1000 at 320×240.
     pub max_keypoints: usize,
     /// Pyramid levels. ORB-SLAM uses 8 at 640×480; at 320×240 five levels (1.2⁴ ≈ 2× scale)
     /// keep the coarsest level large enough for the 31-px descriptor patch (docs/rgbd-matcher.md).
@@ -110,7 +111,7 @@ pub struct FeatureOptions {
 impl Default for FeatureOptions {
     fn default() -> Self {
         Self {
-            max_keypoints: 500,
+            max_keypoints: 1000,
             levels: 5,
             scale_factor: 1.2,
             fast_threshold: 20,

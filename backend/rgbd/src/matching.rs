@@ -7,7 +7,8 @@ use crate::features::Descriptor;
 /// Thresholds of [`mutual_matches`].
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct MatchOptions {
-    /// A match's distance must be below `ratio ×` the first descriptor's second-nearest distance.
+    /// A match's distance must be below `ratio ×` the first descriptor's second-nearest distance
+    /// (1: only a tie for nearest fails).
     pub ratio: f32,
     /// Largest Hamming distance accepted (of 256 bits).
     pub max_distance: u32,
@@ -15,11 +16,13 @@ pub struct MatchOptions {
 
 impl Default for MatchOptions {
     fn default() -> Self {
-        // Lowe's 0.8: the pose RANSAC downstream removes what the ratio test lets through, and a
-        // stricter ratio mostly costs right matches on repeated textures.
+        // The 3-D RANSAC downstream is the outlier filter (a wrong match almost never fits a
+        // rigid pose within centimetres); on the simulator's frames a metre apart Lowe's 0.8 left
+        // too few right matches to find the pose in 8 of 12 pairs, 0.95 in 3, 1.0 in 1, while pairs
+        // seeing nothing in common stayed at most 5 chance inliers (docs/rgbd-matcher.md).
         Self {
-            ratio: 0.8,
-            max_distance: 64,
+            ratio: 1.0,
+            max_distance: 80,
         }
     }
 }

@@ -1,0 +1,286 @@
+//! The matcher on frames the simulator renders in procedural houses, judged by the true geometry:
+//! its matches must land where the true poses put them, and views with nothing in common must
+//! give nothing.
+
+// Test helpers outside #[test] functions: a failed unwrap is a failed test.
+#![allow(clippy::unwrap_used)]
+
+use mnav_core::verify::{VerifyOptions, retain_verified};
+use mnav_core::{ImageSize, Matcher, Pixel};
+use mnav_rgbd::{Intrinsics, PairMatch, PreparedImage, RgbdImage, RgbdMatcher};
+use mnav_sim::house::{HouseSize, procedural_house};
+use mnav_sim::oracle::{View as OracleView, oracle_matches};
+use mnav_sim::render::{CameraSpec, Frame, Pose2, Renderer, camera_to_world, world_to_camera};
+use mnav_sim::robot::RobotSpec;
+use mnav_sim::scene::Scene;
+
+/// The simulator camera in the OpenCV convention (its pixel centres sit at `u + 0.5`).
+fn intrinsics(camera: &CameraSpec) -> Intrinsics {
+    let [cx, cy] = camera.principal_point();
+    Intrinsics::new(camera.focal(), camera.focal(), cx - 0.5, cy - 0.5).unwrap()
+}
+
+fn rgbd(frame: &Frame, camera: &CameraSpec) -> RgbdImage {
+    RgbdImage::new(
+        ImageSize::new(frame.width, frame.height),
+        frame.rgb.clone(),
+        frame.depth.clone(),
+        intrinsics(camera),
+    )
+    .unwrap()
+}
+
+struct View {
+    frame: Frame,
+    pose: Pose2,
+    prepared: PreparedImage,
+}
+
+fn view(scene: &Scene, camera: &CameraSpec, pose: Pose2, matcher: &RgbdMatcher) -> View {
+    let mut frame = Frame::default();
+    Renderer::new().render(scene, camera, &pose, &mut frame);
+    let prepared = matcher.prepare(rgbd(&frame, camera)).unwrap();
+    View {
+        frame,
+        pose,
+        prepared,
+    }
+}
+
+/// Pairs of free poses `distance` apart (moving 30° off the heading and turning a little), in
+/// front of something further than 0.8 m, from a scan of three houses.
+fn pairs(distance: f32, turn: f32, per_house: usize) -> Vec<(Scene, Pose2, Pose2)> {
+    let robot = RobotSpec::default();
+    let mut out = Vec::new();
+    for (seed, size) in [
+        (4u64, HouseSize::Small),
+        (9, HouseSize::Small),
+        (21, HouseSize::Medium),
+    ] {
+        let scene = procedural_house(seed, size);
+        let mut found = 0;
+        for i in 0..2000 {
+            if found == per_house {
+                break;
+            }
+            let yaw = (i % 7) as f32 * 0.9;
+            let a = Pose2 {
+                x: 0.4 + (i % 23) as f32 * 0.37,
+                z: 0.4 + (i / 23) as f32 * 0.41,
+                yaw,
+            };
+            let dir = yaw + 0.5;
+            let b = Pose2 {
+                x: a.x + distance * dir.cos(),
+                z: a.z + distance * dir.sin(),
+                yaw: yaw + turn,
+            };
+            if !(robot.fits(&scene, a.position()) && robot.fits(&scene, b.position())) {
+                continue;
+            }
+            let mut frame = Frame::default();
+            Renderer::new().render(&scene, &CameraSpec::default(), &a, &mut frame);
+            if frame.depth[120 * 320 + 160] < 0.8 {
+                continue;
+            }
+            out.push((scene.clone(), a, b));
+            found += 1;
+        }
+    }
+    out
+}
+
+/// How many of the matches reproject (true poses, as the oracle does) within `tolerance` px.
+fn agreeing(a: &View, b: &View, camera: &CameraSpec, matches: &[(Pixel, Pixel)], tolerance: f32) -> usize {
+    let f = camera.focal();
+    let [cx, cy] = camera.principal_point();
+    matches
+        .iter()
+        .filter(|(pa, pb)| {
+            let z = a.frame.depth[(pa.y * a.frame.width + pa.x) as usize];
+            let p = [
+                (pa.x as f32 + 0.5 - cx) / f * z,
+                (pa.y as f32 + 0.5 - cy) / f * z,
+                z,
+            ];
+            let world = camera_to_world(&a.pose, camera.mount_height, &p);
+            let q = world_to_camera(&b.pose, camera.mount_height, &world);
+            let (u, v) = (f * q[0] / q[2] + cx - 0.5, f * q[1] / q[2] + cy - 0.5);
+            q[2] > 0.0 && ((u - pb.x as f32).powi(2) + (v - pb.y as f32).powi(2)).sqrt() <= tolerance
+        })
+        .count()
+}
+
+#[test]
+fn the_pointmap_is_the_simulators_own() {
+    let scene = procedural_house(4, HouseSize::Small);
+    let camera = CameraSpec::default();
+    let matcher = RgbdMatcher::default();
+    let pose = pairs(0.3, 0.1, 1)[0].1;
+    let v = view(&scene, &camera, pose, &matcher);
+    let geometry = matcher.geometry(&v.prepared).unwrap();
+    assert_eq!(geometry.pointmap, v.frame.pointmap(&camera));
+    assert!(
+        geometry
+            .confidence
+            .iter()
+            .all(|&c| c == mnav_rgbd::VALID_DEPTH_CONFIDENCE)
+    );
+}
+
+/// What the matcher did on a set of pairs.
+#[derive(Debug, Default)]
+struct Report {
+    pairs: usize,
+    matched: usize,
+    matches: usize,
+    within_2px: usize,
+    oracle: usize,
+}
+
+/// Runs the matcher over pairs and checks each matched one: at least `min_matches` matches, ≥ 95 %
+/// of them where the true poses put them (2 px), and geometric verification against the matcher's
+/// own pointmaps keeps (nearly) all of them.
+fn check_pairs(distance: f32, turn: f32, min_matches: usize) -> Report {
+    let camera = CameraSpec::default();
+    let matcher = RgbdMatcher::default();
+    let mut report = Report::default();
+    for (scene, pa, pb) in pairs(distance, turn, 4) {
+        let (a, b) = (
+            view(&scene, &camera, pa, &matcher),
+            view(&scene, &camera, pb, &matcher),
+        );
+        let outcome = matcher.match_pair(&a.prepared, &b.prepared);
+        let matches = outcome.matches();
+        let ok = agreeing(&a, &b, &camera, matches, 2.0);
+        let oracle = oracle_matches(
+            &OracleView {
+                frame: &a.frame,
+                pose: a.pose,
+                camera,
+            },
+            &OracleView {
+                frame: &b.frame,
+                pose: b.pose,
+                camera,
+            },
+            4,
+        );
+        eprintln!(
+            "{distance} m {pa:?} -> {pb:?}: {} / {} features, {:?}, {} matches ({} oracle), {ok} within 2 px",
+            a.prepared.features.len(),
+            b.prepared.features.len(),
+            outcome.refusal(),
+            matches.len(),
+            oracle.len(),
+        );
+        report.pairs += 1;
+        report.oracle += oracle.len();
+        if let PairMatch::Refused(_) = outcome {
+            continue;
+        }
+        assert!(
+            matches.len() >= min_matches,
+            "{pa:?} → {pb:?}: {} matches",
+            matches.len()
+        );
+        assert!(
+            ok as f32 >= 0.95 * matches.len() as f32,
+            "{pa:?} → {pb:?}: {ok} of {} within 2 px",
+            matches.len()
+        );
+        let mut kept = matches.to_vec();
+        let (ga, gb) = (
+            matcher.geometry(&a.prepared).unwrap(),
+            matcher.geometry(&b.prepared).unwrap(),
+        );
+        let dropped = retain_verified(&ga.pointmap, &gb.pointmap, &mut kept, &VerifyOptions::default());
+        assert!(
+            dropped * 100 <= matches.len(),
+            "verification dropped {dropped} of {}",
+            matches.len()
+        );
+        report.matched += 1;
+        report.matches += matches.len();
+        report.within_2px += ok;
+    }
+    eprintln!("{distance} m: {report:?}");
+    report
+}
+
+#[test]
+fn near_pairs_match_densely_where_the_true_geometry_says() {
+    let report = check_pairs(0.3, 0.1, 1000);
+    assert_eq!(report.matched, report.pairs, "{report:?}");
+    assert!(report.pairs >= 10, "{report:?}");
+}
+
+#[test]
+fn pairs_a_metre_apart_match_where_the_true_geometry_says() {
+    // One of the twelve looks at a nearly blank view (60 features) and is refused, not mismatched.
+    let report = check_pairs(1.0, 0.25, 500);
+    assert!(
+        report.pairs >= 10 && report.matched + 1 >= report.pairs,
+        "{report:?}"
+    );
+}
+
+#[test]
+fn back_to_back_views_give_nothing() {
+    let camera = CameraSpec::default();
+    let matcher = RgbdMatcher::default();
+    for (scene, pa, _) in pairs(0.3, 0.1, 4) {
+        // The same spot facing the other way: with a 120° field of view the views share nothing.
+        let pb = Pose2 {
+            yaw: pa.yaw + std::f32::consts::PI,
+            ..pa
+        };
+        let (a, b) = (
+            view(&scene, &camera, pa, &matcher),
+            view(&scene, &camera, pb, &matcher),
+        );
+        let outcome = matcher.match_pair(&a.prepared, &b.prepared);
+        // How close chance came: the most feature matches any rigid pose explains.
+        let lift = |v: &View, k: usize| {
+            let kp = v.prepared.features.keypoints()[k];
+            v.prepared
+                .image
+                .pixel_near([kp.x, kp.y])
+                .and_then(|p| v.prepared.image.point_at(p))
+        };
+        let lifted: Vec<mnav_rgbd::PointPair> = mnav_rgbd::matching::mutual_matches(
+            a.prepared.features.descriptors(),
+            b.prepared.features.descriptors(),
+            &matcher.options.matching,
+        )
+        .iter()
+        .filter_map(|m| {
+            Some(mnav_rgbd::PointPair {
+                first: lift(&a, m.first)?,
+                second: lift(&b, m.second)?,
+            })
+        })
+        .collect();
+        let chance = mnav_rgbd::pose::estimate_pose(
+            &lifted,
+            &mnav_rgbd::RansacOptions {
+                min_inliers: 3,
+                ..matcher.options.ransac
+            },
+        )
+        .map_or(0, |e| e.inliers.len());
+        eprintln!(
+            "back to back {pa:?}: {:?}, {} matches; {} feature matches, best pose explains {chance}",
+            outcome.refusal(),
+            outcome.matches().len(),
+            lifted.len()
+        );
+        assert!(
+            matches!(outcome, PairMatch::Refused(_)),
+            "{pa:?}: {} matches",
+            outcome.matches().len()
+        );
+        let pair = matcher.correspondences(&a.prepared, &b.prepared).unwrap();
+        assert!(pair.matches.is_empty());
+    }
+}

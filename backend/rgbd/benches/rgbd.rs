@@ -18,7 +18,13 @@ fn image(scene: &mnav_sim::scene::Scene, pose: &Pose2) -> RgbdImage {
     Renderer::new().render(scene, &camera, pose, &mut frame);
     let [cx, cy] = camera.principal_point();
     let k = Intrinsics::new(camera.focal(), camera.focal(), cx - 0.5, cy - 0.5).unwrap();
-    RgbdImage::new(ImageSize::new(frame.width, frame.height), frame.rgb, frame.depth, k).unwrap()
+    RgbdImage::new(
+        ImageSize::new(frame.width, frame.height),
+        frame.rgb,
+        frame.depth,
+        k,
+    )
+    .unwrap()
 }
 
 /// A free pose of house 4 looking into a room, and views from 0.3 m and 1 m further on.
@@ -63,7 +69,12 @@ fn rgbd(c: &mut Criterion) {
         b.iter(|| {
             let live = matcher.prepare(a.image.clone()).unwrap();
             (0..8)
-                .map(|k| matcher.match_pair(&live, if k % 2 == 0 { &near } else { &far }).matches().len())
+                .map(|k| {
+                    matcher
+                        .match_pair(&live, if k % 2 == 0 { &near } else { &far })
+                        .matches()
+                        .len()
+                })
                 .sum::<usize>()
         })
     });

@@ -19,11 +19,18 @@ pub struct DenseOptions {
     pub max_depth_error: f32,
     pub relative_depth_error: f32,
     /// Where set, the two pixels' colours must also agree to this much in every channel (0–255).
+    /// Depth alone accepts a wrong pose that lays one floor onto another; colour does not (on the
+    /// simulator's pairs 40 keeps 97–99 % of the right matches and cuts a chance pose's from up to
+    /// 235 to at most 25). A camera whose exposure changes between frames may need more or `None`.
     pub max_colour_difference: Option<u8>,
     /// ICP iterations of [`refine_pose`] (it stops earlier once the pose stops moving).
     pub refine_iterations: usize,
     /// Fewer dense matches than this and the pair is refused: the pose explains too little.
     pub min_matches: usize,
+    /// More than this share of see-through pixels (the second view sees further than a warped
+    /// surface point; occlusion cannot cause that) among those with a depth verdict and the pair
+    /// is refused: the pose is wrong.
+    pub max_see_through: f32,
 }
 
 impl Default for DenseOptions {
@@ -32,9 +39,10 @@ impl Default for DenseOptions {
             stride: 4,
             max_depth_error: 0.05,
             relative_depth_error: 0.03,
-            max_colour_difference: None,
+            max_colour_difference: Some(40),
             refine_iterations: 6,
             min_matches: 50,
+            max_see_through: 0.2,
         }
     }
 }
@@ -48,17 +56,26 @@ struct Warped {
     second_point: Point3<f32>,
 }
 
-/// Grid pixels of `first` that land in `second` on a surface at the predicted depth.
+/// What warping the first image's grid into the second found.
+#[derive(Debug, Default)]
+struct Warp {
+    /// Grid pixels that land on a surface at the predicted depth.
+    agreeing: Vec<Warped>,
+    /// Grid pixels where the second image sees clearly further than the warped point: it looks
+    /// through where the first image saw a surface. Occlusion cannot cause that, a wrong pose does.
+    see_through: usize,
+}
+
 fn warp(
     first: &RgbdImage,
     second: &RgbdImage,
     second_from_first: &Isometry3<f32>,
     options: &DenseOptions,
-) -> Vec<Warped> {
+) -> Warp {
     let stride = options.stride.max(1);
     let size = first.size();
     let k2 = second.intrinsics();
-    let mut out = Vec::new();
+    let mut out = Warp::default();
     for v in (stride / 2..size.height).step_by(stride as usize) {
         for u in (stride / 2..size.width).step_by(stride as usize) {
             let pa = Pixel::new(u, v);
@@ -72,8 +89,13 @@ fn warp(
             let Some(second_point) = second.point_at(pb) else {
                 continue;
             };
-            if (second_point.z - q.z).abs() >= options.max_depth_error + options.relative_depth_error * q.z {
+            let tolerance = options.max_depth_error + options.relative_depth_error * q.z;
+            if second_point.z - q.z >= tolerance {
+                out.see_through += 1;
                 continue;
+            }
+            if q.z - second_point.z >= tolerance {
+                continue; // occluded in the second view
             }
             if let Some(limit) = options.max_colour_difference {
                 let (ca, cb) = (first.colour(pa), second.colour(pb));
@@ -81,7 +103,7 @@ fn warp(
                     continue;
                 }
             }
-            out.push(Warped {
+            out.agreeing.push(Warped {
                 first: pa,
                 second: pb,
                 first_point,
@@ -114,7 +136,7 @@ pub fn refine_pose(
             rhs -= w * r0 * j;
         };
         let mut count = 0usize;
-        for w in warp(first, second, &pose, options) {
+        for w in warp(first, second, &pose, options).agreeing {
             let Some(n) = surface_normal(second, w.second) else {
                 continue;
             };
@@ -182,18 +204,35 @@ fn surface_normal(image: &RgbdImage, p: Pixel) -> Option<Vector3<f32>> {
     (norm > 1e-12).then(|| n / norm)
 }
 
-/// Pixel pairs (first → second) of the grid pixels the second image sees at the depth the pose
-/// predicts.
+/// Dense matches of a pair under one pose.
+#[derive(Debug, Clone, PartialEq, Eq, Default)]
+pub struct DenseMatches {
+    /// Pixel pairs (first → second) of the grid pixels the second image sees at the depth the
+    /// pose predicts.
+    pub matches: Vec<(Pixel, Pixel)>,
+    /// Grid pixels where the second image sees through the warped surface (see [`DenseOptions`]).
+    pub see_through: usize,
+}
+
+impl DenseMatches {
+    /// The share of grid pixels with a depth verdict that contradict the pose.
+    pub fn see_through_share(&self) -> f32 {
+        self.see_through as f32 / (self.see_through + self.matches.len()).max(1) as f32
+    }
+}
+
+/// The grid pixels of `first` that `second` sees where the pose puts them.
 pub fn dense_matches(
     first: &RgbdImage,
     second: &RgbdImage,
     second_from_first: &Isometry3<f32>,
     options: &DenseOptions,
-) -> Vec<(Pixel, Pixel)> {
-    warp(first, second, second_from_first, options)
-        .into_iter()
-        .map(|w| (w.first, w.second))
-        .collect()
+) -> DenseMatches {
+    let w = warp(first, second, second_from_first, options);
+    DenseMatches {
+        matches: w.agreeing.iter().map(|w| (w.first, w.second)).collect(),
+        see_through: w.see_through,
+    }
 }
 
 #[cfg(test)]
@@ -234,16 +273,41 @@ mod tests {
     fn the_true_pose_matches_grid_pixels_to_where_they_project() {
         let moved = Isometry3::new(Vector3::new(0.1, 0.0, -0.2), Vector3::new(0.0, 0.05, 0.0));
         let (a, b) = pair(&moved);
-        let matches = dense_matches(&a, &b, &moved, &DenseOptions::default());
+        let dense = dense_matches(&a, &b, &moved, &DenseOptions::default());
+        assert_eq!(dense.see_through, 0);
+        let matches = dense.matches;
         assert!(matches.len() > 120, "{} matches", matches.len());
         for (pa, pb) in &matches {
             let q = moved * a.point_at(*pa).unwrap();
             let [u, v] = b.intrinsics().project(&q).unwrap();
             assert!((u - pb.x as f32).abs() <= 0.5 + 1e-3 && (v - pb.y as f32).abs() <= 0.5 + 1e-3);
         }
-        // With a wrong pose (moved 0.5 m along the view) the depth test fails nearly everywhere.
-        let wrong = Isometry3::new(Vector3::new(0.1, 0.0, 0.3), Vector3::new(0.0, 0.05, 0.0));
-        assert!(dense_matches(&a, &b, &wrong, &DenseOptions::default()).len() < 10);
+        // A pose 0.5 m off along the view: the depth test fails nearly everywhere. Too far
+        // forward the warped points land in front of the second view's surface (it sees through
+        // them); too far back behind it, which looks like occlusion and proves nothing.
+        for (z, see_through) in [(-0.7, true), (0.3, false)] {
+            let wrong = Isometry3::new(Vector3::new(0.1, 0.0, z), Vector3::new(0.0, 0.05, 0.0));
+            let dense = dense_matches(&a, &b, &wrong, &DenseOptions::default());
+            assert!(dense.matches.len() < 10, "{dense:?}");
+            assert_eq!(dense.see_through_share() > 0.9, see_through, "{dense:?}");
+        }
+    }
+
+    #[test]
+    fn colour_disagreement_drops_matches_when_asked() {
+        let moved = Isometry3::new(Vector3::new(0.1, 0.0, -0.2), Vector3::new(0.0, 0.05, 0.0));
+        let (a, b) = pair(&moved);
+        let inverted: Vec<u8> = b.rgb().iter().map(|c| 255 - c).collect();
+        let b = RgbdImage::new(b.size(), inverted, b.depth().to_vec(), *b.intrinsics()).unwrap();
+        let depth_only = DenseOptions {
+            max_colour_difference: None,
+            ..DenseOptions::default()
+        };
+        let all = dense_matches(&a, &b, &moved, &depth_only).matches.len();
+        let coloured = dense_matches(&a, &b, &moved, &DenseOptions::default())
+            .matches
+            .len();
+        assert!(all > 120 && coloured < all / 2, "{coloured} of {all}");
     }
 
     #[test]

@@ -94,8 +94,9 @@ impl Features {
 /// Settings of the ORB extractor.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct FeatureOptions {
-    /// Keypoints asked for over all pyramid levels (before those without depth are dropped). The
-    /// extractor's grid cells usually deliver about half of 1000 at 320×240.
+    /// Keypoints asked for over all pyramid levels (before those without depth are dropped):
+    /// ORB-SLAM's 1000 at 640×480 scaled to a quarter of the pixels, doubled. Asking 1000 gave
+    /// the same poses on the simulator's pairs at 1.3× the cost (docs/rgbd-matcher.md).
     pub max_keypoints: usize,
     /// Pyramid levels. ORB-SLAM uses 8 at 640×480; at 320×240 five levels (1.2⁴ ≈ 2× scale)
     /// keep the coarsest level large enough for the 31-px descriptor patch (docs/rgbd-matcher.md).
@@ -111,7 +112,7 @@ pub struct FeatureOptions {
 impl Default for FeatureOptions {
     fn default() -> Self {
         Self {
-            max_keypoints: 1000,
+            max_keypoints: 500,
             levels: 5,
             scale_factor: 1.2,
             fast_threshold: 20,

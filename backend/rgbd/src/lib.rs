@@ -44,7 +44,7 @@ pub mod pose;
 use mnav_core::{ImageGeometry, Pixel};
 use nalgebra::Isometry3;
 
-pub use densify::DenseOptions;
+pub use densify::{DenseMatches, DenseOptions};
 pub use error::RgbdError;
 pub use features::{FeatureOptions, Features};
 pub use image::{Intrinsics, RgbdImage};
@@ -75,7 +75,7 @@ pub struct PreparedImage {
 }
 
 /// Why a pair gave no correspondences.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[derive(Debug, Clone, Copy, PartialEq)]
 pub enum Refusal {
     /// Too few descriptor matches to estimate a pose from.
     FeatureMatches { found: usize, needed: usize },
@@ -83,6 +83,8 @@ pub enum Refusal {
     PoseInliers { needed: usize },
     /// The pose explains too few pixels.
     DenseMatches { found: usize, needed: usize },
+    /// Under the pose the second view sees through too many of the first's surfaces.
+    SeeThrough { share: f32 },
 }
 
 /// The outcome of matching one pair.
@@ -185,13 +187,19 @@ impl RgbdMatcher {
             &anchors,
             &o.dense,
         );
-        let matches = densify::dense_matches(&first.image, &second.image, &pose, &o.dense);
-        if matches.len() < o.dense.min_matches {
+        let dense = densify::dense_matches(&first.image, &second.image, &pose, &o.dense);
+        if dense.matches.len() < o.dense.min_matches {
             return PairMatch::Refused(Refusal::DenseMatches {
-                found: matches.len(),
+                found: dense.matches.len(),
                 needed: o.dense.min_matches,
             });
         }
+        if dense.see_through_share() > o.dense.max_see_through {
+            return PairMatch::Refused(Refusal::SeeThrough {
+                share: dense.see_through_share(),
+            });
+        }
+        let matches = dense.matches;
         PairMatch::Matched {
             second_from_first: pose,
             feature_inliers: estimate.inliers.len(),

@@ -166,8 +166,17 @@ fn check_pairs(distance: f32, turn: f32, min_matches: usize) -> Report {
             },
             4,
         );
+        let see_through = outcome.second_from_first().map(|t| {
+            mnav_rgbd::densify::dense_matches(
+                &a.prepared.image,
+                &b.prepared.image,
+                &t,
+                &matcher.options.dense,
+            )
+            .see_through_share()
+        });
         eprintln!(
-            "{distance} m {pa:?} -> {pb:?}: {} / {} features, {:?}, {} matches ({} oracle), {ok} within 2 px",
+            "{distance} m {pa:?} -> {pb:?}: {} / {} features, {:?}, {} matches ({} oracle), {ok} within 2 px, see-through {see_through:?}",
             a.prepared.features.len(),
             b.prepared.features.len(),
             outcome.refusal(),
@@ -267,19 +276,30 @@ fn back_to_back_views_give_nothing() {
                 min_inliers: 3,
                 ..matcher.options.ransac
             },
-        )
-        .map_or(0, |e| e.inliers.len());
+        );
+        // The dense stage is a second guard: even the best chance pose (pose stage skipped)
+        // explains too few pixels with depth and colour agreeing.
+        let dense = chance.as_ref().map(|e| {
+            mnav_rgbd::densify::dense_matches(
+                &a.prepared.image,
+                &b.prepared.image,
+                &e.second_from_first,
+                &matcher.options.dense,
+            )
+        });
         eprintln!(
-            "back to back {pa:?}: {:?}, {} matches; {} feature matches, best pose explains {chance}",
+            "back to back {pa:?}: {:?}; {} feature matches, best chance pose explains {} of them and {:?} pixels",
             outcome.refusal(),
-            outcome.matches().len(),
-            lifted.len()
+            lifted.len(),
+            chance.as_ref().map_or(0, |e| e.inliers.len()),
+            dense.as_ref().map(|d| d.matches.len()),
         );
-        assert!(
-            matches!(outcome, PairMatch::Refused(_)),
-            "{pa:?}: {} matches",
-            outcome.matches().len()
-        );
+        if let Some(dense) = dense {
+            assert!(
+                dense.matches.len() < matcher.options.dense.min_matches,
+                "{pa:?}: {dense:?}"
+            );
+        }
         let pair = matcher.correspondences(&a.prepared, &b.prepared).unwrap();
         assert!(pair.matches.is_empty());
     }

@@ -11,7 +11,11 @@
 //! 3. [`pose::estimate_pose`]: both ends lifted with depth, Horn + RANSAC for the rigid pose
 //!    (metric depth: scale 1); too few inliers and the pair is refused.
 //! 4. [`densify`]: ICP on the depth points refines the pose, then every `stride`-th pixel of the
-//!    first image is warped into the second and kept where the second's depth agrees.
+//!    first image is warped into the second and kept where the second's depth (an occlusion test)
+//!    and colour agree; a pose that explains too few pixels, or under which the second view sees
+//!    through the first's surfaces, is refused ([`Refusal`]).
+//!
+//! Measured figures and the choice of feature library: `docs/rgbd-matcher.md`.
 //!
 //! Images are [`RgbdImage`]s (RGB8, depth in metres with 0 / NaN / ±inf for "no reading", pinhole
 //! [`Intrinsics`]); [`RgbdMatcher::geometry`](mnav_core::Matcher::geometry) is the pointmap straight

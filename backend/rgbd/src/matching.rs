@@ -18,8 +18,8 @@ impl Default for MatchOptions {
     fn default() -> Self {
         // The 3-D RANSAC downstream is the outlier filter (a wrong match almost never fits a
         // rigid pose within centimetres); on the simulator's frames a metre apart Lowe's 0.8 left
-        // too few right matches to find the pose in 8 of 12 pairs, 0.95 in 3, 1.0 in 1, while pairs
-        // seeing nothing in common stayed at most 5 chance inliers (docs/rgbd-matcher.md).
+        // too few right matches to find the pose in 8 of 12 pairs, 0.95 in 2, 1.0 in 1, while pairs
+        // seeing nothing in common stayed at most 7 chance inliers (docs/rgbd-matcher.md).
         Self {
             ratio: 1.0,
             max_distance: 80,

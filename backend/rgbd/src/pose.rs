@@ -53,7 +53,7 @@ pub struct RansacOptions {
     pub max_error: f32,
     pub relative_error: f32,
     /// Fewer inliers than this and no pose is reported: the views do not (reliably) overlap.
-    /// Chance poses between views with nothing in common explained at most 5 in our measurements.
+    /// Chance poses between views with nothing in common explained at most 7 in our measurements.
     pub min_inliers: usize,
     /// Confidence that one all-inlier sample was drawn, for stopping early.
     pub confidence: f64,

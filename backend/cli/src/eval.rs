@@ -12,7 +12,6 @@ use mnav_sim::SceneSource;
 use mnav_sim::episode::{
     AT_OBJECT_DISTANCE, EpisodeSummary, SUCCESS_DISTANCE, Task, run_episode, setup_episode,
 };
-use mnav_sim::navigation::NavigationMap;
 use mnav_sim::oracle::NoiseModel;
 use mnav_sim::route::robot_geodesics;
 use mnav_sim::teach::TeachConfig;
@@ -36,6 +35,9 @@ pub struct EvalArgs {
     /// Evaluate on routes inside one scene instead: procedural:SEED[:size] or mesh:PATH.
     #[arg(long)]
     scene: Option<SceneSource>,
+    /// Textures of the held-out procedural houses: interior or smooth.
+    #[arg(long, default_value = "interior")]
+    textures: mnav_sim::texture::TextureStyle,
     /// Methods to run (comma separated): pixelreact, wayobject, analytic, image-relative, labels.
     #[arg(
         long,
@@ -135,7 +137,7 @@ pub fn eval(args: EvalArgs) -> Result<()> {
                 SceneSource::Procedural {
                     seed: args.seed + k,
                     size: mnav_sim::house::HouseSize::Medium,
-                    textures: mnav_sim::texture::TextureStyle::default(),
+                    textures: args.textures,
                 }
                 .build()?,
                 0,
@@ -157,12 +159,12 @@ pub fn eval(args: EvalArgs) -> Result<()> {
                 skipped += 1;
                 continue;
             };
-            let Ok(nav) = NavigationMap::build(&scene, &setup, &config) else {
+            let Ok(map) = args.map.matcher.build(&scene, &setup, &config) else {
                 skipped += 1;
                 continue;
             };
-            let nav = nav.with_submap(args.map.submap);
-            let episode = Episode::new(&scene, &setup, &geodesics, robot).with_map(&nav);
+            let map = map.with_submap(args.map.submap);
+            let episode = Episode::new(&scene, &setup, &geodesics, robot).with_episode_map(&map);
             for (method, options) in &options {
                 let method = *method;
                 let mut controller = method.controller(&episode, options)?;
@@ -187,6 +189,8 @@ pub fn eval(args: EvalArgs) -> Result<()> {
         print_json_line(&json!({
             "methods": methods,
             "noise": args.episodes.noise.name(),
+            "matcher": args.map.matcher.name(),
+            "textures": args.textures.name(),
             "scenes": args.scenes,
             "seed": args.seed,
             "episodes_skipped": skipped,

@@ -220,9 +220,11 @@ pub fn episode(args: SimEpisodeArgs) -> Result<()> {
     let geodesics = mnav_sim::route::robot_geodesics(&scene, &robot);
     let planner = mnav_sim::route::route_planner(&scene, &robot);
     let setup = setup_episode(&scene, &geodesics, &config, args.task, args.seed)?;
-    let nav = if args.controller.needs_map() {
+    let map = if args.controller.needs_map() {
         Some(
-            mnav_sim::navigation::NavigationMap::build(&scene, &setup, &config)
+            args.map
+                .matcher
+                .build(&scene, &setup, &config)
                 .with_context(|| format!("{}: building the episode's map", scene.name))?
                 .with_submap(args.map.submap),
         )
@@ -236,9 +238,10 @@ pub fn episode(args: SimEpisodeArgs) -> Result<()> {
         ),
         None => None,
     };
-    let episode = Episode {
-        nav: nav.as_ref(),
-        ..Episode::new(&scene, &setup, &geodesics, robot).with_planner(&planner)
+    let episode = Episode::new(&scene, &setup, &geodesics, robot).with_planner(&planner);
+    let episode = match &map {
+        Some(map) => episode.with_episode_map(map),
+        None => episode,
     };
     let mut controller = args
         .controller
@@ -251,6 +254,7 @@ pub fn episode(args: SimEpisodeArgs) -> Result<()> {
     let mut value = serde_json::to_value(&summary)?;
     value["scene"] = json!(scene.name);
     value["seed"] = json!(args.seed);
+    value["matcher"] = json!(args.map.matcher.name());
     value["goal"] = json!(setup.goal);
     value["goal_instance"] = json!(setup.goal_instance);
     value["start"] = json!([setup.start.x, setup.start.z, setup.start.yaw]);

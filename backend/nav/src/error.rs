@@ -33,6 +33,8 @@ pub enum NavError {
     Core(#[from] CoreError),
     #[error(transparent)]
     Map(#[from] NavigationError),
+    #[error("the RGB-D matcher: {0}")]
+    Rgbd(#[from] mnav_rgbd::RgbdError),
     #[error("MASt3R: {0}")]
     Mast3r(#[from] MatcherError),
     #[error("preparing an image for MASt3R: {0}")]

@@ -30,6 +30,7 @@ pub mod mast3r;
 pub mod method;
 pub mod pipeline;
 pub mod predictor;
+pub mod rgbd;
 pub mod weights;
 
 pub use error::NavError;

@@ -16,7 +16,7 @@ use mnav_sim::scene::Scene;
 use crate::NavError;
 use crate::controllers::{
     AnalyticController, DriveRecord, ImageRelativeController, LabelController, LearntController,
-    with_recovery,
+    ViewMatching, with_recovery,
 };
 use crate::pipeline::CostmapPolicy;
 use crate::predictor::WaypointPredictor;
@@ -135,8 +135,16 @@ impl Method {
                 return Ok(Box::new(expert));
             }
             Method::Labels => Box::new(LabelController::new(episode.geodesics, episode.setup.goal)),
-            Method::Analytic => Box::new(AnalyticController::new(episode.scene, nav()?)),
-            Method::ImageRelative => Box::new(ImageRelativeController::new(episode.scene, nav()?)),
+            Method::Analytic => Box::new(AnalyticController::new(episode.scene, nav()?, episode.matching)),
+            Method::ImageRelative => {
+                if let ViewMatching::Rgbd(_) = episode.matching {
+                    return Err(NavError::Unsupported {
+                        method: self,
+                        reason: "localises with the oracle's matches only",
+                    });
+                }
+                Box::new(ImageRelativeController::new(episode.scene, nav()?))
+            }
             Method::PixelReact | Method::WayObject => {
                 let weights = match &options.weights {
                     Some(w) => w,
@@ -147,6 +155,7 @@ impl Method {
                     options.name.as_deref().unwrap_or(self.name()),
                     episode.scene,
                     nav()?,
+                    episode.matching,
                     weights,
                     &options.network.config(),
                     input,
@@ -257,6 +266,8 @@ pub struct Episode<'a> {
     pub planner: Option<&'a GeodesicMap>,
     /// The map built from the episode's teach run (every method but labels and expert).
     pub nav: Option<&'a NavigationMap>,
+    /// How views are localised on `nav` (the oracle unless set).
+    pub matching: ViewMatching<'a>,
     pub robot: RobotSpec,
 }
 
@@ -274,6 +285,7 @@ impl<'a> Episode<'a> {
             geodesics,
             planner: None,
             nav: None,
+            matching: ViewMatching::Oracle,
             robot,
         }
     }
@@ -283,6 +295,24 @@ impl<'a> Episode<'a> {
         Self {
             nav: Some(nav),
             ..self
+        }
+    }
+
+    /// Localising views with the RGB-D matcher on `map` (built with `nav` by
+    /// [`RgbdMap::build_episode`](crate::rgbd::RgbdMap::build_episode)) instead of the oracle.
+    pub fn with_rgbd(self, map: &'a crate::rgbd::RgbdMap) -> Self {
+        Self {
+            matching: ViewMatching::Rgbd(map),
+            ..self
+        }
+    }
+
+    /// With an episode map, localised by the matcher that built it.
+    pub fn with_episode_map(self, map: &'a crate::rgbd::EpisodeMap) -> Self {
+        let with_nav = self.with_map(&map.nav);
+        match &map.rgbd {
+            Some(rgbd) => with_nav.with_rgbd(rgbd),
+            None => with_nav,
         }
     }
 

@@ -6,7 +6,7 @@ use mnav_sim::navigation::NavigationMap;
 use mnav_sim::scene::Scene;
 
 use super::steering::BearingSteering;
-use super::{EpisodeView, SEARCH_TURN};
+use super::{EpisodeView, SEARCH_TURN, ViewMatching};
 
 /// The analytic baseline (no learning): turn toward the image columns where the costmap is lowest
 /// (the top decile of goal-ness), slow down while the turn is large.
@@ -17,9 +17,9 @@ pub struct AnalyticController<'a> {
 }
 
 impl<'a> AnalyticController<'a> {
-    pub fn new(scene: &'a Scene, nav: &'a NavigationMap) -> Self {
+    pub fn new(scene: &'a Scene, nav: &'a NavigationMap, matching: ViewMatching<'a>) -> Self {
         Self {
-            view: EpisodeView::new(scene, nav),
+            view: EpisodeView::new(scene, nav, matching),
             steering: BearingSteering::default(),
             estimate: None,
         }

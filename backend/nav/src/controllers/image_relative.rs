@@ -7,7 +7,7 @@ use mnav_sim::scene::Scene;
 use nalgebra::{Isometry2, Point2, Rotation2, Vector2};
 
 use super::steering::BearingSteering;
-use super::{EpisodeView, SEARCH_TURN};
+use super::{EpisodeView, SEARCH_TURN, ViewMatching};
 
 /// The image-relative baseline (GNM-style, not learnt): localise to the nearest map image (the
 /// published oracle), take the next image toward the goal along the teach sequence as the subgoal,
@@ -29,7 +29,7 @@ const WINDOW_BACK: usize = 1;
 impl<'a> ImageRelativeController<'a> {
     pub fn new(scene: &'a Scene, nav: &'a NavigationMap) -> Self {
         Self {
-            view: EpisodeView::new(scene, nav),
+            view: EpisodeView::new(scene, nav, ViewMatching::Oracle),
             steering: BearingSteering::default(),
             localised: None,
         }

@@ -9,7 +9,7 @@ use mnav_sim::episode::{Controller, Observation};
 use mnav_sim::navigation::NavigationMap;
 use mnav_sim::scene::Scene;
 
-use super::{EpisodeView, SEARCH_TURN};
+use super::{EpisodeView, SEARCH_TURN, ViewMatching};
 use crate::NavError;
 use crate::predictor::{WaypointPredictor, view_sample};
 
@@ -36,13 +36,14 @@ impl<'a> LearntController<'a> {
         name: &str,
         scene: &'a Scene,
         nav: &'a NavigationMap,
+        matching: ViewMatching<'a>,
         weights: &[u8],
         config: &PixelReactConfig,
         input: CostInput,
     ) -> Result<Self, NavError> {
         Ok(Self {
             name: name.to_string(),
-            view: EpisodeView::new(scene, nav),
+            view: EpisodeView::new(scene, nav, matching),
             predictor: WaypointPredictor::load(weights, config, input)?,
             follower: WaypointFollower::new(FollowerConfig::default()),
             last_waypoints: Vec::new(),
@@ -78,7 +79,7 @@ impl<'a> LearntController<'a> {
             .observe(&observation.pose, observation.step as u64 + 1_000_000);
         // A view without a costmap leaves no estimate.
         self.estimate = view.as_ref().ok().and_then(|v| v.costmap.cost_to_go(&v.pointmap));
-        let view = view.map_err(NavError::Core)?;
+        let view = view?;
         match &self.record {
             Some(record) => {
                 let sample = view_sample(&self.view.frame, &view.costmap);

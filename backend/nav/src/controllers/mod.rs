@@ -17,26 +17,41 @@ pub use learnt::{DriveRecord, LearntController};
 pub use recovery::{Recovering, with_recovery};
 pub use steering::{BearingSteering, lowest_cost_bearing};
 
-use mnav_core::CoreError;
+use crate::NavError;
+use crate::rgbd::{RgbdMap, Tracker};
 use mnav_sim::navigation::{CostedView, NavigationMap};
 use mnav_sim::render::{Frame, Pose2, Renderer};
 use mnav_sim::scene::Scene;
 
-/// What a controller sees in a simulated episode: the view rendered at the true pose, and its
-/// costs on the episode's map (the oracle localisation).
+/// How an episode's views are localised on its map.
+#[derive(Debug, Clone, Copy, Default)]
+pub enum ViewMatching<'a> {
+    /// The simulator's oracle: exact matches with the map frames nearest the true pose.
+    #[default]
+    Oracle,
+    /// The RGB-D matcher on the rendered colour and depth, within a temporal window.
+    Rgbd(&'a RgbdMap),
+}
+
+/// What a controller sees in a simulated episode: the view rendered at the true pose (the robot's
+/// camera), and its costs on the episode's map.
 pub struct EpisodeView<'a> {
     pub scene: &'a Scene,
     pub nav: &'a NavigationMap,
+    matching: ViewMatching<'a>,
+    tracker: Tracker,
     renderer: Renderer,
     /// The last view rendered.
     pub frame: Frame,
 }
 
 impl<'a> EpisodeView<'a> {
-    pub fn new(scene: &'a Scene, nav: &'a NavigationMap) -> Self {
+    pub fn new(scene: &'a Scene, nav: &'a NavigationMap, matching: ViewMatching<'a>) -> Self {
         Self {
             scene,
             nav,
+            matching,
+            tracker: Tracker::default(),
             renderer: Renderer::new(),
             frame: Frame::default(),
         }
@@ -48,10 +63,19 @@ impl<'a> EpisodeView<'a> {
         self.renderer.render(self.scene, &camera, pose, &mut self.frame);
     }
 
-    /// Renders the view at `pose` and costs it; `index` seeds the matcher noise of this view.
-    pub fn observe(&mut self, pose: &Pose2, index: u64) -> Result<CostedView, CoreError> {
-        self.nav
-            .observe(self.scene, &mut self.renderer, &mut self.frame, pose, index)
+    /// Renders the view at `pose` and costs it; `index` seeds the oracle's noise of this view.
+    pub fn observe(&mut self, pose: &Pose2, index: u64) -> Result<CostedView, NavError> {
+        match self.matching {
+            ViewMatching::Oracle => {
+                Ok(self
+                    .nav
+                    .observe(self.scene, &mut self.renderer, &mut self.frame, pose, index)?)
+            }
+            ViewMatching::Rgbd(map) => {
+                self.render(pose);
+                map.costmap(self.nav, &mut self.tracker, &self.frame, &mnav_core::CpuMinPlus)
+            }
+        }
     }
 }
 

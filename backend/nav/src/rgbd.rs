@@ -1,0 +1,373 @@
+//! The RGB-D matcher ([`mnav_rgbd`]) in the agent: an episode's map built from its rendered
+//! keyframes' colour and depth, and each view localised by matching it with a submap around the
+//! last estimate — no geometry from the simulator's oracle. (The simulator still chooses the goal
+//! region from the operator's goal, as a click would, and judges success.)
+//!
+//! Localisation keeps a temporal window ([`Tracker`]): the [`SUBMAP`] map frames around the map
+//! frame that matched best last time; after [`LOST_AFTER`] frames without enough matches the robot
+//! is lost and relocalises over the whole map, a spread of frames at a time, shifted every frame.
+
+use mnav_core::{
+    BuildOptions, Matcher, MinPlusBackend, PairMatches, PixelMap, Query, ReferenceMatches, TeachRun,
+    VerifyOptions,
+};
+use mnav_rgbd::{Intrinsics, PreparedImage, RgbdError, RgbdImage, RgbdMatcher};
+use mnav_sim::episode::EpisodeSetup;
+use mnav_sim::navigation::{CostedView, NavigationError, NavigationMap, goal_region};
+use mnav_sim::render::{CameraSpec, Frame};
+use mnav_sim::scene::Scene;
+use mnav_sim::teach::{TeachConfig, TeachRecording, goal_in_frame, render_keyframes};
+
+use crate::NavError;
+
+/// Which matcher builds a simulated episode's map and localises its views.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, clap::ValueEnum)]
+pub enum EpisodeMatcher {
+    /// The simulator's oracle: exact correspondences from the true geometry (with the noise
+    /// preset), the map frames nearest the true pose.
+    #[default]
+    Oracle,
+    /// The RGB-D matcher on the rendered colour and depth, localising in a temporal window.
+    Rgbd,
+}
+
+impl EpisodeMatcher {
+    pub fn name(self) -> &'static str {
+        match self {
+            EpisodeMatcher::Oracle => "oracle",
+            EpisodeMatcher::Rgbd => "rgbd",
+        }
+    }
+
+    /// The episode's map, built by this matcher.
+    pub fn build(
+        self,
+        scene: &Scene,
+        setup: &EpisodeSetup,
+        config: &TeachConfig,
+    ) -> Result<EpisodeMap, NavError> {
+        Ok(match self {
+            EpisodeMatcher::Oracle => EpisodeMap {
+                nav: NavigationMap::build(scene, setup, config)?,
+                rgbd: None,
+            },
+            EpisodeMatcher::Rgbd => {
+                let (nav, rgbd) = RgbdMap::build_episode(scene, setup, config, RgbdMatcher::default())?;
+                EpisodeMap {
+                    nav,
+                    rgbd: Some(rgbd),
+                }
+            }
+        })
+    }
+}
+
+/// A simulated episode's map and what its matcher keeps to localise on it.
+#[derive(Debug)]
+pub struct EpisodeMap {
+    pub nav: NavigationMap,
+    /// The map frames' features (the RGB-D matcher); `None` for the oracle.
+    pub rgbd: Option<RgbdMap>,
+}
+
+impl EpisodeMap {
+    /// Localises over the `frames` map frames nearest the robot (the oracle's submap; the RGB-D
+    /// matcher's window is [`SUBMAP`]).
+    pub fn with_submap(self, frames: usize) -> Self {
+        Self {
+            nav: self.nav.with_submap(frames),
+            ..self
+        }
+    }
+}
+
+/// Map frames matched per view (the published pipeline's 2 × radius 4).
+pub const SUBMAP: usize = 8;
+/// A map frame with at least this many matches localises the view.
+pub const MIN_MATCHES: usize = 50;
+/// Views in a row without enough matches before the robot counts as lost.
+pub const LOST_AFTER: u32 = 3;
+
+/// The simulator camera's intrinsics in the convention of ROS and OpenCV (pixel centres at
+/// integers, so the principal point is half a pixel less than the simulator's).
+pub fn sim_intrinsics(camera: &CameraSpec) -> Result<Intrinsics, RgbdError> {
+    let [cx, cy] = camera.principal_point();
+    Intrinsics::new(camera.focal(), camera.focal(), cx - 0.5, cy - 0.5)
+}
+
+/// A rendered frame as the RGB-D image its camera would send.
+pub fn rgbd_image(frame: &Frame, camera: &CameraSpec) -> Result<RgbdImage, RgbdError> {
+    RgbdImage::new(
+        mnav_core::ImageSize::new(frame.width, frame.height),
+        frame.rgb.clone(),
+        frame.depth.clone(),
+        sim_intrinsics(camera)?,
+    )
+}
+
+/// A map's frames prepared for matching (features computed once, at map build).
+#[derive(Debug)]
+pub struct RgbdMap {
+    matcher: RgbdMatcher,
+    frames: Vec<PreparedImage>,
+}
+
+impl RgbdMap {
+    pub fn new(matcher: RgbdMatcher, frames: Vec<PreparedImage>) -> Self {
+        Self { matcher, frames }
+    }
+
+    pub fn matcher(&self) -> &RgbdMatcher {
+        &self.matcher
+    }
+
+    pub fn frames(&self) -> &[PreparedImage] {
+        &self.frames
+    }
+
+    /// The episode's map from its rendered keyframes: pointmaps from depth, pairs (the window and
+    /// the loop-closure candidates of `config`) matched by `matcher`, planned to the goal region
+    /// of the episode's goal.
+    pub fn build_episode(
+        scene: &Scene,
+        setup: &EpisodeSetup,
+        config: &TeachConfig,
+        matcher: RgbdMatcher,
+    ) -> Result<(NavigationMap, RgbdMap), NavError> {
+        let keys = &setup.teach_keyframes[..setup.map_frames.min(setup.teach_keyframes.len())];
+        if keys.is_empty() {
+            return Err(NavigationError::NoKeyframes.into());
+        }
+        let frames = render_keyframes(scene, keys, config, &mut |_, _| true).unwrap_or_default();
+        let prepared = frames
+            .iter()
+            .map(|f| matcher.prepare(rgbd_image(f, &config.camera)?))
+            .collect::<Result<Vec<_>, _>>()?;
+        let run = teach_run(&matcher, &prepared, config, keys)?;
+        let (goal, goal_instance) = match frames.last() {
+            Some(last) => goal_in_frame(scene, last, frames.len() as u32 - 1),
+            None => (None, None),
+        };
+        let mut recording = TeachRecording {
+            poses: keys.to_vec(),
+            frames,
+            run,
+            goal,
+            goal_instance,
+        };
+        if config.verify {
+            recording.run.verify_matches(&VerifyOptions::default());
+        }
+        let map = PixelMap::build(&recording.run, &BuildOptions::default())?;
+        let goal = goal_region(&recording, config, setup.goal, setup.goal_instance).ok_or(
+            NavigationError::GoalNotSeen {
+                instance: setup.goal_instance,
+                point: setup.goal,
+            },
+        )?;
+        let nav = NavigationMap::from_parts(recording, map, goal, config)?;
+        Ok((nav, RgbdMap::new(matcher, prepared)))
+    }
+
+    /// The costmap of `frame` (what the robot's camera sees) on `nav`, this map's navigation map,
+    /// through the submap `tracker` chooses; the tracker then follows the best-matched frame.
+    pub fn costmap(
+        &self,
+        nav: &NavigationMap,
+        tracker: &mut Tracker,
+        frame: &Frame,
+        compute: &dyn MinPlusBackend,
+    ) -> Result<CostedView, NavError> {
+        let camera = nav.config().camera;
+        let view = self.matcher.prepare(rgbd_image(frame, &camera)?)?;
+        let geometry = self.matcher.geometry(&view)?;
+        let candidates = tracker.submap(self.frames.len());
+        let references: Vec<ReferenceMatches> = candidates
+            .iter()
+            .map(|&c| ReferenceMatches {
+                frame: c,
+                matches: self
+                    .matcher
+                    .match_pair(&view, &self.frames[c as usize])
+                    .matches()
+                    .to_vec(),
+            })
+            .collect();
+        tracker.update(&references);
+        let verify = nav.config().verify.then(VerifyOptions::default);
+        let (result, pointmap) = Query {
+            pointmap: geometry.pointmap,
+            references,
+        }
+        .costmap(
+            &nav.map,
+            &nav.recording.run.pointmaps,
+            &nav.costs,
+            verify.as_ref(),
+            compute,
+        )?;
+        Ok(CostedView {
+            costmap: result.costmap,
+            pointmap,
+            reference_frame: result.reference_frame,
+            candidates,
+        })
+    }
+}
+
+/// The teach run of prepared keyframes: each one's pointmap from depth, and its matches with the
+/// next `config.window` keyframes and with the loop-closure candidates (kept with enough matches).
+pub fn teach_run(
+    matcher: &RgbdMatcher,
+    frames: &[PreparedImage],
+    config: &TeachConfig,
+    poses: &[mnav_sim::render::Pose2],
+) -> Result<TeachRun, NavError> {
+    let mut pointmaps = Vec::with_capacity(frames.len());
+    let mut confidences = Vec::with_capacity(frames.len());
+    for frame in frames {
+        let geometry = matcher.geometry(frame)?;
+        pointmaps.push(geometry.pointmap);
+        confidences.push(geometry.confidence);
+    }
+    let pair = |a: usize, b: usize| PairMatches {
+        frame_a: a as u32,
+        frame_b: b as u32,
+        matches: matcher.match_pair(&frames[a], &frames[b]).matches().to_vec(),
+    };
+    let mut pairs = Vec::new();
+    for a in 0..frames.len() {
+        for b in a + 1..(a + 1 + config.window).min(frames.len()) {
+            pairs.push(pair(a, b));
+        }
+    }
+    for (a, b) in config.loop_closure.candidates(poses, config.window) {
+        let found = pair(a, b);
+        if found.matches.len() >= config.loop_closure.min_matches {
+            pairs.push(found);
+        }
+    }
+    Ok(TeachRun {
+        pointmaps,
+        confidences,
+        pairs,
+    })
+}
+
+/// Where the robot was last localised: the temporal window of the published pipeline.
+#[derive(Debug, Clone, Default)]
+pub struct Tracker {
+    /// The map frame that matched best, while localised.
+    last: Option<u32>,
+    /// Views in a row without a map frame of [`MIN_MATCHES`].
+    misses: u32,
+    /// Views matched while lost (shifts the spread submap).
+    searches: u32,
+}
+
+impl Tracker {
+    /// Whether the robot is lost (never localised, or [`LOST_AFTER`] views without a match).
+    pub fn is_lost(&self) -> bool {
+        self.last.is_none()
+    }
+
+    /// The map frame of the last localisation.
+    pub fn last(&self) -> Option<u32> {
+        self.last
+    }
+
+    /// The map frames to match the next view with, in a map of `frames`: the window around the
+    /// last localisation, or while lost every `frames / SUBMAP`-th frame from a shifting start.
+    pub fn submap(&self, frames: usize) -> Vec<u32> {
+        let n = frames as u32;
+        let k = SUBMAP as u32;
+        match self.last {
+            _ if n <= k => (0..n).collect(),
+            Some(last) => {
+                let lo = last.saturating_sub(k / 2 - 1).min(n - k);
+                (lo..lo + k).collect()
+            }
+            None => {
+                let step = n.div_ceil(k);
+                let phase = self.searches % step;
+                (0..k).map(|i| (phase + i * step).min(n - 1)).collect()
+            }
+        }
+    }
+
+    /// Follows the map frame with the most matches among `references`, if it has enough.
+    pub fn update(&mut self, references: &[ReferenceMatches]) {
+        if self.last.is_none() {
+            self.searches += 1;
+        }
+        let best = references
+            .iter()
+            .max_by_key(|r| (r.matches.len(), std::cmp::Reverse(r.frame)))
+            .filter(|r| r.matches.len() >= MIN_MATCHES);
+        match best {
+            Some(r) => {
+                self.last = Some(r.frame);
+                self.misses = 0;
+            }
+            None => {
+                self.misses += 1;
+                if self.misses >= LOST_AFTER {
+                    self.last = None;
+                }
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use mnav_core::Pixel;
+
+    fn references(counts: &[(u32, usize)]) -> Vec<ReferenceMatches> {
+        counts
+            .iter()
+            .map(|&(frame, n)| ReferenceMatches {
+                frame,
+                matches: vec![(Pixel::new(0, 0), Pixel::new(0, 0)); n],
+            })
+            .collect()
+    }
+
+    #[test]
+    fn the_window_follows_the_best_matched_frame() {
+        let mut t = Tracker::default();
+        assert!(t.is_lost());
+        t.update(&references(&[(3, 10), (20, 80), (21, 60)]));
+        assert_eq!(t.last(), Some(20));
+        assert_eq!(t.submap(64), (17..25).collect::<Vec<_>>());
+        // Near the ends the window stays inside the map.
+        t.update(&references(&[(1, 200)]));
+        assert_eq!(t.submap(64), (0..8).collect::<Vec<_>>());
+        t.update(&references(&[(63, 200)]));
+        assert_eq!(t.submap(64), (56..64).collect::<Vec<_>>());
+        // Small maps are matched whole.
+        assert_eq!(t.submap(5), vec![0, 1, 2, 3, 4]);
+    }
+
+    #[test]
+    fn a_few_misses_are_tolerated_then_the_robot_is_lost_and_searches_the_whole_map() {
+        let mut t = Tracker::default();
+        t.update(&references(&[(30, 100)]));
+        for _ in 0..LOST_AFTER - 1 {
+            t.update(&references(&[(30, 10)]));
+            assert_eq!(t.last(), Some(30), "still localised");
+        }
+        t.update(&references(&[(30, 10)]));
+        assert!(t.is_lost());
+        // While lost, spread submaps that shift each view cover every map frame.
+        let mut seen = std::collections::BTreeSet::new();
+        for _ in 0..8 {
+            let submap = t.submap(64);
+            assert_eq!(submap.len(), SUBMAP);
+            seen.extend(submap);
+            t.update(&references(&[]));
+        }
+        assert_eq!(seen.len(), 64, "{seen:?}");
+    }
+}

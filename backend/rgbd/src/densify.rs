@@ -31,6 +31,10 @@ pub struct DenseOptions {
     /// surface point; occlusion cannot cause that) among those with a depth verdict and the pair
     /// is refused: the pose is wrong.
     pub max_see_through: f32,
+    /// Dense matches whose 3-D points lie within this of one plane (metres, the RMS distance to
+    /// their best-fitting plane) are refused: any motion within that plane — a floor slid along
+    /// its own planks — explains them as well, so they do not fix the pose.
+    pub min_thickness: f32,
 }
 
 impl Default for DenseOptions {
@@ -43,6 +47,7 @@ impl Default for DenseOptions {
             refine_iterations: 6,
             min_matches: 50,
             max_see_through: 0.2,
+            min_thickness: 0.03,
         }
     }
 }
@@ -205,13 +210,16 @@ fn surface_normal(image: &RgbdImage, p: Pixel) -> Option<Vector3<f32>> {
 }
 
 /// Dense matches of a pair under one pose.
-#[derive(Debug, Clone, PartialEq, Eq, Default)]
+#[derive(Debug, Clone, PartialEq, Default)]
 pub struct DenseMatches {
     /// Pixel pairs (first → second) of the grid pixels the second image sees at the depth the
     /// pose predicts.
     pub matches: Vec<(Pixel, Pixel)>,
     /// Grid pixels where the second image sees through the warped surface (see [`DenseOptions`]).
     pub see_through: usize,
+    /// RMS distance (metres) of the matches' points (first camera frame) to their best-fitting
+    /// plane; 0 for fewer than three.
+    pub thickness: f32,
 }
 
 impl DenseMatches {
@@ -229,15 +237,61 @@ pub fn dense_matches(
     options: &DenseOptions,
 ) -> DenseMatches {
     let w = warp(first, second, second_from_first, options);
+    let points: Vec<Point3<f32>> = w
+        .agreeing
+        .iter()
+        .filter_map(|m| first.point_at(m.first))
+        .collect();
     DenseMatches {
         matches: w.agreeing.iter().map(|w| (w.first, w.second)).collect(),
         see_through: w.see_through,
+        thickness: thickness(&points),
     }
+}
+
+/// RMS distance of `points` to their least-squares plane: the square root of the smallest
+/// eigenvalue of their covariance.
+pub fn thickness(points: &[Point3<f32>]) -> f32 {
+    if points.len() < 3 {
+        return 0.0;
+    }
+    let n = points.len() as f64;
+    let mean = points
+        .iter()
+        .fold(Vector3::<f64>::zeros(), |s, p| s + p.coords.cast::<f64>())
+        / n;
+    let covariance = points.iter().fold(nalgebra::Matrix3::<f64>::zeros(), |s, p| {
+        let d = p.coords.cast::<f64>() - mean;
+        s + d * d.transpose()
+    }) / n;
+    let smallest = nalgebra::SymmetricEigen::new(covariance).eigenvalues.min();
+    smallest.max(0.0).sqrt() as f32
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn thickness_is_the_rms_distance_to_the_best_plane() {
+        // A tilted plane (any orientation): no thickness.
+        let plane: Vec<Point3<f32>> = (0..100)
+            .map(|k| {
+                let (a, b) = ((k % 10) as f32 * 0.1, (k / 10) as f32 * 0.1);
+                Point3::new(a, 0.3 * a + 0.5 * b + 1.0, b + 2.0)
+            })
+            .collect();
+        assert!(thickness(&plane) < 1e-4, "{}", thickness(&plane));
+        // Two parallel planes 0.2 m apart, half the points on each: 0.1 m RMS off the middle one.
+        let slab: Vec<Point3<f32>> = (0..200)
+            .map(|k| {
+                let (a, b) = ((k % 10) as f32 * 0.3, ((k / 10) % 10) as f32 * 0.3);
+                Point3::new(a, if k < 100 { 0.0 } else { 0.2 }, b)
+            })
+            .collect();
+        assert!((thickness(&slab) - 0.1).abs() < 1e-4, "{}", thickness(&slab));
+        assert_eq!(thickness(&plane[..2]), 0.0);
+    }
     use crate::image::Intrinsics;
     use mnav_core::ImageSize;
 

@@ -112,7 +112,7 @@ pub struct FeatureOptions {
 impl Default for FeatureOptions {
     fn default() -> Self {
         Self {
-            max_keypoints: 500,
+            max_keypoints: 1000,
             levels: 5,
             scale_factor: 1.2,
             fast_threshold: 20,

@@ -89,6 +89,9 @@ pub enum Refusal {
     DenseMatches { found: usize, needed: usize },
     /// Under the pose the second view sees through too many of the first's surfaces.
     SeeThrough { share: f32 },
+    /// The pose's matches lie on one plane (metres, RMS off it), which any motion within the
+    /// plane explains as well.
+    Planar { thickness: f32 },
 }
 
 /// The outcome of matching one pair.
@@ -196,6 +199,11 @@ impl RgbdMatcher {
             return PairMatch::Refused(Refusal::DenseMatches {
                 found: dense.matches.len(),
                 needed: o.dense.min_matches,
+            });
+        }
+        if dense.thickness < o.dense.min_thickness {
+            return PairMatch::Refused(Refusal::Planar {
+                thickness: dense.thickness,
             });
         }
         if dense.see_through_share() > o.dense.max_see_through {

@@ -294,10 +294,15 @@ fn back_to_back_views_give_nothing() {
             chance.as_ref().map_or(0, |e| e.inliers.len()),
             dense.as_ref().map(|d| d.matches.len()),
         );
+        // (A chance pose can slide one floor onto the other along its planks: then the pixels it
+        // explains lie on that one plane, which the dense stage refuses as not fixing a pose.)
         if let Some(dense) = dense {
             assert!(
-                dense.matches.len() < matcher.options.dense.min_matches,
-                "{pa:?}: {dense:?}"
+                dense.matches.len() < matcher.options.dense.min_matches
+                    || dense.thickness < matcher.options.dense.min_thickness,
+                "{pa:?}: {} matches, {} m thick",
+                dense.matches.len(),
+                dense.thickness
             );
         }
         let pair = matcher.correspondences(&a.prepared, &b.prepared).unwrap();

@@ -23,6 +23,11 @@ pub struct CameraImage<'a> {
     pub height: u32,
     /// Horizontal field of view (radians), from the camera's intrinsics when it sent them.
     pub hfov: Option<f64>,
+    /// Pinhole intrinsics `[fx, fy, cx, cy]` (pixels, centres at integers as in ROS's
+    /// camera_info), when the camera sent them.
+    pub intrinsics: Option<[f64; 4]>,
+    /// Metric depth registered to the image, from an RGB-D camera.
+    pub depth: Option<&'a mnav_core::DepthImage>,
 }
 
 /// What the robot sees this frame.

@@ -7,10 +7,13 @@
 //! frame that matched best last time; after [`LOST_AFTER`] frames without enough matches the robot
 //! is lost and relocalises over the whole map, a spread of frames at a time, shifted every frame.
 
+use std::time::Instant;
+
 use mnav_core::{
-    BuildOptions, Matcher, MinPlusBackend, PairMatches, PixelMap, Query, ReferenceMatches, TeachRun,
-    VerifyOptions,
+    BuildOptions, Matcher, MinPlusBackend, NodeCosts, PairMatches, PixelMap, Pointmap, Query, QueryCostmap,
+    ReferenceMatches, TeachRun, VerifyOptions,
 };
+use mnav_protocol::StageSeconds;
 use mnav_rgbd::{Intrinsics, PreparedImage, RgbdError, RgbdImage, RgbdMatcher};
 use mnav_sim::episode::EpisodeSetup;
 use mnav_sim::navigation::{CostedView, NavigationError, NavigationMap, goal_region};
@@ -19,6 +22,7 @@ use mnav_sim::scene::Scene;
 use mnav_sim::teach::{TeachConfig, TeachRecording, goal_in_frame, render_keyframes};
 
 use crate::NavError;
+use crate::localiser::{Localised, Localiser, Sight};
 
 /// Which matcher builds a simulated episode's map and localises its views.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, clap::ValueEnum)]
@@ -178,9 +182,35 @@ impl RgbdMap {
         frame: &Frame,
         compute: &dyn MinPlusBackend,
     ) -> Result<CostedView, NavError> {
-        let camera = nav.config().camera;
-        let view = self.matcher.prepare(rgbd_image(frame, &camera)?)?;
-        let geometry = self.matcher.geometry(&view)?;
+        let config = nav.config();
+        let view = self.matcher.prepare(rgbd_image(frame, &config.camera)?)?;
+        let planned = Planned {
+            map: &nav.map,
+            pointmaps: &nav.recording.run.pointmaps,
+            costs: &nav.costs,
+        };
+        let verify = config.verify.then(VerifyOptions::default);
+        let (result, pointmap, candidates) =
+            self.localise(&view, tracker, planned, verify.as_ref(), compute)?;
+        Ok(CostedView {
+            costmap: result.costmap,
+            pointmap,
+            reference_frame: result.reference_frame,
+            candidates,
+        })
+    }
+
+    /// The costmap of a prepared view through the submap `tracker` chooses, the view's pointmap and
+    /// the map frames it was matched with; the tracker then follows the best-matched frame.
+    pub fn localise(
+        &self,
+        view: &PreparedImage,
+        tracker: &mut Tracker,
+        planned: Planned,
+        verify: Option<&VerifyOptions>,
+        compute: &dyn MinPlusBackend,
+    ) -> Result<(QueryCostmap, Pointmap, Vec<u32>), NavError> {
+        let geometry = self.matcher.geometry(view)?;
         let candidates = tracker.submap(self.frames.len());
         let references: Vec<ReferenceMatches> = candidates
             .iter()
@@ -188,30 +218,117 @@ impl RgbdMap {
                 frame: c,
                 matches: self
                     .matcher
-                    .match_pair(&view, &self.frames[c as usize])
+                    .match_pair(view, &self.frames[c as usize])
                     .matches()
                     .to_vec(),
             })
             .collect();
         tracker.update(&references);
-        let verify = nav.config().verify.then(VerifyOptions::default);
         let (result, pointmap) = Query {
             pointmap: geometry.pointmap,
             references,
         }
-        .costmap(
-            &nav.map,
-            &nav.recording.run.pointmaps,
-            &nav.costs,
-            verify.as_ref(),
-            compute,
+        .costmap(planned.map, planned.pointmaps, planned.costs, verify, compute)?;
+        Ok((result, pointmap, candidates))
+    }
+}
+
+/// A map planned to a goal: the graph, its frames' pointmaps and the nodes' costs.
+#[derive(Debug, Clone, Copy)]
+pub struct Planned<'a> {
+    pub map: &'a PixelMap,
+    pub pointmaps: &'a [Pointmap],
+    pub costs: &'a NodeCosts,
+}
+
+/// The RGB-D matcher localising a robot's camera frames (colour, registered depth, intrinsics)
+/// on a map built from its recorded RGB-D frames.
+pub struct RgbdLocaliser {
+    map: PixelMap,
+    costs: NodeCosts,
+    pointmaps: Vec<Pointmap>,
+    frames: RgbdMap,
+    tracker: Tracker,
+}
+
+impl RgbdLocaliser {
+    /// `pointmaps` are the map frames' (from their depth), `frames` their prepared images.
+    pub fn new(map: PixelMap, costs: NodeCosts, pointmaps: Vec<Pointmap>, frames: RgbdMap) -> Self {
+        Self {
+            map,
+            costs,
+            pointmaps,
+            frames,
+            tracker: Tracker::default(),
+        }
+    }
+
+    /// Where the robot was last localised (`None`: lost).
+    pub fn tracker(&self) -> &Tracker {
+        &self.tracker
+    }
+}
+
+impl Localiser for RgbdLocaliser {
+    fn localise(
+        &mut self,
+        sight: &Sight,
+        compute: &dyn MinPlusBackend,
+        timings: &mut StageSeconds,
+    ) -> Result<Localised, NavError> {
+        let camera = sight
+            .image
+            .ok_or(NavError::Sight("the RGB-D matcher localises camera images"))?;
+        let depth = camera.depth.ok_or(NavError::Sight(
+            "the RGB-D matcher needs the camera's depth (camera/depth/image_raw or \
+             camera/aligned_depth_to_color/image_raw)",
+        ))?;
+        let [fx, fy, cx, cy] = camera.intrinsics.ok_or(NavError::Sight(
+            "the RGB-D matcher needs the camera's intrinsics (camera/camera_info)",
+        ))?;
+        let t = Instant::now();
+        let image = RgbdImage::new(
+            mnav_core::ImageSize::new(camera.width, camera.height),
+            camera.rgb.to_vec(),
+            depth.metres().to_vec(),
+            Intrinsics::new(fx as f32, fy as f32, cx as f32, cy as f32)?,
         )?;
-        Ok(CostedView {
+        let view = self.frames.matcher().prepare(image)?;
+        timings.insert("features".into(), t.elapsed().as_secs_f64());
+        let t = Instant::now();
+        let planned = Planned {
+            map: &self.map,
+            pointmaps: &self.pointmaps,
+            costs: &self.costs,
+        };
+        let verify = VerifyOptions::default();
+        let result = self
+            .frames
+            .localise(&view, &mut self.tracker, planned, Some(&verify), compute);
+        timings.insert("localise_and_costmap".into(), t.elapsed().as_secs_f64());
+        let (result, pointmap, _) = result?;
+        Ok(Localised {
             costmap: result.costmap,
             pointmap,
-            reference_frame: result.reference_frame,
-            candidates,
+            reference: result.reference_frame,
+            hfov: camera
+                .hfov
+                .unwrap_or_else(|| 2.0 * (f64::from(camera.width) / (2.0 * fx)).atan())
+                as f32,
         })
+    }
+
+    fn reachable_nodes(&self) -> usize {
+        self.costs.reachable_count()
+    }
+}
+
+impl std::fmt::Debug for RgbdLocaliser {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("RgbdLocaliser")
+            .field("frames", &self.frames.frames().len())
+            .field("tracker", &self.tracker)
+            .finish_non_exhaustive()
     }
 }
 

@@ -440,5 +440,7 @@ fn camera_image(frame: &CameraFrame) -> CameraImage<'_> {
         hfov: frame
             .intrinsics
             .map(|k| 2.0 * (f64::from(k.width) / (2.0 * k.fx)).atan()),
+        intrinsics: frame.intrinsics.map(|k| [k.fx, k.fy, k.cx, k.cy]),
+        depth: frame.depth.as_deref(),
     }
 }

@@ -18,6 +18,7 @@ use mnav_core::synthetic::{SceneSpec, SyntheticScene, costed_query, synthetic_te
 use mnav_core::{BuildOptions, ImageSize, IntraStrategy, Pixel, PixelMap, dense_costmap};
 use serde_json::{Value, json};
 
+use mnav_nav::rgbd::{EpisodeMatcher, RgbdLocaliser, RgbdMap};
 use mnav_nav::{CameraImage, Method, OracleLocaliser, Pipeline, Sight};
 
 use crate::output::print_json_line;
@@ -575,14 +576,21 @@ pub struct BenchNavArgs {
     /// Frames per controller.
     #[arg(long, default_value_t = 200)]
     frames: usize,
+    /// What localises: the simulator's oracle (the view rendered at the ground-truth pose) or the
+    /// RGB-D matcher on the camera frame and its depth.
+    #[arg(long, value_enum, default_value = "oracle")]
+    matcher: EpisodeMatcher,
     /// Print one JSON line as the last line.
     #[arg(long)]
     json: bool,
 }
 
-/// The navigation loop's work per camera frame (frame → cmd_vel) at 320×240 with the oracle
-/// matcher: JPEG decode (what the robot link does), the view, localisation + WayPixel costmap,
-/// the controller. Frames are processed back to back, so the rate is what the loop could sustain.
+/// The navigation loop's work per camera frame (frame → cmd_vel) at 320×240: JPEG decode (what
+/// the robot link does; with the RGB-D matcher the 16UC1 depth image too), localisation (the
+/// oracle renders the view at the ground-truth pose; the RGB-D matcher extracts features and
+/// matches 8 map frames) + WayPixel costmap, the controller. The robot's frames along the route
+/// are rendered and encoded before timing; they are processed back to back, so the rate is what
+/// the loop could sustain.
 pub fn nav(args: BenchNavArgs) -> Result<()> {
     use mnav_sim::episode::{Task, setup_episode};
     use mnav_sim::navigation::NavigationMap;
@@ -602,30 +610,60 @@ pub fn nav(args: BenchNavArgs) -> Result<()> {
         .take(args.frames.max(1))
         .copied()
         .collect();
-    // A camera frame as the robot sends it.
-    let mut frame = mnav_sim::render::Frame::default();
-    mnav_sim::render::Renderer::new().render(&scene, &config.camera, &poses[0], &mut frame);
-    let jpeg = mnav_server::media::jpeg(&frame.rgb, frame.width, frame.height)?;
+    // The camera frames as the robot sends them: JPEG, and 16UC1 depth for the RGB-D matcher.
+    let mut renderer = mnav_sim::render::Renderer::new();
+    let mut sent = Vec::with_capacity(poses.len());
+    for pose in &poses {
+        let mut frame = mnav_sim::render::Frame::default();
+        renderer.render(&scene, &config.camera, pose, &mut frame);
+        let jpeg = mnav_server::media::jpeg(&frame.rgb, frame.width, frame.height)?;
+        let size = mnav_core::ImageSize::new(frame.width, frame.height);
+        let depth = mnav_core::DepthImage::from_metres(size, frame.depth)?;
+        let depth = mnav_robot::depth::depth_to_image(Default::default(), &depth);
+        sent.push((jpeg, depth));
+    }
+    let k = mnav_nav::rgbd::sim_intrinsics(&config.camera)?;
+    let intrinsics = [k.fx, k.fy, k.cx, k.cy].map(f64::from);
     let mut results = serde_json::Map::new();
     let mut lines = Vec::new();
     for method in [Method::Analytic, Method::PixelReact] {
-        let nav = NavigationMap::build(&scene, &setup, &config)?;
-        let map_frames = nav.recording.frames.len();
-        let mut pipeline = Pipeline::new(Box::new(OracleLocaliser::new(nav, scene.clone())), method)?;
+        let (localiser, map_frames): (Box<dyn mnav_nav::Localiser>, usize) = match args.matcher {
+            EpisodeMatcher::Oracle => {
+                let nav = NavigationMap::build(&scene, &setup, &config)?;
+                let frames = nav.recording.frames.len();
+                (Box::new(OracleLocaliser::new(nav, scene.clone())), frames)
+            }
+            EpisodeMatcher::Rgbd => {
+                let (nav, frames) =
+                    RgbdMap::build_episode(&scene, &setup, &config, mnav_rgbd::RgbdMatcher::default())?;
+                let count = frames.frames().len();
+                let localiser = RgbdLocaliser::new(nav.map, nav.costs, nav.recording.run.pointmaps, frames);
+                (Box::new(localiser), count)
+            }
+        };
+        let mut pipeline = Pipeline::new(localiser, method)?;
         let mut stages: std::collections::BTreeMap<String, Vec<f64>> = Default::default();
         let mut totals = Vec::with_capacity(poses.len());
-        for pose in &poses {
+        for (pose, (jpeg, depth)) in poses.iter().zip(&sent) {
             let t = Instant::now();
-            let decoded = image::load_from_memory_with_format(&jpeg, image::ImageFormat::Jpeg)?.into_rgb8();
+            let decoded = image::load_from_memory_with_format(jpeg, image::ImageFormat::Jpeg)?.into_rgb8();
+            let depth = match args.matcher {
+                EpisodeMatcher::Rgbd => {
+                    Some(mnav_robot::depth::depth_from_image(depth).map_err(anyhow::Error::msg)?)
+                }
+                EpisodeMatcher::Oracle => None,
+            };
             let decode = t.elapsed().as_secs_f64();
-            // What the server hands the agent: the camera frame and, from the simulator, its
-            // ground-truth pose (the oracle reads the pose).
+            // What the server hands the agent: the camera frame (with its depth and intrinsics)
+            // and, from the simulator, its ground-truth pose (only the oracle reads it).
             let sight = Sight {
                 image: Some(CameraImage {
                     rgb: decoded.as_raw(),
                     width: decoded.width(),
                     height: decoded.height(),
                     hfov: Some(f64::from(config.camera.hfov_degrees.to_radians())),
+                    intrinsics: Some(intrinsics),
+                    depth: depth.as_ref(),
                 }),
                 ground_truth: Some(*pose),
             };
@@ -659,6 +697,7 @@ pub fn nav(args: BenchNavArgs) -> Result<()> {
     if args.json {
         print_json_line(&json!({
             "bench": "nav",
+            "matcher": args.matcher.name(),
             "scene": scene.name,
             "width": config.camera.width,
             "height": config.camera.height,

@@ -15,6 +15,8 @@ pub enum RgbdError {
     Intrinsics { fx: f32, fy: f32, cx: f32, cy: f32 },
     #[error("{keypoints} keypoints but {descriptors} descriptors")]
     FeatureCount { keypoints: usize, descriptors: usize },
+    #[error("features file: {0}")]
+    FeaturesFile(String),
     #[error("ORB extraction failed: {0}")]
     Extraction(#[from] kornia_image::ImageError),
 }

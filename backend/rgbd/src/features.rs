@@ -177,6 +177,81 @@ pub fn extract(image: &RgbdImage, options: &FeatureOptions) -> Result<Features, 
     })
 }
 
+/// The first bytes of a features file ([`encode_features`]).
+pub const FEATURES_MAGIC: &[u8; 8] = b"MNRGBDF1";
+
+/// A map's frames' features as bytes: the magic, the frame count, per frame its keypoint count
+/// and each keypoint (x, y, angle as little-endian f32, octave, 32 descriptor bytes), then a
+/// CRC-32 of all before it.
+pub fn encode_features(frames: &[Features]) -> Vec<u8> {
+    let mut out = Vec::with_capacity(16 + frames.iter().map(|f| 4 + 45 * f.len()).sum::<usize>());
+    out.extend_from_slice(FEATURES_MAGIC);
+    out.extend_from_slice(&(frames.len() as u32).to_le_bytes());
+    for f in frames {
+        out.extend_from_slice(&(f.len() as u32).to_le_bytes());
+        for (k, d) in f.keypoints.iter().zip(&f.descriptors) {
+            for v in [k.x, k.y, k.angle] {
+                out.extend_from_slice(&v.to_le_bytes());
+            }
+            out.push(k.octave);
+            out.extend_from_slice(&d.0);
+        }
+    }
+    let crc = crc32fast::hash(&out);
+    out.extend_from_slice(&crc.to_le_bytes());
+    out
+}
+
+/// The features [`encode_features`] wrote, or what is wrong with the bytes.
+pub fn decode_features(bytes: &[u8]) -> Result<Vec<Features>, RgbdError> {
+    let bad = |why: String| RgbdError::FeaturesFile(why);
+    let body_len = bytes
+        .len()
+        .checked_sub(4)
+        .filter(|&n| n >= 12)
+        .ok_or_else(|| bad(format!("{} bytes is too short", bytes.len())))?;
+    let (body, crc) = bytes.split_at(body_len);
+    if &body[..8] != FEATURES_MAGIC {
+        return Err(bad("not a features file (wrong magic)".into()));
+    }
+    let stored = u32::from_le_bytes([crc[0], crc[1], crc[2], crc[3]]);
+    if crc32fast::hash(body) != stored {
+        return Err(bad("checksum mismatch (the file is damaged)".into()));
+    }
+    let mut at = 8usize;
+    let mut take = |n: usize| -> Result<&[u8], RgbdError> {
+        let piece = body
+            .get(at..at + n)
+            .ok_or_else(|| bad(format!("truncated at byte {at}")))?;
+        at += n;
+        Ok(piece)
+    };
+    let u32_at = |b: &[u8]| u32::from_le_bytes([b[0], b[1], b[2], b[3]]);
+    let f32_at = |b: &[u8]| f32::from_le_bytes([b[0], b[1], b[2], b[3]]);
+    let frames = u32_at(take(4)?) as usize;
+    let mut out = Vec::with_capacity(frames.min(1 << 16));
+    for _ in 0..frames {
+        let n = u32_at(take(4)?) as usize;
+        let mut keypoints = Vec::with_capacity(n.min(1 << 16));
+        let mut descriptors = Vec::with_capacity(n.min(1 << 16));
+        for _ in 0..n {
+            let k = take(45)?;
+            keypoints.push(Keypoint {
+                x: f32_at(&k[0..4]),
+                y: f32_at(&k[4..8]),
+                angle: f32_at(&k[8..12]),
+                octave: k[12],
+            });
+            descriptors.push(Descriptor(std::array::from_fn(|i| k[13 + i])));
+        }
+        out.push(Features::new(keypoints, descriptors)?);
+    }
+    if at != body.len() {
+        return Err(bad(format!("{} bytes after the last frame", body.len() - at)));
+    }
+    Ok(out)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -240,5 +315,42 @@ mod tests {
         b[31] = 0xff;
         assert_eq!(a.hamming(&Descriptor(b)), 11);
         assert_eq!(Descriptor(b).hamming(&Descriptor(b)), 0);
+    }
+
+    #[test]
+    fn features_files_round_trip_and_damage_is_reported() {
+        let frame = |n: usize, seed: u8| {
+            let keypoints = (0..n)
+                .map(|i| Keypoint {
+                    x: i as f32 * 1.5,
+                    y: 200.0 - i as f32,
+                    angle: -0.25 * i as f32,
+                    octave: (i % 5) as u8,
+                })
+                .collect();
+            let descriptors = (0..n)
+                .map(|i| Descriptor(std::array::from_fn(|b| (b as u8) ^ (i as u8) ^ seed)))
+                .collect();
+            Features::new(keypoints, descriptors).unwrap()
+        };
+        let frames = vec![frame(3, 1), frame(0, 2), frame(40, 3)];
+        let bytes = encode_features(&frames);
+        assert_eq!(decode_features(&bytes).unwrap(), frames);
+        assert!(decode_features(&encode_features(&[])).unwrap().is_empty());
+        let mut damaged = bytes.clone();
+        damaged[30] ^= 1;
+        assert!(
+            decode_features(&damaged)
+                .unwrap_err()
+                .to_string()
+                .contains("checksum")
+        );
+        assert!(decode_features(&bytes[..bytes.len() - 9]).is_err());
+        assert!(
+            decode_features(b"MNRGBDF0\0\0\0\0\0\0\0\0")
+                .unwrap_err()
+                .to_string()
+                .contains("magic")
+        );
     }
 }

@@ -50,7 +50,7 @@ use nalgebra::Isometry3;
 
 pub use densify::{DenseMatches, DenseOptions};
 pub use error::RgbdError;
-pub use features::{FeatureOptions, Features};
+pub use features::{FeatureOptions, Features, decode_features, encode_features};
 pub use image::{Intrinsics, RgbdImage};
 pub use matching::MatchOptions;
 pub use pose::{PointPair, PoseEstimate, RansacOptions};

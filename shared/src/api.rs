@@ -205,6 +205,9 @@ pub struct BuildMapRequest {
     /// Keep every N-th correspondence (default 10).
     #[serde(default)]
     pub subsample: Option<u32>,
+    /// What matches the frames (default: the `matcher` setting).
+    #[serde(default)]
+    pub matcher: Option<MapMatcher>,
 }
 
 /// A built map.
@@ -219,8 +222,8 @@ pub struct MapInfo {
     pub edges: u64,
     pub bytes: u64,
     pub camera: ImageSize,
-    /// `oracle` (simulated robot) or `mast3r`.
-    pub matcher: String,
+    /// What matched its frames.
+    pub matcher: MapMatcher,
     pub seconds: StageSeconds,
 }
 
@@ -347,6 +350,9 @@ pub struct Settings {
     /// The control lease lapses after this many seconds without its holder's input.
     #[serde(default = "default_lease_timeout")]
     pub lease_timeout_seconds: f64,
+    /// What new maps are built with (their localisation follows the map's matcher).
+    #[serde(default)]
+    pub matcher: MapMatcher,
 }
 
 fn default_lease_timeout() -> f64 {
@@ -364,6 +370,52 @@ pub struct SettingsPatch {
     pub goal_tolerance: Option<f64>,
     pub controller: Option<NavController>,
     pub lease_timeout_seconds: Option<f64>,
+    pub matcher: Option<MapMatcher>,
+}
+
+/// What matches a map's frames, and then localises the robot on the map.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize, JsonSchema)]
+pub enum MapMatcher {
+    /// The simulator's oracle: true geometry (simulated recordings only).
+    #[default]
+    #[serde(rename = "oracle")]
+    Oracle,
+    /// The RGB-D matcher: features, the depth's geometry and a dense warp (a camera with
+    /// registered depth).
+    #[serde(rename = "rgbd")]
+    Rgbd,
+    /// MASt3R on the colour images (the server needs `--mast3r-weights`).
+    #[serde(rename = "mast3r")]
+    Mast3r,
+}
+
+impl MapMatcher {
+    pub const ALL: [MapMatcher; 3] = [MapMatcher::Oracle, MapMatcher::Rgbd, MapMatcher::Mast3r];
+
+    /// The name on the wire and on the command line.
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Oracle => "oracle",
+            Self::Rgbd => "rgbd",
+            Self::Mast3r => "mast3r",
+        }
+    }
+}
+
+impl std::fmt::Display for MapMatcher {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+impl std::str::FromStr for MapMatcher {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
+        Self::ALL
+            .into_iter()
+            .find(|m| m.name() == s)
+            .ok_or_else(|| format!("unknown matcher {s:?} (oracle, rgbd or mast3r)"))
+    }
 }
 
 /// The controllers the navigation loop drives with.

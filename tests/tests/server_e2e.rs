@@ -19,7 +19,18 @@ use common::{SCENE, Server, wait_for};
 
 #[test]
 fn teach_by_teleop_map_click_a_goal_and_navigate_there() {
-    let server = Server::start();
+    teach_map_and_navigate("oracle", &["view", "localise_and_costmap"]);
+}
+
+/// The same with the RGB-D matcher: the map from the recorded colour and depth, navigation
+/// localised from the camera's frames (no ground truth used).
+#[test]
+fn the_same_with_the_rgbd_matcher() {
+    teach_map_and_navigate("rgbd", &["features", "localise_and_costmap"]);
+}
+
+fn teach_map_and_navigate(matcher: &str, stages: &[&str]) {
+    let server = Server::start_with(&["--matcher", matcher]);
     wait_for("the simulated robot", Duration::from_secs(20), || {
         server.ok("GET", "/api/v1/robots", None)[0]["connected"] == json!(true)
     });
@@ -152,6 +163,7 @@ fn teach_by_teleop_map_click_a_goal_and_navigate_there() {
     });
     let map = server.ok("GET", &format!("/api/v1/maps/{map_id}"), None);
     assert_eq!(map["frames"].as_u64(), Some(frames));
+    assert_eq!(map["matcher"], matcher, "{map}");
     assert!(map["nodes"].as_u64().unwrap() > 100, "{map}");
 
     // Goal: the floor in the middle of the last frame's lower half.
@@ -187,6 +199,14 @@ fn teach_by_teleop_map_click_a_goal_and_navigate_there() {
     });
     let started = server.ok("POST", "/api/v1/navigation/start", Some(json!({"goal": goal_id})));
     assert_eq!(started["state"], "running", "{started}");
+    // The dashboard says what localises.
+    assert!(
+        started["message"]
+            .as_str()
+            .unwrap_or("")
+            .contains(&format!("({matcher} matcher)")),
+        "{started}"
+    );
     let mut status = Value::Null;
     wait_for("navigation to end", Duration::from_secs(240), || {
         status = server.ok("GET", "/api/v1/navigation", None);
@@ -194,7 +214,7 @@ fn teach_by_teleop_map_click_a_goal_and_navigate_there() {
     });
     assert_eq!(status["state"], "reached", "{status}");
     assert!(status["frames"].as_u64().unwrap() > 10, "{status}");
-    for stage in ["view", "localise_and_costmap"] {
+    for &stage in stages {
         assert!(status["timings"][stage].as_f64().is_some(), "{status}");
     }
     let sim = server.ok("GET", "/api/v1/sim", None);

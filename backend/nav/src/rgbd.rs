@@ -340,12 +340,42 @@ pub fn teach_run(
     config: &TeachConfig,
     poses: &[mnav_sim::render::Pose2],
 ) -> Result<TeachRun, NavError> {
+    let loops = config.loop_closure.candidates(poses, config.window);
+    match_frames(
+        matcher,
+        frames,
+        config.window,
+        &loops,
+        config.loop_closure.min_matches,
+        &mut |_, _| true,
+    )
+    .map(|run| run.unwrap_or_default())
+}
+
+/// The teach run of prepared frames: pointmaps from depth, matches with the next `window` frames
+/// and with the `loops` pairs (kept with at least `min_loop_matches`). `progress(done, total)`
+/// follows the frames and pairs and cancels by returning `false` (then `None`).
+pub fn match_frames(
+    matcher: &RgbdMatcher,
+    frames: &[PreparedImage],
+    window: usize,
+    loops: &[(usize, usize)],
+    min_loop_matches: usize,
+    progress: &mut dyn FnMut(usize, usize) -> bool,
+) -> Result<Option<TeachRun>, NavError> {
+    let n = frames.len();
+    let total = n + (0..n).map(|a| window.min(n - a - 1)).sum::<usize>() + loops.len();
+    let mut done = 0;
     let mut pointmaps = Vec::with_capacity(frames.len());
     let mut confidences = Vec::with_capacity(frames.len());
     for frame in frames {
         let geometry = matcher.geometry(frame)?;
         pointmaps.push(geometry.pointmap);
         confidences.push(geometry.confidence);
+        done += 1;
+        if !progress(done, total) {
+            return Ok(None);
+        }
     }
     let pair = |a: usize, b: usize| PairMatches {
         frame_a: a as u32,
@@ -353,22 +383,30 @@ pub fn teach_run(
         matches: matcher.match_pair(&frames[a], &frames[b]).matches().to_vec(),
     };
     let mut pairs = Vec::new();
-    for a in 0..frames.len() {
-        for b in a + 1..(a + 1 + config.window).min(frames.len()) {
+    for a in 0..n {
+        for b in a + 1..(a + 1 + window).min(n) {
             pairs.push(pair(a, b));
+            done += 1;
+            if !progress(done, total) {
+                return Ok(None);
+            }
         }
     }
-    for (a, b) in config.loop_closure.candidates(poses, config.window) {
+    for &(a, b) in loops {
         let found = pair(a, b);
-        if found.matches.len() >= config.loop_closure.min_matches {
+        if found.matches.len() >= min_loop_matches {
             pairs.push(found);
         }
+        done += 1;
+        if !progress(done, total) {
+            return Ok(None);
+        }
     }
-    Ok(TeachRun {
+    Ok(Some(TeachRun {
         pointmaps,
         confidences,
         pairs,
-    })
+    }))
 }
 
 /// Where the robot was last localised: the temporal window of the published pipeline.

@@ -76,6 +76,10 @@ pub struct ServeArgs {
     /// The robot's ROS namespace.
     #[arg(long, default_value = "")]
     pub namespace: String,
+    /// What new maps are built with — oracle (simulated recordings), rgbd (a camera with
+    /// depth) or mast3r — saved as the `matcher` setting; without it the setting stands.
+    #[arg(long)]
+    pub matcher: Option<mnav_protocol::api::MapMatcher>,
     /// MASt3R checkpoint (.pth or .safetensors) for robots other than the simulator: maps of their
     /// recordings are matched with it, and navigation localises with it.
     #[arg(long, env = "MNAV_MAST3R_WEIGHTS")]
@@ -151,6 +155,7 @@ pub fn default_settings() -> Settings {
         // evaluation (weights/README.md).
         controller: mnav_protocol::api::NavController::PixelReact,
         lease_timeout_seconds: control::LEASE_TIMEOUT.as_secs_f64(),
+        matcher: mnav_protocol::api::MapMatcher::Oracle,
     }
 }
 
@@ -258,7 +263,11 @@ impl App {
             endpoints.listen,
             endpoints.connect
         );
-        let settings = store.settings(&default_settings())?;
+        let mut settings = store.settings(&default_settings())?;
+        if let Some(matcher) = args.matcher {
+            settings.matcher = matcher;
+            store.put_settings(&settings)?;
+        }
         let scenes = maps::SceneCache::default();
         let compute = Arc::new(compute::Compute::start(args.compute)?);
         // The built-in robot's topics stay inside this process unless it is exposed.

@@ -18,7 +18,7 @@ use std::time::Instant;
 use anyhow::{Context, Result, anyhow, bail};
 use mnav_core::{BuildOptions, Goal, IntraStrategy, Pixel, PixelMap, TeachRun};
 use mnav_protocol::StageSeconds;
-use mnav_protocol::api::{ImageSize, Job, MapInfo};
+use mnav_protocol::api::{ImageSize, Job, MapInfo, MapMatcher};
 use mnav_sim::SceneSource;
 use mnav_sim::render::{CameraSpec, Frame, Pose2};
 use mnav_sim::scene::Scene;
@@ -31,6 +31,8 @@ use mnav_nav::mast3r::Mast3rService;
 pub const MAP_FILE: &str = "map.mnav";
 /// Ground-truth poses of a simulated map's frames.
 pub const POSES_FILE: &str = "poses.json";
+/// The RGB-D matcher's features of a map's frames ([`mnav_rgbd::encode_features`]).
+pub const FEATURES_FILE: &str = "features.bin";
 /// Radius (pixels) of the region around a click that hits no object.
 pub const DISC_RADIUS: i64 = 12;
 /// Each frame is matched with this many following frames (|W|).
@@ -83,6 +85,7 @@ pub struct BuildRequest {
     pub recording: RecordingRow,
     pub name: String,
     pub options: BuildOptions,
+    pub matcher: MapMatcher,
 }
 
 /// Reports a job's progress; returns `false` once the job was cancelled.
@@ -207,14 +210,25 @@ fn build(
         .public
         .camera
         .ok_or_else(|| anyhow!("recording {id} has no camera size"))?;
+    match request.matcher {
+        MapMatcher::Rgbd => return build_with_rgbd(store, request, &frames, size, progress),
+        MapMatcher::Mast3r => {
+            let service = mast3r.ok_or_else(|| {
+                anyhow!(
+                    "matching recording {id} with MASt3R needs its weights: start the server with \
+                     --mast3r-weights (the released MASt3R_ViTLarge_BaseDecoder_512_catmlpdpt_metric.pth), \
+                     or build with the rgbd matcher if the camera sent depth"
+                )
+            })?;
+            return build_with_mast3r(store, service, request, &frames, progress);
+        }
+        MapMatcher::Oracle => {}
+    }
     let Some(sim) = &recording.sim else {
-        let service = mast3r.ok_or_else(|| {
-            anyhow!(
-                "recording {id} comes from a real robot: matching it needs MASt3R; start the server \
-                 with --mast3r-weights (the released MASt3R_ViTLarge_BaseDecoder_512_catmlpdpt_metric.pth)"
-            )
-        })?;
-        return build_with_mast3r(store, service, request, &frames, progress);
+        bail!(
+            "recording {id} comes from a real robot: the oracle knows only the simulator's scenes; \
+             build with the rgbd matcher (a camera with depth) or mast3r"
+        );
     };
     let poses: Vec<Pose2> = frames
         .iter()
@@ -257,10 +271,47 @@ fn build(
             images: &images,
             size,
             poses_json: Some(&poses_json),
-            matcher: "oracle",
+            matcher: MapMatcher::Oracle,
+            features: None,
         },
         seconds,
     )
+}
+
+/// The RGB-D matcher's map frames of the map in `dir`: colour, depth and the features stored at
+/// build time.
+fn load_rgbd_frames(
+    dir: &std::path::Path,
+    intrinsics: Option<&mnav_bundle::Intrinsics>,
+    frames: usize,
+) -> Result<mnav_nav::rgbd::RgbdMap> {
+    let k = intrinsics.ok_or_else(|| anyhow!("{}: an rgbd map without intrinsics", dir.display()))?;
+    let intrinsics = mnav_rgbd::Intrinsics::new(k.fx as f32, k.fy as f32, k.cx as f32, k.cy as f32)?;
+    let path = dir.join(FEATURES_FILE);
+    let bytes = std::fs::read(&path).with_context(|| path.display().to_string())?;
+    let features = mnav_rgbd::decode_features(&bytes).with_context(|| path.display().to_string())?;
+    if features.len() != frames {
+        bail!(
+            "{}: features of {} frames for {frames}",
+            path.display(),
+            features.len()
+        );
+    }
+    let mut prepared = Vec::with_capacity(frames);
+    for (i, features) in features.into_iter().enumerate() {
+        let (rgb, _, _) = read_png(
+            &dir.join(mnav_bundle::FRAMES_FOLDER)
+                .join(mnav_bundle::frame_image_name(i as u32)),
+        )?;
+        let depth = mnav_bundle::read_depth_png(dir, i as u32)?
+            .ok_or_else(|| anyhow!("{}: frame {i} of an rgbd map has no depth", dir.display()))?;
+        let image = mnav_rgbd::RgbdImage::new(depth.size(), rgb, depth.metres().to_vec(), intrinsics)?;
+        prepared.push(mnav_rgbd::PreparedImage { image, features });
+    }
+    Ok(mnav_nav::rgbd::RgbdMap::new(
+        mnav_rgbd::RgbdMatcher::default(),
+        prepared,
+    ))
 }
 
 /// Reads a PNG as RGB: `(pixels, width, height)`.
@@ -270,6 +321,94 @@ fn read_png(path: &std::path::Path) -> Result<(Vec<u8>, u32, u32)> {
         .to_rgb8();
     let (w, h) = image.dimensions();
     Ok((image.into_raw(), w, h))
+}
+
+/// The RGB-D matcher on a recording whose camera sent depth: every frame's colour and depth
+/// with the recorded intrinsics, its pointmap from the depth, matches with the next [`WINDOW`]
+/// frames. A simulated recording keeps its frames' true poses (for the floor plan and the 3-D
+/// view); nothing of the simulator's geometry enters the map.
+fn build_with_rgbd(
+    store: &Store,
+    request: &BuildRequest,
+    frames: &[mnav_protocol::api::RecordedFrame],
+    size: ImageSize,
+    progress: &mut Progress,
+) -> Result<Option<i64>> {
+    let recording = &request.recording;
+    let id = recording.public.id;
+    let k = recording.intrinsics.ok_or_else(|| {
+        anyhow!("recording {id} has no camera intrinsics (camera_info): the rgbd matcher needs them")
+    })?;
+    let intrinsics = mnav_rgbd::Intrinsics::new(k.fx as f32, k.fy as f32, k.cx as f32, k.cy as f32)?;
+    let matcher = mnav_rgbd::RgbdMatcher::default();
+    let dir = store.recording_dir(id);
+    let n = frames.len();
+    let total = (2 * n + (0..n).map(|a| WINDOW.min(n - a - 1)).sum::<usize>()) as f64;
+    let mut seconds = StageSeconds::new();
+    let t = Instant::now();
+    let mut prepared = Vec::with_capacity(n);
+    let mut images = Vec::with_capacity(n);
+    for (done, f) in frames.iter().enumerate() {
+        let (rgb, w, h) = read_png(&store.frame_image_path(id, f.index))?;
+        let depth = mnav_bundle::read_depth_png(&dir, f.index)?.ok_or_else(|| {
+            anyhow!(
+                "recording {id} frame {} has no depth (the camera sent none): build with mast3r",
+                f.index
+            )
+        })?;
+        if (w, h) != (size.width, size.height) || depth.size() != mnav_core::ImageSize::new(w, h) {
+            bail!(
+                "recording {id} frame {}: a {w}x{h} image with a {}x{} depth image",
+                f.index,
+                depth.size().width,
+                depth.size().height
+            );
+        }
+        let image =
+            mnav_rgbd::RgbdImage::new(depth.size(), rgb.clone(), depth.metres().to_vec(), intrinsics)?;
+        prepared.push(matcher.prepare(image)?);
+        images.push((rgb, w, h));
+        if !progress.report(0.8 * (done + 1) as f64 / total, "RGB-D features") {
+            return Ok(None);
+        }
+    }
+    let matched = mnav_nav::rgbd::match_frames(&matcher, &prepared, WINDOW, &[], 0, &mut |done, all| {
+        progress.report(0.8 * (n + done) as f64 / (n + all) as f64, "RGB-D matches")
+    })?;
+    let Some(mut run) = matched else {
+        return Ok(None);
+    };
+    seconds.insert("match".into(), t.elapsed().as_secs_f64());
+    let poses_json = match &recording.sim {
+        Some(sim) => {
+            let poses = frames
+                .iter()
+                .map(|f| {
+                    f.world
+                        .ok_or_else(|| anyhow!("recording {id} frame {} has no simulator pose", f.index))
+                })
+                .collect::<Result<Vec<_>>>()?;
+            Some(serde_json::to_vec(&SimMapPoses {
+                sim: sim.clone(),
+                poses,
+            })?)
+        }
+        None => None,
+    };
+    finish(
+        store,
+        request,
+        progress,
+        MapParts {
+            run: &mut run,
+            images: &images,
+            size,
+            poses_json: poses_json.as_deref(),
+            matcher: MapMatcher::Rgbd,
+            features: Some(&prepared),
+        },
+        seconds,
+    )
 }
 
 /// MASt3R on a real robot's recording: every frame prepared at the model size, its pointmap from
@@ -346,7 +485,8 @@ fn build_with_mast3r(
             images: &rgb,
             size,
             poses_json: None,
-            matcher: "mast3r",
+            matcher: MapMatcher::Mast3r,
+            features: None,
         },
         seconds,
     )
@@ -359,7 +499,9 @@ struct MapParts<'a> {
     images: &'a [(Vec<u8>, u32, u32)],
     size: ImageSize,
     poses_json: Option<&'a [u8]>,
-    matcher: &'a str,
+    matcher: MapMatcher,
+    /// The RGB-D matcher's map frames (their depth and features are stored with the map).
+    features: Option<&'a [mnav_rgbd::PreparedImage]>,
 }
 
 /// Builds the graph and writes the map folder (bundle, frames, graph, simulator poses), then
@@ -395,13 +537,15 @@ fn finish(
     // MASt3R's pointmaps are at the model size, not the camera's: the recorded intrinsics do not
     // apply to them.
     let intrinsics = match parts.matcher {
-        "oracle" => request.recording.intrinsics.map(|k| mnav_bundle::Intrinsics {
-            fx: k.fx,
-            fy: k.fy,
-            cx: k.cx,
-            cy: k.cy,
-        }),
-        _ => None,
+        MapMatcher::Oracle | MapMatcher::Rgbd => {
+            request.recording.intrinsics.map(|k| mnav_bundle::Intrinsics {
+                fx: k.fx,
+                fy: k.fy,
+                cx: k.cx,
+                cy: k.cy,
+            })
+        }
+        MapMatcher::Mast3r => None,
     };
     mnav_bundle::write_teach_bundle(&dir, parts.run, None, intrinsics)?;
     for (i, (rgb, w, h)) in parts.images.iter().enumerate() {
@@ -409,6 +553,18 @@ fn finish(
     }
     if let Some(poses) = parts.poses_json {
         mnav_core::atomic_write::write_atomic(&dir.join(POSES_FILE), poses)?;
+    }
+    if let Some(prepared) = parts.features {
+        for (i, p) in prepared.iter().enumerate() {
+            let size = p.image.size();
+            let depth = mnav_core::DepthImage::from_metres(size, p.image.depth().to_vec())?;
+            mnav_bundle::write_depth_png(&dir, i as u32, &depth)?;
+        }
+        let features: Vec<mnav_rgbd::Features> = prepared.iter().map(|p| p.features.clone()).collect();
+        mnav_core::atomic_write::write_atomic(
+            &dir.join(FEATURES_FILE),
+            &mnav_rgbd::encode_features(&features),
+        )?;
     }
     let bytes = map.save(&dir.join(MAP_FILE), &format!("recording {id}"))?;
     seconds.insert("write".into(), t.elapsed().as_secs_f64());
@@ -422,7 +578,7 @@ fn finish(
         edges: map.edge_count() as u64,
         bytes,
         camera: parts.size,
-        matcher: parts.matcher.into(),
+        matcher: parts.matcher,
         seconds,
     };
     if progress.cancel.load(Ordering::Relaxed) {
@@ -444,6 +600,8 @@ pub struct LoadedMap {
     pub row: MapRow,
     pub map: PixelMap,
     pub source: MapSource,
+    /// The RGB-D matcher's map frames (colour, depth, features) of a map it built.
+    pub rgbd: Option<mnav_nav::rgbd::RgbdMap>,
 }
 
 /// What a map was built from.
@@ -469,6 +627,14 @@ impl LoadedMap {
         let dir = &row.dir;
         let (map, _) = PixelMap::load(&dir.join(MAP_FILE))?;
         let bundle = mnav_bundle::load_teach_bundle(dir)?;
+        let rgbd = match row.public.matcher {
+            MapMatcher::Rgbd => Some(load_rgbd_frames(
+                dir,
+                bundle.intrinsics.as_ref(),
+                bundle.run.pointmaps.len(),
+            )?),
+            _ => None,
+        };
         let poses_path = dir.join(POSES_FILE);
         if !poses_path.exists() {
             let images = (0..bundle.run.pointmaps.len() as u32)
@@ -486,6 +652,7 @@ impl LoadedMap {
                     run: bundle.run,
                     images,
                 },
+                rgbd,
             });
         }
         let text = std::fs::read(&poses_path).with_context(|| poses_path.display().to_string())?;
@@ -518,6 +685,7 @@ impl LoadedMap {
                 scene,
                 scene_source: sim.sim.scene.clone(),
             },
+            rgbd,
         })
     }
 

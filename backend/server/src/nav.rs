@@ -13,9 +13,12 @@ use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result, anyhow};
 use mnav_core::{Goal, WayPixelCostmap};
+use mnav_nav::localiser::goal_centroid;
 use mnav_nav::mast3r::{Mast3rLocaliser, Mast3rService};
+use mnav_nav::rgbd::RgbdLocaliser;
 use mnav_nav::{CameraImage, Localiser, Method, OracleLocaliser, Pipeline, Sight, Step};
 use mnav_protocol::StageSeconds;
+use mnav_protocol::api::MapMatcher;
 use mnav_protocol::api::{CostSample, NavigationState, NavigationStatus, Settings, Velocity};
 use mnav_robot::link::{CameraFrame, RobotLink};
 use mnav_robot::sim_node::ground_truth_pose;
@@ -152,6 +155,8 @@ impl Navigator {
     pub fn start(&self, run: NavRun) -> Result<()> {
         self.stop();
         let map_id = run.loaded.row.public.id;
+        let matcher = run.loaded.row.public.matcher;
+        let rgbd = run.loaded.rgbd;
         let (localiser, goal_world) = match run.loaded.source {
             MapSource::Sim {
                 recording,
@@ -170,9 +175,31 @@ impl Navigator {
                 }
                 let nav = NavigationMap::from_parts(recording, run.loaded.map, run.goal.clone(), &config)
                     .context("planning to the goal")?;
-                let oracle = OracleLocaliser::new(nav, scene);
-                let world = oracle.goal_world();
-                (Box::new(oracle) as Box<dyn Localiser>, world)
+                match rgbd {
+                    // The RGB-D matcher on the camera's frames; the simulator only places the goal
+                    // on the floor plan.
+                    Some(frames) => {
+                        let world = goal_centroid(&nav, &nav.goal);
+                        let localiser =
+                            RgbdLocaliser::new(nav.map, nav.costs, nav.recording.run.pointmaps, frames);
+                        (Box::new(localiser) as Box<dyn Localiser>, world)
+                    }
+                    None => {
+                        let oracle = OracleLocaliser::new(nav, scene);
+                        let world = oracle.goal_world();
+                        (Box::new(oracle) as Box<dyn Localiser>, world)
+                    }
+                }
+            }
+            MapSource::Images { run: teach, .. } if rgbd.is_some() => {
+                let costs = run
+                    .loaded
+                    .map
+                    .plan(&run.goal, teach.pointmaps.get(run.goal.frame as usize))
+                    .context("planning to the goal")?;
+                let frames = rgbd.ok_or_else(|| anyhow!("map {map_id} lost its RGB-D frames"))?;
+                let localiser = RgbdLocaliser::new(run.loaded.map, costs, teach.pointmaps, frames);
+                (Box::new(localiser) as Box<dyn Localiser>, None)
             }
             MapSource::Images { run: teach, images } => {
                 let service = run.mast3r.clone().ok_or_else(|| {
@@ -201,13 +228,14 @@ impl Navigator {
             status.map = Some(map_id);
             status.goal = Some(run.goal_id);
             status.goal_name = Some(run.goal_name.clone());
-            status.message = format!("navigating with {method}");
+            status.message = format!("navigating with {method} ({matcher} matcher)");
         }
         lock(&self.history).clear();
         self.paused.store(false, Ordering::Relaxed);
         let stop = Arc::new(AtomicBool::new(false));
         let worker = Worker {
             pipeline,
+            needs_ground_truth: matcher == MapMatcher::Oracle,
             settings: run.settings,
             robot: run.robot,
             control: run.control,
@@ -265,6 +293,8 @@ fn lock_read(settings: &std::sync::RwLock<Settings>) -> Settings {
 
 struct Worker {
     pipeline: Pipeline,
+    /// The oracle localises at the frame's ground-truth pose.
+    needs_ground_truth: bool,
     settings: Arc<std::sync::RwLock<Settings>>,
     robot: Arc<RobotHub>,
     control: Arc<Control>,
@@ -343,9 +373,10 @@ impl Worker {
             };
             last_odometry = odometry;
             // The simulator publishes each frame's ground-truth pose with it (the oracle
-            // localises there); a simulated frame that came without one is skipped.
+            // localises there); for the oracle a simulated frame that came without one is
+            // skipped.
             let ground_truth = frame.ground_truth.as_ref().map(ground_truth_pose);
-            if robot.sim.is_some() && ground_truth.is_none() {
+            if self.needs_ground_truth && robot.sim.is_some() && ground_truth.is_none() {
                 continue;
             }
             let sight = Sight {

@@ -883,7 +883,7 @@ impl Store {
                 info.bytes,
                 info.camera.width,
                 info.camera.height,
-                info.matcher,
+                info.matcher.name(),
                 json(&info.seconds)?
             ],
         )
@@ -922,7 +922,13 @@ impl Store {
                             width: r.get(9)?,
                             height: r.get(10)?,
                         },
-                        matcher: r.get(11)?,
+                        matcher: r.get::<_, String>(11)?.parse().map_err(|e: String| {
+                            rusqlite::Error::FromSqlConversionFailure(
+                                11,
+                                rusqlite::types::Type::Text,
+                                e.into(),
+                            )
+                        })?,
                         seconds: Default::default(),
                     },
                     r.get::<_, String>(4)?,
@@ -1308,14 +1314,25 @@ mod tests {
             goal_tolerance: 0.8,
             controller: mnav_protocol::api::NavController::PixelReact,
             lease_timeout_seconds: 30.0,
+            matcher: mnav_protocol::api::MapMatcher::Oracle,
         };
         assert_eq!(store.settings(&defaults).unwrap(), defaults);
         let changed = Settings {
             max_linear: 0.2,
+            matcher: mnav_protocol::api::MapMatcher::Rgbd,
             ..defaults.clone()
         };
         store.put_settings(&changed).unwrap();
         assert_eq!(store.settings(&defaults).unwrap(), changed);
+        // Settings stored before the matcher setting existed read with its default.
+        store
+            .conn()
+            .execute(
+                "UPDATE settings SET value = ?1 WHERE key = 'settings'",
+                [r#"{"record_distance":0.3,"record_angle_degrees":15.0,"max_linear":0.5,"max_angular":1.0,"goal_tolerance":0.8,"controller":"pixelreact","lease_timeout_seconds":30.0}"#],
+            )
+            .unwrap();
+        assert_eq!(store.settings(&defaults).unwrap(), defaults);
     }
 
     #[test]

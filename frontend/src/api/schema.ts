@@ -1882,6 +1882,11 @@ export interface components {
              * @default null
              */
             intra: string | null;
+            /**
+             * @description What matches the frames (default: the `matcher` setting).
+             * @default null
+             */
+            matcher: components["schemas"]["MapMatcher"] | (null);
             /** @default null */
             name: string | null;
             /** Format: int64 */
@@ -2104,8 +2109,8 @@ export interface components {
             frames: number;
             /** Format: int64 */
             id: number;
-            /** @description `oracle` (simulated robot) or `mast3r`. */
-            matcher: string;
+            /** @description What matched its frames. */
+            matcher: components["schemas"]["MapMatcher"];
             name: string;
             /** Format: uint64 */
             nodes: number;
@@ -2115,6 +2120,8 @@ export interface components {
                 [key: string]: number;
             };
         };
+        /** @description What matches a map's frames, and then localises the robot on the map. */
+        MapMatcher: "oracle" | "rgbd" | "mast3r";
         /** @description The controllers the navigation loop drives with. */
         NavController: "pixelreact" | "analytic";
         /** @description The navigation loop's state. */
@@ -2282,6 +2289,11 @@ export interface components {
              * @default 30
              */
             lease_timeout_seconds: number;
+            /**
+             * @description What new maps are built with (their localisation follows the map's matcher).
+             * @default oracle
+             */
+            matcher: components["schemas"]["MapMatcher"];
             /** Format: double */
             max_angular: number;
             /**
@@ -2307,6 +2319,7 @@ export interface components {
             goal_tolerance?: number | null;
             /** Format: double */
             lease_timeout_seconds?: number | null;
+            matcher?: components["schemas"]["MapMatcher"] | (null);
             /** Format: double */
             max_angular?: number | null;
             /** Format: double */

@@ -125,10 +125,12 @@ export function mountDrive(app: App) {
     lease_timeout_seconds: el<HTMLInputElement>("set-lease-timeout"),
   };
   const controller = el<HTMLSelectElement>("set-controller");
+  const matcher = el<HTMLSelectElement>("set-matcher");
   app.settings.subscribe((s) => {
     if (!s) return;
     for (const [key, input] of Object.entries(fields)) input.value = String(s[key as keyof typeof fields]);
     controller.value = s.controller;
+    matcher.value = s.matcher;
   });
   // Settings are the driver's to change too (the server takes a free lease for it).
   const save = el<HTMLButtonElement>("save-settings");
@@ -140,7 +142,7 @@ export function mountDrive(app: App) {
     settingsNote.textContent = v.canDrive ? "" : `${v.watching}: only the driver changes settings.`;
   });
   save.addEventListener("click", async () => {
-    const patch: Record<string, number | string> = { controller: controller.value };
+    const patch: Record<string, number | string> = { controller: controller.value, matcher: matcher.value };
     for (const [key, input] of Object.entries(fields)) {
       const v = Number(input.value);
       if (input.value !== "" && Number.isFinite(v)) patch[key] = v;

@@ -91,6 +91,9 @@ pub fn apply_settings(current: &Settings, patch: &SettingsPatch) -> Result<Setti
     if let Some(c) = patch.controller {
         s.controller = c;
     }
+    if let Some(m) = patch.matcher {
+        s.matcher = m;
+    }
     Ok(s)
 }
 

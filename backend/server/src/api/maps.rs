@@ -52,10 +52,12 @@ pub(super) async fn build_map(
     app.control.authorize(&client, Instant::now())?;
     let job = app.store.create_job("build_map", request.recording)?;
     let cancel = app.jobs.register(job.id);
+    let matcher = request.matcher.unwrap_or(app.settings().matcher);
     let build = BuildRequest {
         recording,
         name,
         options,
+        matcher,
     };
     let worker_app = app.clone();
     let started = job.clone();

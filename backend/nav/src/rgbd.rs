@@ -10,13 +10,13 @@
 use std::time::Instant;
 
 use mnav_core::{
-    BuildOptions, Matcher, MinPlusBackend, NodeCosts, PairMatches, PixelMap, Pointmap, Query, QueryCostmap,
+    Matcher, MinPlusBackend, NodeCosts, PairMatches, PixelMap, Pointmap, Query, QueryCostmap,
     ReferenceMatches, TeachRun, VerifyOptions,
 };
 use mnav_protocol::StageSeconds;
 use mnav_rgbd::{Intrinsics, PreparedImage, RgbdError, RgbdImage, RgbdMatcher};
 use mnav_sim::episode::EpisodeSetup;
-use mnav_sim::navigation::{CostedView, NavigationError, NavigationMap, goal_region};
+use mnav_sim::navigation::{CostedView, NavigationError, NavigationMap};
 use mnav_sim::render::{CameraSpec, Frame};
 use mnav_sim::scene::Scene;
 use mnav_sim::teach::{TeachConfig, TeachRecording, goal_in_frame, render_keyframes};
@@ -152,24 +152,14 @@ impl RgbdMap {
             Some(last) => goal_in_frame(scene, last, frames.len() as u32 - 1),
             None => (None, None),
         };
-        let mut recording = TeachRecording {
+        let recording = TeachRecording {
             poses: keys.to_vec(),
             frames,
             run,
             goal,
             goal_instance,
         };
-        if config.verify {
-            recording.run.verify_matches(&VerifyOptions::default());
-        }
-        let map = PixelMap::build(&recording.run, &BuildOptions::default())?;
-        let goal = goal_region(&recording, config, setup.goal, setup.goal_instance).ok_or(
-            NavigationError::GoalNotSeen {
-                instance: setup.goal_instance,
-                point: setup.goal,
-            },
-        )?;
-        let nav = NavigationMap::from_parts(recording, map, goal, config)?;
+        let nav = NavigationMap::from_recording(recording, setup, config)?;
         Ok((nav, RgbdMap::new(matcher, prepared)))
     }
 

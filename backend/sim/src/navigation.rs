@@ -80,7 +80,17 @@ impl NavigationMap {
         if keys.is_empty() {
             return Err(NavigationError::NoKeyframes);
         }
-        let mut recording = record_teach(scene, keys, config);
+        Self::from_recording(record_teach(scene, keys, config), setup, config)
+    }
+
+    /// The map of an episode's recorded keyframes (matched by any matcher): its matches verified
+    /// when `config` says so, the graph built with default options, planned to the goal region of
+    /// the episode's goal.
+    pub fn from_recording(
+        mut recording: TeachRecording,
+        setup: &EpisodeSetup,
+        config: &TeachConfig,
+    ) -> Result<Self, NavigationError> {
         if config.verify {
             recording.run.verify_matches(&mnav_core::VerifyOptions::default());
         }

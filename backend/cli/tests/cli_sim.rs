@@ -87,6 +87,37 @@ fn sim_bundle_feeds_the_map_pipeline() {
     assert_eq!(plan["reachable_nodes"], plan["nodes"], "{plan}");
 }
 
+/// An episode localised by the RGB-D matcher on the rendered colour and depth (no oracle): the
+/// robot finds itself on the map and drives toward the goal, the same way twice.
+#[test]
+fn sim_episode_with_the_rgbd_matcher_drives_toward_the_goal() {
+    let tmp = tempfile::tempdir().unwrap();
+    let run = |name: &str| {
+        let out = tmp.path().join(name);
+        last_json(&mast3r_nav(&[
+            "sim",
+            "episode",
+            "--scene",
+            "procedural:11:small",
+            "--task",
+            "imitate",
+            "--controller",
+            "analytic",
+            "--matcher",
+            "rgbd",
+            "--out",
+            out.to_str().unwrap(),
+            "--json",
+        ]))
+    };
+    let first = run("a");
+    assert_eq!(first["matcher"], "rgbd", "{first}");
+    assert_eq!(first, run("b"), "deterministic");
+    let start = first["shortest_path"].as_f64().unwrap();
+    let end = first["final_distance"].as_f64().unwrap();
+    assert!(end < start - 1.0, "from {start:.2} m to {end:.2} m of the goal: {first}");
+}
+
 #[test]
 fn sim_episode_is_deterministic_and_the_expert_succeeds() {
     let tmp = tempfile::tempdir().unwrap();

@@ -377,11 +377,11 @@ pub struct SettingsPatch {
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize, JsonSchema)]
 pub enum MapMatcher {
     /// The simulator's oracle: true geometry (simulated recordings only).
-    #[default]
     #[serde(rename = "oracle")]
     Oracle,
     /// The RGB-D matcher: features, the depth's geometry and a dense warp (a camera with
-    /// registered depth).
+    /// registered depth). The default: it needs no privileged information and no weights.
+    #[default]
     #[serde(rename = "rgbd")]
     Rgbd,
     /// MASt3R on the colour images (the server needs `--mast3r-weights`).

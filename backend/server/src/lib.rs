@@ -155,7 +155,10 @@ pub fn default_settings() -> Settings {
         // evaluation (weights/README.md).
         controller: mnav_protocol::api::NavController::PixelReact,
         lease_timeout_seconds: control::LEASE_TIMEOUT.as_secs_f64(),
-        matcher: mnav_protocol::api::MapMatcher::Oracle,
+        // The one that navigates without privileged information: the simulated robot has an
+        // RGB-D camera, as many ground robots do (the oracle stays for comparison; a camera without
+        // depth needs mast3r).
+        matcher: mnav_protocol::api::MapMatcher::default(),
     }
 }
 

@@ -1314,12 +1314,12 @@ mod tests {
             goal_tolerance: 0.8,
             controller: mnav_protocol::api::NavController::PixelReact,
             lease_timeout_seconds: 30.0,
-            matcher: mnav_protocol::api::MapMatcher::Oracle,
+            matcher: mnav_protocol::api::MapMatcher::Rgbd,
         };
         assert_eq!(store.settings(&defaults).unwrap(), defaults);
         let changed = Settings {
             max_linear: 0.2,
-            matcher: mnav_protocol::api::MapMatcher::Rgbd,
+            matcher: mnav_protocol::api::MapMatcher::Oracle,
             ..defaults.clone()
         };
         store.put_settings(&changed).unwrap();

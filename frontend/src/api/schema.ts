@@ -2291,7 +2291,7 @@ export interface components {
             lease_timeout_seconds: number;
             /**
              * @description What new maps are built with (their localisation follows the map's matcher).
-             * @default oracle
+             * @default rgbd
              */
             matcher: components["schemas"]["MapMatcher"];
             /** Format: double */

@@ -115,7 +115,10 @@ fn sim_episode_with_the_rgbd_matcher_drives_toward_the_goal() {
     assert_eq!(first, run("b"), "deterministic");
     let start = first["shortest_path"].as_f64().unwrap();
     let end = first["final_distance"].as_f64().unwrap();
-    assert!(end < start - 1.0, "from {start:.2} m to {end:.2} m of the goal: {first}");
+    assert!(
+        end < start - 1.0,
+        "from {start:.2} m to {end:.2} m of the goal: {first}"
+    );
 }
 
 #[test]

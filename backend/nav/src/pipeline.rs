@@ -251,6 +251,8 @@ mod tests {
                 width: 4,
                 height: 3,
                 hfov: None,
+                intrinsics: None,
+                depth: None,
             }),
             ground_truth: None,
         };

@@ -469,6 +469,79 @@ mod tests {
     use super::*;
     use mnav_core::Pixel;
 
+    /// The RGB-D localiser on a camera frame at a map keyframe's pose localises there, from the
+    /// image and depth alone; without the depth (or the intrinsics) it says what it needs.
+    #[test]
+    fn the_localiser_localises_a_camera_frame_at_a_map_pose_and_needs_depth() {
+        use mnav_sim::episode::{Task, setup_episode};
+        let scene = mnav_sim::house::procedural_house(1, mnav_sim::house::HouseSize::Small);
+        let config = TeachConfig {
+            camera: CameraSpec {
+                width: 160,
+                height: 120,
+                ..CameraSpec::default()
+            },
+            ..TeachConfig::default()
+        };
+        let geodesics = mnav_sim::route::route_planner(&scene, &config.robot);
+        let setup = setup_episode(&scene, &geodesics, &config, Task::Imitate, 0).unwrap();
+        let (nav, frames) = RgbdMap::build_episode(&scene, &setup, &config, RgbdMatcher::default()).unwrap();
+        let at = nav.recording.frames.len() / 2;
+        let pose = nav.recording.poses[at];
+        let mut frame = Frame::default();
+        mnav_sim::render::Renderer::new().render(&scene, &config.camera, &pose, &mut frame);
+        let mut localiser = RgbdLocaliser::new(nav.map, nav.costs, nav.recording.run.pointmaps, frames);
+        let size = mnav_core::ImageSize::new(frame.width, frame.height);
+        let depth = mnav_core::DepthImage::from_metres(size, frame.depth.clone()).unwrap();
+        let k = sim_intrinsics(&config.camera).unwrap();
+        fn camera<'a>(
+            frame: &'a Frame,
+            k: [f64; 4],
+            depth: Option<&'a mnav_core::DepthImage>,
+        ) -> crate::localiser::CameraImage<'a> {
+            crate::localiser::CameraImage {
+                rgb: &frame.rgb,
+                width: frame.width,
+                height: frame.height,
+                hfov: None,
+                intrinsics: Some(k),
+                depth,
+            }
+        }
+        let k = [k.fx, k.fy, k.cx, k.cy].map(f64::from);
+        let image = |depth| camera(&frame, k, depth);
+        let mut timings = StageSeconds::new();
+        let missing = localiser.localise(
+            &Sight {
+                image: Some(image(None)),
+                ground_truth: None,
+            },
+            &mnav_core::CpuMinPlus,
+            &mut timings,
+        );
+        assert!(matches!(missing, Err(NavError::Sight(why)) if why.contains("depth")));
+        // Lost at first, it searches the map; the frame where the camera stands matches best.
+        let mut localised = None;
+        for _ in 0..8 {
+            let sight = Sight {
+                image: Some(image(Some(&depth))),
+                ground_truth: None,
+            };
+            if let Ok(l) = localiser.localise(&sight, &mnav_core::CpuMinPlus, &mut timings) {
+                localised = Some(l);
+                break;
+            }
+        }
+        let localised = localised.expect("localised within a sweep of the map");
+        let last = localiser.tracker().last().expect("no longer lost") as usize;
+        assert!(
+            last.abs_diff(at) <= 2,
+            "tracked frame {last}, camera at map frame {at}"
+        );
+        assert!(localised.costmap.cost_to_go(&localised.pointmap).is_some());
+        assert!(timings.contains_key("features") && timings.contains_key("localise_and_costmap"));
+    }
+
     fn references(counts: &[(u32, usize)]) -> Vec<ReferenceMatches> {
         counts
             .iter()

@@ -163,7 +163,13 @@ fn a_zenoh_robot_is_mapped_and_localised_with_mast3r() {
         std::thread::sleep(Duration::from_millis(60));
     }
     server.ok("POST", &format!("/api/v1/recordings/{id}/stop"), None);
-    let job = server.ok("POST", "/api/v1/maps", Some(json!({"recording": id})));
+    // The robot's camera sends depth too (the RGB-D matcher, the default, would take it): MASt3R
+    // is asked for by name.
+    let job = server.ok(
+        "POST",
+        "/api/v1/maps",
+        Some(json!({"recording": id, "matcher": "mast3r"})),
+    );
     let job_id = job["id"].as_i64().unwrap();
     let mut map = 0;
     server.wait_for("the MASt3R map", |s| {

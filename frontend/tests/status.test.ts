@@ -40,7 +40,7 @@ describe("the robot's warnings", () => {
   });
   it("two publishers on a topic: by the topic count or by the warning", () => {
     expect(publisherConflict(robot())).toBe(false);
-    expect(publisherConflict(robot({ topics: [{ topic: "/odom", messages: 1, rejected: 0, publishers: 2 }] }))).toBe(true);
+    expect(publisherConflict(robot({ topics: [{ topic: "/odom", messages: 1, rejected: 0, publishers: 2, required: true }] }))).toBe(true);
     expect(publisherConflict(robot({ warnings: [TWO] }))).toBe(true);
     expect(publisherConflict(robot({ warnings: ["/odom: odometry with NaN refused"] }))).toBe(false);
   });

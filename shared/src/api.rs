@@ -75,6 +75,14 @@ pub struct TopicInfo {
     pub age_seconds: Option<f64>,
     /// Publishers heard on it in the last 2 s: more than one means two robots' data would mix.
     pub publishers: u32,
+    /// Whether the robot must send it (camera, camera info, odometry); depth is used when it
+    /// comes.
+    #[serde(default = "required_by_default")]
+    pub required: bool,
+}
+
+fn required_by_default() -> bool {
+    true
 }
 
 /// A velocity command: forward m/s, turn rad/s (positive left).

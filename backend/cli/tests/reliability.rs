@@ -87,8 +87,12 @@ fn two_default_servers_on_one_host_keep_their_robots_apart() {
         "odometry at {rate} Hz: another robot's messages arrive"
     );
     for robot in [after, b.ok("GET", "/api/v1/robots", None)[0].clone()] {
+        // One publisher on every topic the robot sends; none on the optional one it does not
+        // (aligned depth).
         for t in robot["topics"].as_array().unwrap() {
-            assert_eq!(t["publishers"], 1, "{robot}");
+            let heard = t["messages"].as_u64().unwrap() > 0;
+            assert_eq!(t["publishers"], u64::from(heard), "{robot}");
+            assert!(heard || t["required"] == false, "{robot}");
         }
         assert_eq!(robot["warnings"], json!([]), "{robot}");
     }

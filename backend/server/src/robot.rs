@@ -238,6 +238,7 @@ impl RobotHub {
                     rejected: t.rejected,
                     age_seconds: t.last_message_age.map(|a| a.as_secs_f64()),
                     publishers: t.publishers as u32,
+                    required: t.required,
                 })
                 .collect(),
             intrinsics: frame

@@ -2386,6 +2386,12 @@ export interface components {
             publishers: number;
             /** Format: uint64 */
             rejected: number;
+            /**
+             * @description Whether the robot must send it (camera, camera info, odometry); depth is used when it
+             *     comes.
+             * @default true
+             */
+            required: boolean;
             topic: string;
         };
         /** @description A velocity command: forward m/s, turn rad/s (positive left). */

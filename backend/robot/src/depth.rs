@@ -17,22 +17,9 @@ pub fn depth_from_image(image: &Image) -> Result<DepthImage, String> {
             ));
         }
     };
-    let (w, h) = (image.width as usize, image.height as usize);
-    let row = w * bytes_per_pixel;
-    let step = image.step as usize;
-    let needed = step.saturating_mul(h);
-    if step < row || image.data.len() < needed {
-        return Err(format!(
-            "{}×{} {} depth image needs step >= {row} and {needed} bytes; has step {step} and {} bytes",
-            image.width,
-            image.height,
-            image.encoding,
-            image.data.len()
-        ));
-    }
     let big = image.is_bigendian != 0;
     let size = ImageSize::new(image.width, image.height);
-    let rows = (0..h).map(|y| &image.data[y * step..y * step + row]);
+    let rows = image.rows(bytes_per_pixel, "depth image")?;
     let made = if bytes_per_pixel == 2 {
         let mm: Vec<u16> = rows
             .flat_map(|line| line.chunks_exact(2))

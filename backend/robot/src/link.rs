@@ -776,24 +776,9 @@ pub fn raw_to_rgb(image: &Image) -> Result<Vec<u8>, String> {
         "mono8" | "8UC1" => 1,
         other => return Err(format!("unsupported image encoding {other:?}")),
     };
-    let (w, h) = (image.width as usize, image.height as usize);
-    let row = w
-        .checked_mul(channels)
-        .ok_or_else(|| format!("{w} × {channels} bytes per row overflows"))?;
-    let step = image.step as usize;
-    let needed = step.saturating_mul(h);
-    if step < row || image.data.len() < needed {
-        return Err(format!(
-            "{}×{} {} image needs step >= {row} and {needed} bytes; has step {step} and {} bytes",
-            image.width,
-            image.height,
-            image.encoding,
-            image.data.len()
-        ));
-    }
-    let mut rgb = Vec::with_capacity(w * h * 3);
-    for y in 0..h {
-        let line = &image.data[y * step..y * step + row];
+    let rows = image.rows(channels, "image")?;
+    let mut rgb = Vec::with_capacity(image.width as usize * image.height as usize * 3);
+    for line in rows {
         for px in line.chunks_exact(channels) {
             match image.encoding.as_str() {
                 "rgb8" | "rgba8" => rgb.extend_from_slice(&px[..3]),

@@ -390,6 +390,29 @@ pub struct Image {
     pub data: Vec<u8>,
 }
 
+impl Image {
+    /// The image's rows of `width × bytes_per_pixel` bytes each (padding past them dropped), or
+    /// why `step` and the data cannot hold them (`what` names the image in the reason).
+    pub fn rows(&self, bytes_per_pixel: usize, what: &str) -> Result<impl Iterator<Item = &[u8]>, String> {
+        let (w, h) = (self.width as usize, self.height as usize);
+        let row = w
+            .checked_mul(bytes_per_pixel)
+            .ok_or_else(|| format!("{w} × {bytes_per_pixel} bytes per row overflows"))?;
+        let step = self.step as usize;
+        let needed = step.saturating_mul(h);
+        if step < row || self.data.len() < needed {
+            return Err(format!(
+                "{}×{} {} {what} needs step >= {row} and {needed} bytes; has step {step} and {} bytes",
+                self.width,
+                self.height,
+                self.encoding,
+                self.data.len()
+            ));
+        }
+        Ok((0..h).map(move |y| &self.data[y * step..y * step + row]))
+    }
+}
+
 impl RosMessage for Image {
     const TYPE_NAME: &'static str = "sensor_msgs/msg/Image";
     fn write(&self, w: &mut CdrWriter) -> Result<(), CdrError> {

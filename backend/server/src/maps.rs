@@ -278,13 +278,26 @@ fn build(
     )
 }
 
-/// The RGB-D matcher's map frames of the map in `dir`: colour, depth and the features stored at
-/// build time.
+/// The colour images of a map's frames, `frames/NNNNNN.png`.
+fn read_map_images(dir: &std::path::Path, frames: usize) -> Result<Vec<(Vec<u8>, u32, u32)>> {
+    (0..frames as u32)
+        .map(|i| {
+            read_png(
+                &dir.join(mnav_bundle::FRAMES_FOLDER)
+                    .join(mnav_bundle::frame_image_name(i)),
+            )
+        })
+        .collect()
+}
+
+/// The RGB-D matcher's map frames of the map in `dir`: its frames' `images`, their depth and the
+/// features stored at build time.
 fn load_rgbd_frames(
     dir: &std::path::Path,
     intrinsics: Option<&mnav_bundle::Intrinsics>,
-    frames: usize,
+    images: &[(Vec<u8>, u32, u32)],
 ) -> Result<mnav_nav::rgbd::RgbdMap> {
+    let frames = images.len();
     let k = intrinsics.ok_or_else(|| anyhow!("{}: an rgbd map without intrinsics", dir.display()))?;
     let intrinsics = mnav_rgbd::Intrinsics::new(k.fx as f32, k.fy as f32, k.cx as f32, k.cy as f32)?;
     let path = dir.join(FEATURES_FILE);
@@ -298,14 +311,11 @@ fn load_rgbd_frames(
         );
     }
     let mut prepared = Vec::with_capacity(frames);
-    for (i, features) in features.into_iter().enumerate() {
-        let (rgb, _, _) = read_png(
-            &dir.join(mnav_bundle::FRAMES_FOLDER)
-                .join(mnav_bundle::frame_image_name(i as u32)),
-        )?;
+    for (i, (features, (rgb, _, _))) in features.into_iter().zip(images).enumerate() {
         let depth = mnav_bundle::read_depth_png(dir, i as u32)?
             .ok_or_else(|| anyhow!("{}: frame {i} of an rgbd map has no depth", dir.display()))?;
-        let image = mnav_rgbd::RgbdImage::new(depth.size(), rgb, depth.metres().to_vec(), intrinsics)?;
+        let image =
+            mnav_rgbd::RgbdImage::new(depth.size(), rgb.clone(), depth.metres().to_vec(), intrinsics)?;
         prepared.push(mnav_rgbd::PreparedImage { image, features });
     }
     Ok(mnav_nav::rgbd::RgbdMap::new(
@@ -627,24 +637,16 @@ impl LoadedMap {
         let dir = &row.dir;
         let (map, _) = PixelMap::load(&dir.join(MAP_FILE))?;
         let bundle = mnav_bundle::load_teach_bundle(dir)?;
-        let rgbd = match row.public.matcher {
-            MapMatcher::Rgbd => Some(load_rgbd_frames(
-                dir,
-                bundle.intrinsics.as_ref(),
-                bundle.run.pointmaps.len(),
-            )?),
-            _ => None,
+        let frame_count = bundle.run.pointmaps.len();
+        let rgbd_of = |images: &[(Vec<u8>, u32, u32)]| match row.public.matcher {
+            MapMatcher::Rgbd => load_rgbd_frames(dir, bundle.intrinsics.as_ref(), images).map(Some),
+            _ => Ok(None),
         };
         let poses_path = dir.join(POSES_FILE);
         if !poses_path.exists() {
-            let images = (0..bundle.run.pointmaps.len() as u32)
-                .map(|i| {
-                    read_png(
-                        &dir.join(mnav_bundle::FRAMES_FOLDER)
-                            .join(mnav_bundle::frame_image_name(i)),
-                    )
-                })
-                .collect::<Result<Vec<_>>>()?;
+            // Read once: MASt3R's localiser and the RGB-D matcher's frames both start from them.
+            let images = read_map_images(dir, frame_count)?;
+            let rgbd = rgbd_of(&images)?;
             return Ok(Self {
                 row,
                 map,
@@ -670,6 +672,12 @@ impl LoadedMap {
         let config = sim_teach_config(&sim.sim, row.public.camera);
         let poses: Vec<Pose2> = sim.poses.iter().map(|&[x, z, yaw]| Pose2 { x, z, yaw }).collect();
         let frames = render_keyframes(&scene, &poses, &config, &mut |_, _| true).unwrap_or_default();
+        // The re-rendered frames serve goal clicks (their instances); the RGB-D matcher matches
+        // the recorded ones.
+        let rgbd = match row.public.matcher {
+            MapMatcher::Rgbd => rgbd_of(&read_map_images(dir, frame_count)?)?,
+            _ => None,
+        };
         Ok(Self {
             row,
             map,

@@ -191,28 +191,28 @@ impl Navigator {
                     }
                 }
             }
-            MapSource::Images { run: teach, .. } if rgbd.is_some() => {
-                let costs = run
-                    .loaded
-                    .map
-                    .plan(&run.goal, teach.pointmaps.get(run.goal.frame as usize))
-                    .context("planning to the goal")?;
-                let frames = rgbd.ok_or_else(|| anyhow!("map {map_id} lost its RGB-D frames"))?;
-                let localiser = RgbdLocaliser::new(run.loaded.map, costs, teach.pointmaps, frames);
-                (Box::new(localiser) as Box<dyn Localiser>, None)
-            }
             MapSource::Images { run: teach, images } => {
-                let service = run.mast3r.clone().ok_or_else(|| {
-                    anyhow!("map {map_id} was matched by MASt3R: start the server with --mast3r-weights to navigate it")
-                })?;
-                let costs = run
-                    .loaded
-                    .map
-                    .plan(&run.goal, teach.pointmaps.get(run.goal.frame as usize))
-                    .context("planning to the goal")?;
-                let localiser = Mast3rLocaliser::new(run.loaded.map, costs, teach, &images, service)
-                    .context("preparing the map's images for MASt3R")?;
-                (Box::new(localiser) as Box<dyn Localiser>, None)
+                let plan = |map: &mnav_core::PixelMap| {
+                    map.plan(&run.goal, teach.pointmaps.get(run.goal.frame as usize))
+                        .context("planning to the goal")
+                };
+                let localiser: Box<dyn Localiser> = match rgbd {
+                    Some(frames) => {
+                        let costs = plan(&run.loaded.map)?;
+                        Box::new(RgbdLocaliser::new(run.loaded.map, costs, teach.pointmaps, frames))
+                    }
+                    None => {
+                        let service = run.mast3r.clone().ok_or_else(|| {
+                            anyhow!("map {map_id} was matched by MASt3R: start the server with --mast3r-weights to navigate it")
+                        })?;
+                        let costs = plan(&run.loaded.map)?;
+                        Box::new(
+                            Mast3rLocaliser::new(run.loaded.map, costs, teach, &images, service)
+                                .context("preparing the map's images for MASt3R")?,
+                        )
+                    }
+                };
+                (localiser, None)
             }
         };
         let method = Method::from(lock_read(&run.settings).controller);

@@ -694,14 +694,10 @@ fn registered_depth(
     height: u32,
 ) -> Option<Arc<DepthImage>> {
     let size = ImageSize::new(width, height);
-    let mut same = kept.iter().filter(|(t, _, d)| t == stamp && d.size() == size);
-    let first = same.next()?;
-    let chosen = if first.1 {
-        first
-    } else {
-        same.find(|d| d.1).unwrap_or(first)
-    };
-    Some(chosen.2.clone())
+    kept.iter()
+        .filter(|(t, _, d)| t == stamp && d.size() == size)
+        .max_by_key(|(_, aligned, _)| *aligned)
+        .map(|(_, _, depth)| depth.clone())
 }
 
 /// A refusal stays in the topic's status this long after the last refused sample.
@@ -893,6 +889,31 @@ mod tests {
         let later = t0 + Duration::from_millis(300) + PUBLISHER_WINDOW + Duration::from_millis(1);
         c.heard(Some("zid:a"), later);
         assert_eq!(c.publishers(later), 1);
+    }
+
+    #[test]
+    fn a_frame_takes_the_depth_of_its_stamp_and_size_the_aligned_one_first() {
+        let depth = |w: u32, z: f32| {
+            Arc::new(DepthImage::from_metres(ImageSize::new(w, 2), vec![z; 2 * w as usize]).unwrap())
+        };
+        let (t1, t2) = (Time::from_nanoseconds(1), Time::from_nanoseconds(2));
+        let kept: VecDeque<_> = [
+            (t1, false, depth(4, 1.0)),
+            (t1, true, depth(4, 2.0)),
+            (t1, false, depth(4, 3.0)),
+            (t2, false, depth(4, 4.0)),
+            (t2, true, depth(8, 5.0)),
+        ]
+        .into();
+        let at = |stamp: &Time, w: u32| registered_depth(&kept, stamp, w, 2).map(|d| d.metres()[0]);
+        assert_eq!(at(&t1, 4), Some(2.0), "aligned wins");
+        assert_eq!(
+            at(&t2, 4),
+            Some(4.0),
+            "an aligned image of another size does not fit"
+        );
+        assert_eq!(at(&t2, 8), Some(5.0));
+        assert_eq!(at(&Time::from_nanoseconds(3), 4), None, "no depth of that stamp");
     }
 
     #[test]

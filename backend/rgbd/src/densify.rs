@@ -124,14 +124,19 @@ fn warp(
 /// normal) together with the point-to-point distances of `anchors` (the feature inliers). Depth
 /// alone cannot tell where along a flat wall the camera is, and point-to-point ICP on projective
 /// correspondences would hold on to that slide; the anchors fix it, the dense depth the rest.
+/// Without anchors (a pose from tracking) `prior` stands in for them: a guess the pose may leave
+/// only as far as the depth insists ([`PRIOR_SIGMA`]), so directions the depth leaves free stay
+/// at the guess instead of sliding.
 pub fn refine_pose(
     first: &RgbdImage,
     second: &RgbdImage,
     initial: &Isometry3<f32>,
     anchors: &[PointPair],
+    prior: Option<&Isometry3<f32>>,
     options: &DenseOptions,
 ) -> Isometry3<f32> {
     let mut pose = *initial;
+    let prior_inverse = prior.map(|p| p.inverse());
     for _ in 0..options.refine_iterations {
         let mut normal_matrix = Matrix6::<f64>::zeros();
         let mut rhs = Vector6::<f64>::zeros();
@@ -145,6 +150,14 @@ pub fn refine_pose(
             let Some(n) = surface_normal(second, w.second) else {
                 continue;
             };
+            // Both views must see the same side of the surface: a thin board seen from its two
+            // faces passes the depth test but is not one surface, and would bias the pose.
+            let Some(n_first) = surface_normal(first, w.first) else {
+                continue;
+            };
+            if (pose.rotation * n_first).dot(&n) < MIN_NORMAL_COSINE {
+                continue;
+            }
             let p = (pose * w.first_point).coords.cast::<f64>();
             let n = n.cast::<f64>();
             let r0 = n.dot(&(p - w.second_point.coords.cast::<f64>()));
@@ -152,7 +165,10 @@ pub fn refine_pose(
             let pxn = p.cross(&n);
             let j = Vector6::new(pxn.x, pxn.y, pxn.z, n.x, n.y, n.z);
             let sigma = DENSE_SIGMA.0 + DENSE_SIGMA.1 * p.z;
-            add(j, r0, 1.0 / (sigma * sigma));
+            // Huber: residuals past 2σ (an edge's neighbour, a pixel rounded onto another
+            // surface) pull with a constant force rather than one growing with the error.
+            let huber = (2.0 * sigma / r0.abs().max(1e-12)).min(1.0);
+            add(j, r0, huber / (sigma * sigma));
             count += 1;
         }
         for a in anchors {
@@ -165,6 +181,21 @@ pub fn refine_pose(
                 let pxe = p.cross(&e);
                 let j = Vector6::new(pxe.x, pxe.y, pxe.z, e.x, e.y, e.z);
                 add(j, r[axis], 1.0 / (sigma * sigma));
+            }
+            count += 1;
+        }
+        if let Some(inverse) = &prior_inverse {
+            // The deviation d = log(pose · prior⁻¹) moves by ξ under pose ← exp(ξ) · pose.
+            let deviation = pose * inverse;
+            let rotation = deviation.rotation.scaled_axis().cast::<f64>();
+            let translation = deviation.translation.vector.cast::<f64>();
+            for axis in 0..6 {
+                let (r0, sigma) = if axis < 3 {
+                    (rotation[axis], PRIOR_SIGMA.0)
+                } else {
+                    (translation[axis - 3], PRIOR_SIGMA.1)
+                };
+                add(Vector6::<f64>::ith(axis, 1.0), r0, 1.0 / (sigma * sigma));
             }
             count += 1;
         }
@@ -192,6 +223,10 @@ pub fn refine_pose(
 /// simulator's 120° field of view).
 const DENSE_SIGMA: (f64, f64) = (0.005, 0.005);
 const ANCHOR_SIGMA: (f64, f64) = (0.01, 0.01);
+/// The least cosine between the two views' normals of a point ICP pairs (30°).
+const MIN_NORMAL_COSINE: f32 = 0.866;
+/// How far (radians, metres) a tracked guess is trusted: a few frames of visual odometry.
+pub const PRIOR_SIGMA: (f64, f64) = (0.02, 0.03);
 
 /// The unit surface normal at a pixel from its neighbours' points (central differences), where
 /// all four have depth close to the pixel's own (no edge runs through it).
@@ -380,7 +415,7 @@ mod tests {
                 }
             })
             .collect();
-        let refined = refine_pose(&a, &b, &start, &anchors, &DenseOptions::default());
+        let refined = refine_pose(&a, &b, &start, &anchors, None, &DenseOptions::default());
         let error = refined.inverse() * moved;
         assert!(error.translation.vector.norm() < 0.01, "{refined:?}");
         assert!(error.rotation.angle() < 0.005, "{refined:?}");

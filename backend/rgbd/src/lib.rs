@@ -100,7 +100,7 @@ pub enum PairMatch {
     Matched {
         /// The refined pose: first camera frame → second.
         second_from_first: Isometry3<f32>,
-        /// Feature matches that support the RANSAC pose.
+        /// Feature matches that support the RANSAC pose (0 for a match from a tracked pose).
         feature_inliers: usize,
         /// Dense, depth-tested pixel pairs (first → second).
         matches: Vec<(Pixel, Pixel)>,
@@ -160,23 +160,7 @@ impl RgbdMatcher {
             second.features.descriptors(),
             &o.matching,
         );
-        // Keypoints were kept only where depth is valid, so every match lifts.
-        let lift = |image: &PreparedImage, index: usize| {
-            let k = image.features.keypoints()[index];
-            image
-                .image
-                .pixel_near([k.x, k.y])
-                .and_then(|p| image.image.point_at(p))
-        };
-        let pairs: Vec<PointPair> = feature_matches
-            .iter()
-            .filter_map(|m| {
-                Some(PointPair {
-                    first: lift(first, m.first)?,
-                    second: lift(second, m.second)?,
-                })
-            })
-            .collect();
+        let pairs = lifted(first, second, &feature_matches);
         if pairs.len() < needed {
             return PairMatch::Refused(Refusal::FeatureMatches {
                 found: pairs.len(),
@@ -187,13 +171,78 @@ impl RgbdMatcher {
             return PairMatch::Refused(Refusal::PoseInliers { needed });
         };
         let anchors: Vec<PointPair> = estimate.inliers.iter().map(|&k| pairs[k]).collect();
-        let pose = densify::refine_pose(
-            &first.image,
-            &second.image,
+        self.dense_match(
+            first,
+            second,
             &estimate.second_from_first,
             &anchors,
-            &o.dense,
+            None,
+            estimate.inliers.len(),
+        )
+    }
+
+    /// Matches `first` to `second` from a guess of their relative pose (first camera frame →
+    /// second) instead of features alone: features matched near where the guess puts them (when
+    /// enough agree on a pose) and the depth refine the guess by ICP, the guess holding what
+    /// neither fixes; then the dense warp and the refusals of [`Self::match_pair`] but the planar
+    /// one (a floor alone is matched where the guess lays it). For views whose appearance differs
+    /// too much to match by features — the same floor and walls seen from the other way — while
+    /// the guess comes from tracking (within ICP's reach: centimetres and a few degrees).
+    pub fn match_from_pose(
+        &self,
+        first: &PreparedImage,
+        second: &PreparedImage,
+        second_from_first: &Isometry3<f32>,
+    ) -> PairMatch {
+        let o = &self.options;
+        // Features matched near where the guess puts them anchor ICP as in `match_pair`: depth
+        // alone leaves a floor free to slide along itself.
+        let predicted: Vec<Option<[f32; 2]>> = (0..first.features.len())
+            .map(|i| {
+                let p = keypoint_point(first, i)?;
+                second.image.intrinsics().project(&(second_from_first * p))
+            })
+            .collect();
+        let positions: Vec<[f32; 2]> = second.features.keypoints().iter().map(|k| [k.x, k.y]).collect();
+        let radius = GUIDED_RADIUS * second.image.size().width as f32;
+        let feature_matches = matching::guided_matches(
+            first.features.descriptors(),
+            &predicted,
+            second.features.descriptors(),
+            &positions,
+            radius,
+            &o.matching,
         );
+        let pairs = lifted(first, second, &feature_matches);
+        let (initial, anchors) = match pose::estimate_pose(&pairs, &o.ransac) {
+            Some(e) => (
+                e.second_from_first,
+                e.inliers.iter().map(|&k| pairs[k]).collect::<Vec<_>>(),
+            ),
+            None => (*second_from_first, Vec::new()),
+        };
+        self.dense_match(
+            first,
+            second,
+            &initial,
+            &anchors,
+            Some(second_from_first),
+            anchors.len(),
+        )
+    }
+
+    /// Refines `initial` by ICP (with `anchors`), warps densely and applies the refusals.
+    fn dense_match(
+        &self,
+        first: &PreparedImage,
+        second: &PreparedImage,
+        initial: &Isometry3<f32>,
+        anchors: &[PointPair],
+        prior: Option<&Isometry3<f32>>,
+        feature_inliers: usize,
+    ) -> PairMatch {
+        let o = &self.options;
+        let pose = densify::refine_pose(&first.image, &second.image, initial, anchors, prior, &o.dense);
         let dense = densify::dense_matches(&first.image, &second.image, &pose, &o.dense);
         if dense.matches.len() < o.dense.min_matches {
             return PairMatch::Refused(Refusal::DenseMatches {
@@ -201,7 +250,8 @@ impl RgbdMatcher {
                 needed: o.dense.min_matches,
             });
         }
-        if dense.thickness < o.dense.min_thickness {
+        // A tracked pose needs no thickness: the plane's free directions stay at the guess.
+        if prior.is_none() && dense.thickness < o.dense.min_thickness {
             return PairMatch::Refused(Refusal::Planar {
                 thickness: dense.thickness,
             });
@@ -214,10 +264,40 @@ impl RgbdMatcher {
         let matches = dense.matches;
         PairMatch::Matched {
             second_from_first: pose,
-            feature_inliers: estimate.inliers.len(),
+            feature_inliers,
             matches,
         }
     }
+}
+
+/// How far (a share of the image width) a feature may lie from where a guessed pose puts it to be
+/// matched by [`RgbdMatcher::match_from_pose`]: a tracked pose's error of a few degrees.
+pub const GUIDED_RADIUS: f32 = 0.05;
+
+/// A keypoint's 3-D point in its camera frame (keypoints were kept only where depth is valid).
+fn keypoint_point(image: &PreparedImage, index: usize) -> Option<nalgebra::Point3<f32>> {
+    let k = image.features.keypoints().get(index)?;
+    image
+        .image
+        .pixel_near([k.x, k.y])
+        .and_then(|p| image.image.point_at(p))
+}
+
+/// Both ends of each feature match lifted with depth.
+fn lifted(
+    first: &PreparedImage,
+    second: &PreparedImage,
+    matches: &[matching::FeatureMatch],
+) -> Vec<PointPair> {
+    matches
+        .iter()
+        .filter_map(|m| {
+            Some(PointPair {
+                first: keypoint_point(first, m.first)?,
+                second: keypoint_point(second, m.second)?,
+            })
+        })
+        .collect()
 }
 
 impl mnav_core::Matcher for RgbdMatcher {

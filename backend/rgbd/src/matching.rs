@@ -47,6 +47,36 @@ pub fn mutual_matches(
     second: &[Descriptor],
     options: &MatchOptions,
 ) -> Vec<FeatureMatch> {
+    mutual_matches_where(first, second, options, |_, _| true)
+}
+
+/// [`mutual_matches`] among the pairs near where a guessed pose puts them: `first[i]` may match
+/// `second[j]` only when `predicted[i]` (its position in the second image under the guess) lies
+/// within `radius` pixels of `positions[j]`. Nearest, second-nearest and mutuality are all taken
+/// among those pairs, so a texture that repeats across the image no longer competes.
+pub fn guided_matches(
+    first: &[Descriptor],
+    predicted: &[Option<[f32; 2]>],
+    second: &[Descriptor],
+    positions: &[[f32; 2]],
+    radius: f32,
+    options: &MatchOptions,
+) -> Vec<FeatureMatch> {
+    let r2 = radius * radius;
+    mutual_matches_where(first, second, options, |i, j| {
+        match (predicted.get(i).copied().flatten(), positions.get(j)) {
+            (Some([u, v]), Some([x, y])) => (u - x).powi(2) + (v - y).powi(2) <= r2,
+            _ => false,
+        }
+    })
+}
+
+fn mutual_matches_where(
+    first: &[Descriptor],
+    second: &[Descriptor],
+    options: &MatchOptions,
+    allowed: impl Fn(usize, usize) -> bool,
+) -> Vec<FeatureMatch> {
     if first.is_empty() || second.is_empty() {
         return Vec::new();
     }
@@ -56,6 +86,9 @@ pub fn mutual_matches(
     for (i, a) in first.iter().enumerate() {
         let (mut best_j, mut best, mut next) = (0usize, u32::MAX, u32::MAX);
         for (j, (b, col)) in second.iter().zip(col_best.iter_mut()).enumerate() {
+            if !allowed(i, j) {
+                continue;
+            }
             let d = a.hamming(b);
             if d < best {
                 next = best;
@@ -73,6 +106,7 @@ pub fn mutual_matches(
     row_best
         .iter()
         .enumerate()
+        .filter(|&(_, &(_, d, _))| d != u32::MAX)
         .filter_map(|(i, &(j, d, next))| {
             let ratio_ok = next == u32::MAX || (d as f32) < options.ratio * next as f32;
             (col_best[j].0 == i && d <= options.max_distance && ratio_ok).then_some(FeatureMatch {
@@ -90,12 +124,19 @@ mod tests {
     use proptest::prelude::*;
 
     /// The definition written out: sort each row's distances, look the column up separately.
-    fn reference(first: &[Descriptor], second: &[Descriptor], options: &MatchOptions) -> Vec<FeatureMatch> {
+    /// Only pairs `allowed(i, j)` take part.
+    fn reference(
+        first: &[Descriptor],
+        second: &[Descriptor],
+        options: &MatchOptions,
+        allowed: &dyn Fn(usize, usize) -> bool,
+    ) -> Vec<FeatureMatch> {
         let mut out = Vec::new();
         for (i, a) in first.iter().enumerate() {
             let mut row: Vec<(u32, usize)> = second
                 .iter()
                 .enumerate()
+                .filter(|&(j, _)| allowed(i, j))
                 .map(|(j, b)| (a.hamming(b), j))
                 .collect();
             row.sort();
@@ -103,6 +144,7 @@ mod tests {
             let column_nearest = first
                 .iter()
                 .enumerate()
+                .filter(|&(k, _)| allowed(k, j))
                 .map(|(k, c)| (c.hamming(&second[j]), k))
                 .min()
                 .map(|(_, k)| k);
@@ -147,7 +189,30 @@ mod tests {
             max_distance in 0u32..=24,
         ) {
             let options = MatchOptions { ratio: ratio_percent as f32 / 100.0, max_distance };
-            prop_assert_eq!(mutual_matches(&first, &second, &options), reference(&first, &second, &options));
+            prop_assert_eq!(mutual_matches(&first, &second, &options), reference(&first, &second, &options, &|_, _| true));
+        }
+
+        #[test]
+        fn guided_matching_is_the_definition_among_pairs_near_their_prediction(
+            first in descriptors(40),
+            second in descriptors(40),
+            predicted in proptest::collection::vec(proptest::option::weighted(0.8, (0u8..8, 0u8..8)), 40),
+            positions in proptest::collection::vec((0u8..8, 0u8..8), 40),
+            radius in 0u8..4,
+        ) {
+            let options = MatchOptions { ratio: 0.9, max_distance: 20 };
+            let predicted: Vec<Option<[f32; 2]>> =
+                predicted.iter().map(|p| p.map(|(u, v)| [f32::from(u), f32::from(v)])).collect();
+            let positions: Vec<[f32; 2]> = positions.iter().map(|&(u, v)| [f32::from(u), f32::from(v)]).collect();
+            let r = f32::from(radius);
+            let near = |i: usize, j: usize| match (predicted[i], positions[j]) {
+                (Some(p), q) => (p[0] - q[0]).hypot(p[1] - q[1]) <= r,
+                (None, _) => false,
+            };
+            prop_assert_eq!(
+                guided_matches(&first, &predicted[..first.len()], &second, &positions[..second.len()], r, &options),
+                reference(&first, &second, &options, &near)
+            );
         }
     }
 

@@ -309,3 +309,135 @@ fn back_to_back_views_give_nothing() {
         assert!(pair.matches.is_empty());
     }
 }
+
+/// The true relative pose of two views (first camera frame → second), fitted to points carried
+/// through the world by the simulator's own transforms.
+fn true_pose(a: &View, b: &View, camera: &CameraSpec) -> nalgebra::Isometry3<f32> {
+    let pairs: Vec<mnav_rgbd::PointPair> = [
+        [0.0, 0.0, 1.0],
+        [1.0, 0.0, 2.0],
+        [0.0, 1.0, 3.0],
+        [-1.0, -0.5, 2.5],
+    ]
+    .iter()
+    .map(|p| {
+        let world = camera_to_world(&a.pose, camera.mount_height, p);
+        let q = world_to_camera(&b.pose, camera.mount_height, &world);
+        mnav_rgbd::PointPair {
+            first: nalgebra::Point3::from(*p),
+            second: nalgebra::Point3::from(q),
+        }
+    })
+    .collect();
+    mnav_rgbd::pose::fit_rigid(&pairs).unwrap()
+}
+
+/// Views of one room from opposite ends, facing each other: features cannot match them, but from a
+/// tracked guess of their pose ICP and the warp find the floor and walls both see. From a guess a
+/// few centimetres and degrees off the refined pose is no further off than the guess (directions
+/// the depth does not fix stay where the guess put them); the same guess for views that share
+/// nothing is refused.
+#[test]
+fn a_tracked_pose_matches_views_that_face_each_other() {
+    let camera = CameraSpec::default();
+    let matcher = RgbdMatcher::default();
+    let robot = RobotSpec::default();
+    let nudge = nalgebra::Isometry3::new(
+        nalgebra::Vector3::new(0.04, -0.01, 0.03),
+        nalgebra::Vector3::new(0.0, 0.05, 0.01),
+    );
+    // How far (pixels, on average over the first view's points the true pose shows in the
+    // second) a pose puts them from where they are.
+    let error = |a: &View, t: &nalgebra::Isometry3<f32>, truth: &nalgebra::Isometry3<f32>| {
+        let k = a.prepared.image.intrinsics();
+        let (mut sum, mut n) = (0.0, 0);
+        for v in (2..a.frame.height).step_by(4) {
+            for u in (2..a.frame.width).step_by(4) {
+                let Some(p) = a.prepared.image.point_at(Pixel::new(u, v)) else {
+                    continue;
+                };
+                let (Some(want), Some(got)) = (k.project(&(truth * p)), k.project(&(t * p))) else {
+                    continue;
+                };
+                if (0.0..a.frame.width as f32).contains(&want[0])
+                    && (0.0..a.frame.height as f32).contains(&want[1])
+                {
+                    sum += ((want[0] - got[0]).powi(2) + (want[1] - got[1]).powi(2)).sqrt();
+                    n += 1;
+                }
+            }
+        }
+        sum / n.max(1) as f32
+    };
+    let (mut tried, mut matched) = (0, 0);
+    for (scene, pa, _) in pairs(0.3, 0.1, 4) {
+        // 1.5 m ahead, turned round.
+        let pb = Pose2 {
+            x: pa.x + 1.5 * pa.yaw.cos(),
+            z: pa.z + 1.5 * pa.yaw.sin(),
+            yaw: pa.yaw + std::f32::consts::PI,
+        };
+        if !robot.fits(&scene, pb.position()) {
+            continue;
+        }
+        let (a, b) = (
+            view(&scene, &camera, pa, &matcher),
+            view(&scene, &camera, pb, &matcher),
+        );
+        let truth = true_pose(&a, &b, &camera);
+        let by_features = matcher.match_pair(&a.prepared, &b.prepared);
+        let exact = matcher.match_from_pose(&a.prepared, &b.prepared, &truth);
+        let guess = nudge * truth;
+        let tracked = matcher.match_from_pose(&a.prepared, &b.prepared, &guess);
+        eprintln!(
+            "facing {pa:?} -> {pb:?}: features {:?} ({} matches); from the truth {:?} ({:?} px), {} matches; \
+             from the guess {:?}, {} matches, {:?} px off (the guess {:?})",
+            by_features.refusal(),
+            by_features.matches().len(),
+            exact.refusal(),
+            exact.second_from_first().map(|t| error(&a, &t, &truth)),
+            exact.matches().len(),
+            tracked.refusal(),
+            tracked.matches().len(),
+            tracked.second_from_first().map(|t| error(&a, &t, &truth)),
+            error(&a, &guess, &truth),
+        );
+        tried += 1;
+        // ICP from a guess ends no further off than the guess, or than 2 px on average (depth
+        // alone fixes a pose to about a pixel here: starting at the truth it settles 0–1.7 px
+        // off), give or take half a pixel (a floor alone fixes its height and tilt, and the
+        // guess's error in the plane then shows a little differently).
+        for (start, outcome) in [(truth, &exact), (guess, &tracked)] {
+            if let Some(refined) = outcome.second_from_first() {
+                let (refined, guessed) = (error(&a, &refined, &truth), error(&a, &start, &truth));
+                assert!(
+                    refined <= guessed.max(2.0) + 0.5,
+                    "{pa:?}: the refined pose is {refined} px off, its start {guessed} px"
+                );
+                assert!(
+                    outcome.matches().len() >= 200,
+                    "{pa:?}: {} matches",
+                    outcome.matches().len()
+                );
+            }
+        }
+        matched += usize::from(tracked.refusal().is_none());
+        // Back to back at the first pose, the same guess finds nothing.
+        let away = view(
+            &scene,
+            &camera,
+            Pose2 {
+                yaw: pa.yaw + std::f32::consts::PI,
+                ..pa
+            },
+            &matcher,
+        );
+        let truth = true_pose(&a, &away, &camera);
+        let nothing = matcher.match_from_pose(&a.prepared, &away.prepared, &(nudge * truth));
+        assert!(nothing.matches().is_empty(), "{pa:?}: {:?}", nothing.refusal());
+    }
+    assert!(
+        tried >= 6 && matched * 4 >= tried * 3,
+        "{matched} of {tried} matched"
+    );
+}

@@ -117,6 +117,14 @@ impl PairMatch {
         }
     }
 
+    /// The pixel pairs, owned (none when refused).
+    pub fn into_matches(self) -> Vec<(Pixel, Pixel)> {
+        match self {
+            PairMatch::Matched { matches, .. } => matches,
+            PairMatch::Refused(_) => Vec::new(),
+        }
+    }
+
     pub fn refusal(&self) -> Option<Refusal> {
         match self {
             PairMatch::Refused(r) => Some(*r),
@@ -184,8 +192,7 @@ impl RgbdMatcher {
     /// Matches `first` to `second` from a guess of their relative pose (first camera frame →
     /// second) instead of features alone: features matched near where the guess puts them (when
     /// enough agree on a pose) and the depth refine the guess by ICP, the guess holding what
-    /// neither fixes; then the dense warp and the refusals of [`Self::match_pair`] but the planar
-    /// one (a floor alone is matched where the guess lays it). For views whose appearance differs
+    /// neither fixes; then the dense warp and the refusals of [`Self::match_pair`]. For views whose appearance differs
     /// too much to match by features — the same floor and walls seen from the other way — while
     /// the guess comes from tracking (within ICP's reach: centimetres and a few degrees).
     pub fn match_from_pose(
@@ -250,8 +257,9 @@ impl RgbdMatcher {
                 needed: o.dense.min_matches,
             });
         }
-        // A tracked pose needs no thickness: the plane's free directions stay at the guess.
-        if prior.is_none() && dense.thickness < o.dense.min_thickness {
+        // Kept for a tracked pose too: a floor agrees with any pose at the camera's height and
+        // tilt, so a wrong map frame's floor would match as well as the right one's.
+        if dense.thickness < o.dense.min_thickness {
             return PairMatch::Refused(Refusal::Planar {
                 thickness: dense.thickness,
             });

@@ -296,6 +296,7 @@ fn load_rgbd_frames(
     dir: &std::path::Path,
     intrinsics: Option<&mnav_bundle::Intrinsics>,
     images: &[(Vec<u8>, u32, u32)],
+    pairs: &[mnav_core::PairMatches],
 ) -> Result<mnav_nav::rgbd::RgbdMap> {
     let frames = images.len();
     let k = intrinsics.ok_or_else(|| anyhow!("{}: an rgbd map without intrinsics", dir.display()))?;
@@ -321,6 +322,7 @@ fn load_rgbd_frames(
     Ok(mnav_nav::rgbd::RgbdMap::new(
         mnav_rgbd::RgbdMatcher::default(),
         prepared,
+        pairs,
     ))
 }
 
@@ -639,7 +641,9 @@ impl LoadedMap {
         let bundle = mnav_bundle::load_teach_bundle(dir)?;
         let frame_count = bundle.run.pointmaps.len();
         let rgbd_of = |images: &[(Vec<u8>, u32, u32)]| match row.public.matcher {
-            MapMatcher::Rgbd => load_rgbd_frames(dir, bundle.intrinsics.as_ref(), images).map(Some),
+            MapMatcher::Rgbd => {
+                load_rgbd_frames(dir, bundle.intrinsics.as_ref(), images, &bundle.run.pairs).map(Some)
+            }
             _ => Ok(None),
         };
         let poses_path = dir.join(POSES_FILE);

@@ -3,9 +3,11 @@
 //! last estimate — no geometry from the simulator's oracle. (The simulator still chooses the goal
 //! region from the operator's goal, as a click would, and judges success.)
 //!
-//! Localisation keeps a temporal window ([`Tracker`]): the [`SUBMAP`] map frames around the map
-//! frame that matched best last time; after [`LOST_AFTER`] frames without enough matches the robot
-//! is lost and relocalises over the whole map, a spread of frames at a time, shifted every frame.
+//! Localisation keeps a temporal window and a tracked pose ([`Tracker`]): the [`SUBMAP`] map
+//! frames around the map frame that matched best last time, each matched by features or, where
+//! features fail (a room seen from its other end), from the view's pose tracked by visual
+//! odometry; after [`LOST_AFTER`] frames without enough matches the robot is lost and relocalises
+//! over the whole map, a spread of frames at a time, shifted every frame.
 
 use std::time::Instant;
 
@@ -23,6 +25,9 @@ use mnav_sim::teach::{TeachConfig, TeachRecording, goal_in_frame, render_keyfram
 
 use crate::NavError;
 use crate::localiser::{Localised, Localiser, Sight};
+
+mod tracker;
+pub use tracker::{FrameMatch, FramePoses, LOST_AFTER, MIN_MATCHES, RELOCALISE_INLIERS, SUBMAP, Tracker};
 
 /// Which matcher builds a simulated episode's map and localises its views.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, clap::ValueEnum)]
@@ -85,13 +90,6 @@ impl EpisodeMap {
     }
 }
 
-/// Map frames matched per view (the published pipeline's 2 × radius 4).
-pub const SUBMAP: usize = 8;
-/// A map frame with at least this many matches localises the view.
-pub const MIN_MATCHES: usize = 50;
-/// Views in a row without enough matches before the robot counts as lost.
-pub const LOST_AFTER: u32 = 3;
-
 /// The simulator camera's intrinsics in the convention of ROS and OpenCV (pixel centres at
 /// integers, so the principal point is half a pixel less than the simulator's).
 pub fn sim_intrinsics(camera: &CameraSpec) -> Result<Intrinsics, RgbdError> {
@@ -114,11 +112,22 @@ pub fn rgbd_image(frame: &Frame, camera: &CameraSpec) -> Result<RgbdImage, RgbdE
 pub struct RgbdMap {
     matcher: RgbdMatcher,
     frames: Vec<PreparedImage>,
+    poses: FramePoses,
 }
 
 impl RgbdMap {
-    pub fn new(matcher: RgbdMatcher, frames: Vec<PreparedImage>) -> Self {
-        Self { matcher, frames }
+    /// The map of prepared `frames`, placed relative to each other by the teach run's `pairs`.
+    pub fn new(matcher: RgbdMatcher, frames: Vec<PreparedImage>, pairs: &[PairMatches]) -> Self {
+        let poses = FramePoses::from_pairs(&frames, pairs);
+        Self {
+            matcher,
+            frames,
+            poses,
+        }
+    }
+
+    pub fn poses(&self) -> &FramePoses {
+        &self.poses
     }
 
     pub fn matcher(&self) -> &RgbdMatcher {
@@ -159,8 +168,9 @@ impl RgbdMap {
             goal,
             goal_instance,
         };
+        let map = RgbdMap::new(matcher, prepared, &recording.run.pairs);
         let nav = NavigationMap::from_recording(recording, setup, config)?;
-        Ok((nav, RgbdMap::new(matcher, prepared)))
+        Ok((nav, map))
     }
 
     /// The costmap of `frame` (what the robot's camera sees) on `nav`, this map's navigation map,
@@ -181,7 +191,7 @@ impl RgbdMap {
         };
         let verify = config.verify.then(VerifyOptions::default);
         let (result, pointmap, candidates) =
-            self.localise(&view, tracker, planned, verify.as_ref(), compute)?;
+            self.localise(view, tracker, planned, verify.as_ref(), compute)?;
         Ok(CostedView {
             costmap: result.costmap,
             pointmap,
@@ -191,29 +201,40 @@ impl RgbdMap {
     }
 
     /// The costmap of a prepared view through the submap `tracker` chooses, the view's pointmap and
-    /// the map frames it was matched with; the tracker then follows the best-matched frame.
+    /// the map frames it was matched with; the tracker then follows the best-matched frame. A map
+    /// frame features do not match is matched from the view's tracked pose, when there is one.
     pub fn localise(
         &self,
-        view: &PreparedImage,
+        view: PreparedImage,
         tracker: &mut Tracker,
         planned: Planned,
         verify: Option<&VerifyOptions>,
         compute: &dyn MinPlusBackend,
     ) -> Result<(QueryCostmap, Pointmap, Vec<u32>), NavError> {
-        let geometry = self.matcher.geometry(view)?;
-        let candidates = tracker.submap(self.frames.len());
-        let references: Vec<ReferenceMatches> = candidates
+        let geometry = self.matcher.geometry(&view)?;
+        let predicted = tracker.predict(&self.matcher, &view);
+        let candidates = tracker.candidates(&self.poses, predicted.as_ref());
+        let matched: Vec<FrameMatch> = candidates
             .iter()
-            .map(|&c| ReferenceMatches {
-                frame: c,
-                matches: self
-                    .matcher
-                    .match_pair(view, &self.frames[c as usize])
-                    .matches()
-                    .to_vec(),
+            .map(|&c| {
+                let frame = &self.frames[c as usize];
+                let mut pair = self.matcher.match_pair(&view, frame);
+                if pair.refusal().is_some()
+                    && let Some(guess) = predicted.and_then(|p| tracker.guess(&self.poses, &p, c))
+                {
+                    pair = self.matcher.match_from_pose(&view, frame, &guess);
+                }
+                FrameMatch { frame: c, pair }
             })
             .collect();
-        tracker.update(&references);
+        tracker.update(&matched, predicted, Some(view));
+        let references = matched
+            .into_iter()
+            .map(|m| ReferenceMatches {
+                frame: m.frame,
+                matches: m.pair.into_matches(),
+            })
+            .collect();
         let (result, pointmap) = Query {
             pointmap: geometry.pointmap,
             references,
@@ -294,7 +315,7 @@ impl Localiser for RgbdLocaliser {
         let verify = VerifyOptions::default();
         let result = self
             .frames
-            .localise(&view, &mut self.tracker, planned, Some(&verify), compute);
+            .localise(view, &mut self.tracker, planned, Some(&verify), compute);
         timings.insert("localise_and_costmap".into(), t.elapsed().as_secs_f64());
         let (result, pointmap, _) = result?;
         Ok(Localised {
@@ -399,75 +420,9 @@ pub fn match_frames(
     }))
 }
 
-/// Where the robot was last localised: the temporal window of the published pipeline.
-#[derive(Debug, Clone, Default)]
-pub struct Tracker {
-    /// The map frame that matched best, while localised.
-    last: Option<u32>,
-    /// Views in a row without a map frame of [`MIN_MATCHES`].
-    misses: u32,
-    /// Views matched while lost (shifts the spread submap).
-    searches: u32,
-}
-
-impl Tracker {
-    /// Whether the robot is lost (never localised, or [`LOST_AFTER`] views without a match).
-    pub fn is_lost(&self) -> bool {
-        self.last.is_none()
-    }
-
-    /// The map frame of the last localisation.
-    pub fn last(&self) -> Option<u32> {
-        self.last
-    }
-
-    /// The map frames to match the next view with, in a map of `frames`: the window around the
-    /// last localisation, or while lost every `frames / SUBMAP`-th frame from a shifting start.
-    pub fn submap(&self, frames: usize) -> Vec<u32> {
-        let n = frames as u32;
-        let k = SUBMAP as u32;
-        match self.last {
-            _ if n <= k => (0..n).collect(),
-            Some(last) => {
-                let lo = last.saturating_sub(k / 2 - 1).min(n - k);
-                (lo..lo + k).collect()
-            }
-            None => {
-                let step = n.div_ceil(k);
-                let phase = self.searches % step;
-                (0..k).map(|i| (phase + i * step).min(n - 1)).collect()
-            }
-        }
-    }
-
-    /// Follows the map frame with the most matches among `references`, if it has enough.
-    pub fn update(&mut self, references: &[ReferenceMatches]) {
-        if self.last.is_none() {
-            self.searches += 1;
-        }
-        let best = references
-            .iter()
-            .max_by_key(|r| (r.matches.len(), std::cmp::Reverse(r.frame)))
-            .filter(|r| r.matches.len() >= MIN_MATCHES);
-        match best {
-            Some(r) => {
-                self.last = Some(r.frame);
-                self.misses = 0;
-            }
-            None => {
-                self.misses += 1;
-                if self.misses >= LOST_AFTER {
-                    self.last = None;
-                }
-            }
-        }
-    }
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
-    use mnav_core::Pixel;
 
     /// The RGB-D localiser on a camera frame at a map keyframe's pose localises there, from the
     /// image and depth alone; without the depth (or the intrinsics) it says what it needs.
@@ -542,50 +497,33 @@ mod tests {
         assert!(timings.contains_key("features") && timings.contains_key("localise_and_costmap"));
     }
 
-    fn references(counts: &[(u32, usize)]) -> Vec<ReferenceMatches> {
-        counts
-            .iter()
-            .map(|&(frame, n)| ReferenceMatches {
-                frame,
-                matches: vec![(Pixel::new(0, 0), Pixel::new(0, 0)); n],
-            })
-            .collect()
-    }
-
+    /// The map frames' relative poses from the teach run agree with the keyframes' true poses
+    /// over the temporal window, and the whole route is one piece.
     #[test]
-    fn the_window_follows_the_best_matched_frame() {
-        let mut t = Tracker::default();
-        assert!(t.is_lost());
-        t.update(&references(&[(3, 10), (20, 80), (21, 60)]));
-        assert_eq!(t.last(), Some(20));
-        assert_eq!(t.submap(64), (17..25).collect::<Vec<_>>());
-        // Near the ends the window stays inside the map.
-        t.update(&references(&[(1, 200)]));
-        assert_eq!(t.submap(64), (0..8).collect::<Vec<_>>());
-        t.update(&references(&[(63, 200)]));
-        assert_eq!(t.submap(64), (56..64).collect::<Vec<_>>());
-        // Small maps are matched whole.
-        assert_eq!(t.submap(5), vec![0, 1, 2, 3, 4]);
-    }
-
-    #[test]
-    fn a_few_misses_are_tolerated_then_the_robot_is_lost_and_searches_the_whole_map() {
-        let mut t = Tracker::default();
-        t.update(&references(&[(30, 100)]));
-        for _ in 0..LOST_AFTER - 1 {
-            t.update(&references(&[(30, 10)]));
-            assert_eq!(t.last(), Some(30), "still localised");
+    fn the_map_frames_are_placed_where_they_were_rendered() {
+        use mnav_sim::episode::{Task, setup_episode};
+        use mnav_sim::render::{camera_to_world, world_to_camera};
+        let scene = mnav_sim::house::procedural_house(2, mnav_sim::house::HouseSize::Small);
+        let config = TeachConfig::default();
+        let geodesics = mnav_sim::route::route_planner(&scene, &config.robot);
+        let setup = setup_episode(&scene, &geodesics, &config, Task::Imitate, 0).unwrap();
+        let (nav, map) = RgbdMap::build_episode(&scene, &setup, &config, RgbdMatcher::default()).unwrap();
+        let poses = &nav.recording.poses;
+        let h = config.camera.mount_height;
+        assert_eq!(map.poses().len(), poses.len());
+        let mut checked = 0;
+        for a in 0..poses.len() {
+            for b in a + 1..(a + 5).min(poses.len()) {
+                let estimate = map.poses().relative(b as u32, a as u32).expect("one piece");
+                for p in [[0.0f32, 0.0, 1.0], [1.0, 0.5, 3.0], [-1.0, -0.5, 2.0]] {
+                    let truth = world_to_camera(&poses[b], h, &camera_to_world(&poses[a], h, &p));
+                    let got = estimate * nalgebra::Point3::from(p);
+                    let error = (got - nalgebra::Point3::from(truth)).norm();
+                    assert!(error < 0.05 * (b - a) as f32, "{a} → {b}: {error} m off at {p:?}");
+                }
+                checked += 1;
+            }
         }
-        t.update(&references(&[(30, 10)]));
-        assert!(t.is_lost());
-        // While lost, spread submaps that shift each view cover every map frame.
-        let mut seen = std::collections::BTreeSet::new();
-        for _ in 0..8 {
-            let submap = t.submap(64);
-            assert_eq!(submap.len(), SUBMAP);
-            seen.extend(submap);
-            t.update(&references(&[]));
-        }
-        assert_eq!(seen.len(), 64, "{seen:?}");
+        assert!(checked > 50, "{checked}");
     }
 }

@@ -390,3 +390,82 @@ fn the_seed_split_and_bad_input_are_enforced() {
     ]);
     assert!(String::from_utf8_lossy(&out.stderr).contains("missing.safetensors"));
 }
+
+/// `train data --matcher rgbd` costs its states with the RGB-D matcher on the rendered frames, and
+/// `train fit --init` fine-tunes from given weights: from the shipped PixelReact its first epoch
+/// on those samples ends far below a network trained from scratch for the same steps.
+#[test]
+fn rgbd_training_data_and_fine_tuning_from_the_shipped_weights() {
+    let tmp = tempfile::tempdir().unwrap();
+    let data = tmp.path().join("data");
+    let d = data.to_str().unwrap();
+    let report = ok(&[
+        "train",
+        "data",
+        "--out",
+        d,
+        "--scenes",
+        "1",
+        "--first-seed",
+        "5",
+        "--size",
+        "small",
+        "--states",
+        "16",
+        "--path-states",
+        "8",
+        "--tasks",
+        "imitate",
+        "--matcher",
+        "rgbd",
+        "--json",
+    ]);
+    assert_eq!(report["matcher"], "rgbd");
+    let samples = report["samples"].as_u64().unwrap();
+    assert!(samples >= 12, "{report}");
+    let decoded = mnav_control::decode_shard(&std::fs::read(data.join("scene-00005.mnds")).unwrap()).unwrap();
+    assert!(
+        decoded
+            .iter()
+            .filter(|s| s.waypixel.iter().any(|&g| g > 50))
+            .count()
+            * 2
+            >= decoded.len(),
+        "most states are localised and see costs"
+    );
+    let weights = concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/../../weights/pixelreact-small.safetensors"
+    );
+    let fit = |out: &str, init: Option<&str>| {
+        let out = tmp.path().join(out);
+        let mut args = vec![
+            "train",
+            "fit",
+            "--data",
+            d,
+            "--out",
+            out.to_str().unwrap(),
+            "--batch",
+            "4",
+            "--validation",
+            "0.25",
+            "--epochs",
+            "1",
+            "--json",
+        ];
+        if let Some(w) = init {
+            args.extend(["--init", w]);
+        }
+        let out = run(&args);
+        assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+        let line = String::from_utf8(out.stdout).unwrap();
+        let report: serde_json::Value = serde_json::from_str(line.lines().last().unwrap()).unwrap();
+        report["validation_loss"].as_f64().unwrap()
+    };
+    let (scratch, tuned) = (fit("scratch", None), fit("tuned", Some(weights)));
+    assert!(
+        tuned < 0.5 * scratch,
+        "fine-tuned {tuned}, from scratch {scratch}"
+    );
+}

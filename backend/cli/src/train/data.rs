@@ -11,10 +11,11 @@ use mnav_core::atomic_write::write_atomic;
 use mnav_nav::NetworkSize;
 use mnav_nav::controllers::DriveRecord;
 use mnav_nav::predictor::view_sample;
-use mnav_nav::{Episode, Method, MethodOptions};
+use mnav_nav::rgbd::EpisodeMatcher;
+use mnav_nav::{Episode, Method, MethodOptions, NavError};
 use mnav_sim::SceneSource;
 use mnav_sim::episode::{Task, run_episode, setup_episode};
-use mnav_sim::navigation::{NavigationMap, path_length, point_along, waypoint_labels};
+use mnav_sim::navigation::{path_length, point_along, waypoint_labels};
 use mnav_sim::oracle::NoiseModel;
 use mnav_sim::render::{Frame, Pose2, Renderer};
 use mnav_sim::robot::wrap_angle;
@@ -42,6 +43,11 @@ pub struct TrainDataArgs {
     size: String,
     #[command(flatten)]
     episodes: EpisodeArgs,
+    /// What builds the maps and costs the states: the simulator's oracle, or the RGB-D matcher on
+    /// the rendered colour and depth (each state costed as if tracked there: the map frame its
+    /// view overlaps most, by the true poses, and its true pose in it; a --policy drives with it).
+    #[arg(long, value_enum, default_value = "oracle")]
+    matcher: EpisodeMatcher,
     /// States per episode along the teach route, displaced sideways and turned.
     #[arg(long, default_value_t = 48)]
     states: usize,
@@ -134,15 +140,15 @@ fn scene_drives(seed: u64, args: &TrainDataArgs, policy: &Policy) -> Result<(usi
             skipped += 1;
             continue;
         };
-        let (Ok(nav), Some(field)) = (
-            NavigationMap::build(&scene, &setup, &config),
+        let (Ok(map), Some(field)) = (
+            args.matcher.build(&scene, &setup, &config),
             geodesics.distance_field(setup.goal),
         ) else {
             skipped += 1;
             continue;
         };
         let record = DriveRecord::default();
-        let episode = Episode::new(&scene, &setup, &geodesics, robot).with_map(&nav);
+        let episode = Episode::new(&scene, &setup, &geodesics, robot).with_episode_map(&map);
         let mut controller = policy.controller(&episode, Some(record.clone()))?;
         run_episode(&scene, &geodesics, &robot, &setup, controller.as_mut());
         drop(controller);
@@ -203,10 +209,11 @@ fn scene_samples(seed: u64, args: &TrainDataArgs, policy: Option<&Policy>) -> Re
             skipped += 1;
             continue;
         };
-        let Ok(nav) = NavigationMap::build(&scene, &setup, &config) else {
+        let Ok(map) = args.matcher.build(&scene, &setup, &config) else {
             skipped += 1;
             continue;
         };
+        let nav = &map.nav;
         let Some(field) = geodesics.distance_field(setup.goal) else {
             skipped += 1;
             continue;
@@ -216,7 +223,7 @@ fn scene_samples(seed: u64, args: &TrainDataArgs, policy: Option<&Policy>) -> Re
         let expert_length = path_length(&expert_path);
         let driven = match policy {
             Some(p) => {
-                let episode = Episode::new(&scene, &setup, &geodesics, robot).with_map(&nav);
+                let episode = Episode::new(&scene, &setup, &geodesics, robot).with_episode_map(&map);
                 let mut controller = p.controller(&episode, None)?;
                 run_episode(&scene, &geodesics, &robot, &setup, controller.as_mut()).1
             }
@@ -278,7 +285,16 @@ fn scene_samples(seed: u64, args: &TrainDataArgs, policy: Option<&Policy>) -> Re
                 continue;
             };
             let index = (seed << 20) ^ ((task as u64) << 16) ^ k as u64;
-            let Ok(view) = nav.observe(&scene, &mut renderer, &mut frame, &pose, index) else {
+            let view = match &map.rgbd {
+                None => nav
+                    .observe(&scene, &mut renderer, &mut frame, &pose, index)
+                    .map_err(NavError::from),
+                Some(rgbd) => {
+                    renderer.render(&scene, &config.camera, &pose, &mut frame);
+                    rgbd.costmap_at(nav, &frame, &pose, &mnav_core::CpuMinPlus)
+                }
+            };
+            let Ok(view) = view else {
                 continue;
             };
             samples.push(Sample {
@@ -366,6 +382,7 @@ pub fn data(args: TrainDataArgs) -> Result<()> {
         "scenes": args.scenes,
         "first_seed": args.first_seed,
         "noise": args.episodes.noise.name(),
+        "matcher": args.matcher.name(),
         "shards_written": written,
         "shards_kept": kept,
         "samples": samples_total,

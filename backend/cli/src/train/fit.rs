@@ -34,6 +34,10 @@ pub struct TrainFitArgs {
     learning_rate: f64,
     #[command(flatten)]
     split: SplitArgs,
+    /// Start from these weights (say the shipped ones) with fresh Adam moments: fine-tuning on
+    /// new data. A checkpoint found by --resume takes precedence.
+    #[arg(long)]
+    init: Option<PathBuf>,
     /// Continue from OUT/checkpoint.safetensors if it exists.
     #[arg(long)]
     resume: bool,
@@ -70,7 +74,13 @@ pub fn fit(args: TrainFitArgs) -> Result<()> {
         learning_rate: args.learning_rate,
         ..AdamConfig::default()
     };
-    let mut trainer = Trainer::new(&config, adam, args.split.seed)?;
+    let mut trainer = match &args.init {
+        Some(path) => {
+            let bytes = std::fs::read(path).with_context(|| format!("reading {}", path.display()))?;
+            Trainer::from_weights(&config, adam, &bytes).with_context(|| format!("{}", path.display()))?
+        }
+        None => Trainer::new(&config, adam, args.split.seed)?,
+    };
     let checkpoint = args.out.join("checkpoint.safetensors");
     let mut history: Vec<(usize, f32, Option<f32>)> = Vec::new();
     let mut first_epoch = 0;

@@ -19,7 +19,7 @@ use mnav_protocol::StageSeconds;
 use mnav_rgbd::{Intrinsics, PreparedImage, RgbdError, RgbdImage, RgbdMatcher};
 use mnav_sim::episode::EpisodeSetup;
 use mnav_sim::navigation::{CostedView, NavigationError, NavigationMap};
-use mnav_sim::render::{CameraSpec, Frame};
+use mnav_sim::render::{CameraSpec, Frame, Pose2, camera_to_world, world_to_camera};
 use mnav_sim::scene::Scene;
 use mnav_sim::teach::{TeachConfig, TeachRecording, goal_in_frame, render_keyframes};
 
@@ -27,6 +27,7 @@ use crate::NavError;
 use crate::localiser::{Localised, Localiser, Sight};
 
 mod tracker;
+use tracker::overlap_distance;
 pub use tracker::{FrameMatch, FramePoses, LOST_AFTER, MIN_MATCHES, RELOCALISE_INLIERS, SUBMAP, Tracker};
 
 /// Which matcher builds a simulated episode's map and localises its views.
@@ -200,6 +201,30 @@ impl RgbdMap {
         })
     }
 
+    /// The costmap of `frame` rendered at `pose` as a tracked robot would see it: the tracker placed
+    /// at the map keyframe whose view overlaps most (by the keyframes' true poses) with the view's
+    /// true pose there. For training data, where a state has no drive before it to track along;
+    /// the matching itself is [`Self::costmap`]'s.
+    pub fn costmap_at(
+        &self,
+        nav: &NavigationMap,
+        frame: &Frame,
+        pose: &Pose2,
+        compute: &dyn MinPlusBackend,
+    ) -> Result<CostedView, NavError> {
+        let h = nav.config().camera.mount_height;
+        let keys = &nav.recording.poses;
+        let nearest = keys
+            .iter()
+            .enumerate()
+            .map(|(i, key)| (overlap_distance(&sim_relative_pose(key, pose, h)), i))
+            .min_by(|a, b| a.0.total_cmp(&b.0))
+            .ok_or(NavigationError::NoKeyframes)?
+            .1;
+        let mut tracker = Tracker::at(nearest as u32, sim_relative_pose(&keys[nearest], pose, h));
+        self.costmap(nav, &mut tracker, frame, compute)
+    }
+
     /// The costmap of a prepared view through the submap `tracker` chooses, the view's pointmap and
     /// the map frames it was matched with; the tracker then follows the best-matched frame. A map
     /// frame features do not match is matched from the view's tracked pose, when there is one.
@@ -242,6 +267,29 @@ impl RgbdMap {
         .costmap(planned.map, planned.pointmaps, planned.costs, verify, compute)?;
         Ok((result, pointmap, candidates))
     }
+}
+
+/// The camera at simulator pose `to` from the camera at `from` (both level, `mount_height` up).
+pub fn sim_relative_pose(to: &Pose2, from: &Pose2, mount_height: f32) -> nalgebra::Isometry3<f32> {
+    // The simulator's axes are not right-handed with the camera's, so the transform is fitted to
+    // points carried through its own two maps (exact: four points, not on one plane).
+    let pairs: Vec<mnav_rgbd::PointPair> = [
+        [0.0, 0.0, 1.0],
+        [1.0, 0.0, 2.0],
+        [0.0, 1.0, 3.0],
+        [-1.0, -0.5, 2.5],
+    ]
+    .iter()
+    .map(|p| mnav_rgbd::PointPair {
+        first: nalgebra::Point3::from(*p),
+        second: nalgebra::Point3::from(world_to_camera(
+            to,
+            mount_height,
+            &camera_to_world(from, mount_height, p),
+        )),
+    })
+    .collect();
+    mnav_rgbd::pose::fit_rigid(&pairs).unwrap_or_else(nalgebra::Isometry3::identity)
 }
 
 /// A map planned to a goal: the graph, its frames' pointmaps and the nodes' costs.
@@ -525,5 +573,53 @@ mod tests {
             }
         }
         assert!(checked > 50, "{checked}");
+    }
+
+    #[test]
+    fn the_relative_pose_of_two_simulator_cameras_carries_points_between_them() {
+        use mnav_sim::render::{camera_to_world, world_to_camera};
+        let (a, b) = (
+            Pose2 {
+                x: 1.0,
+                z: 2.0,
+                yaw: 0.3,
+            },
+            Pose2 {
+                x: 2.5,
+                z: 1.0,
+                yaw: 2.9,
+            },
+        );
+        let t = sim_relative_pose(&b, &a, 0.8);
+        for p in [[0.3f32, -0.2, 4.0], [-2.0, 0.5, 1.0], [0.0, 0.0, 0.0]] {
+            let want = world_to_camera(&b, 0.8, &camera_to_world(&a, 0.8, &p));
+            let got = t * nalgebra::Point3::from(p);
+            assert!(
+                (got - nalgebra::Point3::from(want)).norm() < 1e-4,
+                "{got:?} vs {want:?}"
+            );
+        }
+        let same = sim_relative_pose(&a, &a, 0.8);
+        assert!(same.translation.vector.norm() < 1e-5 && same.rotation.angle() < 1e-4);
+    }
+
+    /// A state costed as if tracked there (training data) localises at its keyframe with costs.
+    #[test]
+    fn a_state_is_costed_through_the_keyframe_its_view_overlaps_most() {
+        use mnav_sim::episode::{Task, setup_episode};
+        let scene = mnav_sim::house::procedural_house(1, mnav_sim::house::HouseSize::Small);
+        let config = TeachConfig::default();
+        let geodesics = mnav_sim::route::route_planner(&scene, &config.robot);
+        let setup = setup_episode(&scene, &geodesics, &config, Task::Imitate, 0).unwrap();
+        let (nav, map) = RgbdMap::build_episode(&scene, &setup, &config, RgbdMatcher::default()).unwrap();
+        let at = nav.recording.poses.len() / 3;
+        let pose = nav.recording.poses[at];
+        let mut frame = Frame::default();
+        mnav_sim::render::Renderer::new().render(&scene, &config.camera, &pose, &mut frame);
+        let view = map
+            .costmap_at(&nav, &frame, &pose, &mnav_core::CpuMinPlus)
+            .unwrap();
+        assert!(view.candidates.contains(&(at as u32)), "{:?}", view.candidates);
+        assert!(view.costmap.cost_to_go(&view.pointmap).is_some());
     }
 }

@@ -91,17 +91,7 @@ impl FramePoses {
     /// facing away last.
     pub fn nearest(&self, last: u32, pose: &Isometry3<f32>, count: usize) -> Vec<u32> {
         let mut ranked: Vec<(f32, u32)> = (0..self.poses.len() as u32)
-            .filter_map(|c| {
-                let c_from_view = self.relative(c, last)? * pose;
-                let apart: f32 = LOOK_AT
-                    .iter()
-                    .map(|&d| {
-                        let ahead = nalgebra::Point3::new(0.0, 0.0, d);
-                        (c_from_view * ahead - ahead).norm()
-                    })
-                    .sum();
-                Some((apart, c))
-            })
+            .filter_map(|c| Some((overlap_distance(&(self.relative(c, last)? * pose)), c)))
             .collect();
         ranked.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
         ranked.into_iter().take(count).map(|(_, c)| c).collect()
@@ -114,6 +104,18 @@ impl FramePoses {
     pub fn is_empty(&self) -> bool {
         self.poses.is_empty()
     }
+}
+
+/// How far apart (metres, summed) the points [`LOOK_AT`] ahead of two cameras lie, for a camera
+/// at `pose` in the other's frame: small for views that see the same things.
+pub(crate) fn overlap_distance(pose: &Isometry3<f32>) -> f32 {
+    LOOK_AT
+        .iter()
+        .map(|&d| {
+            let ahead = nalgebra::Point3::new(0.0, 0.0, d);
+            (pose * ahead - ahead).norm()
+        })
+        .sum()
 }
 
 /// One map frame's match with the view.
@@ -140,6 +142,16 @@ pub struct Tracker {
 }
 
 impl Tracker {
+    /// A tracker localised at map frame `frame` with the next view's pose `pose` in its camera (no
+    /// previous view: the pose is the prediction).
+    pub fn at(frame: u32, pose: Isometry3<f32>) -> Self {
+        Self {
+            last: Some(frame),
+            pose: Some(pose),
+            ..Self::default()
+        }
+    }
+
     /// Whether the robot is lost (never localised, or [`LOST_AFTER`] views without a match).
     pub fn is_lost(&self) -> bool {
         self.last.is_none()

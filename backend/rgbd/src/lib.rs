@@ -221,17 +221,22 @@ impl RgbdMatcher {
             &o.matching,
         );
         let pairs = lifted(first, second, &feature_matches);
-        let (initial, anchors) = match pose::estimate_pose(&pairs, &o.ransac) {
-            Some(e) => (
-                e.second_from_first,
-                e.inliers.iter().map(|&k| pairs[k]).collect::<Vec<_>>(),
-            ),
-            None => (*second_from_first, Vec::new()),
-        };
+        // Their RANSAC pose anchors ICP only when it agrees with the guess (a few of the guess's
+        // standard deviations): a handful of look-alike planks otherwise drag the pose along
+        // the floor, and the guess stays the start either way.
+        let (rotation_sigma, translation_sigma) = densify::PRIOR_SIGMA;
+        let anchors: Vec<PointPair> = pose::estimate_pose(&pairs, &o.ransac)
+            .filter(|e| {
+                let off = e.second_from_first * second_from_first.inverse();
+                f64::from(off.rotation.angle()) <= 3.0 * rotation_sigma
+                    && f64::from(off.translation.vector.norm()) <= 3.0 * translation_sigma
+            })
+            .map(|e| e.inliers.iter().map(|&k| pairs[k]).collect())
+            .unwrap_or_default();
         self.dense_match(
             first,
             second,
-            &initial,
+            second_from_first,
             &anchors,
             Some(second_from_first),
             anchors.len(),

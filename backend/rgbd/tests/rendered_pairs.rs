@@ -310,26 +310,9 @@ fn back_to_back_views_give_nothing() {
     }
 }
 
-/// The true relative pose of two views (first camera frame → second), fitted to points carried
-/// through the world by the simulator's own transforms.
-fn true_pose(a: &View, b: &View, camera: &CameraSpec) -> nalgebra::Isometry3<f32> {
-    let pairs: Vec<mnav_rgbd::PointPair> = [
-        [0.0, 0.0, 1.0],
-        [1.0, 0.0, 2.0],
-        [0.0, 1.0, 3.0],
-        [-1.0, -0.5, 2.5],
-    ]
-    .iter()
-    .map(|p| {
-        let world = camera_to_world(&a.pose, camera.mount_height, p);
-        let q = world_to_camera(&b.pose, camera.mount_height, &world);
-        mnav_rgbd::PointPair {
-            first: nalgebra::Point3::from(*p),
-            second: nalgebra::Point3::from(q),
-        }
-    })
-    .collect();
-    mnav_rgbd::pose::fit_rigid(&pairs).unwrap()
+/// The true relative pose of two views (first camera frame → second).
+fn true_pose(a: &View, b: &View) -> nalgebra::Isometry3<f32> {
+    mnav_sim::render::relative_camera_pose(&b.pose, &a.pose)
 }
 
 /// Views of one room from opposite ends, facing each other: features cannot match them, but from a
@@ -384,7 +367,7 @@ fn a_tracked_pose_matches_views_that_face_each_other() {
             view(&scene, &camera, pa, &matcher),
             view(&scene, &camera, pb, &matcher),
         );
-        let truth = true_pose(&a, &b, &camera);
+        let truth = true_pose(&a, &b);
         let by_features = matcher.match_pair(&a.prepared, &b.prepared);
         let exact = matcher.match_from_pose(&a.prepared, &b.prepared, &truth);
         let guess = nudge * truth;
@@ -432,7 +415,7 @@ fn a_tracked_pose_matches_views_that_face_each_other() {
             },
             &matcher,
         );
-        let truth = true_pose(&a, &away, &camera);
+        let truth = true_pose(&a, &away);
         let nothing = matcher.match_from_pose(&a.prepared, &away.prepared, &(nudge * truth));
         assert!(nothing.matches().is_empty(), "{pa:?}: {:?}", nothing.refusal());
     }

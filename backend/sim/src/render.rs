@@ -80,6 +80,32 @@ pub fn camera_to_world(pose: &Pose2, mount_height: f32, p: &[f32; 3]) -> [f32; 3
     ]
 }
 
+/// The rigid transform taking camera coordinates at pose `from` to those at pose `to` (both
+/// cameras level at the same height): `relative_camera_pose(to, from) * p` is
+/// `world_to_camera(to, h, &camera_to_world(from, h, &p))`.
+pub fn relative_camera_pose(to: &Pose2, from: &Pose2) -> nalgebra::Isometry3<f32> {
+    let dot = |a: [f32; 2], b: [f32; 2]| a[0] * b[0] + a[1] * b[1];
+    let (rf, ff, rt, ft) = (from.right(), from.forward(), to.right(), to.forward());
+    let d = [from.x - to.x, from.z - to.z];
+    // Height is kept; the horizontal axes turn by the difference of the headings.
+    let m = nalgebra::Matrix3::new(
+        dot(rf, rt),
+        0.0,
+        dot(ff, rt), //
+        0.0,
+        1.0,
+        0.0, //
+        dot(rf, ft),
+        0.0,
+        dot(ff, ft),
+    );
+    nalgebra::Isometry3::from_parts(
+        nalgebra::Translation3::new(dot(d, rt), 0.0, dot(d, ft)),
+        // `m` is a rotation by construction; `from_matrix` would iterate (and can stall at a half turn).
+        nalgebra::UnitQuaternion::from_rotation_matrix(&nalgebra::Rotation3::from_matrix_unchecked(m)),
+    )
+}
+
 /// The inverse of [`camera_to_world`].
 pub fn world_to_camera(pose: &Pose2, mount_height: f32, w: &[f32; 3]) -> [f32; 3] {
     let (f, r) = (pose.forward(), pose.right());
@@ -399,6 +425,45 @@ fn slab(origin: [f32; 2], dir: [f32; 2], lo: [f32; 2], hi: [f32; 2]) -> Option<(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_relative_camera_pose_carries_points_between_the_two_cameras() {
+        let (a, b) = (
+            Pose2 {
+                x: 1.0,
+                z: 2.0,
+                yaw: 0.3,
+            },
+            Pose2 {
+                x: 2.5,
+                z: 1.0,
+                yaw: 2.9,
+            },
+        );
+        let t = relative_camera_pose(&b, &a);
+        for p in [[0.3f32, -0.2, 4.0], [-2.0, 0.5, 1.0], [0.0, 0.0, 0.0]] {
+            let want = world_to_camera(&b, 0.8, &camera_to_world(&a, 0.8, &p));
+            let got = t * nalgebra::Point3::from(p);
+            assert!(
+                (got - nalgebra::Point3::from(want)).norm() < 1e-5,
+                "{got:?} vs {want:?}"
+            );
+        }
+        // A half turn, where an iterative fit could stall.
+        let back = Pose2 {
+            yaw: a.yaw + std::f32::consts::PI,
+            ..a
+        };
+        let p = [0.5f32, 0.1, 2.0];
+        let want = world_to_camera(&back, 0.8, &camera_to_world(&a, 0.8, &p));
+        let got = relative_camera_pose(&back, &a) * nalgebra::Point3::from(p);
+        assert!(
+            (got - nalgebra::Point3::from(want)).norm() < 1e-5,
+            "{got:?} vs {want:?}"
+        );
+        let same = relative_camera_pose(&a, &a);
+        assert!(same.translation.vector.norm() < 1e-6 && same.rotation.angle() < 1e-4);
+    }
     use crate::house::{HouseSize, procedural_house};
     use crate::scene::{Category, Rect, SceneBox};
 

@@ -19,7 +19,7 @@ use mnav_protocol::StageSeconds;
 use mnav_rgbd::{Intrinsics, PreparedImage, RgbdError, RgbdImage, RgbdMatcher};
 use mnav_sim::episode::EpisodeSetup;
 use mnav_sim::navigation::{CostedView, NavigationError, NavigationMap};
-use mnav_sim::render::{CameraSpec, Frame, Pose2, camera_to_world, world_to_camera};
+use mnav_sim::render::{CameraSpec, Frame, Pose2, relative_camera_pose};
 use mnav_sim::scene::Scene;
 use mnav_sim::teach::{TeachConfig, TeachRecording, goal_in_frame, render_keyframes};
 
@@ -212,16 +212,15 @@ impl RgbdMap {
         pose: &Pose2,
         compute: &dyn MinPlusBackend,
     ) -> Result<CostedView, NavError> {
-        let h = nav.config().camera.mount_height;
         let keys = &nav.recording.poses;
         let nearest = keys
             .iter()
             .enumerate()
-            .map(|(i, key)| (overlap_distance(&sim_relative_pose(key, pose, h)), i))
+            .map(|(i, key)| (overlap_distance(&relative_camera_pose(key, pose)), i))
             .min_by(|a, b| a.0.total_cmp(&b.0))
             .ok_or(NavigationError::NoKeyframes)?
             .1;
-        let mut tracker = Tracker::at(nearest as u32, sim_relative_pose(&keys[nearest], pose, h));
+        let mut tracker = Tracker::at(nearest as u32, relative_camera_pose(&keys[nearest], pose));
         self.costmap(nav, &mut tracker, frame, compute)
     }
 
@@ -267,29 +266,6 @@ impl RgbdMap {
         .costmap(planned.map, planned.pointmaps, planned.costs, verify, compute)?;
         Ok((result, pointmap, candidates))
     }
-}
-
-/// The camera at simulator pose `to` from the camera at `from` (both level, `mount_height` up).
-pub fn sim_relative_pose(to: &Pose2, from: &Pose2, mount_height: f32) -> nalgebra::Isometry3<f32> {
-    // The simulator's axes are not right-handed with the camera's, so the transform is fitted to
-    // points carried through its own two maps (exact: four points, not on one plane).
-    let pairs: Vec<mnav_rgbd::PointPair> = [
-        [0.0, 0.0, 1.0],
-        [1.0, 0.0, 2.0],
-        [0.0, 1.0, 3.0],
-        [-1.0, -0.5, 2.5],
-    ]
-    .iter()
-    .map(|p| mnav_rgbd::PointPair {
-        first: nalgebra::Point3::from(*p),
-        second: nalgebra::Point3::from(world_to_camera(
-            to,
-            mount_height,
-            &camera_to_world(from, mount_height, p),
-        )),
-    })
-    .collect();
-    mnav_rgbd::pose::fit_rigid(&pairs).unwrap_or_else(nalgebra::Isometry3::identity)
 }
 
 /// A map planned to a goal: the graph, its frames' pointmaps and the nodes' costs.
@@ -573,34 +549,6 @@ mod tests {
             }
         }
         assert!(checked > 50, "{checked}");
-    }
-
-    #[test]
-    fn the_relative_pose_of_two_simulator_cameras_carries_points_between_them() {
-        use mnav_sim::render::{camera_to_world, world_to_camera};
-        let (a, b) = (
-            Pose2 {
-                x: 1.0,
-                z: 2.0,
-                yaw: 0.3,
-            },
-            Pose2 {
-                x: 2.5,
-                z: 1.0,
-                yaw: 2.9,
-            },
-        );
-        let t = sim_relative_pose(&b, &a, 0.8);
-        for p in [[0.3f32, -0.2, 4.0], [-2.0, 0.5, 1.0], [0.0, 0.0, 0.0]] {
-            let want = world_to_camera(&b, 0.8, &camera_to_world(&a, 0.8, &p));
-            let got = t * nalgebra::Point3::from(p);
-            assert!(
-                (got - nalgebra::Point3::from(want)).norm() < 1e-4,
-                "{got:?} vs {want:?}"
-            );
-        }
-        let same = sim_relative_pose(&a, &a, 0.8);
-        assert!(same.translation.vector.norm() < 1e-5 && same.rotation.angle() < 1e-4);
     }
 
     /// A state costed as if tracked there (training data) localises at its keyframe with costs.

@@ -262,11 +262,37 @@ fn every_subcommand_has_help() {
         vec!["eval", "--help"],
         vec!["bench", "nav", "--help"],
         vec!["bench", "link", "--help"],
+        vec!["bench", "rgbd-map", "--help"],
     ] {
         let out = ok(&args);
         assert!(out.contains("Usage"), "{args:?}: {out}");
     }
     // The bare command is the server (tested in cli_serve.rs).
+}
+
+#[test]
+fn bench_rgbd_map_times_each_stage_of_a_small_build() {
+    let out = ok(&[
+        "bench",
+        "rgbd-map",
+        "--scene",
+        "procedural:3:small",
+        "--frames",
+        "12",
+        "--json",
+    ]);
+    let report: serde_json::Value = last_json(&out);
+    assert_eq!(report["bench"], "rgbd-map");
+    assert_eq!(report["frames"], 12);
+    // Twelve frames, each with its next three: 9·3 + 2 + 1 pairs.
+    assert_eq!(report["pairs"], 30);
+    assert!(report["matches"].as_u64().unwrap() > 1000, "{report}");
+    let stages = &report["stages"];
+    let sum: f64 = ["read_png", "features", "pointmaps_and_matches", "graph"]
+        .iter()
+        .map(|s| stages[*s].as_f64().unwrap())
+        .sum();
+    assert!(sum <= report["seconds"].as_f64().unwrap() + 1e-6, "{report}");
 }
 
 #[test]

@@ -8,6 +8,7 @@
 
 mod gpu;
 mod link;
+mod rgbd_map;
 
 use std::time::Instant;
 
@@ -33,8 +34,10 @@ pub enum BenchCommand {
     Mast3r(BenchMast3rArgs),
     /// Camera frames across processes over zenoh: latency and drops.
     Link(link::BenchLinkArgs),
-    /// The navigation loop per camera frame (frame → cmd_vel) with the oracle matcher.
+    /// The navigation loop per camera frame (frame → cmd_vel) with the oracle or the RGB-D matcher.
     Nav(BenchNavArgs),
+    /// A recording's map built with the RGB-D matcher, stage by stage (200 frames by default).
+    RgbdMap(rgbd_map::BenchRgbdMapArgs),
     /// GPU kernels (wgpu) beside the CPU code per stage: dense costmap, bridging costs, reciprocal NN.
     Gpu(gpu::BenchGpuArgs),
 }
@@ -47,6 +50,7 @@ pub fn run(command: BenchCommand) -> Result<()> {
         BenchCommand::Mast3r(a) => mast3r(a),
         BenchCommand::Link(a) => link::link(a),
         BenchCommand::Nav(a) => nav(a),
+        BenchCommand::RgbdMap(a) => rgbd_map::rgbd_map(a),
         BenchCommand::Gpu(a) => gpu::gpu(a),
     }
 }

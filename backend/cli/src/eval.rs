@@ -122,7 +122,7 @@ pub fn eval(args: EvalArgs) -> Result<()> {
             _ => None,
         };
         let weights = match method.cost_input() {
-            Some(_) => Some(method.weights(args.drive.network, path)?),
+            Some(_) => Some(method.weights(args.drive.network, path, args.map.matcher.into())?),
             None => None,
         };
         options.push((method, args.drive.options(weights)));

@@ -232,10 +232,11 @@ pub fn episode(args: SimEpisodeArgs) -> Result<()> {
         None
     };
     let weights = match args.controller.cost_input() {
-        Some(_) => Some(
-            args.controller
-                .weights(args.drive.network, args.weights.as_deref())?,
-        ),
+        Some(_) => Some(args.controller.weights(
+            args.drive.network,
+            args.weights.as_deref(),
+            args.map.matcher.into(),
+        )?),
         None => None,
     };
     let episode = Episode::new(&scene, &setup, &geodesics, robot).with_planner(&planner);

@@ -64,6 +64,11 @@ pub trait Localiser: Send {
 
     /// Map nodes with a finite cost to the goal (none: no route there).
     fn reachable_nodes(&self) -> usize;
+
+    /// Whose costmaps this localiser makes (picks a learnt controller's shipped weights).
+    fn costmap_source(&self) -> crate::weights::CostmapSource {
+        crate::weights::CostmapSource::Oracle
+    }
 }
 
 /// The simulator's oracle (the published evaluation's): the view rendered at the ground-truth

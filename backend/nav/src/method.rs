@@ -2,6 +2,7 @@
 //! a controller for a simulated episode ([`Method::controller`]) or the policy of the per-frame
 //! pipeline ([`Method::costmap_policy`]).
 
+use crate::weights::CostmapSource;
 use std::path::Path;
 use std::sync::Arc;
 
@@ -82,8 +83,14 @@ impl Method {
         !matches!(self, Method::Labels | Method::Expert)
     }
 
-    /// The method's weights: the file at `path`, or the ones shipped in the binary.
-    pub fn weights(self, network: NetworkSize, path: Option<&Path>) -> Result<Arc<[u8]>, NavError> {
+    /// The method's weights: the file at `path`, or the ones shipped in the binary for costmaps
+    /// from `source`.
+    pub fn weights(
+        self,
+        network: NetworkSize,
+        path: Option<&Path>,
+        source: CostmapSource,
+    ) -> Result<Arc<[u8]>, NavError> {
         if self.cost_input().is_none() {
             return Err(NavError::NotLearnt { method: self });
         }
@@ -94,13 +101,13 @@ impl Method {
                     path: p.to_path_buf(),
                     source,
                 }),
-            None => self.shipped_weights(network).map(Arc::from),
+            None => self.shipped_weights(network, source).map(Arc::from),
         }
     }
 
-    /// The weights shipped in the binary for `network` (no copy).
-    fn shipped_weights(self, network: NetworkSize) -> Result<&'static [u8], NavError> {
-        crate::weights::shipped(self, network).ok_or(NavError::NoShippedWeights {
+    /// The weights shipped in the binary for `network` and costmaps from `source` (no copy).
+    fn shipped_weights(self, network: NetworkSize, source: CostmapSource) -> Result<&'static [u8], NavError> {
+        crate::weights::shipped(self, network, source).ok_or(NavError::NoShippedWeights {
             method: self,
             network,
         })
@@ -148,7 +155,7 @@ impl Method {
             Method::PixelReact | Method::WayObject => {
                 let weights = match &options.weights {
                     Some(w) => w,
-                    None => self.shipped_weights(options.network)?,
+                    None => self.shipped_weights(options.network, episode.matching.costmap_source())?,
                 };
                 let input = self.cost_input().unwrap_or(CostInput::WayPixel);
                 let mut learnt = LearntController::new(
@@ -172,12 +179,12 @@ impl Method {
 
     /// The policy of the per-frame pipeline (costmap → command): `PixelReact` with the shipped
     /// weights or `Analytic`; the others need what only a simulated episode has.
-    pub fn costmap_policy(self) -> Result<CostmapPolicy, NavError> {
+    pub fn costmap_policy(self, source: CostmapSource) -> Result<CostmapPolicy, NavError> {
         match self {
             Method::PixelReact => {
                 let network = NetworkSize::Small;
                 let predictor = WaypointPredictor::load(
-                    self.shipped_weights(network)?,
+                    self.shipped_weights(network, source)?,
                     &network.config(),
                     CostInput::WayPixel,
                 )?;

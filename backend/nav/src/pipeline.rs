@@ -95,12 +95,14 @@ pub struct Step {
 }
 
 impl Pipeline {
-    /// `method`: [`Method::PixelReact`] (the shipped weights) or [`Method::Analytic`].
+    /// `method`: [`Method::PixelReact`] (the shipped weights for the localiser's costmaps) or
+    /// [`Method::Analytic`].
     pub fn new(localiser: Box<dyn Localiser>, method: Method) -> Result<Self, NavError> {
+        let policy = method.costmap_policy(localiser.costmap_source())?;
         Ok(Self {
             localiser,
             compute: std::sync::Arc::new(CpuMinPlus),
-            policy: method.costmap_policy()?,
+            policy,
             recovery: StallRecovery::new(RecoveryConfig::default()),
         })
     }

@@ -33,6 +33,16 @@ pub enum ViewMatching<'a> {
     Rgbd(&'a RgbdMap),
 }
 
+impl ViewMatching<'_> {
+    /// Whose costmaps a controller driving with this matching reads.
+    pub fn costmap_source(&self) -> crate::weights::CostmapSource {
+        match self {
+            ViewMatching::Oracle => crate::weights::CostmapSource::Oracle,
+            ViewMatching::Rgbd(_) => crate::weights::CostmapSource::Rgbd,
+        }
+    }
+}
+
 /// What a controller sees in a simulated episode: the view rendered at the true pose (the robot's
 /// camera), and its costs on the episode's map.
 pub struct EpisodeView<'a> {

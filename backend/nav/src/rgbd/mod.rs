@@ -356,6 +356,10 @@ impl Localiser for RgbdLocaliser {
     fn reachable_nodes(&self) -> usize {
         self.costs.reachable_count()
     }
+
+    fn costmap_source(&self) -> crate::weights::CostmapSource {
+        crate::weights::CostmapSource::Rgbd
+    }
 }
 
 impl std::fmt::Debug for RgbdLocaliser {

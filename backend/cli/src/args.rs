@@ -57,7 +57,7 @@ pub struct MapOptions {
     pub no_verify: bool,
     /// What builds the maps and localises the views: the simulator's oracle (true geometry, the
     /// map frames nearest the true pose) or the RGB-D matcher on the rendered colour and depth (a
-    /// temporal window of 8 map frames; --submap is the oracle's).
+    /// tracked window of 8 map frames; --submap is the oracle's).
     #[arg(long, value_enum, default_value = "oracle")]
     pub matcher: mnav_nav::rgbd::EpisodeMatcher,
 }

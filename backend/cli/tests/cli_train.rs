@@ -457,11 +457,7 @@ fn rgbd_training_data_and_fine_tuning_from_the_shipped_weights() {
         if let Some(w) = init {
             args.extend(["--init", w]);
         }
-        let out = run(&args);
-        assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
-        let line = String::from_utf8(out.stdout).unwrap();
-        let report: serde_json::Value = serde_json::from_str(line.lines().last().unwrap()).unwrap();
-        report["validation_loss"].as_f64().unwrap()
+        ok(&args)["validation_loss"].as_f64().unwrap()
     };
     let (scratch, tuned) = (fit("scratch", None), fit("tuned", Some(weights)));
     assert!(

@@ -100,7 +100,8 @@ pub enum PairMatch {
     Matched {
         /// The refined pose: first camera frame → second.
         second_from_first: Isometry3<f32>,
-        /// Feature matches that support the RANSAC pose (0 for a match from a tracked pose).
+        /// Feature matches that support the RANSAC pose (for a match from a tracked pose, the
+        /// guided ones that anchored it, often 0).
         feature_inliers: usize,
         /// Dense, depth-tested pixel pairs (first → second).
         matches: Vec<(Pixel, Pixel)>,

@@ -3,11 +3,12 @@
 //! last estimate — no geometry from the simulator's oracle. (The simulator still chooses the goal
 //! region from the operator's goal, as a click would, and judges success.)
 //!
-//! Localisation keeps a temporal window and a tracked pose ([`Tracker`]): the [`SUBMAP`] map
-//! frames around the map frame that matched best last time, each matched by features or, where
-//! features fail (a room seen from its other end), from the view's pose tracked by visual
-//! odometry; after [`LOST_AFTER`] frames without enough matches the robot is lost and relocalises
-//! over the whole map, a spread of frames at a time, shifted every frame.
+//! Localisation keeps a tracked pose ([`Tracker`]): the view's pose in the map frame that matched
+//! best last time, predicted by visual odometry, picks the [`SUBMAP`] map frames it should overlap
+//! most (the window around that frame while the pose is unknown); each is matched by features or,
+//! where features fail (a room seen from its other end), from the tracked pose. After
+//! [`LOST_AFTER`] frames without enough matches the robot is lost and relocalises over the whole
+//! map, a spread of frames at a time, shifted every frame.
 
 use std::time::Instant;
 
@@ -37,7 +38,7 @@ pub enum EpisodeMatcher {
     /// preset), the map frames nearest the true pose.
     #[default]
     Oracle,
-    /// The RGB-D matcher on the rendered colour and depth, localising in a temporal window.
+    /// The RGB-D matcher on the rendered colour and depth, localising with its tracker.
     Rgbd,
 }
 
@@ -212,15 +213,15 @@ impl RgbdMap {
         pose: &Pose2,
         compute: &dyn MinPlusBackend,
     ) -> Result<CostedView, NavError> {
-        let keys = &nav.recording.poses;
-        let nearest = keys
-            .iter()
-            .enumerate()
-            .map(|(i, key)| (overlap_distance(&relative_camera_pose(key, pose)), i))
-            .min_by(|a, b| a.0.total_cmp(&b.0))
-            .ok_or(NavigationError::NoKeyframes)?
-            .1;
-        let mut tracker = Tracker::at(nearest as u32, relative_camera_pose(&keys[nearest], pose));
+        let (nearest, in_nearest, _) = (0u32..)
+            .zip(&nav.recording.poses)
+            .map(|(i, key)| {
+                let in_key = relative_camera_pose(key, pose);
+                (i, in_key, overlap_distance(&in_key))
+            })
+            .min_by(|a, b| a.2.total_cmp(&b.2))
+            .ok_or(NavigationError::NoKeyframes)?;
+        let mut tracker = Tracker::at(nearest, in_nearest);
         self.costmap(nav, &mut tracker, frame, compute)
     }
 
@@ -452,12 +453,26 @@ pub fn match_frames(
 mod tests {
     use super::*;
 
+    /// Small procedural house `seed`, its Imitate episode's RGB-D map (built with `config`).
+    fn imitate_map(seed: u64, config: &TeachConfig) -> (Scene, NavigationMap, RgbdMap) {
+        use mnav_sim::episode::{Task, setup_episode};
+        let scene = mnav_sim::house::procedural_house(seed, mnav_sim::house::HouseSize::Small);
+        let geodesics = mnav_sim::route::route_planner(&scene, &config.robot);
+        let setup = setup_episode(&scene, &geodesics, config, Task::Imitate, 0).unwrap();
+        let (nav, map) = RgbdMap::build_episode(&scene, &setup, config, RgbdMatcher::default()).unwrap();
+        (scene, nav, map)
+    }
+
+    fn render(scene: &Scene, config: &TeachConfig, pose: &Pose2) -> Frame {
+        let mut frame = Frame::default();
+        mnav_sim::render::Renderer::new().render(scene, &config.camera, pose, &mut frame);
+        frame
+    }
+
     /// The RGB-D localiser on a camera frame at a map keyframe's pose localises there, from the
     /// image and depth alone; without the depth (or the intrinsics) it says what it needs.
     #[test]
     fn the_localiser_localises_a_camera_frame_at_a_map_pose_and_needs_depth() {
-        use mnav_sim::episode::{Task, setup_episode};
-        let scene = mnav_sim::house::procedural_house(1, mnav_sim::house::HouseSize::Small);
         let config = TeachConfig {
             camera: CameraSpec {
                 width: 160,
@@ -466,13 +481,9 @@ mod tests {
             },
             ..TeachConfig::default()
         };
-        let geodesics = mnav_sim::route::route_planner(&scene, &config.robot);
-        let setup = setup_episode(&scene, &geodesics, &config, Task::Imitate, 0).unwrap();
-        let (nav, frames) = RgbdMap::build_episode(&scene, &setup, &config, RgbdMatcher::default()).unwrap();
+        let (scene, nav, frames) = imitate_map(1, &config);
         let at = nav.recording.frames.len() / 2;
-        let pose = nav.recording.poses[at];
-        let mut frame = Frame::default();
-        mnav_sim::render::Renderer::new().render(&scene, &config.camera, &pose, &mut frame);
+        let frame = render(&scene, &config, &nav.recording.poses[at]);
         let mut localiser = RgbdLocaliser::new(nav.map, nav.costs, nav.recording.run.pointmaps, frames);
         let size = mnav_core::ImageSize::new(frame.width, frame.height);
         let depth = mnav_core::DepthImage::from_metres(size, frame.depth.clone()).unwrap();
@@ -529,24 +540,17 @@ mod tests {
     /// over the temporal window, and the whole route is one piece.
     #[test]
     fn the_map_frames_are_placed_where_they_were_rendered() {
-        use mnav_sim::episode::{Task, setup_episode};
-        use mnav_sim::render::{camera_to_world, world_to_camera};
-        let scene = mnav_sim::house::procedural_house(2, mnav_sim::house::HouseSize::Small);
-        let config = TeachConfig::default();
-        let geodesics = mnav_sim::route::route_planner(&scene, &config.robot);
-        let setup = setup_episode(&scene, &geodesics, &config, Task::Imitate, 0).unwrap();
-        let (nav, map) = RgbdMap::build_episode(&scene, &setup, &config, RgbdMatcher::default()).unwrap();
+        let (_, nav, map) = imitate_map(2, &TeachConfig::default());
         let poses = &nav.recording.poses;
-        let h = config.camera.mount_height;
         assert_eq!(map.poses().len(), poses.len());
         let mut checked = 0;
         for a in 0..poses.len() {
             for b in a + 1..(a + 5).min(poses.len()) {
                 let estimate = map.poses().relative(b as u32, a as u32).expect("one piece");
+                let truth = relative_camera_pose(&poses[b], &poses[a]);
                 for p in [[0.0f32, 0.0, 1.0], [1.0, 0.5, 3.0], [-1.0, -0.5, 2.0]] {
-                    let truth = world_to_camera(&poses[b], h, &camera_to_world(&poses[a], h, &p));
-                    let got = estimate * nalgebra::Point3::from(p);
-                    let error = (got - nalgebra::Point3::from(truth)).norm();
+                    let p = nalgebra::Point3::from(p);
+                    let error = (estimate * p - truth * p).norm();
                     assert!(error < 0.05 * (b - a) as f32, "{a} → {b}: {error} m off at {p:?}");
                 }
                 checked += 1;
@@ -558,16 +562,11 @@ mod tests {
     /// A state costed as if tracked there (training data) localises at its keyframe with costs.
     #[test]
     fn a_state_is_costed_through_the_keyframe_its_view_overlaps_most() {
-        use mnav_sim::episode::{Task, setup_episode};
-        let scene = mnav_sim::house::procedural_house(1, mnav_sim::house::HouseSize::Small);
         let config = TeachConfig::default();
-        let geodesics = mnav_sim::route::route_planner(&scene, &config.robot);
-        let setup = setup_episode(&scene, &geodesics, &config, Task::Imitate, 0).unwrap();
-        let (nav, map) = RgbdMap::build_episode(&scene, &setup, &config, RgbdMatcher::default()).unwrap();
+        let (scene, nav, map) = imitate_map(1, &config);
         let at = nav.recording.poses.len() / 3;
         let pose = nav.recording.poses[at];
-        let mut frame = Frame::default();
-        mnav_sim::render::Renderer::new().render(&scene, &config.camera, &pose, &mut frame);
+        let frame = render(&scene, &config, &pose);
         let view = map
             .costmap_at(&nav, &frame, &pose, &mnav_core::CpuMinPlus)
             .unwrap();

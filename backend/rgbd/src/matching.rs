@@ -40,8 +40,9 @@ pub struct FeatureMatch {
 /// distance from `first[i]` to its second-nearest in `second` (a tie for nearest fails). Ties for
 /// nearest go to the lower index. Ordered by `i`.
 ///
-/// Brute force: every distance is computed once and feeds both directions; at 500 × 500 that is
-/// about a millisecond, less than a search structure would cost to build for 256-bit codes.
+/// Brute force: every distance is computed once and feeds both directions; at 1,000 × 1,000 (the
+/// default keypoint count) that is about 2 ms on one core here, less than a search structure
+/// would cost to build for 256-bit codes.
 pub fn mutual_matches(
     first: &[Descriptor],
     second: &[Descriptor],
@@ -80,29 +81,11 @@ fn mutual_matches_where(
     if first.is_empty() || second.is_empty() {
         return Vec::new();
     }
-    // Per row: nearest column, its distance, second-nearest distance. Per column: nearest row.
-    let mut row_best = vec![(0usize, u32::MAX, u32::MAX); first.len()];
-    let mut col_best = vec![(0usize, u32::MAX); second.len()];
-    for (i, a) in first.iter().enumerate() {
-        let (mut best_j, mut best, mut next) = (0usize, u32::MAX, u32::MAX);
-        for (j, (b, col)) in second.iter().zip(col_best.iter_mut()).enumerate() {
-            if !allowed(i, j) {
-                continue;
-            }
-            let d = a.hamming(b);
-            if d < best {
-                next = best;
-                best = d;
-                best_j = j;
-            } else if d < next {
-                next = d;
-            }
-            if d < col.1 {
-                *col = (i, d);
-            }
-        }
-        row_best[i] = (best_j, best, next);
-    }
+    let (row_best, col_best) = pulp::Arch::new().dispatch(NearestBoth {
+        first: &words(first),
+        second: &words(second),
+        allowed,
+    });
     row_best
         .iter()
         .enumerate()
@@ -116,6 +99,130 @@ fn mutual_matches_where(
             })
         })
         .collect()
+}
+
+/// Descriptors as four 64-bit words, the unit a population count takes.
+fn words(descriptors: &[Descriptor]) -> Vec<[u64; 4]> {
+    descriptors
+        .iter()
+        .map(|d| std::array::from_fn(|w| u64::from_le_bytes(std::array::from_fn(|k| d.0[8 * w + k]))))
+        .collect()
+}
+
+/// Per row: nearest column, its distance, second-nearest distance; per column: nearest row and
+/// its distance. Every distance is computed once and feeds both directions.
+struct NearestBoth<'a, F> {
+    first: &'a [[u64; 4]],
+    second: &'a [[u64; 4]],
+    allowed: F,
+}
+
+type RowBest = (usize, u32, u32);
+type ColBest = (usize, u32);
+
+/// Bits of a key below the distance: a distance and an index share one `u32` (distance above,
+/// index below), so that one unsigned minimum finds the nearest and breaks ties by the lower
+/// index, and every pass is a vector minimum.
+const INDEX_BITS: u32 = 22;
+const INDEX_MASK: u32 = (1 << INDEX_BITS) - 1;
+/// The key's distance for a pair not allowed: above any of 256 bits, below the initial `MAX`.
+const NOT_ALLOWED: u32 = 512;
+/// Feature lists longer than this (never from one image) take the plain scalar loop.
+const MAX_KEYED: usize = 1 << INDEX_BITS;
+
+fn distance(a: &[u64; 4], b: &[u64; 4]) -> u32 {
+    (a[0] ^ b[0]).count_ones()
+        + (a[1] ^ b[1]).count_ones()
+        + (a[2] ^ b[2]).count_ones()
+        + (a[3] ^ b[3]).count_ones()
+}
+
+fn key_distance(key: u32) -> u32 {
+    match key >> INDEX_BITS {
+        d if d >= NOT_ALLOWED => u32::MAX,
+        d => d,
+    }
+}
+
+impl<F: Fn(usize, usize) -> bool> pulp::WithSimd for NearestBoth<'_, F> {
+    type Output = (Vec<RowBest>, Vec<ColBest>);
+
+    // Compiled for the widest instruction set (through pulp): the baseline x86-64 build has no
+    // `popcnt`, and a software population count with a branchy scan made this loop a third of the
+    // RGB-D navigation loop's time.
+    #[inline(always)]
+    fn with_simd<S: pulp::Simd>(self, _simd: S) -> Self::Output {
+        if self.first.len() > MAX_KEYED || self.second.len() > MAX_KEYED {
+            return self.scalar();
+        }
+        let mut row_best = Vec::with_capacity(self.first.len());
+        let mut col_keys = vec![u32::MAX; self.second.len()];
+        let mut row = vec![0u32; self.second.len()];
+        for (i, a) in self.first.iter().enumerate() {
+            for (j, (key, b)) in row.iter_mut().zip(self.second).enumerate() {
+                let d = if (self.allowed)(i, j) {
+                    distance(a, b)
+                } else {
+                    NOT_ALLOWED
+                };
+                *key = (d << INDEX_BITS) | j as u32;
+            }
+            let best = row.iter().copied().fold(u32::MAX, u32::min);
+            let next = row
+                .iter()
+                .map(|&k| if k == best { u32::MAX } else { k })
+                .fold(u32::MAX, u32::min);
+            let next = if next == u32::MAX {
+                u32::MAX
+            } else {
+                key_distance(next)
+            };
+            row_best.push(match key_distance(best) {
+                u32::MAX => (0, u32::MAX, u32::MAX),
+                d => ((best & INDEX_MASK) as usize, d, next),
+            });
+            let i = (i as u32) & INDEX_MASK;
+            for (&key, col) in row.iter().zip(&mut col_keys) {
+                *col = (*col).min((key & !INDEX_MASK) | i);
+            }
+        }
+        let col_best = col_keys
+            .into_iter()
+            .map(|k| match key_distance(k) {
+                u32::MAX => (0, u32::MAX),
+                d => ((k & INDEX_MASK) as usize, d),
+            })
+            .collect();
+        (row_best, col_best)
+    }
+}
+
+impl<F: Fn(usize, usize) -> bool> NearestBoth<'_, F> {
+    fn scalar(self) -> (Vec<RowBest>, Vec<ColBest>) {
+        let mut row_best = vec![(0usize, u32::MAX, u32::MAX); self.first.len()];
+        let mut col_best = vec![(0usize, u32::MAX); self.second.len()];
+        for (i, a) in self.first.iter().enumerate() {
+            let (mut best_j, mut best, mut next) = (0usize, u32::MAX, u32::MAX);
+            for (j, (b, col)) in self.second.iter().zip(col_best.iter_mut()).enumerate() {
+                if !(self.allowed)(i, j) {
+                    continue;
+                }
+                let d = distance(a, b);
+                if d < best {
+                    next = best;
+                    best = d;
+                    best_j = j;
+                } else if d < next {
+                    next = d;
+                }
+                if d < col.1 {
+                    *col = (i, d);
+                }
+            }
+            row_best[i] = (best_j, best, next);
+        }
+        (row_best, col_best)
+    }
 }
 
 #[cfg(test)]
@@ -213,6 +320,19 @@ mod tests {
                 guided_matches(&first, &predicted[..first.len()], &second, &positions[..second.len()], r, &options),
                 reference(&first, &second, &options, &near)
             );
+        }
+    }
+
+    proptest! {
+        #[test]
+        fn the_scalar_loop_for_long_lists_finds_what_the_keyed_one_does(
+            first in descriptors(40),
+            second in descriptors(40),
+            modulus in 1usize..4,
+        ) {
+            let (first, second) = (words(&first), words(&second));
+            let both = || NearestBoth { first: &first, second: &second, allowed: |i: usize, j: usize| (i + j).is_multiple_of(modulus) };
+            prop_assert_eq!(both().scalar(), pulp::Arch::new().dispatch(both()));
         }
     }
 

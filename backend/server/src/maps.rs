@@ -384,9 +384,24 @@ fn build_with_rgbd(
             return Ok(None);
         }
     }
-    let matched = mnav_nav::rgbd::match_frames(&matcher, &prepared, WINDOW, &[], 0, &mut |done, all| {
-        progress.report(0.8 * (n + done) as f64 / (n + all) as f64, "RGB-D matches")
-    })?;
+    // Odometry as level camera poses (the camera taken at the base, looking ahead): the pose a
+    // pair the features refuse is matched from.
+    let odometry: Vec<mnav_sim::render::Pose2> = frames
+        .iter()
+        .map(|f| {
+            let [x, y, yaw] = f.odometry;
+            mnav_robot::sim_node::sim_pose(&nalgebra::Isometry2::new(nalgebra::Vector2::new(x, y), yaw))
+        })
+        .collect();
+    let matched = mnav_nav::rgbd::match_frames(
+        &matcher,
+        &prepared,
+        WINDOW,
+        &[],
+        0,
+        Some(&odometry),
+        &mut |done, all| progress.report(0.8 * (n + done) as f64 / (n + all) as f64, "RGB-D matches"),
+    )?;
     let Some(mut run) = matched else {
         return Ok(None);
     };

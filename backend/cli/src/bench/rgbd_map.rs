@@ -86,7 +86,11 @@ pub fn rgbd_map(args: BenchRgbdMapArgs) -> Result<()> {
             .collect::<Result<Vec<_>, _>>()?;
         let features = t.elapsed().as_secs_f64();
         let t = Instant::now();
-        let run = mnav_nav::rgbd::match_frames(&matcher, &prepared, WINDOW, &[], 0, &mut |_, _| true)?
+        // The frames' poses stand for the odometry the recorder stores with them.
+        let run =
+            mnav_nav::rgbd::match_frames(&matcher, &prepared, WINDOW, &[], 0, Some(&poses), &mut |_, _| {
+                true
+            })?
             .context("the build was not cancelled")?;
         let matching = t.elapsed().as_secs_f64();
         let t = Instant::now();

@@ -387,20 +387,25 @@ pub fn teach_run(
         config.window,
         &loops,
         config.loop_closure.min_matches,
+        Some(poses),
         &mut |_, _| true,
     )
     .map(|run| run.unwrap_or_default())
 }
 
 /// The teach run of prepared frames: pointmaps from depth, matches with the next `window` frames
-/// and with the `loops` pairs (kept with at least `min_loop_matches`). `progress(done, total)`
-/// follows the frames and pairs and cancels by returning `false` (then `None`).
+/// and with the `loops` pairs (kept with at least `min_loop_matches`). With the frames'
+/// `odometry` (level camera poses, in any one frame) a window pair the features refuse is matched
+/// from the relative pose odometry gives it ([`RgbdMatcher::match_from_pose`], every refusal
+/// kept). `progress(done, total)` follows the frames and pairs and cancels by returning `false`
+/// (then `None`).
 pub fn match_frames(
     matcher: &RgbdMatcher,
     frames: &[PreparedImage],
     window: usize,
     loops: &[(usize, usize)],
     min_loop_matches: usize,
+    odometry: Option<&[Pose2]>,
     progress: &mut dyn FnMut(usize, usize) -> bool,
 ) -> Result<Option<TeachRun>, NavError> {
     let n = frames.len();
@@ -420,12 +425,29 @@ pub fn match_frames(
     let pair = |a: usize, b: usize| PairMatches {
         frame_a: a as u32,
         frame_b: b as u32,
-        matches: matcher.match_pair(&frames[a], &frames[b]).matches().to_vec(),
+        matches: matcher.match_pair(&frames[a], &frames[b]).into_matches(),
+    };
+    // A pair the features refuse (a view filled by one smooth surface, a turn in place past an
+    // occluder) is matched from the poses odometry gives the two frames: without it the teach
+    // run's graph splits there, and no frame before the split reaches the goal.
+    let window_pair = |a: usize, b: usize| {
+        let mut matched = matcher.match_pair(&frames[a], &frames[b]);
+        if matched.refusal().is_some()
+            && let Some(poses) = odometry
+            && let (Some(pa), Some(pb)) = (poses.get(a), poses.get(b))
+        {
+            matched = matcher.match_from_pose(&frames[a], &frames[b], &relative_camera_pose(pb, pa));
+        }
+        PairMatches {
+            frame_a: a as u32,
+            frame_b: b as u32,
+            matches: matched.into_matches(),
+        }
     };
     let mut pairs = Vec::new();
     for a in 0..n {
         for b in a + 1..(a + 1 + window).min(n) {
-            pairs.push(pair(a, b));
+            pairs.push(window_pair(a, b));
             done += 1;
             if !progress(done, total) {
                 return Ok(None);
@@ -572,5 +594,64 @@ mod tests {
             .unwrap();
         assert!(view.candidates.contains(&(at as u32)), "{:?}", view.candidates);
         assert!(view.costmap.cost_to_go(&view.pointmap).is_some());
+    }
+
+    /// A turn in place past a smooth cabinet (house 10012's teach route, keyframes 101–103): the
+    /// features refuse the pairs across the middle view, so without odometry the teach run's graph
+    /// splits there; with it each pair is matched, and its matches agree with the true geometry.
+    #[test]
+    fn window_pairs_the_features_refuse_are_matched_from_odometry() {
+        let config = TeachConfig::default();
+        let scene = mnav_sim::house::procedural_house(10012, mnav_sim::house::HouseSize::Medium);
+        let poses: Vec<Pose2> = [-1.1618671f32, -1.4618669, -1.7618666]
+            .map(|yaw| Pose2 {
+                x: 12.078202,
+                z: 5.336762,
+                yaw,
+            })
+            .to_vec();
+        let matcher = RgbdMatcher::default();
+        let frames: Vec<Frame> = poses.iter().map(|p| render(&scene, &config, p)).collect();
+        let prepared: Vec<PreparedImage> = frames
+            .iter()
+            .map(|f| matcher.prepare(rgbd_image(f, &config.camera).unwrap()).unwrap())
+            .collect();
+        let run = |odometry| {
+            match_frames(&matcher, &prepared, 2, &[], 0, odometry, &mut |_, _| true)
+                .unwrap()
+                .unwrap()
+        };
+        let without = run(None);
+        assert!(
+            without.pairs.iter().all(|p| p.matches.is_empty()),
+            "the features alone match {:?}",
+            without.pairs.iter().map(|p| p.matches.len()).collect::<Vec<_>>()
+        );
+        let with = run(Some(&poses));
+        assert_eq!(with.pairs.len(), 3);
+        let k = sim_intrinsics(&config.camera).unwrap();
+        for pair in &with.pairs {
+            let (a, b) = (pair.frame_a as usize, pair.frame_b as usize);
+            assert!(
+                pair.matches.len() >= 1_000,
+                "{a}-{b}: {} matches",
+                pair.matches.len()
+            );
+            let truth = relative_camera_pose(&poses[b], &poses[a]);
+            let close = pair
+                .matches
+                .iter()
+                .filter(|&&(pa, pb)| {
+                    let p = truth * prepared[a].image.point_at(pa).unwrap();
+                    k.project(&p)
+                        .is_some_and(|[u, v]| (u - pb.x as f32).hypot(v - pb.y as f32) < 2.0)
+                })
+                .count();
+            assert!(
+                close as f32 >= 0.95 * pair.matches.len() as f32,
+                "{a}-{b}: {close} of {} within 2 px",
+                pair.matches.len()
+            );
+        }
     }
 }

@@ -11,7 +11,7 @@ use mnav_protocol::StageSeconds;
 use mnav_protocol::api::Velocity;
 
 use crate::NavError;
-use crate::controllers::{BearingSteering, SEARCH_TURN};
+use crate::controllers::{BearingSteering, SearchTurn};
 use crate::localiser::{Localiser, Sight};
 use crate::method::Method;
 use crate::predictor::WaypointPredictor;
@@ -49,17 +49,20 @@ impl CostmapPolicy {
         }
     }
 
-    /// One step: `((forward m, turn rad) per step, waypoints)`.
-    fn steer(&mut self, costmap: &WayPixelCostmap, hfov: f32) -> ((f32, f32), Vec<Waypoint>) {
+    /// One step: `((forward m, turn rad) per step, waypoints)`; `None` when the analytic steering
+    /// finds nothing reachable.
+    fn steer(&mut self, costmap: &WayPixelCostmap, hfov: f32) -> Option<((f32, f32), Vec<Waypoint>)> {
         match self {
             Self::Learnt { predictor, follower } => match predictor.predict_waypixel(costmap) {
-                Ok(waypoints) => (follower.command(&waypoints), waypoints),
+                Ok(waypoints) => Some((follower.command(&waypoints), waypoints)),
                 Err(e) => {
                     tracing::warn!("controller: {e}");
-                    ((0.0, 0.0), Vec::new())
+                    Some(((0.0, 0.0), Vec::new()))
                 }
             },
-            Self::Analytic { steering } => (steering.toward_lowest_costs(costmap, hfov), Vec::new()),
+            Self::Analytic { steering } => steering
+                .toward_lowest_costs(costmap, hfov)
+                .map(|command| (command, Vec::new())),
         }
     }
 }
@@ -70,6 +73,7 @@ pub struct Pipeline {
     compute: std::sync::Arc<dyn MinPlusBackend + Send + Sync>,
     policy: CostmapPolicy,
     recovery: StallRecovery,
+    search: SearchTurn,
 }
 
 impl std::fmt::Debug for Pipeline {
@@ -104,6 +108,7 @@ impl Pipeline {
             compute: std::sync::Arc::new(CpuMinPlus),
             policy,
             recovery: StallRecovery::new(RecoveryConfig::default()),
+            search: SearchTurn::default(),
         })
     }
 
@@ -149,7 +154,7 @@ impl Pipeline {
             .localise(sight, self.compute.as_ref(), &mut timings);
         let mut step = Step {
             // Nothing matched: turn in place to look around.
-            command: Velocity::from_step(0.0, SEARCH_TURN, rate),
+            command: Velocity::from_step(0.0, self.search.angular(), rate),
             waypoints: Vec::new(),
             estimate: None,
             reference: None,
@@ -171,11 +176,15 @@ impl Pipeline {
             step.reached = true;
         } else {
             let t = Instant::now();
-            let ((linear, angular), waypoints) = self.policy.steer(&localised.costmap, localised.hfov);
+            let steered = self.policy.steer(&localised.costmap, localised.hfov);
             step.timings
                 .insert("controller".into(), t.elapsed().as_secs_f64());
-            step.command = Velocity::from_step(linear, angular, rate);
-            step.waypoints = waypoints;
+            // Nothing reachable in view: the search turn stays.
+            if let Some((command, waypoints)) = steered {
+                let (linear, angular) = self.search.follow(command);
+                step.command = Velocity::from_step(linear, angular, rate);
+                step.waypoints = waypoints;
+            }
         }
         step.costmap = Some(localised.costmap);
         step
@@ -260,7 +269,10 @@ mod tests {
         };
         let step = pipeline.step(&sight, None, 10.0, 0.0);
         assert!(step.costmap.is_none() && step.estimate.is_none());
-        assert_eq!(step.command, Velocity::from_step(0.0, SEARCH_TURN, 10.0));
+        assert_eq!(
+            step.command,
+            Velocity::from_step(0.0, crate::controllers::SEARCH_TURN, 10.0)
+        );
         assert!(matches!(
             Pipeline::new(
                 Box::new(OracleLocaliser::new(

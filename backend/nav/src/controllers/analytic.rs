@@ -6,13 +6,14 @@ use mnav_sim::navigation::NavigationMap;
 use mnav_sim::scene::Scene;
 
 use super::steering::BearingSteering;
-use super::{EpisodeView, SEARCH_TURN, ViewMatching};
+use super::{EpisodeView, SearchTurn, ViewMatching};
 
 /// The analytic baseline (no learning): turn toward the image columns where the costmap is lowest
 /// (the top decile of goal-ness), slow down while the turn is large.
 pub struct AnalyticController<'a> {
     view: EpisodeView<'a>,
     steering: BearingSteering,
+    search: SearchTurn,
     estimate: Option<f32>,
 }
 
@@ -21,6 +22,7 @@ impl<'a> AnalyticController<'a> {
         Self {
             view: EpisodeView::new(scene, nav, matching),
             steering: BearingSteering::default(),
+            search: SearchTurn::default(),
             estimate: None,
         }
     }
@@ -42,9 +44,9 @@ impl Controller for AnalyticController<'_> {
         let hfov = self.view.nav.config().camera.hfov_degrees.to_radians();
         let view = view.ok();
         self.estimate = view.as_ref().and_then(|v| v.costmap.cost_to_go(&v.pointmap));
-        let (linear, angular) = match view {
-            Some(v) => self.steering.toward_lowest_costs(&v.costmap, hfov),
-            None => (0.0, SEARCH_TURN),
+        let (linear, angular) = match view.and_then(|v| self.steering.toward_lowest_costs(&v.costmap, hfov)) {
+            Some(command) => self.search.follow(command),
+            None => self.search.step(),
         };
         observation.per_step(linear, angular)
     }

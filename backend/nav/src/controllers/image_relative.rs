@@ -7,7 +7,7 @@ use mnav_sim::scene::Scene;
 use nalgebra::{Isometry2, Point2, Rotation2, Vector2};
 
 use super::steering::BearingSteering;
-use super::{EpisodeView, SEARCH_TURN, ViewMatching};
+use super::{EpisodeView, SearchTurn, ViewMatching};
 
 /// The image-relative baseline (GNM-style, not learnt): localise to the nearest map image (the
 /// published oracle), take the next image toward the goal along the teach sequence as the subgoal,
@@ -16,6 +16,7 @@ use super::{EpisodeView, SEARCH_TURN, ViewMatching};
 pub struct ImageRelativeController<'a> {
     view: EpisodeView<'a>,
     steering: BearingSteering,
+    search: SearchTurn,
     /// The map image localised to at the previous step: localisation searches a temporal window
     /// after it (as GNM deployments do), so a route that passes a place twice does not send the
     /// robot back.
@@ -31,6 +32,7 @@ impl<'a> ImageRelativeController<'a> {
         Self {
             view: EpisodeView::new(scene, nav, ViewMatching::Oracle),
             steering: BearingSteering::default(),
+            search: SearchTurn::default(),
             localised: None,
         }
     }
@@ -134,8 +136,8 @@ impl Controller for ImageRelativeController<'_> {
     fn act(&mut self, observation: &Observation) -> Velocity {
         let (linear, angular) = match self.subgoal_offset(observation) {
             // Camera x is right: a subgoal to the left has negative x; positive angular turns left.
-            Some([x, z]) => self.steering.command((-x).atan2(z), z > 0.0),
-            None => (0.0, SEARCH_TURN),
+            Some([x, z]) => self.search.follow(self.steering.command((-x).atan2(z), z > 0.0)),
+            None => self.search.step(),
         };
         observation.per_step(linear, angular)
     }

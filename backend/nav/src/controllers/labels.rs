@@ -6,7 +6,7 @@ use mnav_sim::episode::{Controller, Observation};
 use mnav_sim::geodesic::{DistanceField, GeodesicMap};
 use mnav_sim::navigation::waypoint_labels;
 
-use super::SEARCH_TURN;
+use super::SearchTurn;
 
 /// The labels themselves: the ground-truth waypoints a learnt controller is trained on (the geodesic
 /// shortest path from the true pose) through the same follower. Privileged, not a method a robot
@@ -14,6 +14,7 @@ use super::SEARCH_TURN;
 pub struct LabelController<'a> {
     field: Option<DistanceField<'a>>,
     follower: WaypointFollower,
+    search: SearchTurn,
 }
 
 impl<'a> LabelController<'a> {
@@ -21,6 +22,7 @@ impl<'a> LabelController<'a> {
         Self {
             field: geodesics.distance_field(goal),
             follower: WaypointFollower::new(FollowerConfig::default()),
+            search: SearchTurn::default(),
         }
     }
 }
@@ -36,8 +38,8 @@ impl Controller for LabelController<'_> {
             .as_ref()
             .and_then(|f| waypoint_labels(f, &observation.pose));
         let (linear, angular) = match labels {
-            Some((waypoints, _)) => self.follower.command(&waypoints[..]),
-            None => (0.0, SEARCH_TURN),
+            Some((waypoints, _)) => self.search.follow(self.follower.command(&waypoints[..])),
+            None => self.search.step(),
         };
         observation.per_step(linear, angular)
     }

@@ -9,7 +9,7 @@ use mnav_sim::episode::{Controller, Observation};
 use mnav_sim::navigation::NavigationMap;
 use mnav_sim::scene::Scene;
 
-use super::{EpisodeView, SEARCH_TURN, ViewMatching};
+use super::{EpisodeView, SearchTurn, ViewMatching};
 use crate::NavError;
 use crate::predictor::{WaypointPredictor, view_sample};
 
@@ -23,6 +23,7 @@ pub struct LearntController<'a> {
     view: EpisodeView<'a>,
     predictor: WaypointPredictor,
     follower: WaypointFollower,
+    search: SearchTurn,
     /// The last rollout predicted (for display and tests).
     pub last_waypoints: Vec<Waypoint>,
     /// The last view's [`WayPixelCostmap::cost_to_go`].
@@ -46,6 +47,7 @@ impl<'a> LearntController<'a> {
             view: EpisodeView::new(scene, nav, matching),
             predictor: WaypointPredictor::load(weights, config, input)?,
             follower: WaypointFollower::new(FollowerConfig::default()),
+            search: SearchTurn::default(),
             last_waypoints: Vec::new(),
             estimate: None,
             record: None,
@@ -104,7 +106,7 @@ impl Controller for LearntController<'_> {
     fn act(&mut self, observation: &Observation) -> Velocity {
         match self.rollout(observation) {
             Ok(waypoints) => {
-                let (linear, angular) = self.follower.command(&waypoints);
+                let (linear, angular) = self.search.follow(self.follower.command(&waypoints));
                 self.last_waypoints = waypoints;
                 observation.per_step(linear, angular)
             }
@@ -113,7 +115,8 @@ impl Controller for LearntController<'_> {
                     "step {}: no costmap ({e:#}); turning to look around",
                     observation.step
                 );
-                observation.per_step(0.0, SEARCH_TURN)
+                let (linear, angular) = self.search.step();
+                observation.per_step(linear, angular)
             }
         }
     }

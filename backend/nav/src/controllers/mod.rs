@@ -99,3 +99,64 @@ impl std::fmt::Debug for EpisodeView<'_> {
 
 /// Turn applied (radians per step) while the view cannot be costed (nothing matched), to look around.
 pub const SEARCH_TURN: f32 = 0.1;
+
+/// The turn in place while the view cannot be costed: [`SEARCH_TURN`] the way the robot last
+/// turned (left at first). A fixed direction undid each turn a controller began toward a view it
+/// then could not cost, and the robot rocked on the spot (Reverse in house 10008 with the RGB-D
+/// matcher: 270 steps between a plain wall and the view beside it).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct SearchTurn {
+    left: bool,
+}
+
+impl Default for SearchTurn {
+    fn default() -> Self {
+        Self { left: true }
+    }
+}
+
+impl SearchTurn {
+    /// The turn (radians per step, positive left).
+    pub fn angular(&self) -> f32 {
+        if self.left { SEARCH_TURN } else { -SEARCH_TURN }
+    }
+
+    /// Follows a commanded `(linear, angular)` step: its turn's direction is the next search's (a
+    /// straight command keeps the last). Returns the command.
+    pub fn follow(&mut self, (linear, angular): (f32, f32)) -> (f32, f32) {
+        if angular > 0.0 {
+            self.left = true;
+        } else if angular < 0.0 {
+            self.left = false;
+        }
+        (linear, angular)
+    }
+
+    /// The search step: no forward motion, [`Self::angular`].
+    pub fn step(&self) -> (f32, f32) {
+        (0.0, self.angular())
+    }
+}
+
+#[cfg(test)]
+mod search_tests {
+    use super::*;
+
+    #[test]
+    fn the_search_turns_the_way_the_robot_last_turned() {
+        let mut search = SearchTurn::default();
+        assert_eq!(search.step(), (0.0, SEARCH_TURN));
+        assert_eq!(search.follow((0.1, -0.2)), (0.1, -0.2));
+        assert_eq!(search.step(), (0.0, -SEARCH_TURN));
+        search.follow((0.2, 0.0));
+        assert_eq!(
+            search.step(),
+            (0.0, -SEARCH_TURN),
+            "a straight step keeps the direction"
+        );
+        search.follow((0.0, 0.05));
+        assert_eq!(search.step(), (0.0, SEARCH_TURN));
+        search.follow((0.0, f32::NAN));
+        assert_eq!(search.step(), (0.0, SEARCH_TURN));
+    }
+}

@@ -3,7 +3,6 @@
 use mnav_control::{FollowerConfig, waypixel_goalness};
 use mnav_core::WayPixelCostmap;
 
-use super::SEARCH_TURN;
 use mnav_control::encoding::INPUT_HW;
 
 /// Turn toward a bearing (radians, positive left) within the follower's per-step limits, moving
@@ -37,12 +36,9 @@ impl BearingSteering {
     }
 
     /// The analytic baseline's step: toward the lowest costs of `costmap` (a camera of horizontal
-    /// field of view `hfov`), or a turn in place to look around when nothing there is reachable.
-    pub fn toward_lowest_costs(&self, costmap: &WayPixelCostmap, hfov: f32) -> (f32, f32) {
-        match lowest_cost_bearing(&waypixel_goalness(costmap), hfov) {
-            Some(bearing) => self.command(bearing, true),
-            None => (0.0, SEARCH_TURN),
-        }
+    /// field of view `hfov`); `None` when nothing there is reachable.
+    pub fn toward_lowest_costs(&self, costmap: &WayPixelCostmap, hfov: f32) -> Option<(f32, f32)> {
+        lowest_cost_bearing(&waypixel_goalness(costmap), hfov).map(|bearing| self.command(bearing, true))
     }
 }
 

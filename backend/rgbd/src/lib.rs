@@ -162,22 +162,9 @@ impl RgbdMatcher {
 
     /// Matches `first` to `second` (see the crate docs for the stages).
     pub fn match_pair(&self, first: &PreparedImage, second: &PreparedImage) -> PairMatch {
-        let o = &self.options;
-        let needed = o.ransac.min_inliers.max(3);
-        let feature_matches = matching::mutual_matches(
-            first.features.descriptors(),
-            second.features.descriptors(),
-            &o.matching,
-        );
-        let pairs = lifted(first, second, &feature_matches);
-        if pairs.len() < needed {
-            return PairMatch::Refused(Refusal::FeatureMatches {
-                found: pairs.len(),
-                needed,
-            });
-        }
-        let Some(estimate) = pose::estimate_pose(&pairs, &o.ransac) else {
-            return PairMatch::Refused(Refusal::PoseInliers { needed });
+        let (estimate, pairs) = match self.feature_pose(first, second) {
+            Ok(found) => found,
+            Err(refusal) => return PairMatch::Refused(refusal),
         };
         let anchors: Vec<PointPair> = estimate.inliers.iter().map(|&k| pairs[k]).collect();
         self.dense_match(
@@ -188,6 +175,32 @@ impl RgbdMatcher {
             None,
             estimate.inliers.len(),
         )
+    }
+
+    /// The first stages of [`Self::match_pair`]: the descriptor matches lifted with both depths and
+    /// the RANSAC pose they support (its inliers index the pairs). A few milliseconds, cheap
+    /// enough to try against every frame of a map (a lost robot's search).
+    pub fn feature_pose(
+        &self,
+        first: &PreparedImage,
+        second: &PreparedImage,
+    ) -> Result<(PoseEstimate, Vec<PointPair>), Refusal> {
+        let o = &self.options;
+        let needed = o.ransac.min_inliers.max(3);
+        let feature_matches = matching::mutual_matches(
+            first.features.descriptors(),
+            second.features.descriptors(),
+            &o.matching,
+        );
+        let pairs = lifted(first, second, &feature_matches);
+        if pairs.len() < needed {
+            return Err(Refusal::FeatureMatches {
+                found: pairs.len(),
+                needed,
+            });
+        }
+        let estimate = pose::estimate_pose(&pairs, &o.ransac).ok_or(Refusal::PoseInliers { needed })?;
+        Ok((estimate, pairs))
     }
 
     /// Matches `first` to `second` from a guess of their relative pose (first camera frame →

@@ -29,7 +29,10 @@ use crate::localiser::{Localised, Localiser, Sight};
 
 mod tracker;
 use tracker::overlap_distance;
-pub use tracker::{FrameMatch, FramePoses, LOST_AFTER, MIN_MATCHES, RELOCALISE_INLIERS, SUBMAP, Tracker};
+pub use tracker::{
+    FrameMatch, FramePoses, LOST_AFTER, MIN_MATCHES, RELOCALISE_INLIERS, SUBMAP, Tracker,
+    relocalisation_candidates,
+};
 
 /// Which matcher builds a simulated episode's map and localises its views.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, clap::ValueEnum)]
@@ -238,7 +241,15 @@ impl RgbdMap {
     ) -> Result<(QueryCostmap, Pointmap, Vec<u32>), NavError> {
         let geometry = self.matcher.geometry(&view)?;
         let predicted = tracker.predict(&self.matcher, &view);
-        let candidates = tracker.candidates(&self.poses, predicted.as_ref());
+        let candidates = tracker
+            .candidates(&self.poses, predicted.as_ref())
+            .unwrap_or_else(|| {
+                let inliers = (0u32..).zip(&self.frames).map(|(c, frame)| {
+                    let found = self.matcher.feature_pose(&view, frame);
+                    (c, found.map_or(0, |(estimate, _)| estimate.inliers.len()))
+                });
+                relocalisation_candidates(inliers)
+            });
         let matched: Vec<FrameMatch> = candidates
             .iter()
             .map(|&c| {
@@ -536,19 +547,15 @@ mod tests {
             &mut timings,
         );
         assert!(matches!(missing, Err(NavError::Sight(why)) if why.contains("depth")));
-        // Lost at first, it searches the map; the frame where the camera stands matches best.
-        let mut localised = None;
-        for _ in 0..8 {
-            let sight = Sight {
-                image: Some(image(Some(&depth))),
-                ground_truth: None,
-            };
-            if let Ok(l) = localiser.localise(&sight, &mnav_core::CpuMinPlus, &mut timings) {
-                localised = Some(l);
-                break;
-            }
-        }
-        let localised = localised.expect("localised within a sweep of the map");
+        // Lost at first, it searches the whole map: the first view localises, at the frame where
+        // the camera stands.
+        let sight = Sight {
+            image: Some(image(Some(&depth))),
+            ground_truth: None,
+        };
+        let localised = localiser
+            .localise(&sight, &mnav_core::CpuMinPlus, &mut timings)
+            .expect("localised from the first view");
         let last = localiser.tracker().last().expect("no longer lost") as usize;
         assert!(
             last.abs_diff(at) <= 2,

@@ -1,6 +1,7 @@
 //! Where the robot is on an RGB-D map between frames: the temporal window of the published
-//! pipeline (the map frames around the one that matched best last time; a spread search over the
-//! whole map when lost), and the view's tracked pose in that frame's camera.
+//! pipeline (the map frames around the one that matched best last time; while lost, the frames
+//! whose features agree on a pose with the view's, the whole map searched), and the view's tracked
+//! pose in that frame's camera.
 //!
 //! The pose is what lets a view be matched with map frames it sees from the other way — features
 //! do not match a room seen from its far end, but depth does once the pose is roughly known
@@ -133,8 +134,6 @@ pub struct Tracker {
     last: Option<u32>,
     /// Views in a row without a map frame of [`MIN_MATCHES`].
     misses: u32,
-    /// Views matched while lost (shifts the spread submap).
-    searches: u32,
     /// The last view (visual odometry starts from it).
     previous: Option<PreparedImage>,
     /// While localised: the tracked map frame's camera from the last view's.
@@ -169,14 +168,16 @@ impl Tracker {
 
     /// The map frames to match a view at `predicted` (its pose in the tracked frame's camera)
     /// with: those whose views overlap it most by `poses`, in map order; without a prediction the
-    /// window of [`Self::submap`].
-    pub fn candidates(&self, poses: &FramePoses, predicted: Option<&Isometry3<f32>>) -> Vec<u32> {
+    /// window of [`Self::submap`]. `None` while lost: then the map is searched whole
+    /// ([`relocalisation_candidates`]).
+    pub fn candidates(&self, poses: &FramePoses, predicted: Option<&Isometry3<f32>>) -> Option<Vec<u32>> {
         let n = poses.len();
-        match (self.last, predicted) {
+        let window = self.submap(n)?;
+        Some(match (self.last, predicted) {
             (Some(last), Some(pose)) if n > SUBMAP => {
                 let mut near = poses.nearest(last, pose, SUBMAP);
                 // A piece smaller than the submap: the window fills it.
-                for c in self.submap(n) {
+                for c in window {
                     if near.len() < SUBMAP && !near.contains(&c) {
                         near.push(c);
                     }
@@ -184,30 +185,22 @@ impl Tracker {
                 near.sort_unstable();
                 near
             }
-            _ => self.submap(n),
-        }
+            _ => window,
+        })
     }
 
-    /// The map frames to match the next view with, in a map of `frames`: the window around the
-    /// last localisation, or while lost every `frames / SUBMAP`-th frame from a shifting start.
-    pub fn submap(&self, frames: usize) -> Vec<u32> {
+    /// The window of map frames around the last localisation, in a map of `frames` (`None` while
+    /// lost).
+    pub fn submap(&self, frames: usize) -> Option<Vec<u32>> {
         let n = frames as u32;
         let k = SUBMAP as u32;
-        match self.last {
-            _ if n <= k => (0..n).collect(),
-            Some(last) => {
-                let lo = last.saturating_sub(k / 2 - 1).min(n - k);
-                (lo..lo + k).collect()
-            }
-            None => {
-                let step = n.div_ceil(k);
-                let phase = self.searches % step;
-                // Spread frames past the end would repeat the last one: each is matched once.
-                let mut spread: Vec<u32> = (0..k).map(|i| (phase + i * step).min(n - 1)).collect();
-                spread.dedup();
-                spread
-            }
-        }
+        let last = self.last?;
+        Some(if n <= k {
+            (0..n).collect()
+        } else {
+            let lo = last.saturating_sub(k / 2 - 1).min(n - k);
+            (lo..lo + k).collect()
+        })
     }
 
     /// The view's predicted pose in the tracked map frame's camera: the last pose moved by the
@@ -250,9 +243,6 @@ impl Tracker {
         view: Option<PreparedImage>,
     ) {
         let lost = self.last.is_none();
-        if lost {
-            self.searches += 1;
-        }
         let inliers = |m: &FrameMatch| match m.pair {
             PairMatch::Matched { feature_inliers, .. } => feature_inliers,
             PairMatch::Refused(_) => 0,
@@ -286,10 +276,26 @@ impl std::fmt::Debug for Tracker {
         f.debug_struct("Tracker")
             .field("last", &self.last)
             .field("misses", &self.misses)
-            .field("searches", &self.searches)
             .field("pose", &self.pose)
             .finish_non_exhaustive()
     }
+}
+
+/// The map frames a lost view is matched with, from each frame's feature inliers with it
+/// (`(frame, inliers)`, [`mnav_rgbd::RgbdMatcher::feature_pose`]): the [`SUBMAP`] with the most,
+/// of those with the [`RELOCALISE_INLIERS`] a relocalisation needs, in map order. A spread of map
+/// frames instead (every `n / 8`-th, shifting each view) rarely held the one frame a view facing
+/// back along the route shares (Reverse: the robot turning at the route's end), and the robot
+/// searched for hundreds of steps.
+pub fn relocalisation_candidates(inliers: impl IntoIterator<Item = (u32, usize)>) -> Vec<u32> {
+    let mut ranked: Vec<(u32, usize)> = inliers
+        .into_iter()
+        .filter(|&(_, n)| n >= RELOCALISE_INLIERS)
+        .collect();
+    ranked.sort_by(|a, b| b.1.cmp(&a.1).then(a.0.cmp(&b.0)));
+    let mut best: Vec<u32> = ranked.into_iter().take(SUBMAP).map(|(frame, _)| frame).collect();
+    best.sort_unstable();
+    best
 }
 
 #[cfg(test)]
@@ -326,10 +332,14 @@ mod tests {
     }
 
     #[test]
-    fn a_tracked_view_is_matched_with_the_frames_it_overlaps_a_lost_one_with_the_window() {
+    fn a_tracked_view_is_matched_with_the_frames_it_overlaps_a_lost_one_with_the_best_of_the_map() {
         let poses = corridor();
         let mut t = Tracker::default();
-        assert_eq!(t.candidates(&poses, None), vec![0, 2, 4, 6, 8, 9]);
+        assert_eq!(
+            t.candidates(&poses, None),
+            None,
+            "lost: the caller searches the map"
+        );
         let long = FramePoses {
             poses: (0..30)
                 .map(|i| (0, Isometry3::translation(0.0, 0.0, i as f32)))
@@ -337,12 +347,21 @@ mod tests {
         };
         t.update(&matched(&[(20, 100)]), None, None);
         let turned = Isometry3::rotation(nalgebra::Vector3::new(0.0, std::f32::consts::PI, 0.0));
-        let candidates = t.candidates(&long, Some(&turned));
+        let candidates = t.candidates(&long, Some(&turned)).unwrap();
         assert_eq!(candidates.len(), SUBMAP);
         // Those behind it look back at it (a few metres back most); none ahead looks its way.
         assert!(candidates.iter().all(|&c| c <= 20), "{candidates:?}");
         assert!((15..=18).all(|c| candidates.contains(&c)), "{candidates:?}");
         assert_eq!(t.candidates(&long, None), t.submap(30));
+        // Lost: the frames whose features agree most on a pose, if they agree enough.
+        let r = RELOCALISE_INLIERS;
+        let inliers = (0..30).map(|c| (c, if c % 3 == 0 { r + c as usize } else { r - 1 }));
+        assert_eq!(
+            relocalisation_candidates(inliers),
+            vec![6, 9, 12, 15, 18, 21, 24, 27]
+        );
+        assert!(relocalisation_candidates([(0, r - 1), (1, 0)]).is_empty());
+        assert_eq!(relocalisation_candidates([(5, r), (2, r)]), vec![2, 5]);
     }
 
     fn matched(counts: &[(u32, usize)]) -> Vec<FrameMatch> {
@@ -366,14 +385,14 @@ mod tests {
         t.update(&matched(&[(3, 10), (20, 80), (21, 60)]), None, None);
         assert_eq!(t.last(), Some(20));
         assert_eq!(t.pose(), Some(Isometry3::translation(20.0, 0.0, 0.0)));
-        assert_eq!(t.submap(64), (17..25).collect::<Vec<_>>());
+        assert_eq!(t.submap(64), Some((17..25).collect::<Vec<_>>()));
         // Near the ends the window stays inside the map.
         t.update(&matched(&[(1, 200)]), None, None);
-        assert_eq!(t.submap(64), (0..8).collect::<Vec<_>>());
+        assert_eq!(t.submap(64), Some((0..8).collect::<Vec<_>>()));
         t.update(&matched(&[(63, 200)]), None, None);
-        assert_eq!(t.submap(64), (56..64).collect::<Vec<_>>());
+        assert_eq!(t.submap(64), Some((56..64).collect::<Vec<_>>()));
         // Small maps are matched whole.
-        assert_eq!(t.submap(5), vec![0, 1, 2, 3, 4]);
+        assert_eq!(t.submap(5), Some(vec![0, 1, 2, 3, 4]));
     }
 
     #[test]
@@ -405,14 +424,7 @@ mod tests {
         }
         tracked.update(&both, None, None);
         assert_eq!(tracked.last(), Some(4));
-        // While lost, spread submaps that shift each view cover every map frame.
-        let mut seen = std::collections::BTreeSet::new();
-        for _ in 0..8 {
-            let submap = t.submap(64);
-            assert_eq!(submap.len(), SUBMAP);
-            seen.extend(submap);
-            t.update(&[], None, None);
-        }
-        assert_eq!(seen.len(), 64, "{seen:?}");
+        // While lost there is no window: the whole map is searched.
+        assert_eq!(t.submap(64), None);
     }
 }

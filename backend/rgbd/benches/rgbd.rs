@@ -63,6 +63,8 @@ fn rgbd(c: &mut Criterion) {
     });
     group.bench_function("match_pair_0.3m", |b| b.iter(|| matcher.match_pair(&a, &near)));
     group.bench_function("match_pair_1m", |b| b.iter(|| matcher.match_pair(&a, &far)));
+    // What a lost view costs per map frame: the whole map is searched by this.
+    group.bench_function("feature_pose_1m", |b| b.iter(|| matcher.feature_pose(&a, &far)));
     // The localiser's step: extract the camera frame, match it to 8 map frames (here the two
     // views, four times each).
     group.bench_function("frame_against_8_map_frames", |b| {

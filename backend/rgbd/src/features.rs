@@ -25,14 +25,23 @@ impl Descriptor {
     /// The number of differing bits.
     #[inline]
     pub fn hamming(&self, other: &Descriptor) -> u32 {
-        let mut d = 0;
-        for (a, b) in self.0.chunks_exact(8).zip(other.0.chunks_exact(8)) {
-            let a = u64::from_le_bytes(std::array::from_fn(|k| a[k]));
-            let b = u64::from_le_bytes(std::array::from_fn(|k| b[k]));
-            d += (a ^ b).count_ones();
-        }
-        d
+        hamming_words(&self.words(), &other.words())
     }
+
+    /// The 256 bits as four little-endian 64-bit words, the unit a population count takes.
+    #[inline]
+    pub fn words(&self) -> [u64; 4] {
+        std::array::from_fn(|w| u64::from_le_bytes(std::array::from_fn(|k| self.0[8 * w + k])))
+    }
+}
+
+/// The Hamming distance of two descriptors given as [`Descriptor::words`].
+#[inline]
+pub fn hamming_words(a: &[u64; 4], b: &[u64; 4]) -> u32 {
+    (a[0] ^ b[0]).count_ones()
+        + (a[1] ^ b[1]).count_ones()
+        + (a[2] ^ b[2]).count_ones()
+        + (a[3] ^ b[3]).count_ones()
 }
 
 /// The features of one image: keypoints and their descriptors, index for index. Computed once per

@@ -2,7 +2,7 @@
 //! an absolute distance cap (ORB-SLAM's TH_LOW-style bound) against matches that are merely the
 //! least bad.
 
-use crate::features::Descriptor;
+use crate::features::{Descriptor, hamming_words};
 
 /// Thresholds of [`mutual_matches`].
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -101,12 +101,8 @@ fn mutual_matches_where(
         .collect()
 }
 
-/// Descriptors as four 64-bit words, the unit a population count takes.
 fn words(descriptors: &[Descriptor]) -> Vec<[u64; 4]> {
-    descriptors
-        .iter()
-        .map(|d| std::array::from_fn(|w| u64::from_le_bytes(std::array::from_fn(|k| d.0[8 * w + k]))))
-        .collect()
+    descriptors.iter().map(Descriptor::words).collect()
 }
 
 /// Per row: nearest column, its distance, second-nearest distance; per column: nearest row and
@@ -129,13 +125,6 @@ const INDEX_MASK: u32 = (1 << INDEX_BITS) - 1;
 const NOT_ALLOWED: u32 = 512;
 /// Feature lists longer than this (never from one image) take the plain scalar loop.
 const MAX_KEYED: usize = 1 << INDEX_BITS;
-
-fn distance(a: &[u64; 4], b: &[u64; 4]) -> u32 {
-    (a[0] ^ b[0]).count_ones()
-        + (a[1] ^ b[1]).count_ones()
-        + (a[2] ^ b[2]).count_ones()
-        + (a[3] ^ b[3]).count_ones()
-}
 
 fn key_distance(key: u32) -> u32 {
     match key >> INDEX_BITS {
@@ -161,7 +150,7 @@ impl<F: Fn(usize, usize) -> bool> pulp::WithSimd for NearestBoth<'_, F> {
         for (i, a) in self.first.iter().enumerate() {
             for (j, (key, b)) in row.iter_mut().zip(self.second).enumerate() {
                 let d = if (self.allowed)(i, j) {
-                    distance(a, b)
+                    hamming_words(a, b)
                 } else {
                     NOT_ALLOWED
                 };
@@ -207,7 +196,7 @@ impl<F: Fn(usize, usize) -> bool> NearestBoth<'_, F> {
                 if !(self.allowed)(i, j) {
                     continue;
                 }
-                let d = distance(a, b);
+                let d = hamming_words(a, b);
                 if d < best {
                     next = best;
                     best = d;

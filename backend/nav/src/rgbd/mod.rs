@@ -8,7 +8,7 @@
 //! most (the window around that frame while the pose is unknown); each is matched by features or,
 //! where features fail (a room seen from its other end), from the tracked pose. After
 //! [`LOST_AFTER`] frames without enough matches the robot is lost and relocalises over the whole
-//! map, a spread of frames at a time, shifted every frame.
+//! map: every frame tried by features, the best [`SUBMAP`] matched ([`relocalisation_candidates`]).
 
 use std::time::Instant;
 
@@ -433,15 +433,11 @@ pub fn match_frames(
             return Ok(None);
         }
     }
-    let pair = |a: usize, b: usize| PairMatches {
-        frame_a: a as u32,
-        frame_b: b as u32,
-        matches: matcher.match_pair(&frames[a], &frames[b]).into_matches(),
-    };
-    // A pair the features refuse (a view filled by one smooth surface, a turn in place past an
-    // occluder) is matched from the poses odometry gives the two frames: without it the teach
-    // run's graph splits there, and no frame before the split reaches the goal.
-    let window_pair = |a: usize, b: usize| {
+    // In the window, a pair the features refuse (a view filled by one smooth surface, a turn in
+    // place past an occluder) is matched from the poses odometry gives the two frames: without it
+    // the teach run's graph splits there, and no frame before the split reaches the goal. Loop
+    // pairs are not: odometry drifts over the route between them.
+    let pair = |a: usize, b: usize, odometry: Option<&[Pose2]>| {
         let mut matched = matcher.match_pair(&frames[a], &frames[b]);
         if matched.refusal().is_some()
             && let Some(poses) = odometry
@@ -458,7 +454,7 @@ pub fn match_frames(
     let mut pairs = Vec::new();
     for a in 0..n {
         for b in a + 1..(a + 1 + window).min(n) {
-            pairs.push(window_pair(a, b));
+            pairs.push(pair(a, b, odometry));
             done += 1;
             if !progress(done, total) {
                 return Ok(None);
@@ -466,7 +462,7 @@ pub fn match_frames(
         }
     }
     for &(a, b) in loops {
-        let found = pair(a, b);
+        let found = pair(a, b, None);
         if found.matches.len() >= min_loop_matches {
             pairs.push(found);
         }

@@ -386,12 +386,9 @@ fn build_with_rgbd(
     }
     // Odometry as level camera poses (the camera taken at the base, looking ahead): the pose a
     // pair the features refuse is matched from.
-    let odometry: Vec<mnav_sim::render::Pose2> = frames
+    let odometry: Vec<Pose2> = frames
         .iter()
-        .map(|f| {
-            let [x, y, yaw] = f.odometry;
-            mnav_robot::sim_node::sim_pose(&nalgebra::Isometry2::new(nalgebra::Vector2::new(x, y), yaw))
-        })
+        .map(|f| mnav_robot::sim_node::sim_pose(&crate::store::odometry_pose(f)))
         .collect();
     let matched = mnav_nav::rgbd::match_frames(
         &matcher,

@@ -18,7 +18,7 @@ use axum::response::{IntoResponse, Response};
 use futures_util::{SinkExt, StreamExt};
 use mnav_robot::sim_node::ros_pose;
 use mnav_sim::render::{Pose2, camera_to_world};
-use nalgebra::{Isometry2, Isometry3, Point2, Vector2, Vector3};
+use nalgebra::{Isometry2, Isometry3, Point2, Vector3};
 
 use crate::App;
 use crate::api::error::ApiError;
@@ -436,14 +436,7 @@ impl SceneCache {
             let odometry: Vec<Isometry2<f64>> = worker
                 .store
                 .frames(row.public.recording)
-                .map(|f| {
-                    f.iter()
-                        .map(|f| {
-                            let [x, y, yaw] = f.odometry;
-                            Isometry2::new(Vector2::new(x, y), yaw)
-                        })
-                        .collect()
-                })
+                .map(|f| f.iter().map(crate::store::odometry_pose).collect())
                 .unwrap_or_default();
             LoadedMap::load(row, &worker.scenes).map(|loaded| {
                 let (commands, offset) = map_scene(&loaded, &odometry);
@@ -591,7 +584,7 @@ mod tests {
 
     #[test]
     fn transforms_are_column_major() {
-        let pose = Isometry2::new(Vector2::new(1.0, 2.0), std::f64::consts::FRAC_PI_2);
+        let pose = Isometry2::new(nalgebra::Vector2::new(1.0, 2.0), std::f64::consts::FRAC_PI_2);
         let m = transform(&planar(&pose, 3.0));
         // The x axis turns into y; the translation is the last column.
         assert!((m[0]).abs() < 1e-12 && (m[1] - 1.0).abs() < 1e-12);

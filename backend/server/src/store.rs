@@ -249,6 +249,12 @@ fn folder_identity(path: &Path) -> Option<(u64, u64)> {
     std::fs::metadata(path).ok().map(|m| (m.dev(), m.ino()))
 }
 
+/// A stored frame's odometry `[x, y, yaw]` as a pose (ROS axes).
+pub fn odometry_pose(frame: &RecordedFrame) -> nalgebra::Isometry2<f64> {
+    let [x, y, yaw] = frame.odometry;
+    nalgebra::Isometry2::new(nalgebra::Vector2::new(x, y), yaw)
+}
+
 /// Seconds since the Unix epoch.
 pub fn now() -> f64 {
     std::time::SystemTime::now()

@@ -23,6 +23,9 @@ pub enum SimCommand {
     Bundle(SimBundleArgs),
     /// Run one episode headless: summary.json (success, SPL, ...) and topdown.png.
     Episode(SimEpisodeArgs),
+    /// Write a procedural house as a mesh file (OBJ with its MTL and PNG atlas, or GLB), optionally
+    /// on terrain, with storeys and without groups: test buildings for the importer.
+    Export(SimExportArgs),
 }
 
 /// Runs a `sim` command.
@@ -30,7 +33,73 @@ pub fn run(command: SimCommand) -> Result<()> {
     match command {
         SimCommand::Bundle(a) => bundle(a),
         SimCommand::Episode(a) => episode(a),
+        SimCommand::Export(a) => export(a),
     }
+}
+
+#[derive(Debug, Args)]
+pub struct SimExportArgs {
+    /// A procedural scene: procedural:SEED[:small|medium|large][?textures=interior|smooth].
+    #[arg(long)]
+    scene: SceneSource,
+    /// Output file: NAME.obj (NAME.mtl and NAME.png are written beside it) or NAME.glb.
+    #[arg(long)]
+    out: PathBuf,
+    /// Stand the house on a plinth on a slab of terrain wider than the house.
+    #[arg(long)]
+    terrain: bool,
+    /// Stack the house this many times (from 2 an outside stair climbs to the first storey).
+    #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u32).range(1..=8))]
+    storeys: u32,
+    /// Write no OBJ groups / glTF nodes: only the materials (one per category) tell objects apart.
+    #[arg(long)]
+    no_groups: bool,
+    /// Resolution of the baked textures.
+    #[arg(long, default_value_t = 50.0)]
+    texels_per_metre: f32,
+    /// Print what was written as one JSON line.
+    #[arg(long)]
+    json: bool,
+}
+
+fn export(args: SimExportArgs) -> Result<()> {
+    if matches!(args.scene, SceneSource::Mesh { .. }) {
+        anyhow::bail!(
+            "sim export writes procedural scenes; {:?} is already a mesh",
+            args.scene
+        );
+    }
+    let scene = args.scene.build()?;
+    let options = mnav_sim::export::ExportOptions {
+        terrain: args.terrain,
+        storeys: args.storeys,
+        groups: !args.no_groups,
+        texels_per_metre: args.texels_per_metre,
+    };
+    let started = Instant::now();
+    let summary = mnav_sim::export::export_scene(&scene, &options, &args.out)
+        .with_context(|| format!("exporting {} to {}", scene.name, args.out.display()))?;
+    let report = json!({
+        "scene": scene.name,
+        "files": summary.files,
+        "triangles": summary.triangles,
+        "groups": summary.groups,
+        "atlas": summary.atlas,
+        "floor_heights": summary.floor_heights,
+        "seconds": started.elapsed().as_secs_f64(),
+    });
+    if args.json {
+        print_json_line(&report)?;
+    } else {
+        for f in &summary.files {
+            println!("{}", f.display());
+        }
+        println!(
+            "{} triangles, {} groups, atlas {}x{}, floors at {:?} m",
+            summary.triangles, summary.groups, summary.atlas[0], summary.atlas[1], summary.floor_heights
+        );
+    }
+    Ok(())
 }
 
 #[derive(Debug, Args)]

@@ -26,6 +26,7 @@
 //! ```
 
 pub mod episode;
+pub mod export;
 pub mod geodesic;
 pub mod house;
 pub mod mesh;
@@ -37,9 +38,11 @@ pub mod render;
 pub mod robot;
 pub mod route;
 pub mod scene;
+pub mod split;
 pub mod teach;
 pub mod texture;
 pub mod topdown;
+pub mod walkable;
 
 use std::path::PathBuf;
 use std::str::FromStr;
@@ -51,7 +54,7 @@ use mesh::{MeshOptions, UpAxis, load_mesh_scene};
 #[derive(Debug, thiserror::Error)]
 pub enum SimError {
     #[error(
-        "scene {0:?}: expected procedural:SEED[:small|medium|large] or mesh:PATH[?up=y|z][&scale=METRES_PER_UNIT]"
+        "scene {0:?}: expected procedural:SEED[:small|medium|large] or mesh:PATH[?up=y|z][&scale=METRES_PER_UNIT][&level=N]"
     )]
     SceneSyntax(String),
     #[error("{}: cannot read the mesh file: {source}", path.display())]
@@ -76,8 +79,9 @@ pub enum SimError {
 /// - `procedural:SEED[:small|medium|large][?textures=interior|smooth]`: a procedural house (medium
 ///   by default; [`texture::TextureStyle`], interior by default);
 /// - `mesh:PATH`: an OBJ (with its MTL), glTF or GLB file in metres, Y up;
-/// - `mesh:PATH?up=z&scale=0.01`: the same with options, in any order: `up=y|z` (which file axis
-///   points up) and `scale=S` (metres per file unit, e.g. 0.01 for centimetres).
+/// - `mesh:PATH?up=z&scale=0.01&level=1`: the same with options, in any order: `up=y|z` (which file
+///   axis points up), `scale=S` (metres per file unit, e.g. 0.01 for centimetres) and `level=N`
+///   (the storey, from 0 the lowest; default the largest).
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub enum SceneSource {
     Procedural {
@@ -128,6 +132,9 @@ impl FromStr for SceneSource {
                 match pair.split_once('=').ok_or_else(syntax)? {
                     ("up", "y" | "Y") => options.up = UpAxis::Y,
                     ("up", "z" | "Z") => options.up = UpAxis::Z,
+                    ("level", value) => {
+                        options.level = Some(value.parse::<usize>().map_err(|_| syntax())?);
+                    }
                     ("scale", value) => {
                         options.scale = value
                             .parse::<f32>()
@@ -223,7 +230,8 @@ mod tests {
                 path: "rooms/flat.glb".into(),
                 options: MeshOptions {
                     up: UpAxis::Z,
-                    scale: 0.01
+                    scale: 0.01,
+                    level: None,
                 }
             }
         );

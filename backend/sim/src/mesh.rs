@@ -3,23 +3,30 @@
 //!
 //! Every OBJ object or group (by name) and every glTF node with a mesh becomes one object instance
 //! (ids from 3 upward; 1 and 2 stay the procedural floor and ceiling), with a [`Category`] guessed from
-//! its name. Colours are the material's diffuse colour (`Kd`, `baseColorFactor`) times per-vertex
+//! its name. A mesh with no groups (or one) is split into instances by material and connected
+//! component ([`crate::split`]). Colours are the material's diffuse colour (`Kd`, `baseColorFactor`) times per-vertex
 //! colours (OBJ `v x y z r g b`, glTF `COLOR_0`) times a diffuse texture (`map_Kd`,
 //! `baseColorTexture`, sampled bilinearly with wrap-around).
 //!
 //! Frames: the file's units times [`MeshOptions::scale`] are metres. A Y-up file is used as is; a Z-up
 //! file (Blender, 3ds Max, most scans) is turned by the proper rotation `(x, y, z) → (x, z, −y)`
 //! (−90° about x, what Blender's glTF exporter does), so right-handedness is kept. The result is then
-//! shifted so the lowest point is the floor y = 0 and the floor plan's min corner is (0, 0).
+//! shifted so the floor plan's min corner is (0, 0).
 //!
-//! Collision: triangle parts between [`PROXY_LOW`] and [`PROXY_HIGH`] above the floor are rasterised
-//! on a [`PROXY_CELL`] grid, and occupied cells are merged into rectangles that become invisible
-//! [`SceneBox`]es in [`Scene::collision`], so robot collisions and geodesics work unchanged.
+//! Floors: the walkable space is found from the geometry ([`crate::walkable`]: a height field,
+//! obstacles between [`PROXY_LOW`] and [`PROXY_HIGH`] above the local floor, regions joined within a
+//! few centimetres of climb). Its storeys are the levels; `level` picks one (default: the largest),
+//! whose floor becomes y = 0 (the camera stands at its mount height above it) and whose region
+//! becomes the scene's bounds. Cells of those bounds outside the region are merged into rectangles
+//! that become invisible [`SceneBox`]es in [`Scene::collision`], so robot collisions, geodesics,
+//! start and goal sampling and the floor plan work unchanged. Objects of other storeys are not goals
+//! ([`MeshInstance::stands_on_floor`]). A mesh with no room-sized floor is refused with what was
+//! found (and a hint when it looks as if lying on its side or at the wrong scale).
 //!
 //! ```no_run
 //! use mnav_sim::mesh::{MeshOptions, UpAxis, load_mesh_scene};
 //!
-//! let options = MeshOptions { up: UpAxis::Z, scale: 0.01 }; // a Z-up file in centimetres
+//! let options = MeshOptions { up: UpAxis::Z, scale: 0.01, level: None }; // a Z-up file in centimetres
 //! let scene = load_mesh_scene(std::path::Path::new("flat.obj"), &options)?;
 //! assert!(scene.mesh.is_some());
 //! # Ok::<(), mnav_sim::SimError>(())
@@ -34,13 +41,12 @@ use std::sync::Arc;
 
 use crate::SimError;
 use crate::scene::{Category, Rect, Room, Scene, SceneBox};
+use crate::walkable::{HeightField, WalkConfig};
 
 /// Lowest height above the floor (metres) of geometry that blocks the robot.
 pub const PROXY_LOW: f32 = 0.05;
 /// Highest height above the floor (metres) of geometry that blocks the robot.
 pub const PROXY_HIGH: f32 = 1.0;
-/// Side of a collision-grid cell (metres).
-pub const PROXY_CELL: f32 = 0.05;
 /// First instance id given to a mesh group (1 and 2 are the floor and ceiling of procedural scenes).
 pub const FIRST_MESH_INSTANCE: u32 = 3;
 
@@ -58,6 +64,9 @@ pub struct MeshOptions {
     pub up: UpAxis,
     /// Metres per file unit (1.0: the file is in metres; 0.01: centimetres).
     pub scale: f32,
+    /// Which storey (numbered from 0, the lowest; [`crate::walkable::HeightField::levels`]);
+    /// `None`: the largest.
+    pub level: Option<usize>,
 }
 
 impl Default for MeshOptions {
@@ -65,6 +74,7 @@ impl Default for MeshOptions {
         Self {
             up: UpAxis::Y,
             scale: 1.0,
+            level: None,
         }
     }
 }
@@ -135,6 +145,18 @@ pub struct MeshInstance {
     pub max: [f32; 3],
 }
 
+/// How far below the scene's floor an object's bottom may lie and still stand on it (metres): a
+/// floor's own slab, a sunken rug.
+pub const ON_FLOOR_BELOW: f32 = 0.3;
+
+impl MeshInstance {
+    /// Whether the instance stands on the scene's floor (its bottom from [`ON_FLOOR_BELOW`] under
+    /// it to [`PROXY_HIGH`] above it): objects of other storeys are not goals.
+    pub fn stands_on_floor(&self) -> bool {
+        self.min[1] > -ON_FLOOR_BELOW && self.min[1] < PROXY_HIGH
+    }
+}
+
 /// A triangle with its shading: per-vertex colour (RGB in [0, 1], display space), per-vertex texture
 /// coordinates and the texture they index, if any.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -183,6 +205,8 @@ pub struct MeshGeometry {
     nodes: Vec<BvhNode>,
     textures: Vec<MeshTexture>,
     instances: Vec<MeshInstance>,
+    /// The file's point (scaled, Y up) that became the scene's origin.
+    file_origin: [f32; 3],
 }
 
 impl fmt::Debug for MeshGeometry {
@@ -237,6 +261,7 @@ impl MeshGeometry {
             nodes,
             textures,
             instances,
+            file_origin: [0.0; 3],
         }
     }
 
@@ -250,6 +275,12 @@ impl MeshGeometry {
 
     pub fn instances(&self) -> &[MeshInstance] {
         &self.instances
+    }
+
+    /// The file's point (in metres, turned Y up) that is the scene's origin: the loader moves the
+    /// floor plan's min corner to x = z = 0 and the chosen level's floor to y = 0.
+    pub fn file_origin(&self) -> [f32; 3] {
+        self.file_origin
     }
 
     /// The nearest triangle the ray `origin + t·dir` hits with `t_min < t < t_max` (both sides count).
@@ -532,9 +563,12 @@ fn partition(order: &mut [u32], pred: impl Fn(u32) -> bool) -> usize {
 /// A category from an object's name (case-insensitive substring match, walls and floors first).
 pub fn category_from_name(name: &str) -> Category {
     let name = name.to_lowercase();
-    const KEYS: [(&str, Category); 22] = [
+    const KEYS: [(&str, Category); 25] = [
         ("wall", Category::Wall),
         ("floor", Category::Floor),
+        ("terrain", Category::Floor),
+        ("ground", Category::Floor),
+        ("stair", Category::Floor),
         ("ceiling", Category::Ceiling),
         ("cabinet", Category::Cabinet),
         ("wardrobe", Category::Cabinet),
@@ -568,6 +602,25 @@ struct RawMesh {
     /// Name of instance `FIRST_MESH_INSTANCE + i`.
     names: Vec<String>,
     textures: Vec<MeshTexture>,
+    /// Per triangle, an index into `material_names` (`u32::MAX`: no material).
+    materials: Vec<u32>,
+    material_names: Vec<String>,
+    /// Categories found by [`crate::split`] for an ungrouped mesh (else read from the names).
+    categories: Option<Vec<Category>>,
+}
+
+impl RawMesh {
+    /// The index of a material by name (added when new).
+    fn material(&mut self, name: Option<&str>) -> u32 {
+        let Some(name) = name else { return u32::MAX };
+        match self.material_names.iter().position(|n| n == name) {
+            Some(i) => i as u32,
+            None => {
+                self.material_names.push(name.to_string());
+                (self.material_names.len() - 1) as u32
+            }
+        }
+    }
 }
 
 fn format_error(path: &Path, reason: impl Into<String>) -> SimError {
@@ -693,6 +746,7 @@ fn read_obj(path: &Path, bytes: &[u8]) -> Result<RawMesh, SimError> {
             }
         };
         let material = mesh.material_id.and_then(|i| materials.get(i));
+        let material_index = raw.material(material.map(|m| m.name.as_str()));
         let texture = mesh
             .material_id
             .and_then(|i| material_texture.get(i).copied().flatten());
@@ -745,6 +799,7 @@ fn read_obj(path: &Path, bytes: &[u8]) -> Result<RawMesh, SimError> {
                 }
             }
             raw.triangles.push(tri);
+            raw.materials.push(material_index);
         }
     }
     Ok(raw)
@@ -939,6 +994,12 @@ fn read_primitive(
         .map(|p| transform_point(world, p))
         .collect();
     let material = primitive.material();
+    let material_name = match (material.name(), material.index()) {
+        (Some(name), _) => Some(name.to_string()),
+        (None, Some(i)) => Some(format!("material {i}")),
+        (None, None) => None,
+    };
+    let material_index = raw.material(material_name.as_deref());
     let pbr = material.pbr_metallic_roughness();
     let factor = pbr.base_color_factor();
     let texture = pbr.base_color_texture();
@@ -1007,6 +1068,7 @@ fn read_primitive(
             }
         }
         raw.triangles.push(tri);
+        raw.materials.push(material_index);
     }
     Ok(())
 }
@@ -1019,6 +1081,36 @@ fn to_world(p: [f32; 3], options: &MeshOptions) -> [f32; 3] {
     match options.up {
         UpAxis::Y => [x, y, z],
         UpAxis::Z => [x, z, -y],
+    }
+}
+
+/// Share of the surface area facing each world axis (within 30°), for the lying-on-its-side check.
+fn facing_shares(triangles: &[MeshTriangle]) -> [f32; 3] {
+    let mut share = [0.0f32; 3];
+    let mut total = 0.0f32;
+    let cos = 30f32.to_radians().cos();
+    for t in triangles {
+        let [a, b, c] = t.positions;
+        let n = cross3(sub3(b, a), sub3(c, a));
+        let area = dot3(n, n).sqrt();
+        total += area;
+        if area > 0.0 {
+            for k in 0..3 {
+                if n[k].abs() >= cos * area {
+                    share[k] += area;
+                }
+            }
+        }
+    }
+    share.map(|s| s / total.max(f32::MIN_POSITIVE))
+}
+
+/// Which file axis a world axis is, for messages.
+fn file_axis(world: usize, up: UpAxis) -> &'static str {
+    match (up, world) {
+        (_, 0) => "x",
+        (UpAxis::Y, 1) | (UpAxis::Z, 2) => "y",
+        _ => "z",
     }
 }
 
@@ -1042,6 +1134,141 @@ fn assemble(path: &Path, mut raw: RawMesh, options: &MeshOptions) -> Result<Scen
             }
         }
     }
+    // The floor plan's min corner becomes (0, 0); heights wait for the level.
+    for tri in &mut raw.triangles {
+        for p in &mut tri.positions {
+            p[0] -= lo[0];
+            p[2] -= lo[2];
+        }
+    }
+    let extent = [hi[0] - lo[0], hi[1] - lo[1], hi[2] - lo[2]];
+    let up_name = match options.up {
+        UpAxis::Y => "y",
+        UpAxis::Z => "z",
+    };
+    // Lying on its side: far more area faces along a horizontal axis than up or down.
+    let shares = facing_shares(&raw.triangles);
+    let side = if shares[0] >= shares[2] { 0 } else { 2 };
+    let lying = (shares[side] > 2.0 * shares[1]).then(|| {
+        format!(
+            "with up={up_name}, {:.0} % of the surface area faces up or down and {:.0} % faces along the file's {} axis: \
+             the mesh looks as if lying on its side (try ?up={})",
+            100.0 * shares[1],
+            100.0 * shares[side],
+            file_axis(side, options.up),
+            file_axis(side, options.up),
+        )
+    });
+    // Ungrouped meshes: instances from components and materials.
+    if raw.names.len() <= 1 {
+        let positions: Vec<[[f32; 3]; 3]> = raw.triangles.iter().map(|t| t.positions).collect();
+        let (piece, pieces) = crate::split::split_instances(&positions, &raw.materials, &raw.material_names);
+        for (tri, p) in raw.triangles.iter_mut().zip(piece) {
+            tri.instance = FIRST_MESH_INSTANCE + p;
+        }
+        raw.categories = Some(pieces.iter().map(|p| p.category).collect());
+        raw.names = pieces.into_iter().map(|p| p.name).collect();
+    }
+    let plan = Rect::new(0.0, 0.0, extent[0], extent[2]);
+    let positions: Vec<[[f32; 3]; 3]> = raw.triangles.iter().map(|t| t.positions).collect();
+    let config = WalkConfig::default();
+    let field = HeightField::build(&positions, plan, &config).map_err(|e| {
+        format_error(
+            path,
+            format!(
+                "{e} (at scale {} a file unit is {} m; ?scale=0.01 reads centimetres, 0.001 millimetres)",
+                options.scale, options.scale
+            ),
+        )
+    })?;
+    drop(positions);
+    let mut levels = field.levels();
+    if levels.is_empty() {
+        levels = field.open_levels();
+        if !levels.is_empty() {
+            tracing::warn!(
+                "{}: no floor has a ceiling over it; levels are chosen by their open area",
+                path.display()
+            );
+        }
+    }
+    let describe = |levels: &[crate::walkable::Level]| {
+        levels
+            .iter()
+            .enumerate()
+            .map(|(i, l)| format!("{i}: {:.1} m² at {:.2} m", l.area, l.height))
+            .collect::<Vec<_>>()
+            .join(", ")
+    };
+    if levels.is_empty() {
+        let largest = field
+            .regions
+            .iter()
+            .max_by_key(|r| r.covered_cells)
+            .map(|r| {
+                format!(
+                    "{:.2} m² under a ceiling at {:.2} m",
+                    field.area(r.covered_cells),
+                    r.height
+                )
+            })
+            .unwrap_or_else(|| "none".into());
+        let mut reason = format!(
+            "no walkable floor of a room's size (at least {} m²): the largest \
+             is {largest}; the mesh spans {:.1} × {:.1} × {:.1} m (x, up, z) at scale {}",
+            crate::walkable::MIN_LEVEL_AREA,
+            extent[0],
+            extent[1],
+            extent[2],
+            options.scale
+        );
+        if let Some(lying) = &lying {
+            reason.push_str("; ");
+            reason.push_str(lying);
+        }
+        return Err(format_error(path, reason));
+    }
+    let level = match options.level {
+        Some(n) => *levels.get(n).ok_or_else(|| {
+            format_error(
+                path,
+                format!(
+                    "level {n}: the mesh has {} level(s) ({})",
+                    levels.len(),
+                    describe(&levels)
+                ),
+            )
+        })?,
+        None => *levels
+            .iter()
+            .max_by(|a, b| a.area.total_cmp(&b.area))
+            .unwrap_or(&levels[0]),
+    };
+    if let Some(lying) = &lying {
+        tracing::warn!("{}: {lying}", path.display());
+    }
+    if level.area > MAX_PLAUSIBLE_FLOOR {
+        tracing::warn!(
+            "{}: the chosen level's floor is {:.0} m², more than a building's ({MAX_PLAUSIBLE_FLOOR} m²): is the scale ({}) right?",
+            path.display(),
+            level.area,
+            options.scale
+        );
+    }
+    tracing::info!(
+        "{}: levels {}; using {:.1} m² at {:.2} m",
+        path.display(),
+        describe(&levels),
+        level.area,
+        level.height
+    );
+    // The level's floor becomes y = 0, where the camera's mount height is measured from.
+    for tri in &mut raw.triangles {
+        for p in &mut tri.positions {
+            p[1] -= level.height;
+        }
+    }
+    let categories = raw.categories.take();
     let mut instances: Vec<MeshInstance> = raw
         .names
         .iter()
@@ -1049,17 +1276,15 @@ fn assemble(path: &Path, mut raw: RawMesh, options: &MeshOptions) -> Result<Scen
         .map(|(i, name)| MeshInstance {
             id: FIRST_MESH_INSTANCE + i as u32,
             name: name.clone(),
-            category: category_from_name(name),
+            category: categories
+                .as_ref()
+                .and_then(|c| c.get(i).copied())
+                .unwrap_or_else(|| category_from_name(name)),
             min: [f32::INFINITY; 3],
             max: [f32::NEG_INFINITY; 3],
         })
         .collect();
-    for tri in &mut raw.triangles {
-        for p in &mut tri.positions {
-            for k in 0..3 {
-                p[k] -= lo[k];
-            }
-        }
+    for tri in &raw.triangles {
         if let Some(inst) = instances.get_mut((tri.instance - FIRST_MESH_INSTANCE) as usize) {
             for p in &tri.positions {
                 for k in 0..3 {
@@ -1070,11 +1295,22 @@ fn assemble(path: &Path, mut raw: RawMesh, options: &MeshOptions) -> Result<Scen
         }
     }
     instances.retain(|i| i.min[0] <= i.max[0]);
-    let extent = [hi[0] - lo[0], hi[1] - lo[1], hi[2] - lo[2]];
-    let bounds = Rect::new(0.0, 0.0, extent[0], extent[2]);
-    let height = extent[1];
-    let collision = collision_proxies(&raw.triangles, bounds, height);
-    let geometry = MeshGeometry::new(raw.triangles, raw.textures, instances);
+    let bounds = field.region_rect(level.region);
+    let collision = field
+        .blocked_rectangles(level.region)
+        .into_iter()
+        .map(|footprint| SceneBox {
+            footprint,
+            y0: 0.0,
+            y1: PROXY_HIGH,
+            instance: 0,
+            category: Category::Other,
+            texture: 0,
+        })
+        .collect();
+    let height = hi[1] - level.height;
+    let mut geometry = MeshGeometry::new(raw.triangles, raw.textures, instances);
+    geometry.file_origin = [lo[0], level.height, lo[2]];
     Ok(Scene {
         name: format!("mesh:{}", path.display()),
         bounds,
@@ -1093,134 +1329,8 @@ fn assemble(path: &Path, mut raw: RawMesh, options: &MeshOptions) -> Result<Scen
     })
 }
 
-/// Clips a polygon to the half-space `sign · (y − level) >= 0`.
-fn clip_y(poly: &[[f32; 3]], level: f32, sign: f32) -> Vec<[f32; 3]> {
-    let mut out = Vec::with_capacity(poly.len() + 2);
-    for i in 0..poly.len() {
-        let (a, b) = (poly[i], poly[(i + 1) % poly.len()]);
-        let (da, db) = (sign * (a[1] - level), sign * (b[1] - level));
-        if da >= 0.0 {
-            out.push(a);
-        }
-        if (da >= 0.0) != (db >= 0.0) {
-            let t = da / (da - db);
-            out.push([a[0] + (b[0] - a[0]) * t, level, a[2] + (b[2] - a[2]) * t]);
-        }
-    }
-    out
-}
-
-/// Whether a convex polygon (x, z; possibly degenerate: a segment or a point) overlaps a rectangle.
-fn polygon_overlaps_rect(poly: &[[f32; 2]], lo: [f32; 2], hi: [f32; 2]) -> bool {
-    for k in 0..2 {
-        let (pmin, pmax) = poly.iter().fold((f32::INFINITY, f32::NEG_INFINITY), |(a, b), p| {
-            (a.min(p[k]), b.max(p[k]))
-        });
-        if pmax < lo[k] || pmin > hi[k] {
-            return false;
-        }
-    }
-    let corners = [lo, [hi[0], lo[1]], hi, [lo[0], hi[1]]];
-    for i in 0..poly.len() {
-        let (a, b) = (poly[i], poly[(i + 1) % poly.len()]);
-        let n = [a[1] - b[1], b[0] - a[0]];
-        if n[0].abs() + n[1].abs() < 1e-9 {
-            continue;
-        }
-        let proj = |p: [f32; 2]| n[0] * p[0] + n[1] * p[1];
-        let (pmin, pmax) = poly.iter().fold((f32::INFINITY, f32::NEG_INFINITY), |(x, y), p| {
-            (x.min(proj(*p)), y.max(proj(*p)))
-        });
-        let (rmin, rmax) = corners
-            .iter()
-            .fold((f32::INFINITY, f32::NEG_INFINITY), |(x, y), p| {
-                (x.min(proj(*p)), y.max(proj(*p)))
-            });
-        if pmax < rmin - 1e-6 || pmin > rmax + 1e-6 {
-            return false;
-        }
-    }
-    true
-}
-
-/// Invisible boxes standing in for the mesh in collisions and geodesics (see the module docs).
-fn collision_proxies(triangles: &[MeshTriangle], bounds: Rect, height: f32) -> Vec<SceneBox> {
-    let cell = PROXY_CELL;
-    let nx = ((bounds.width() / cell).ceil() as usize).max(1);
-    let nz = ((bounds.depth() / cell).ceil() as usize).max(1);
-    // Top of the geometry over each cell; negative: free.
-    let mut top = vec![-1.0f32; nx * nz];
-    for tri in triangles {
-        let t_top = tri
-            .positions
-            .iter()
-            .fold(f32::NEG_INFINITY, |a, p| a.max(p[1]))
-            .min(height);
-        let clipped = clip_y(&clip_y(&tri.positions, PROXY_LOW, 1.0), PROXY_HIGH, -1.0);
-        if clipped.is_empty() {
-            continue;
-        }
-        let flat: Vec<[f32; 2]> = clipped.iter().map(|p| [p[0], p[2]]).collect();
-        let (mut lo, mut hi) = ([f32::INFINITY; 2], [f32::NEG_INFINITY; 2]);
-        for p in &flat {
-            for k in 0..2 {
-                lo[k] = lo[k].min(p[k]);
-                hi[k] = hi[k].max(p[k]);
-            }
-        }
-        let cells = |v: f32, n: usize| ((v / cell).floor().max(0.0) as usize).min(n - 1);
-        for iz in cells(lo[1], nz)..=cells(hi[1], nz) {
-            for ix in cells(lo[0], nx)..=cells(hi[0], nx) {
-                let c_lo = [ix as f32 * cell, iz as f32 * cell];
-                let c_hi = [c_lo[0] + cell, c_lo[1] + cell];
-                let i = iz * nx + ix;
-                if top[i] < t_top && polygon_overlaps_rect(&flat, c_lo, c_hi) {
-                    top[i] = t_top;
-                }
-            }
-        }
-    }
-    // Greedy merge: a run along x, grown along z while the whole run stays occupied.
-    let mut covered = vec![false; nx * nz];
-    let mut proxies = Vec::new();
-    for iz in 0..nz {
-        let mut ix = 0;
-        while ix < nx {
-            let i = iz * nx + ix;
-            if top[i] < 0.0 || covered[i] {
-                ix += 1;
-                continue;
-            }
-            let mut ix1 = ix;
-            while ix1 < nx && top[iz * nx + ix1] >= 0.0 && !covered[iz * nx + ix1] {
-                ix1 += 1;
-            }
-            let mut iz1 = iz + 1;
-            while iz1 < nz && (ix..ix1).all(|x| top[iz1 * nx + x] >= 0.0 && !covered[iz1 * nx + x]) {
-                iz1 += 1;
-            }
-            let mut y1 = 0.0f32;
-            for z in iz..iz1 {
-                for x in ix..ix1 {
-                    covered[z * nx + x] = true;
-                    y1 = y1.max(top[z * nx + x]);
-                }
-            }
-            let x1 = (ix1 as f32 * cell).min(bounds.max[0]);
-            let z1 = (iz1 as f32 * cell).min(bounds.max[1]);
-            proxies.push(SceneBox {
-                footprint: Rect::new(ix as f32 * cell, iz as f32 * cell, x1, z1),
-                y0: 0.0,
-                y1: y1.max(PROXY_LOW),
-                instance: 0,
-                category: Category::Other,
-                texture: 0,
-            });
-            ix = ix1;
-        }
-    }
-    proxies
-}
+/// Largest floor (square metres) of a level before the loader asks whether the scale is right.
+pub const MAX_PLAUSIBLE_FLOOR: f32 = 50_000.0;
 
 #[cfg(test)]
 mod tests {
@@ -1312,6 +1422,7 @@ mod tests {
         let z = MeshOptions {
             up: UpAxis::Z,
             scale: 2.0,
+            level: None,
         };
         // File up (z) becomes world up (y); file x stays x; handedness is kept (det +1).
         assert_eq!(to_world([0.0, 0.0, 1.0], &z), [0.0, 2.0, 0.0]);

@@ -256,7 +256,7 @@ impl Scene {
             out.extend(
                 mesh.instances()
                     .iter()
-                    .filter(|i| !structural(i.category))
+                    .filter(|i| !structural(i.category) && i.stands_on_floor())
                     .map(|i| (i.id, Rect::new(i.min[0], i.min[2], i.max[0], i.max[2]))),
             );
         }

@@ -426,7 +426,9 @@ pub fn is_object(scene: &Scene, id: u32) -> bool {
         .any(|b| b.instance == id && b.category != Category::Wall)
         || scene.mesh.as_ref().is_some_and(|m| {
             m.instances().iter().any(|i| {
-                i.id == id && !matches!(i.category, Category::Wall | Category::Floor | Category::Ceiling)
+                i.id == id
+                    && i.stands_on_floor()
+                    && !matches!(i.category, Category::Wall | Category::Floor | Category::Ceiling)
             })
         })
 }

@@ -126,8 +126,14 @@ fn row_for_slope(cam: &CameraSpec, b: f32) -> usize {
 fn obj_room_loads_renders_and_is_textured() {
     let dir = tempfile::tempdir().unwrap();
     let scene = load_mesh_scene(&write_yup(dir.path()), &MeshOptions::default()).unwrap();
-    assert!((scene.bounds.min[0]).abs() < 1e-5 && (scene.bounds.min[1]).abs() < 1e-5);
-    assert!((scene.bounds.max[0] - 6.0).abs() < 1e-4 && (scene.bounds.max[1] - 4.0).abs() < 1e-4);
+    // The walkable floor: the room less the cells its walls touch (one 5 cm cell at each side).
+    let cell = mnav_sim::walkable::WalkConfig::default().cell;
+    for (got, want) in scene.bounds.min.iter().zip([cell, cell]) {
+        assert!((got - want).abs() < 1e-4, "{:?}", scene.bounds);
+    }
+    for (got, want) in scene.bounds.max.iter().zip([6.0 - cell, 4.0 - cell]) {
+        assert!((got - want).abs() < 1e-4, "{:?}", scene.bounds);
+    }
     assert!((scene.height - 2.5).abs() < 1e-4);
     assert!(scene.boxes.is_empty());
     let mesh = scene.mesh.as_ref().unwrap();
@@ -199,6 +205,7 @@ fn z_up_file_in_centimetres_gives_the_same_scene() {
     let options = MeshOptions {
         up: UpAxis::Z,
         scale: 0.01,
+        level: None,
     };
     let zup = load_mesh_scene(&zup_path, &options).unwrap();
     for k in 0..2 {
@@ -219,6 +226,7 @@ fn z_up_file_in_centimetres_gives_the_same_scene() {
         &MeshOptions {
             up: UpAxis::Y,
             scale: 0.01,
+            level: None,
         },
     )
     .unwrap();
@@ -265,13 +273,14 @@ fn collision_proxies_block_the_robot_at_the_chair_and_geodesics_go_round() {
             .iter()
             .all(|b| b.y0 == 0.0 && b.y1 <= scene.height + 1e-4)
     );
-    let chair_top = scene
-        .collision
-        .iter()
-        .filter(|b| b.footprint.contains([4.25, 2.0]))
-        .map(|b| b.y1)
-        .fold(0.0f32, f32::max);
-    assert!((chair_top - 0.8).abs() < 1e-4, "{chair_top}");
+    // The chair's cells are blocked, exactly its footprint and the cells its sides touch.
+    let blocked = |p: [f32; 2]| scene.collision.iter().any(|b| b.footprint.contains(p));
+    for p in [[4.25, 2.0], [4.02, 1.52], [4.48, 2.48]] {
+        assert!(blocked(p), "{p:?} {:?}", scene.collision);
+    }
+    for p in [[3.92, 2.0], [4.25, 1.42], [4.58, 2.0]] {
+        assert!(!blocked(p), "{p:?}");
+    }
 
     let map = mnav_sim::route::robot_geodesics(&scene, &robot);
     let (a, b) = ([3.0, 2.0], [5.5, 2.0]);
@@ -390,7 +399,14 @@ fn glb_with_vertex_colours_loads_and_renders() {
     assert_eq!(mesh.triangles().len(), 4);
     assert_eq!(mesh.instances()[1].name, "red wall");
     assert_eq!(mesh.instances()[1].category, Category::Wall);
-    assert!((scene.bounds.max[0] - 4.0).abs() < 1e-5 && (scene.bounds.max[1] - 4.0).abs() < 1e-5);
+    // The floor less the cells of the wall at x = 4 (no ceiling: the level is chosen by open area).
+    let cell = mnav_sim::walkable::WalkConfig::default().cell;
+    assert!(
+        (scene.bounds.max[0] - (4.0 - cell)).abs() < 1e-4,
+        "{:?}",
+        scene.bounds
+    );
+    assert!((scene.bounds.max[1] - 4.0).abs() < 1e-4, "{:?}", scene.bounds);
     // The wall node is translated to file x = 3, world x = 4 after the shift; the camera is 3 m away.
     let (frame, cam) = render(
         &scene,
@@ -511,6 +527,7 @@ fn bad_files_are_refused_with_a_clear_message() {
     let bad_scale = MeshOptions {
         up: UpAxis::Y,
         scale: 0.0,
+        level: None,
     };
     assert_refused(load_mesh_scene(&out_of_range, &bad_scale), &out_of_range, "scale");
 }

@@ -154,3 +154,35 @@ pub struct SplitArgs {
     #[arg(long, default_value_t = 0.5)]
     pub mirror: f32,
 }
+
+/// How `sim export` (and `eval --as-mesh`) write a procedural house as a mesh.
+#[derive(Debug, Clone, clap::Args)]
+pub struct ExportArgs {
+    /// Stand the house on a plinth on a slab of terrain wider than the house.
+    #[arg(long)]
+    pub terrain: bool,
+    /// Stack the house this many times (from 2 an outside stair climbs to the first storey).
+    #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u32).range(1..=8))]
+    pub storeys: u32,
+    /// Write no OBJ groups / glTF nodes: only the materials (one per category) tell objects apart.
+    #[arg(long)]
+    pub no_groups: bool,
+    /// Resolution of the baked textures.
+    #[arg(long, default_value_t = 50.0)]
+    pub texels_per_metre: f32,
+    /// Cut each face into N × N quads, for a mesh as dense as a scan (rendering benchmarks).
+    #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u32).range(1..=64))]
+    pub subdivide: u32,
+}
+
+impl ExportArgs {
+    pub fn options(&self) -> mnav_sim::export::ExportOptions {
+        mnav_sim::export::ExportOptions {
+            terrain: self.terrain,
+            storeys: self.storeys,
+            groups: !self.no_groups,
+            texels_per_metre: self.texels_per_metre,
+            subdivide: self.subdivide,
+        }
+    }
+}

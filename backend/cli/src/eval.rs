@@ -5,7 +5,7 @@ use std::collections::BTreeMap;
 use std::path::PathBuf;
 use std::time::Instant;
 
-use anyhow::{Result, bail, ensure};
+use anyhow::{Context, Result, bail, ensure};
 use clap::Args;
 use mnav_nav::{Episode, Method};
 use mnav_sim::SceneSource;
@@ -17,7 +17,7 @@ use mnav_sim::route::robot_geodesics;
 use mnav_sim::teach::TeachConfig;
 use serde_json::{Value, json};
 
-use crate::args::{DriveArgs, EpisodeArgs, MapOptions};
+use crate::args::{DriveArgs, EpisodeArgs, ExportArgs, MapOptions};
 use crate::output::print_json_line;
 use crate::train::FIRST_EVALUATION_SEED;
 
@@ -38,6 +38,16 @@ pub struct EvalArgs {
     /// Textures of the held-out procedural houses: interior or smooth.
     #[arg(long, default_value = "interior")]
     textures: mnav_sim::texture::TextureStyle,
+    /// Evaluate each held-out house as a mesh: exported (obj or glb, with the export flags) to a
+    /// temporary folder and loaded back as mesh:PATH, so the importer's walkable space, levels and
+    /// instances are what the episodes run in.
+    #[arg(long)]
+    as_mesh: Option<MeshFormat>,
+    #[command(flatten)]
+    export: ExportArgs,
+    /// With --as-mesh, the storey to load (mesh:PATH?level=N); default the largest.
+    #[arg(long, requires = "as_mesh")]
+    level: Option<usize>,
     /// Methods to run (comma separated): pixelreact, wayobject, analytic, image-relative, labels.
     #[arg(
         long,
@@ -104,6 +114,42 @@ impl Cell {
     }
 }
 
+/// The file format of `eval --as-mesh`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum MeshFormat {
+    Obj,
+    Glb,
+}
+
+/// A procedural house exported into `dir` and loaded back as a mesh scene.
+fn as_mesh(
+    house: &mnav_sim::scene::Scene,
+    format: MeshFormat,
+    args: &EvalArgs,
+    dir: &std::path::Path,
+) -> Result<mnav_sim::scene::Scene> {
+    let extension = match format {
+        MeshFormat::Obj => "obj",
+        MeshFormat::Glb => "glb",
+    };
+    let path = dir.join(format!(
+        "{}.{extension}",
+        house.name.replace([':', '?', '=', '/'], "-")
+    ));
+    mnav_sim::export::export_scene(house, &args.export.options(), &path)
+        .with_context(|| format!("exporting {}", house.name))?;
+    let query = args.level.map_or_else(String::new, |l| format!("?level={l}"));
+    let source: SceneSource = format!("mesh:{}{query}", path.display()).parse()?;
+    let scene = source
+        .build()
+        .with_context(|| format!("loading {} back", house.name))?;
+    for file in [path.with_extension("png"), path.with_extension("mtl"), path] {
+        // The next house gets its own files; a file left behind goes with the folder.
+        let _ = std::fs::remove_file(file);
+    }
+    Ok(scene)
+}
+
 pub fn eval(args: EvalArgs) -> Result<()> {
     ensure!(
         !args.methods.contains(&Method::Expert),
@@ -127,21 +173,29 @@ pub fn eval(args: EvalArgs) -> Result<()> {
         };
         options.push((method, args.drive.options(weights)));
     }
+    let exports = match args.as_mesh {
+        Some(_) => Some(tempfile::tempdir().context("a temporary folder for the exported houses")?),
+        None => None,
+    };
     let clock = Instant::now();
     let mut cells: BTreeMap<(Method, &'static str), Cell> = BTreeMap::new();
     let mut skipped = 0usize;
     for k in 0..args.scenes {
         let (scene, route_seed) = match &args.scene {
             Some(source) => (source.build()?, args.seed + k),
-            None => (
-                SceneSource::Procedural {
+            None => {
+                let house = SceneSource::Procedural {
                     seed: args.seed + k,
                     size: mnav_sim::house::HouseSize::Medium,
                     textures: args.textures,
                 }
-                .build()?,
-                0,
-            ),
+                .build()?;
+                let scene = match (args.as_mesh, &exports) {
+                    (Some(format), Some(dir)) => as_mesh(&house, format, &args, dir.path())?,
+                    _ => house,
+                };
+                (scene, 0)
+            }
         };
         let config = TeachConfig {
             noise: NoiseModel {

@@ -14,7 +14,7 @@ use mnav_sim::route::teach_route;
 use mnav_sim::teach::{TeachConfig, drive_path, keyframes, record_teach};
 use serde_json::json;
 
-use crate::args::{CameraArgs, DriveArgs, MapOptions};
+use crate::args::{CameraArgs, DriveArgs, ExportArgs, MapOptions};
 use crate::output::{Stages, print_json_line};
 
 #[derive(Debug, Subcommand)]
@@ -45,18 +45,8 @@ pub struct SimExportArgs {
     /// Output file: NAME.obj (NAME.mtl and NAME.png are written beside it) or NAME.glb.
     #[arg(long)]
     out: PathBuf,
-    /// Stand the house on a plinth on a slab of terrain wider than the house.
-    #[arg(long)]
-    terrain: bool,
-    /// Stack the house this many times (from 2 an outside stair climbs to the first storey).
-    #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u32).range(1..=8))]
-    storeys: u32,
-    /// Write no OBJ groups / glTF nodes: only the materials (one per category) tell objects apart.
-    #[arg(long)]
-    no_groups: bool,
-    /// Resolution of the baked textures.
-    #[arg(long, default_value_t = 50.0)]
-    texels_per_metre: f32,
+    #[command(flatten)]
+    export: ExportArgs,
     /// Print what was written as one JSON line.
     #[arg(long)]
     json: bool,
@@ -70,12 +60,7 @@ fn export(args: SimExportArgs) -> Result<()> {
         );
     }
     let scene = args.scene.build()?;
-    let options = mnav_sim::export::ExportOptions {
-        terrain: args.terrain,
-        storeys: args.storeys,
-        groups: !args.no_groups,
-        texels_per_metre: args.texels_per_metre,
-    };
+    let options = args.export.options();
     let started = Instant::now();
     let summary = mnav_sim::export::export_scene(&scene, &options, &args.out)
         .with_context(|| format!("exporting {} to {}", scene.name, args.out.display()))?;

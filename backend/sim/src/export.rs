@@ -62,6 +62,9 @@ pub struct ExportOptions {
     /// One group (OBJ) or node (glTF) per object; `false` writes none.
     pub groups: bool,
     pub texels_per_metre: f32,
+    /// Each face is cut into `subdivide × subdivide` quads (1: as drawn), for meshes as dense as
+    /// scans.
+    pub subdivide: u32,
 }
 
 impl Default for ExportOptions {
@@ -71,6 +74,7 @@ impl Default for ExportOptions {
             storeys: 1,
             groups: true,
             texels_per_metre: 50.0,
+            subdivide: 1,
         }
     }
 }
@@ -221,6 +225,7 @@ struct Builder {
     groups: Vec<Group>,
     /// Faces waiting to be baked: group, face, texture, texels per metre.
     pending: Vec<(usize, Face, Texture, f32)>,
+    subdivide: u32,
     atlas: Atlas,
     texels_per_metre: f32,
 }
@@ -257,19 +262,30 @@ impl Builder {
         pending.sort_by_key(|(_, f, _, tpm)| std::cmp::Reverse(texels(f, *tpm)));
         for (group, face, texture, tpm) in pending {
             let uv = self.atlas.bake(&face, &texture, tpm);
-            let p0 = face.origin;
-            let p1 = add(p0, face.u);
-            let p2 = add(p1, face.v);
-            let p3 = add(p0, face.v);
+            let n = self.subdivide.max(1);
+            let lerp2 =
+                |a: [f32; 2], b: [f32; 2], t: f32| [a[0] + (b[0] - a[0]) * t, a[1] + (b[1] - a[1]) * t];
+            // Corner (s, t) of the face in [0, 1]², in space and in the atlas.
+            let point = |s: f32, t: f32| add(add(face.origin, mul(face.u, s)), mul(face.v, t));
+            let texel = |s: f32, t: f32| lerp2(lerp2(uv[0], uv[1], s), lerp2(uv[3], uv[2], s), t);
             let triangles = &mut self.groups[group].triangles;
-            triangles.push(Tri {
-                positions: [p0, p1, p2],
-                uvs: [uv[0], uv[1], uv[2]],
-            });
-            triangles.push(Tri {
-                positions: [p0, p2, p3],
-                uvs: [uv[0], uv[2], uv[3]],
-            });
+            for j in 0..n {
+                for i in 0..n {
+                    let (s0, s1) = (i as f32 / n as f32, (i + 1) as f32 / n as f32);
+                    let (t0, t1) = (j as f32 / n as f32, (j + 1) as f32 / n as f32);
+                    let corners = [(s0, t0), (s1, t0), (s1, t1), (s0, t1)];
+                    let p = corners.map(|(s, t)| point(s, t));
+                    let q = corners.map(|(s, t)| texel(s, t));
+                    triangles.push(Tri {
+                        positions: [p[0], p[1], p[2]],
+                        uvs: [q[0], q[1], q[2]],
+                    });
+                    triangles.push(Tri {
+                        positions: [p[0], p[2], p[3]],
+                        uvs: [q[0], q[2], q[3]],
+                    });
+                }
+            }
         }
     }
 
@@ -365,6 +381,7 @@ fn build(scene: &Scene, options: &ExportOptions) -> (Vec<Group>, Vec<u8>, u32, V
     let mut b = Builder {
         groups: Vec::new(),
         pending: Vec::new(),
+        subdivide: options.subdivide,
         atlas: Atlas::new(),
         texels_per_metre: options.texels_per_metre,
     };
@@ -509,12 +526,15 @@ pub fn export_scene(scene: &Scene, options: &ExportOptions, path: &Path) -> Resu
     let format = ExportFormat::of(path).ok_or_else(|| SimError::MeshExtension {
         path: path.to_path_buf(),
     })?;
-    if !(options.texels_per_metre.is_finite() && options.texels_per_metre > 0.0) || options.storeys == 0 {
+    if !(options.texels_per_metre.is_finite() && options.texels_per_metre > 0.0)
+        || options.storeys == 0
+        || options.subdivide == 0
+    {
         return Err(SimError::MeshFormat {
             path: path.to_path_buf(),
             reason: format!(
-                "export needs at least one storey and positive texels per metre, not {} and {}",
-                options.storeys, options.texels_per_metre
+                "export needs at least one storey, positive texels per metre and a subdivision of at least 1, not {}, {} and {}",
+                options.storeys, options.texels_per_metre, options.subdivide
             ),
         });
     }

@@ -345,6 +345,204 @@ impl MeshGeometry {
         }
     }
 
+    /// The nearest hits of one image column's rays ([`Column`]), all of which lie in one vertical
+    /// plane. The BVH is walked once for the whole column, near boxes first,
+    /// skipping boxes behind what every row they could reach already sees; each triangle crossing
+    /// the plane is a segment there, drawn into the rows it covers with a depth test. The winner
+    /// of each row is then hit exactly as [`MeshGeometry::intersect`] would (the same Möller–Trumbore
+    /// test); a row whose winner that test misses, or an empty row beside a hit (a crack between
+    /// triangles), is cast with [`MeshGeometry::intersect`] itself.
+    pub fn cast_column(&self, column: &Column, hits: &mut [Option<MeshHit>], scratch: &mut ColumnScratch) {
+        let Column {
+            origin,
+            dir_xz,
+            b0,
+            db,
+            t_min,
+        } = *column;
+        let n = hits.len();
+        hits.fill(None);
+        if n == 0 || self.nodes.is_empty() {
+            return;
+        }
+        let h = origin[1];
+        let (ox, oz) = (origin[0], origin[2]);
+        let (dx, dz) = (dir_xz[0], dir_xz[1]);
+        let len2 = dx * dx + dz * dz;
+        if len2 <= 0.0 {
+            for (r, hit) in hits.iter_mut().enumerate() {
+                *hit = self.intersect(origin, [dx, -(b0 + r as f32 * db), dz], t_min, f32::INFINITY);
+            }
+            return;
+        }
+        let depth = &mut scratch.depth;
+        let winner = &mut scratch.winner;
+        let block_far = &mut scratch.block_far;
+        depth.clear();
+        depth.resize(n, f32::INFINITY);
+        winner.clear();
+        winner.resize(n, u32::MAX);
+        let blocks = n.div_ceil(COLUMN_BLOCK);
+        block_far.clear();
+        block_far.resize(blocks, f32::INFINITY);
+        let inv = [1.0 / dx, 1.0 / dz];
+        let row_of = |b: f32| (b - b0) / db;
+        // Rows a (t, y) rectangle of the plane can reach, and whether any of them sees farther
+        // than `t_enter`.
+        let rows_of_rect = |te: f32, tx: f32, ylo: f32, yhi: f32| -> Option<(usize, usize)> {
+            let te = te.max(t_min);
+            let lo_b = (h - yhi) / if h - yhi >= 0.0 { tx } else { te };
+            let hi_b = (h - ylo) / if h - ylo >= 0.0 { te } else { tx };
+            let (r0, r1) = (row_of(lo_b) - ROW_SLACK, row_of(hi_b) + ROW_SLACK);
+            if r1 < 0.0 || r0 > (n - 1) as f32 || r0.is_nan() || r1.is_nan() {
+                return None;
+            }
+            Some((
+                r0.max(0.0).ceil() as usize,
+                (r1.min((n - 1) as f32)).floor() as usize,
+            ))
+        };
+        let node_rows = |node: &BvhNode, block_far: &[f32]| -> Option<(f32, usize, usize)> {
+            let (mut t0, mut t1) = (t_min, f32::INFINITY);
+            for (k, (o, i)) in [(ox, inv[0]), (oz, inv[1])].into_iter().enumerate() {
+                let axis = 2 * k;
+                let a = (node.min[axis] - o) * i;
+                let b = (node.max[axis] - o) * i;
+                t0 = t0.max(a.min(b));
+                t1 = t1.min(a.max(b));
+            }
+            if t0 > t1 {
+                return None;
+            }
+            let (r0, r1) = rows_of_rect(t0, t1, node.min[1], node.max[1])?;
+            if r0 > r1 {
+                return None;
+            }
+            let visible = (r0 / COLUMN_BLOCK..=r1 / COLUMN_BLOCK).any(|k| block_far[k] > t0);
+            visible.then_some((t0, r0, r1))
+        };
+        let mut stack: Vec<u32> = std::mem::take(&mut scratch.stack);
+        stack.clear();
+        if node_rows(&self.nodes[0], block_far).is_some() {
+            stack.push(0);
+        }
+        while let Some(index) = stack.pop() {
+            // Boxes pushed earlier may be hidden by now.
+            let node = &self.nodes[index as usize];
+            if index != 0 && node_rows(node, block_far).is_none() {
+                continue;
+            }
+            if node.count == 0 {
+                let (left, right) = (index + 1, node.start);
+                let l = node_rows(&self.nodes[left as usize], block_far);
+                let r = node_rows(&self.nodes[right as usize], block_far);
+                match (l, r) {
+                    (Some(a), Some(b)) => {
+                        // The nearer box is popped first.
+                        if a.0 <= b.0 {
+                            stack.extend([right, left]);
+                        } else {
+                            stack.extend([left, right]);
+                        }
+                    }
+                    (Some(_), None) => stack.push(left),
+                    (None, Some(_)) => stack.push(right),
+                    (None, None) => {}
+                }
+                continue;
+            }
+            let start = node.start as usize;
+            let mut touched = (usize::MAX, 0usize);
+            for k in start..start + node.count as usize {
+                let p = &self.triangles[k].positions;
+                // Signed distances of the vertices to the plane (2D cross products).
+                let d = p.map(|v| (v[0] - ox) * dz - (v[2] - oz) * dx);
+                let mut points: [(f32, f32); 3] = [(0.0, 0.0); 3];
+                let mut m = 0;
+                for e in 0..3 {
+                    let (a, b) = (e, (e + 1) % 3);
+                    if d[a] == 0.0 {
+                        points[m.min(2)] = (((p[a][0] - ox) * dx + (p[a][2] - oz) * dz) / len2, p[a][1]);
+                        m += 1;
+                    } else if (d[a] < 0.0) != (d[b] < 0.0) && d[b] != 0.0 {
+                        let s = d[a] / (d[a] - d[b]);
+                        let q = [0, 1, 2].map(|c| p[a][c] + s * (p[b][c] - p[a][c]));
+                        points[m.min(2)] = (((q[0] - ox) * dx + (q[2] - oz) * dz) / len2, q[1]);
+                        m += 1;
+                    }
+                }
+                if m < 2 {
+                    continue;
+                }
+                let ((mut t0, mut y0), (mut t1, mut y1)) = (points[0], points[1]);
+                if t0 < t_min && t1 < t_min {
+                    continue;
+                }
+                // Clip the segment to t >= t_min.
+                if t0 < t_min || t1 < t_min {
+                    let s = (t_min - t0) / (t1 - t0);
+                    let y = y0 + s * (y1 - y0);
+                    if t0 < t_min {
+                        (t0, y0) = (t_min, y);
+                    } else {
+                        (t1, y1) = (t_min, y);
+                    }
+                }
+                let (ra, rb) = (row_of((h - y0) / t0), row_of((h - y1) / t1));
+                let (lo, hi) = (ra.min(rb) - ROW_SLACK, ra.max(rb) + ROW_SLACK);
+                if hi < 0.0 || lo > (n - 1) as f32 {
+                    continue;
+                }
+                let (r0, r1) = (
+                    lo.max(0.0).ceil() as usize,
+                    hi.min((n - 1) as f32).floor() as usize,
+                );
+                let (dt, dy) = (t1 - t0, y1 - y0);
+                for r in r0..=r1 {
+                    let b = b0 + r as f32 * db;
+                    let denominator = dy + b * dt;
+                    let t = if denominator.abs() < 1e-12 {
+                        t0.min(t1)
+                    } else {
+                        t0 + (h - y0 - b * t0) / denominator * dt
+                    };
+                    if t > t_min && t < depth[r] {
+                        depth[r] = t;
+                        winner[r] = k as u32;
+                        touched = (touched.0.min(r), touched.1.max(r));
+                    }
+                }
+            }
+            if touched.0 <= touched.1 {
+                for k in touched.0 / COLUMN_BLOCK..=touched.1 / COLUMN_BLOCK {
+                    let rows = k * COLUMN_BLOCK..((k + 1) * COLUMN_BLOCK).min(n);
+                    block_far[k] = depth[rows].iter().fold(0.0f32, |m, &t| m.max(t));
+                }
+            }
+        }
+        scratch.stack = stack;
+        for r in 0..n {
+            let dir = [dx, -(b0 + r as f32 * db), dz];
+            let k = winner[r];
+            let exact = (k != u32::MAX)
+                .then(|| moller_trumbore(&self.edges[k as usize], origin, dir))
+                .flatten()
+                .filter(|&(t, _, _)| t > t_min)
+                .map(|(t, b1, b2)| MeshHit {
+                    t,
+                    triangle: k,
+                    bary: [b1, b2],
+                });
+            let beside_a_hit =
+                (r > 0 && winner[r - 1] != u32::MAX) || (r + 1 < n && winner[r + 1] != u32::MAX);
+            hits[r] = match exact {
+                Some(hit) => Some(hit),
+                None if k != u32::MAX || beside_a_hit => self.intersect(origin, dir, t_min, f32::INFINITY),
+                None => None,
+            };
+        }
+    }
+
     /// The colour of a hit (RGB bytes): vertex colours times the texture, interpolated.
     pub fn shade(&self, hit: &MeshHit) -> [u8; 3] {
         let Some(tri) = self.triangles.get(hit.triangle as usize) else {
@@ -381,6 +579,32 @@ fn cross3(a: [f32; 3], b: [f32; 3]) -> [f32; 3] {
         a[2] * b[0] - a[0] * b[2],
         a[0] * b[1] - a[1] * b[0],
     ]
+}
+
+/// Rows of a column whose deepest hit is kept together, to skip hidden BVH boxes.
+const COLUMN_BLOCK: usize = 8;
+/// Rows (fractions of a row) a segment or box is widened by when its rows are found.
+const ROW_SLACK: f32 = 1e-3;
+
+/// The rays of one image column: from `origin` along `[dir_xz[0], -b, dir_xz[1]]` for
+/// `b = b0 + r · db`, row `r` from 0; hits nearer than `t_min` (in units of the direction) are
+/// ignored.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Column {
+    pub origin: [f32; 3],
+    pub dir_xz: [f32; 2],
+    pub b0: f32,
+    pub db: f32,
+    pub t_min: f32,
+}
+
+/// Buffers [`MeshGeometry::cast_column`] reuses between columns.
+#[derive(Debug, Default, Clone)]
+pub struct ColumnScratch {
+    depth: Vec<f32>,
+    winner: Vec<u32>,
+    block_far: Vec<f32>,
+    stack: Vec<u32>,
 }
 
 /// Barycentric slack so that rays through a shared edge hit at least one of its triangles.
@@ -1245,6 +1469,23 @@ fn assemble(path: &Path, mut raw: RawMesh, options: &MeshOptions) -> Result<Scen
             .unwrap_or(&levels[0]),
     };
     if let Some(lying) = &lying {
+        // A side view still finds floors (wall faces turned flat), but small ones at many heights
+        // that cover little of the plan; a real building lying this way is refused, a narrow one
+        // standing upright (a corridor scanned without its ceiling) only warned about.
+        let covered = level.area / (extent[0] * extent[2]).max(f32::MIN_POSITIVE);
+        if covered < LYING_COVERAGE {
+            return Err(format_error(
+                path,
+                format!(
+                    "{lying}; its largest floor, {:.1} m², covers {:.0} % of the {:.1} × {:.1} m plan ({} levels)",
+                    level.area,
+                    100.0 * covered,
+                    extent[0],
+                    extent[2],
+                    levels.len()
+                ),
+            ));
+        }
         tracing::warn!("{}: {lying}", path.display());
     }
     if level.area > MAX_PLAUSIBLE_FLOOR {
@@ -1328,6 +1569,10 @@ fn assemble(path: &Path, mut raw: RawMesh, options: &MeshOptions) -> Result<Scen
         collision,
     })
 }
+
+/// A mesh that looks as if lying on its side is refused when its largest floor covers less than
+/// this share of the plan.
+pub const LYING_COVERAGE: f32 = 0.5;
 
 /// Largest floor (square metres) of a level before the loader asks whether the scale is right.
 pub const MAX_PLAUSIBLE_FLOOR: f32 = 50_000.0;

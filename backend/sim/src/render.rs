@@ -7,11 +7,13 @@
 //! [`crate::texture`]: pure functions of the surface's seed, kind and world position, so the same
 //! point looks the same from every view (what a feature matcher needs).
 //!
-//! A mesh scene ([`Scene::mesh`]) is ray-cast instead: one ray per pixel through the mesh's BVH
-//! (nearest hit, both triangle sides), coloured by its materials, vertex colours and textures; its
-//! invisible collision boxes are not drawn. Rows are split over a few threads.
+//! A mesh scene ([`Scene::mesh`]) is ray-cast instead, a column at a time for the same reason: the
+//! mesh's BVH is walked once per column and each triangle crossing the column's plane is drawn into
+//! the rows it covers ([`MeshGeometry::cast_column`]); each pixel's nearest triangle is then hit
+//! exactly (both sides), coloured by its materials, vertex colours and textures. Its invisible
+//! collision boxes are not drawn. Columns are split over a few threads.
 
-use crate::mesh::MeshGeometry;
+use crate::mesh::{Column, ColumnScratch, MeshGeometry};
 use crate::scene::{CEILING_INSTANCE, Category, FLOOR_INSTANCE, Scene};
 use crate::texture::{Look, Texture};
 
@@ -341,56 +343,82 @@ impl Renderer {
     }
 }
 
-/// Ray-casts every pixel of a mesh scene (see the module docs); no hit gives depth +inf, instance 0
-/// and black.
+/// Ray-casts every pixel of a mesh scene (see the module docs), a column at a time
+/// ([`MeshGeometry::cast_column`]); no hit gives depth +inf, instance 0 and black.
 fn render_mesh(mesh: &MeshGeometry, camera: &CameraSpec, pose: &Pose2, frame: &mut Frame) {
-    let w = camera.width as usize;
-    if w == 0 || camera.height == 0 {
+    let (w, h) = (camera.width as usize, camera.height as usize);
+    if w == 0 || h == 0 {
         return;
     }
     let f = camera.focal();
     let [cx, cy] = camera.principal_point();
     let (fw, rt) = (pose.forward(), pose.right());
     let origin = [pose.x, camera.mount_height, pose.z];
-    let rows = |first_row: usize, rgb: &mut [u8], depth: &mut [f32], instance: &mut [u32]| {
-        for (k, (d, id)) in depth.iter_mut().zip(instance.iter_mut()).enumerate() {
-            let (u, v) = (k % w, first_row + k / w);
-            let a = (u as f32 + 0.5 - cx) / f;
-            let b = (v as f32 + 0.5 - cy) / f;
+    // Columns `first..first + count` into column-major buffers (depth, instance, rgb).
+    let columns = |first: usize, depth: &mut [f32], instance: &mut [u32], rgb: &mut [u8]| {
+        let mut scratch = ColumnScratch::default();
+        let mut hits = vec![None; h];
+        for (c, ((d, id), px)) in depth
+            .chunks_mut(h)
+            .zip(instance.chunks_mut(h))
+            .zip(rgb.chunks_mut(3 * h))
+            .enumerate()
+        {
+            let a = ((first + c) as f32 + 0.5 - cx) / f;
             // Camera ray (a, b, 1) in the world; its parameter t is the camera depth z.
-            let dir = [fw[0] + a * rt[0], -b, fw[1] + a * rt[1]];
-            let px = &mut rgb[3 * k..3 * k + 3];
-            match mesh.intersect(origin, dir, 1e-4, f32::INFINITY) {
-                Some(hit) => {
-                    *d = hit.t;
-                    *id = mesh.triangles()[hit.triangle as usize].instance;
-                    px.copy_from_slice(&mesh.shade(&hit));
-                }
-                None => {
-                    *d = f32::INFINITY;
-                    *id = 0;
-                    px.fill(0);
+            let dir_xz = [fw[0] + a * rt[0], fw[1] + a * rt[1]];
+            let column = Column {
+                origin,
+                dir_xz,
+                b0: (0.5 - cy) / f,
+                db: 1.0 / f,
+                t_min: 1e-4,
+            };
+            mesh.cast_column(&column, &mut hits, &mut scratch);
+            for (r, hit) in hits.iter().enumerate() {
+                match hit {
+                    Some(hit) => {
+                        d[r] = hit.t;
+                        id[r] = mesh.triangles()[hit.triangle as usize].instance;
+                        px[3 * r..3 * r + 3].copy_from_slice(&mesh.shade(hit));
+                    }
+                    None => {
+                        d[r] = f32::INFINITY;
+                        id[r] = 0;
+                        px[3 * r..3 * r + 3].fill(0);
+                    }
                 }
             }
         }
     };
     let threads = std::thread::available_parallelism().map_or(1, |n| n.get()).min(8);
-    let band = (camera.height as usize).div_ceil(threads).max(1);
+    let band = w.div_ceil(threads).max(1);
+    let mut depth = vec![0.0f32; w * h];
+    let mut instance = vec![0u32; w * h];
+    let mut rgb = vec![0u8; 3 * w * h];
     if threads <= 1 || mesh.triangles().len() < 256 {
-        rows(0, &mut frame.rgb, &mut frame.depth, &mut frame.instance);
-        return;
+        columns(0, &mut depth, &mut instance, &mut rgb);
+    } else {
+        std::thread::scope(|s| {
+            let chunks = depth
+                .chunks_mut(h * band)
+                .zip(instance.chunks_mut(h * band))
+                .zip(rgb.chunks_mut(3 * h * band));
+            for (i, ((depth, instance), rgb)) in chunks.enumerate() {
+                let columns = &columns;
+                s.spawn(move || columns(i * band, depth, instance, rgb));
+            }
+        });
     }
-    std::thread::scope(|s| {
-        let chunks = frame
-            .rgb
-            .chunks_mut(3 * w * band)
-            .zip(frame.depth.chunks_mut(w * band))
-            .zip(frame.instance.chunks_mut(w * band));
-        for (i, ((rgb, depth), instance)) in chunks.enumerate() {
-            let rows = &rows;
-            s.spawn(move || rows(i * band, rgb, depth, instance));
+    // Column-major to the frame's row-major layout.
+    for u in 0..w {
+        for v in 0..h {
+            let (from, to) = (u * h + v, v * w + u);
+            frame.depth[to] = depth[from];
+            frame.instance[to] = instance[from];
+            frame.rgb[3 * to..3 * to + 3].copy_from_slice(&rgb[3 * from..3 * from + 3]);
         }
-    });
+    }
 }
 
 #[inline]

@@ -1,4 +1,6 @@
 //! Top-down floor plans: walls, furniture, routes and markers, as an RGB image (x right, z down).
+//! A mesh scene's plan is its level's walkable region (light), what blocks it (grey) and its
+//! objects (outlined).
 
 use crate::scene::{Category, Scene};
 
@@ -22,6 +24,7 @@ pub const TEACH_BLUE: [u8; 3] = [40, 90, 220];
 pub const DRIVEN_RED: [u8; 3] = [220, 40, 40];
 pub const GOAL_GREEN: [u8; 3] = [20, 170, 60];
 pub const START_ORANGE: [u8; 3] = [240, 140, 20];
+pub const OBJECT_PURPLE: [u8; 3] = [150, 60, 170];
 
 impl FloorPlan {
     pub fn new(scene: &Scene, pixels_per_metre: f32) -> Self {
@@ -61,7 +64,17 @@ impl FloorPlan {
         {
             plan.fill_rect(b.footprint.min, b.footprint.max, [50, 50, 55]);
         }
+        // A mesh scene's objects on its level, outlined over the obstacles they make.
+        for (_, r) in scene.goal_objects().iter().filter(|_| scene.mesh.is_some()) {
+            plan.outline(r.min, r.max, OBJECT_PURPLE);
+        }
         plan
+    }
+
+    /// A rectangle's outline, one pixel wide.
+    pub fn outline(&mut self, min: [f32; 2], max: [f32; 2], colour: [u8; 3]) {
+        let corners = [min, [max[0], min[1]], max, [min[0], max[1]], min];
+        self.polyline(&corners, colour, 1);
     }
 
     /// The floor-plan point `[x, z]` at the image's top-left corner.

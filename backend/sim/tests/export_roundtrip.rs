@@ -206,3 +206,109 @@ fn levels_are_numbered_from_the_lowest_and_a_missing_one_is_named() {
     let err = load("?level=2").unwrap_err().to_string();
     assert!(err.contains("level 2") && err.contains("2 level(s)"), "{err}");
 }
+
+#[test]
+fn a_house_read_on_its_side_or_at_a_wrong_scale_is_refused_with_the_numbers() {
+    let dir = tempfile::tempdir().unwrap();
+    let procedural = "procedural:10003"
+        .parse::<SceneSource>()
+        .unwrap()
+        .build()
+        .unwrap();
+    let path = dir.path().join("house.obj");
+    export_scene(&procedural, &options(), &path).unwrap();
+    let load = |query: &str| {
+        format!("mesh:{}{query}", path.display())
+            .parse::<SceneSource>()
+            .unwrap()
+            .build()
+    };
+    let side = load("?up=z").unwrap_err().to_string();
+    assert!(
+        side.contains("lying on its side") && side.contains("try ?up=y"),
+        "{side}"
+    );
+    assert!(side.contains("% of the surface area faces up or down"), "{side}");
+    // Read as centimetres the house is a doll's house: no floor of a room's size.
+    let small = load("?scale=0.01").unwrap_err().to_string();
+    assert!(
+        small.contains("no walkable floor of a room's size") && small.contains("at scale 0.01"),
+        "{small}"
+    );
+    // Read as kilometres the floor plan is refused before a cell is allocated.
+    let large = load("?scale=1000").unwrap_err().to_string();
+    assert!(large.contains("is the scale right?"), "{large}");
+    assert!(load("").is_ok());
+}
+
+/// The renderer casts a mesh a column at a time; every pixel must be what casting its own ray
+/// through the BVH gives (same triangle, same depth), on a subdivided house from many poses.
+#[test]
+fn column_casting_agrees_with_casting_each_ray() {
+    use mnav_sim::render::{CameraSpec, Frame, Pose2, Renderer};
+    let dir = tempfile::tempdir().unwrap();
+    let procedural = "procedural:10005"
+        .parse::<SceneSource>()
+        .unwrap()
+        .build()
+        .unwrap();
+    let path = dir.path().join("dense.glb");
+    let options = ExportOptions {
+        subdivide: 4,
+        storeys: 2,
+        ..options()
+    };
+    export_scene(&procedural, &options, &path).unwrap();
+    let scene = format!("mesh:{}", path.display())
+        .parse::<SceneSource>()
+        .unwrap()
+        .build()
+        .unwrap();
+    let mesh = scene.mesh.as_ref().unwrap();
+    let camera = CameraSpec::default();
+    let (f, [cx, cy]) = (camera.focal(), camera.principal_point());
+    let mut renderer = Renderer::new();
+    let mut frame = Frame::default();
+    let (mut pixels, mut differing) = (0usize, 0usize);
+    let b = scene.bounds;
+    let robot = RobotSpec::default();
+    let poses = (0..400)
+        .map(|k| Pose2 {
+            x: b.min[0] + b.width() * (0.05 + 0.9 * ((k * 37 % 101) as f32 / 100.0)),
+            z: b.min[1] + b.depth() * (0.05 + 0.9 * ((k * 61 % 103) as f32 / 102.0)),
+            yaw: k as f32 * 0.53,
+        })
+        .filter(|p| robot.fits(&scene, [p.x, p.z]))
+        .take(12);
+    for pose in poses {
+        renderer.render(&scene, &camera, &pose, &mut frame);
+        let (fw, rt) = (pose.forward(), pose.right());
+        for v in 0..camera.height as usize {
+            for u in 0..camera.width as usize {
+                let a = (u as f32 + 0.5 - cx) / f;
+                let bb = (v as f32 + 0.5 - cy) / f;
+                let dir = [fw[0] + a * rt[0], -bb, fw[1] + a * rt[1]];
+                let want = mesh.intersect([pose.x, camera.mount_height, pose.z], dir, 1e-4, f32::INFINITY);
+                let i = v * camera.width as usize + u;
+                let got = (frame.instance[i], frame.depth[i]);
+                // Coplanar faces of two instances (a box's bottom on the floor) tie: either is right.
+                let same = match want {
+                    Some(hit) => {
+                        let id = mesh.triangles()[hit.triangle as usize].instance;
+                        let close = (got.1 - hit.t).abs() <= 1e-4 * hit.t.max(1.0);
+                        close && (got.0 == id || got.1 == hit.t)
+                    }
+                    None => got.0 == 0 && got.1.is_infinite(),
+                };
+                pixels += 1;
+                differing += usize::from(!same);
+            }
+        }
+    }
+    // Only rays grazing a shared edge or a coplanar pair may pick the other triangle.
+    assert!(pixels == 12 * 320 * 240, "{pixels}");
+    assert!(
+        differing * 10_000 <= pixels,
+        "{differing} of {pixels} pixels differ"
+    );
+}

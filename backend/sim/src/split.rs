@@ -7,6 +7,8 @@
 
 use std::collections::HashMap;
 
+use mnav_core::union_find::UnionFind;
+
 use crate::mesh::category_from_name;
 use crate::scene::Category;
 
@@ -22,26 +24,6 @@ pub struct Piece {
     pub category: Category,
     pub min: [f32; 3],
     pub max: [f32; 3],
-}
-
-struct Sets(Vec<u32>);
-
-impl Sets {
-    fn find(&mut self, mut a: u32) -> u32 {
-        while self.0[a as usize] != a {
-            let up = self.0[self.0[a as usize] as usize];
-            self.0[a as usize] = up;
-            a = up;
-        }
-        a
-    }
-
-    fn union(&mut self, a: u32, b: u32) {
-        let (ra, rb) = (self.find(a), self.find(b));
-        if ra != rb {
-            self.0[ra.max(rb) as usize] = ra.min(rb);
-        }
-    }
 }
 
 fn normal(t: &[[f32; 3]; 3]) -> [f32; 3] {
@@ -77,7 +59,7 @@ pub fn split_instances(
     material_names: &[String],
 ) -> (Vec<u32>, Vec<Piece>) {
     let n = triangles.len();
-    let mut sets = Sets((0..n as u32).collect());
+    let mut sets = UnionFind::new(n);
     let mut first: HashMap<(i64, i64, i64, u32), u32> = HashMap::with_capacity(n * 2);
     let key = |p: [f32; 3], m: u32| {
         let q = |v: f32| (v / WELD).round() as i64;
@@ -87,7 +69,9 @@ pub fn split_instances(
         let m = materials.get(i).copied().unwrap_or(u32::MAX);
         for p in t {
             match first.entry(key(*p, m)) {
-                std::collections::hash_map::Entry::Occupied(e) => sets.union(*e.get(), i as u32),
+                std::collections::hash_map::Entry::Occupied(e) => {
+                    sets.union(*e.get(), i as u32);
+                }
                 std::collections::hash_map::Entry::Vacant(e) => {
                     e.insert(i as u32);
                 }

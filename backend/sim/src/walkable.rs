@@ -16,6 +16,8 @@
 //!
 //! Pure: no I/O. [`HeightField::brute_force_surfaces`] is the definition the tests check against.
 
+use mnav_core::union_find::UnionFind;
+
 use crate::scene::Rect;
 
 /// What a robot can stand on and pass under.
@@ -200,27 +202,6 @@ fn surfaces_of(spans: &[Span], config: &WalkConfig) -> Vec<(f32, bool)> {
         .collect()
 }
 
-struct UnionFind(Vec<u32>);
-
-impl UnionFind {
-    fn find(&mut self, mut a: u32) -> u32 {
-        while self.0[a as usize] != a {
-            let parent = self.0[self.0[a as usize] as usize];
-            self.0[a as usize] = parent;
-            a = parent;
-        }
-        a
-    }
-
-    fn union(&mut self, a: u32, b: u32) {
-        let (ra, rb) = (self.find(a), self.find(b));
-        if ra != rb {
-            let (lo, hi) = (ra.min(rb), ra.max(rb));
-            self.0[hi as usize] = lo;
-        }
-    }
-}
-
 impl HeightField {
     /// Builds the height field of `triangles` over `bounds` (the floor plan, x and z).
     pub fn build(triangles: &[[[f32; 3]; 3]], bounds: Rect, config: &WalkConfig) -> Result<Self, WalkError> {
@@ -315,7 +296,7 @@ impl HeightField {
     }
 
     fn label_regions(&mut self, climb: f32) {
-        let mut sets = UnionFind((0..self.surfaces.len() as u32).collect());
+        let mut sets = UnionFind::new(self.surfaces.len());
         for iz in 0..self.nz {
             for ix in 0..self.nx {
                 let here = self.range(iz * self.nx + ix);

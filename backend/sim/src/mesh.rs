@@ -100,30 +100,35 @@ impl fmt::Debug for MeshTexture {
 impl MeshTexture {
     /// Bilinear sample at `uv` (wrapping around), as RGB in [0, 1].
     pub fn sample(&self, uv: [f32; 2]) -> [f32; 3] {
-        let (w, h) = (self.width as i64, self.height as i64);
-        if w == 0 || h == 0 || self.rgb.len() < (w * h * 3) as usize {
+        let (w, h) = (self.width as usize, self.height as usize);
+        if w == 0 || h == 0 || self.rgb.len() < w * h * 3 {
             return [1.0; 3];
         }
-        let x = (uv[0] - uv[0].floor()) * w as f32 - 0.5;
-        let y = (uv[1] - uv[1].floor()) * h as f32 - 0.5;
-        let (x0, y0) = (x.floor(), y.floor());
+        let x = (uv[0] - floor(uv[0])) * w as f32 - 0.5;
+        let y = (uv[1] - floor(uv[1])) * h as f32 - 0.5;
+        let (x0, y0) = (floor(x), floor(y));
         let (fx, fy) = (x - x0, y - y0);
-        let texel = |i: i64, j: i64| {
-            let (i, j) = (i.rem_euclid(w), j.rem_euclid(h));
-            let k = ((j * w + i) * 3) as usize;
+        // x0 lies in -1..=w-1, so each neighbour wraps at most once (no integer division).
+        let wrap = |i: i64, n: usize| {
+            if i < 0 {
+                n - 1
+            } else if i as usize >= n {
+                i as usize - n
+            } else {
+                i as usize
+            }
+        };
+        let (i0, i1) = (wrap(x0 as i64, w), wrap(x0 as i64 + 1, w));
+        let (j0, j1) = (wrap(y0 as i64, h), wrap(y0 as i64 + 1, h));
+        let texel = |i: usize, j: usize| {
+            let k = (j * w + i) * 3;
             [
                 f32::from(self.rgb[k]),
                 f32::from(self.rgb[k + 1]),
                 f32::from(self.rgb[k + 2]),
             ]
         };
-        let (x0, y0) = (x0 as i64, y0 as i64);
-        let (a, b, c, d) = (
-            texel(x0, y0),
-            texel(x0 + 1, y0),
-            texel(x0, y0 + 1),
-            texel(x0 + 1, y0 + 1),
-        );
+        let (a, b, c, d) = (texel(i0, j0), texel(i1, j0), texel(i0, j1), texel(i1, j1));
         let mut out = [0.0; 3];
         for k in 0..3 {
             let top = a[k] + (b[k] - a[k]) * fx;
@@ -132,6 +137,14 @@ impl MeshTexture {
         }
         out
     }
+}
+
+/// `floor` without a libm call (the default x86-64 target has no SSE4.1 `roundss`); exact for
+/// |x| < 2^62, which texture coordinates are.
+#[inline]
+fn floor(x: f32) -> f32 {
+    let t = x as i64 as f32;
+    if x < t { t - 1.0 } else { t }
 }
 
 /// One mesh group: an object instance.

@@ -399,7 +399,10 @@ pub fn sim(args: BenchSimArgs) -> Result<()> {
     if cfg!(debug_assertions) {
         tracing::warn!("debug build: timings are not representative; use --release");
     }
+    let clock = Instant::now();
     let scene = args.scene.build()?;
+    let load_seconds = clock.elapsed().as_secs_f64();
+    let triangles = scene.mesh.as_ref().map_or(0, |m| m.triangles().len());
     let robot = RobotSpec::default();
     let clock = Instant::now();
     let geodesics = mnav_sim::route::route_planner(&scene, &robot);
@@ -438,6 +441,9 @@ pub fn sim(args: BenchSimArgs) -> Result<()> {
         "bench": "sim",
         "scene": scene.name,
         "boxes": scene.boxes.len(),
+        "triangles": triangles,
+        "collision_boxes": scene.collision.len(),
+        "load_seconds": load_seconds,
         "width": camera.width,
         "height": camera.height,
         "frames": poses.len(),

@@ -1563,6 +1563,23 @@ fn assemble(path: &Path, mut raw: RawMesh, options: &MeshOptions) -> Result<Scen
         })
         .collect();
     let height = hi[1] - level.height;
+    // Rooms from the geometry (the parts doorways cut apart), so teach routes tour rooms; a
+    // single open space stays one room of the whole scene.
+    let mut rooms: Vec<Room> = field
+        .rooms(level.region, crate::walkable::ROOM_CORE)
+        .into_iter()
+        .enumerate()
+        .map(|(i, rect)| Room {
+            rect,
+            name: format!("room {i}"),
+        })
+        .collect();
+    if rooms.len() < 2 {
+        rooms = vec![Room {
+            rect: bounds,
+            name: "scene".into(),
+        }];
+    }
     let mut geometry = MeshGeometry::new(raw.triangles, raw.textures, instances);
     geometry.file_origin = [lo[0], level.height, lo[2]];
     Ok(Scene {
@@ -1570,10 +1587,7 @@ fn assemble(path: &Path, mut raw: RawMesh, options: &MeshOptions) -> Result<Scen
         bounds,
         height,
         boxes: Vec::new(),
-        rooms: vec![Room {
-            rect: bounds,
-            name: "scene".into(),
-        }],
+        rooms,
         doors: Vec::new(),
         floor_texture: 0,
         ceiling_texture: 0,

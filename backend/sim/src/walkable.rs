@@ -51,6 +51,10 @@ impl Default for WalkConfig {
 pub const MIN_LEVEL_AREA: f32 = 4.0;
 /// A storey's covered area is at least this share of the largest region's.
 pub const LEVEL_SHARE: f32 = 0.2;
+/// Clearance (metres) of a room's core: doorways are at most twice as wide.
+pub const ROOM_CORE: f32 = 0.6;
+/// Smallest area (square metres) of a room's core.
+pub const MIN_ROOM_CORE: f32 = 0.5;
 /// Most cells a height field may have (guards against a file in millimetres read as metres).
 pub const MAX_CELLS: usize = 40_000_000;
 
@@ -442,6 +446,102 @@ impl HeightField {
         Rect::new(lo[0], lo[1], hi[0], hi[1])
     }
 
+    /// Per cell of `region`, its distance (metres) to the nearest cell outside the region or the
+    /// grid (a chamfer transform with steps 1 and √2 cells: within 8 % of the Euclidean distance);
+    /// 0 outside the region.
+    pub fn clearance(&self, region: u32) -> Vec<f32> {
+        let (nx, nz) = (self.nx, self.nz);
+        let mask = self.mask(region);
+        let mut d: Vec<f32> = mask
+            .iter()
+            .map(|&m| if m { f32::INFINITY } else { 0.0 })
+            .collect();
+        let diagonal = std::f32::consts::SQRT_2;
+        let at = |d: &[f32], x: isize, z: isize| {
+            if x < 0 || z < 0 || x as usize >= nx || z as usize >= nz {
+                0.0
+            } else {
+                d[z as usize * nx + x as usize]
+            }
+        };
+        for pass in 0..2 {
+            let (order, sign): (Vec<usize>, isize) = if pass == 0 {
+                ((0..nx * nz).collect(), -1)
+            } else {
+                ((0..nx * nz).rev().collect(), 1)
+            };
+            for i in order {
+                if d[i] == 0.0 {
+                    continue;
+                }
+                let (x, z) = ((i % nx) as isize, (i / nx) as isize);
+                let best = [
+                    at(&d, x + sign, z) + 1.0,
+                    at(&d, x, z + sign) + 1.0,
+                    at(&d, x + sign, z + sign) + diagonal,
+                    at(&d, x - sign, z + sign) + diagonal,
+                ]
+                .into_iter()
+                .fold(d[i], f32::min);
+                d[i] = best;
+            }
+        }
+        // Distances are to the blocked cell's centre; a cell's own half is free.
+        d.iter()
+            .map(|&c| if c > 0.0 { (c - 0.5) * self.cell } else { 0.0 })
+            .collect()
+    }
+
+    /// Rooms of `region`: the connected parts of it with at least `core` metres of clearance
+    /// (doorways, narrower than `2 · core`, cut them apart), each as the rectangle of its part
+    /// grown by `core`; parts under [`MIN_ROOM_CORE`] are dropped. In scan order.
+    pub fn rooms(&self, region: u32, core: f32) -> Vec<Rect> {
+        let (nx, nz) = (self.nx, self.nz);
+        let clearance = self.clearance(region);
+        let inside: Vec<bool> = clearance.iter().map(|&c| c >= core).collect();
+        let mut seen = vec![false; nx * nz];
+        let mut rooms = Vec::new();
+        for start in 0..nx * nz {
+            if !inside[start] || seen[start] {
+                continue;
+            }
+            seen[start] = true;
+            let mut stack = vec![start];
+            let (mut lo, mut hi) = ([usize::MAX; 2], [0usize; 2]);
+            let mut cells = 0usize;
+            while let Some(i) = stack.pop() {
+                cells += 1;
+                let (x, z) = (i % nx, i / nx);
+                lo = [lo[0].min(x), lo[1].min(z)];
+                hi = [hi[0].max(x), hi[1].max(z)];
+                let mut visit = |j: usize| {
+                    if inside[j] && !seen[j] {
+                        seen[j] = true;
+                        stack.push(j);
+                    }
+                };
+                if x > 0 {
+                    visit(i - 1);
+                }
+                if x + 1 < nx {
+                    visit(i + 1);
+                }
+                if z > 0 {
+                    visit(i - nx);
+                }
+                if z + 1 < nz {
+                    visit(i + nx);
+                }
+            }
+            if self.area(cells) < MIN_ROOM_CORE {
+                continue;
+            }
+            let (a, b) = (self.cell_rect(lo[0], lo[1]).min, self.cell_rect(hi[0], hi[1]).max);
+            rooms.push(Rect::new(a[0], a[1], b[0], b[1]).inflated(core));
+        }
+        rooms
+    }
+
     /// The surface of `region` in cell `(ix, iz)`, if any.
     pub fn surface_in(&self, ix: usize, iz: usize, region: u32) -> Option<&Surface> {
         self.surfaces(ix, iz).iter().find(|s| s.region == region)
@@ -548,6 +648,36 @@ mod tests {
                 let walkable = field.surface_in(ix, iz, ground).is_some();
                 assert_eq!(inside, usize::from(!walkable), "cell {ix} {iz}");
             }
+        }
+    }
+
+    #[test]
+    fn rooms_are_the_parts_a_doorway_cuts_apart() {
+        // Two 4 × 3 m rooms side by side, a 0.1 m wall at x = 4 with a 0.9 m doorway.
+        let mut tris = quad(0.0, 0.0, 8.1, 3.0, 0.0).to_vec();
+        tris.extend(cuboid(4.0, 0.0, 4.1, 1.0, 0.0, 2.5));
+        tris.extend(cuboid(4.0, 1.9, 4.1, 3.0, 0.0, 2.5));
+        let field = HeightField::build(&tris, Rect::new(0.0, 0.0, 8.1, 3.0), &WalkConfig::default()).unwrap();
+        let region = field.surfaces(10, 10)[0].region;
+        let clearance = field.clearance(region);
+        let (ix, iz) = field.cell_of([2.0, 1.5]).unwrap();
+        let c = clearance[iz * field.nx + ix];
+        assert!((c - 1.5).abs() < 0.1, "room middle: {c}");
+        let (ix, iz) = field.cell_of([4.05, 1.45]).unwrap();
+        assert!(clearance[iz * field.nx + ix] < 0.5, "doorway");
+        let rooms = field.rooms(region, ROOM_CORE);
+        assert_eq!(rooms.len(), 2, "{rooms:?}");
+        // The cores bulge toward the doorway a little; the rooms' middles are the rooms'.
+        for (room, centre) in rooms.iter().zip([[2.0, 1.5], [6.05, 1.5]]) {
+            let c = room.centre();
+            assert!(
+                (c[0] - centre[0]).abs() < 0.15 && (c[1] - centre[1]).abs() < 0.05,
+                "{room:?}"
+            );
+            assert!(
+                room.min[1].abs() < 0.05 && (room.max[1] - 3.0).abs() < 0.05,
+                "{room:?}"
+            );
         }
     }
 

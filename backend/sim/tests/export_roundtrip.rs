@@ -149,6 +149,28 @@ fn an_exported_house_loads_back_as_the_same_house() {
         for (seed, (file, options, query)) in runs {
             let (procedural, loaded) = export_and_load(seed, options, file, query, dir.path());
             let (iou, matched) = compare(&procedural, &loaded);
+            let origin = loaded.mesh.as_ref().unwrap().file_origin();
+            // Each procedural room is found: a recovered room holds its middle.
+            let found = procedural
+                .rooms
+                .iter()
+                .filter(|r| {
+                    let c = r.rect.centre();
+                    loaded
+                        .rooms
+                        .iter()
+                        .any(|l| l.rect.contains([c[0] - origin[0], c[1] - origin[2]]))
+                })
+                .count();
+            let rooms = (procedural.rooms.len(), found, loaded.rooms.len());
+            eprintln!(
+                "rooms: {} procedural, {} found, {} recovered",
+                rooms.0, rooms.1, rooms.2
+            );
+            assert!(
+                rooms.1 * 10 >= rooms.0 * 9 && rooms.2 * 10 >= rooms.0 * 7,
+                "{rooms:?}"
+            );
             eprintln!("seed {seed} {file}{query}: free-space IoU {iou:.4}, objects matched {matched:.3}");
             assert!(iou >= 0.97, "seed {seed} {file}{query}: IoU {iou}");
             assert!(

@@ -115,8 +115,40 @@ pub struct EpisodeSetup {
     pub shortest_path: f32,
 }
 
-/// Sets up an episode of `task` in `scene`, deterministic for `seed`.
+/// Teach routes [`setup_episode`] tries before it gives up on an episode.
+pub const ROUTE_ATTEMPTS: u64 = 4;
+
+/// Sets up an episode of `task` in `scene`, deterministic for `seed`. When the route of `seed`
+/// cannot make the task (no other object seen for Alt Goal and Shortcut, no route), the routes of
+/// `seed + k · 0x9e37_79b9` for `k` up to [`ROUTE_ATTEMPTS`] are tried in turn, so an episode that
+/// `seed` sets up is the same as with a single attempt; the last error is returned.
 pub fn setup_episode(
+    scene: &Scene,
+    geodesics: &GeodesicMap,
+    config: &TeachConfig,
+    task: Task,
+    seed: u64,
+) -> Result<EpisodeSetup, EpisodeError> {
+    let mut last = None;
+    for k in 0..ROUTE_ATTEMPTS {
+        match setup_on_route(
+            scene,
+            geodesics,
+            config,
+            task,
+            seed.wrapping_add(k.wrapping_mul(0x9e37_79b9)),
+        ) {
+            Ok(setup) => return Ok(setup),
+            Err(e) => last = Some(e),
+        }
+    }
+    Err(last.unwrap_or(EpisodeError::NoRoute {
+        scene: scene.name.clone(),
+    }))
+}
+
+/// One attempt of [`setup_episode`], on the teach route of `seed`.
+fn setup_on_route(
     scene: &Scene,
     geodesics: &GeodesicMap,
     config: &TeachConfig,
@@ -464,6 +496,27 @@ pub fn run_episode(
 mod tests {
     use super::*;
     use crate::house::{HouseSize, procedural_house};
+
+    /// House 10000's first route shows no other object for Alt Goal (the evaluation dropped the
+    /// episode): the next route that does is taken; an episode the first route sets up is kept.
+    #[test]
+    fn an_episode_the_first_route_cannot_make_takes_the_next_route() {
+        let scene = procedural_house(10_000, HouseSize::Medium);
+        let config = TeachConfig::default();
+        let geodesics = crate::route::robot_geodesics(&scene, &config.robot);
+        let first = setup_on_route(&scene, &geodesics, &config, Task::AltGoal, 0);
+        assert!(matches!(first, Err(EpisodeError::NoAltGoal { .. })), "{first:?}");
+        let setup = setup_episode(&scene, &geodesics, &config, Task::AltGoal, 0).unwrap();
+        let k = (1..ROUTE_ATTEMPTS)
+            .find(|k| setup_on_route(&scene, &geodesics, &config, Task::AltGoal, k * 0x9e37_79b9).is_ok())
+            .unwrap();
+        let again = setup_on_route(&scene, &geodesics, &config, Task::AltGoal, k * 0x9e37_79b9).unwrap();
+        assert_eq!(setup.teach_trajectory, again.teach_trajectory);
+        assert_eq!(setup.goal_instance, again.goal_instance);
+        let imitate = setup_episode(&scene, &geodesics, &config, Task::Imitate, 0).unwrap();
+        let single = setup_on_route(&scene, &geodesics, &config, Task::Imitate, 0).unwrap();
+        assert_eq!(imitate.teach_trajectory, single.teach_trajectory);
+    }
 
     #[test]
     fn a_failure_at_the_goal_object_is_told_from_other_failures() {

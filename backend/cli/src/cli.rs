@@ -60,6 +60,19 @@ pub fn main_entry() -> std::process::ExitCode {
 }
 
 fn run(cli: Cli) -> Result<()> {
+    // A mistyped MNAV_SIMD would silently run the widest path: refuse it before any work.
+    let requested = mnav_core::simd::SimdPath::requested().map_err(anyhow::Error::msg)?;
+    let path = mnav_core::simd::SimdPath::current();
+    if let Some(cap) = requested
+        && cap > path
+    {
+        tracing::warn!(
+            "{}={}: this CPU runs at most {}",
+            mnav_core::simd::SIMD_VARIABLE,
+            cap.name(),
+            path.name()
+        );
+    }
     match cli.command {
         None => mnav_server::serve(mnav_server::ServeArgs::defaults()),
         Some(Command::Serve(a)) => mnav_server::serve(a),

@@ -178,3 +178,79 @@ fn sim_episode_is_deterministic_and_the_expert_succeeds() {
     assert!(!out.status.success());
     assert!(String::from_utf8_lossy(&out.stderr).contains("explore"));
 }
+
+/// `MNAV_SIMD` caps the kernels' instruction set, the benchmarks say which ran, and a value that
+/// is not a path is refused before any work.
+#[test]
+fn the_instruction_set_is_chosen_reported_and_checked() {
+    let bench = |simd: &str| {
+        Command::new(env!("CARGO_BIN_EXE_mast3r-nav"))
+            .args([
+                "bench",
+                "sim",
+                "--scene",
+                "procedural:1:small",
+                "--frames",
+                "1",
+                "--json",
+            ])
+            .env("MNAV_SIMD", simd)
+            .output()
+            .expect("run mast3r-nav")
+    };
+    let scalar = bench("scalar");
+    assert!(
+        scalar.status.success(),
+        "{}",
+        String::from_utf8_lossy(&scalar.stderr)
+    );
+    let report = last_json(&String::from_utf8(scalar.stdout).unwrap());
+    assert_eq!(report["simd"], "scalar");
+    let bad = bench("sse9");
+    assert!(!bad.status.success());
+    let stderr = String::from_utf8_lossy(&bad.stderr);
+    assert!(
+        stderr.contains("MNAV_SIMD") && stderr.contains("sse9"),
+        "{stderr}"
+    );
+}
+
+/// `sim export` writes a house the loader reads back, and refuses a mesh as its input.
+#[test]
+fn sim_export_writes_a_house_that_loads_back() {
+    let tmp = tempfile::tempdir().unwrap();
+    let out = tmp.path().join("house.glb");
+    let report = last_json(&mast3r_nav(&[
+        "sim",
+        "export",
+        "--scene",
+        "procedural:4:small",
+        "--out",
+        out.to_str().unwrap(),
+        "--storeys",
+        "2",
+        "--terrain",
+        "--texels-per-metre",
+        "5",
+        "--json",
+    ]));
+    assert_eq!(report["floor_heights"].as_array().unwrap().len(), 2);
+    let scene = format!("mesh:{}?level=1", out.display());
+    let bench = last_json(&mast3r_nav(&[
+        "bench", "sim", "--scene", &scene, "--frames", "2", "--json",
+    ]));
+    assert!(bench["triangles"].as_u64().unwrap() > 100, "{bench}");
+    let refused = Command::new(env!("CARGO_BIN_EXE_mast3r-nav"))
+        .args([
+            "sim",
+            "export",
+            "--scene",
+            &scene,
+            "--out",
+            tmp.path().join("again.obj").to_str().unwrap(),
+        ])
+        .output()
+        .unwrap();
+    assert!(!refused.status.success());
+    assert!(String::from_utf8_lossy(&refused.stderr).contains("already a mesh"));
+}

@@ -104,7 +104,7 @@ impl CostSources {
 /// `min_m (D3D(u, m) + c_m)` over the sources (for a source pixel itself that includes its own
 /// cost at distance 0); invalid pixels get `+inf`.
 pub fn dense_costmap(pointmap: &Pointmap, sources: &CostSources) -> WayPixelCostmap {
-    dense_costmap_with(pointmap, sources, SimdPath::best())
+    dense_costmap_with(pointmap, sources, SimdPath::current())
 }
 
 /// [`dense_costmap`] with a chosen instruction set (every path gives the same bits; for tests and
@@ -137,7 +137,7 @@ pub fn dense_costmap_brute_force(pointmap: &Pointmap, sources: &CostSources) -> 
 /// `min_m (D3D(u, m) + c_m)` for chosen pixels of one pointmap (`+inf` for pixels without a valid
 /// point, outside the image, or when no source is finite).
 pub fn min_plus_distance_at(pointmap: &Pointmap, pixels: &[Pixel], sources: &CostSources) -> Vec<f32> {
-    min_plus_distance_at_with(pointmap, pixels, sources, SimdPath::best())
+    min_plus_distance_at_with(pointmap, pixels, sources, SimdPath::current())
 }
 
 /// [`min_plus_distance_at`] with a chosen instruction set (for tests and benchmarks).

@@ -37,6 +37,7 @@ pub mod matcher;
 pub mod plan;
 pub mod query;
 pub mod rng;
+pub mod simd;
 pub mod synthetic;
 pub mod union_find;
 pub mod verify;

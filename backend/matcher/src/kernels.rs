@@ -249,12 +249,13 @@ pub fn layer_norm(x: &[f32], w: &[f32], b: &[f32], eps: f32, out: &mut [f32]) ->
 }
 
 /// Runs a kernel body compiled for the widest instruction set this CPU has (AVX-512 or AVX2,
-/// through `pulp`), so that its plain loops vectorise; the crate itself is built for baseline
+/// through `pulp`; capped by `MNAV_SIMD`, [`mnav_core::simd::SimdPath::current`]), so that its
+/// plain loops vectorise; the crate itself is built for baseline
 /// x86-64. Bodies are `WithSimd` types, generic over the instruction set, because a closure would be
 /// compiled once, for the baseline (seen in the disassembly: SSE code in the softmax).
 #[inline(always)]
 pub(crate) fn widest<Op: WithSimd>(op: Op) -> Op::Output {
-    pulp::Arch::new().dispatch(op)
+    mnav_core::simd::SimdPath::current().dispatch(op)
 }
 
 struct LayerNormRows<'a> {

@@ -81,7 +81,7 @@ fn mutual_matches_where(
     if first.is_empty() || second.is_empty() {
         return Vec::new();
     }
-    let (row_best, col_best) = pulp::Arch::new().dispatch(NearestBoth {
+    let (row_best, col_best) = mnav_core::simd::SimdPath::current().dispatch(NearestBoth {
         first: &words(first),
         second: &words(second),
         allowed,
@@ -321,7 +321,9 @@ mod tests {
         ) {
             let (first, second) = (words(&first), words(&second));
             let both = || NearestBoth { first: &first, second: &second, allowed: |i: usize, j: usize| (i + j).is_multiple_of(modulus) };
-            prop_assert_eq!(both().scalar(), pulp::Arch::new().dispatch(both()));
+            for path in mnav_core::simd::SimdPath::available() {
+                prop_assert_eq!(both().scalar(), path.dispatch(both()), "{:?}", path);
+            }
         }
     }
 

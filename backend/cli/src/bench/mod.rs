@@ -290,6 +290,7 @@ pub fn map(args: BenchMapArgs) -> Result<()> {
 
     let report = json!({
         "bench": "map",
+        "simd": mnav_core::simd::SimdPath::current().name(),
         "quick": args.quick,
         "repeats": repeats,
         "table3": table3,
@@ -439,6 +440,7 @@ pub fn sim(args: BenchSimArgs) -> Result<()> {
     let geodesic_seconds = clock.elapsed().as_secs_f64() / queries.max(1) as f64;
     let report = json!({
         "bench": "sim",
+        "simd": mnav_core::simd::SimdPath::current().name(),
         "scene": scene.name,
         "boxes": scene.boxes.len(),
         "triangles": triangles,
@@ -537,6 +539,7 @@ pub fn mast3r(args: BenchMast3rArgs) -> Result<()> {
     let (total, backbone_seconds, faults) = timed[timed.len() / 2];
     let report = json!({
         "bench": "mast3r",
+        "simd": mnav_core::simd::SimdPath::current().name(),
         "width": args.width,
         "height": args.height,
         "threads": std::thread::available_parallelism().map_or(1, |n| n.get()),
@@ -707,6 +710,7 @@ pub fn nav(args: BenchNavArgs) -> Result<()> {
     if args.json {
         print_json_line(&json!({
             "bench": "nav",
+        "simd": mnav_core::simd::SimdPath::current().name(),
             "matcher": args.matcher.name(),
             "scene": scene.name,
             "width": config.camera.width,

@@ -101,6 +101,7 @@ pub fn rgbd_map(args: BenchRgbdMapArgs) -> Result<()> {
         let matches: usize = run.pairs.iter().map(|p| p.matches.len()).sum();
         Ok(json!({
             "bench": "rgbd-map",
+            "simd": mnav_core::simd::SimdPath::current().name(),
             "scene": scene.name,
             "frames": poses.len(),
             "width": config.camera.width,

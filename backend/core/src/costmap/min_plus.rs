@@ -28,58 +28,7 @@ const PAD: usize = 16;
 /// Slot of a padding item: its result is dropped.
 const NO_SLOT: u32 = u32::MAX;
 
-/// The instruction sets the costmap kernels are compiled for; the fastest one the CPU supports is
-/// chosen at run time ([`SimdPath::best`]), so binaries are not tied to the build machine.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum SimdPath {
-    /// One lane; any CPU.
-    Scalar,
-    /// x86-64-v3: AVX2 + FMA, 8 lanes.
-    Avx2,
-    /// x86-64-v4: AVX-512, 16 lanes.
-    Avx512,
-}
-
-impl SimdPath {
-    /// Every path this CPU can run, narrowest first.
-    pub fn available() -> Vec<SimdPath> {
-        let mut paths = vec![SimdPath::Scalar];
-        #[cfg(target_arch = "x86_64")]
-        {
-            if pulp::x86::V3::try_new().is_some() {
-                paths.push(SimdPath::Avx2);
-            }
-            if pulp::x86::V4::try_new().is_some() {
-                paths.push(SimdPath::Avx512);
-            }
-        }
-        paths
-    }
-
-    /// The widest path this CPU can run.
-    pub fn best() -> SimdPath {
-        Self::available().pop().unwrap_or(SimdPath::Scalar)
-    }
-
-    /// Runs `op` with this path's instruction set (falls back to scalar where it is unavailable).
-    fn run<Op: WithSimd>(self, op: Op) -> Op::Output {
-        #[cfg(target_arch = "x86_64")]
-        match self {
-            SimdPath::Avx512 => {
-                if let Some(simd) = pulp::x86::V4::try_new() {
-                    return Simd::vectorize(simd, op);
-                }
-            }
-            SimdPath::Avx2 => {
-                if let Some(simd) = pulp::x86::V3::try_new() {
-                    return Simd::vectorize(simd, op);
-                }
-            }
-            SimdPath::Scalar => {}
-        }
-        Simd::vectorize(pulp::Scalar::new(), op)
-    }
-}
+pub use crate::simd::SimdPath;
 
 /// Query pixels chosen by the caller, visited twice (count per tile, then place) rather than
 /// collected.
@@ -309,7 +258,7 @@ impl<'a> MinPlusDistance<'a> {
         }
         let (parents, children) = work.levels.split_at_mut(depth + 1);
         let survivors = &mut children[0];
-        let k = path.run(Prune {
+        let k = path.dispatch(Prune {
             parent: &parents[depth],
             bbox: &bbox,
             out: survivors,
@@ -331,7 +280,7 @@ impl<'a> MinPlusDistance<'a> {
                     match &self.items {
                         Items::Bucketed(b) => {
                             let range = b.tile_offsets[t] as usize..b.tile_offsets[t + 1] as usize;
-                            path.run(EvaluateTile {
+                            path.dispatch(EvaluateTile {
                                 candidates: survivors,
                                 k,
                                 o,
@@ -346,7 +295,7 @@ impl<'a> MinPlusDistance<'a> {
                             let tile = &mut work.tile;
                             let n = tile.gather(pointmap, tx, ty);
                             let padded = n.next_multiple_of(PAD);
-                            path.run(EvaluateTile {
+                            path.dispatch(EvaluateTile {
                                 candidates: survivors,
                                 k,
                                 o,

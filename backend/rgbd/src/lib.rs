@@ -162,7 +162,18 @@ impl RgbdMatcher {
 
     /// Matches `first` to `second` (see the crate docs for the stages).
     pub fn match_pair(&self, first: &PreparedImage, second: &PreparedImage) -> PairMatch {
-        let (estimate, pairs) = match self.feature_pose(first, second) {
+        self.match_from_features(first, second, self.feature_pose(first, second))
+    }
+
+    /// The last stages of [`Self::match_pair`] (the dense warp and its refusals) from what
+    /// [`Self::feature_pose`] found for the same two images, for a caller that already has it.
+    pub fn match_from_features(
+        &self,
+        first: &PreparedImage,
+        second: &PreparedImage,
+        found: Result<(PoseEstimate, Vec<PointPair>), Refusal>,
+    ) -> PairMatch {
+        let (estimate, pairs) = match found {
             Ok(found) => found,
             Err(refusal) => return PairMatch::Refused(refusal),
         };

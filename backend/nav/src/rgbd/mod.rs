@@ -241,20 +241,31 @@ impl RgbdMap {
     ) -> Result<(QueryCostmap, Pointmap, Vec<u32>), NavError> {
         let geometry = self.matcher.geometry(&view)?;
         let predicted = tracker.predict(&self.matcher, &view);
-        let candidates = tracker
-            .candidates(&self.poses, predicted.as_ref())
-            .unwrap_or_else(|| {
-                let inliers = (0u32..).zip(&self.frames).map(|(c, frame)| {
-                    let found = self.matcher.feature_pose(&view, frame);
-                    (c, found.map_or(0, |(estimate, _)| estimate.inliers.len()))
+        // While lost every map frame is tried by features; the chosen ones keep what was found.
+        let mut found = Vec::new();
+        let candidates = match tracker.candidates(&self.poses, predicted.as_ref()) {
+            Some(window) => window,
+            None => {
+                found = self
+                    .frames
+                    .iter()
+                    .map(|frame| Some(self.matcher.feature_pose(&view, frame)))
+                    .collect();
+                let inliers = (0u32..).zip(&found).map(|(c, f)| {
+                    let inliers = f.as_ref().and_then(|f| f.as_ref().ok());
+                    (c, inliers.map_or(0, |(estimate, _)| estimate.inliers.len()))
                 });
                 relocalisation_candidates(inliers)
-            });
+            }
+        };
         let matched: Vec<FrameMatch> = candidates
             .iter()
             .map(|&c| {
                 let frame = &self.frames[c as usize];
-                let mut pair = self.matcher.match_pair(&view, frame);
+                let mut pair = match found.get_mut(c as usize).and_then(Option::take) {
+                    Some(features) => self.matcher.match_from_features(&view, frame, features),
+                    None => self.matcher.match_pair(&view, frame),
+                };
                 if pair.refusal().is_some()
                     && let Some(guess) = predicted.and_then(|p| tracker.guess(&self.poses, &p, c))
                 {

@@ -372,10 +372,6 @@ impl Builder {
     }
 }
 
-fn material_of(category: Category) -> &'static str {
-    category.name()
-}
-
 /// The scene's groups and atlas (atlas coordinates normalised), and each storey's floor height.
 fn build(scene: &Scene, options: &ExportOptions) -> (Vec<Group>, Vec<u8>, u32, Vec<f32>) {
     let mut b = Builder {
@@ -399,12 +395,12 @@ fn build(scene: &Scene, options: &ExportOptions) -> (Vec<Group>, Vec<u8>, u32, V
         floor_heights.push(base);
         // The plate under this storey: its top is this storey's floor, its bottom the ceiling of
         // the storey below (or the ground).
-        let floor = b.group(format!("floor_s{k}"), material_of(Category::Floor));
-        let slab = b.group(format!("floor_slab_s{k}"), material_of(Category::Floor));
+        let floor = b.group(format!("floor_s{k}"), Category::Floor.name());
+        let slab = b.group(format!("floor_slab_s{k}"), Category::Floor.name());
         let under = if k == 0 {
             slab
         } else {
-            b.group(format!("ceiling_s{}", k - 1), material_of(Category::Ceiling))
+            b.group(format!("ceiling_s{}", k - 1), Category::Ceiling.name())
         };
         let thickness = if k == 0 { ground } else { SLAB };
         b.solid(
@@ -421,7 +417,7 @@ fn build(scene: &Scene, options: &ExportOptions) -> (Vec<Group>, Vec<u8>, u32, V
                 Category::Wall => format!("wall_{}_s{k}", bx.instance),
                 other => format!("{}_{}_s{k}", other.name(), bx.instance),
             };
-            let g = b.group(name, material_of(category));
+            let g = b.group(name, category.name());
             let texture = Texture::new(bx.texture, Look::of(style, category));
             let on_floor = bx.y0 <= 0.0;
             b.solid(
@@ -436,11 +432,8 @@ fn build(scene: &Scene, options: &ExportOptions) -> (Vec<Group>, Vec<u8>, u32, V
     }
     // The roof: its bottom is the top storey's ceiling.
     let top = (storeys - 1) as f32 * storey_height + scene.height;
-    let ceiling = b.group(
-        format!("ceiling_s{}", storeys - 1),
-        material_of(Category::Ceiling),
-    );
-    let roof = b.group("ceiling_roof".into(), material_of(Category::Ceiling));
+    let ceiling = b.group(format!("ceiling_s{}", storeys - 1), Category::Ceiling.name());
+    let roof = b.group("ceiling_roof".into(), Category::Ceiling.name());
     b.solid(
         outer,
         top,
@@ -451,7 +444,7 @@ fn build(scene: &Scene, options: &ExportOptions) -> (Vec<Group>, Vec<u8>, u32, V
     );
     let terrain_top = -ground;
     if options.terrain {
-        let g = b.group("terrain".into(), material_of(Category::Floor));
+        let g = b.group("terrain".into(), Category::Floor.name());
         let texture = Texture::new(scene.floor_texture ^ 0x7e44, Look::Smooth);
         b.solid(
             outer.inflated(TERRAIN_MARGIN),
@@ -464,7 +457,7 @@ fn build(scene: &Scene, options: &ExportOptions) -> (Vec<Group>, Vec<u8>, u32, V
     }
     if storeys >= 2 {
         // Outside stair along the south face, from the ground up to the first storey's floor.
-        let g = b.group("stairs".into(), material_of(Category::Floor));
+        let g = b.group("stairs".into(), Category::Floor.name());
         let texture = Texture::new(scene.floor_texture ^ 0x57a1, Look::of(style, Category::Floor));
         let rise = storey_height - terrain_top;
         let steps = (rise / STEP_RISE).ceil() as usize;

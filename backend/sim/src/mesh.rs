@@ -400,8 +400,7 @@ impl MeshGeometry {
         block_far.resize(blocks, f32::INFINITY);
         let inv = [1.0 / dx, 1.0 / dz];
         let row_of = |b: f32| (b - b0) / db;
-        // Rows a (t, y) rectangle of the plane can reach, and whether any of them sees farther
-        // than `t_enter`.
+        // Rows a (t, y) rectangle of the plane can reach.
         let rows_of_rect = |te: f32, tx: f32, ylo: f32, yhi: f32| -> Option<(usize, usize)> {
             let te = te.max(t_min);
             let lo_b = (h - yhi) / if h - yhi >= 0.0 { tx } else { te };
@@ -415,7 +414,8 @@ impl MeshGeometry {
                 (r1.min((n - 1) as f32)).floor() as usize,
             ))
         };
-        let node_rows = |node: &BvhNode, block_far: &[f32]| -> Option<(f32, usize, usize)> {
+        // Where the column enters a node's box, if a row it can reach still sees farther.
+        let node_entry = |node: &BvhNode, block_far: &[f32]| -> Option<f32> {
             let (mut t0, mut t1) = (t_min, f32::INFINITY);
             for (k, (o, i)) in [(ox, inv[0]), (oz, inv[1])].into_iter().enumerate() {
                 let axis = 2 * k;
@@ -432,27 +432,27 @@ impl MeshGeometry {
                 return None;
             }
             let visible = (r0 / COLUMN_BLOCK..=r1 / COLUMN_BLOCK).any(|k| block_far[k] > t0);
-            visible.then_some((t0, r0, r1))
+            visible.then_some(t0)
         };
         let mut stack: Vec<u32> = std::mem::take(&mut scratch.stack);
         stack.clear();
-        if node_rows(&self.nodes[0], block_far).is_some() {
+        if node_entry(&self.nodes[0], block_far).is_some() {
             stack.push(0);
         }
         while let Some(index) = stack.pop() {
             // Boxes pushed earlier may be hidden by now.
             let node = &self.nodes[index as usize];
-            if index != 0 && node_rows(node, block_far).is_none() {
+            if index != 0 && node_entry(node, block_far).is_none() {
                 continue;
             }
             if node.count == 0 {
                 let (left, right) = (index + 1, node.start);
-                let l = node_rows(&self.nodes[left as usize], block_far);
-                let r = node_rows(&self.nodes[right as usize], block_far);
+                let l = node_entry(&self.nodes[left as usize], block_far);
+                let r = node_entry(&self.nodes[right as usize], block_far);
                 match (l, r) {
                     (Some(a), Some(b)) => {
                         // The nearer box is popped first.
-                        if a.0 <= b.0 {
+                        if a <= b {
                             stack.extend([right, left]);
                         } else {
                             stack.extend([left, right]);
@@ -584,6 +584,11 @@ fn sub3(a: [f32; 3], b: [f32; 3]) -> [f32; 3] {
 
 fn dot3(a: [f32; 3], b: [f32; 3]) -> f32 {
     a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
+}
+
+/// A triangle's normal `(v1 − v0) × (v2 − v0)`, its length twice the area.
+pub(crate) fn triangle_normal(t: &[[f32; 3]; 3]) -> [f32; 3] {
+    cross3(sub3(t[1], t[0]), sub3(t[2], t[0]))
 }
 
 fn cross3(a: [f32; 3], b: [f32; 3]) -> [f32; 3] {
@@ -842,8 +847,6 @@ struct RawMesh {
     /// Per triangle, an index into `material_names` (`u32::MAX`: no material).
     materials: Vec<u32>,
     material_names: Vec<String>,
-    /// Categories found by [`crate::split`] for an ungrouped mesh (else read from the names).
-    categories: Option<Vec<Category>>,
 }
 
 impl RawMesh {
@@ -1327,8 +1330,7 @@ fn facing_shares(triangles: &[MeshTriangle]) -> [f32; 3] {
     let mut total = 0.0f32;
     let cos = 30f32.to_radians().cos();
     for t in triangles {
-        let [a, b, c] = t.positions;
-        let n = cross3(sub3(b, a), sub3(c, a));
+        let n = triangle_normal(&t.positions);
         let area = dot3(n, n).sqrt();
         total += area;
         if area > 0.0 {
@@ -1396,18 +1398,19 @@ fn assemble(path: &Path, mut raw: RawMesh, options: &MeshOptions) -> Result<Scen
             file_axis(side, options.up),
         )
     });
-    // Ungrouped meshes: instances from components and materials.
+    let positions: Vec<[[f32; 3]; 3]> = raw.triangles.iter().map(|t| t.positions).collect();
+    // Ungrouped meshes: instances from components and materials, their categories from the split
+    // (grouped ones read theirs from the names).
+    let mut categories: Option<Vec<Category>> = None;
     if raw.names.len() <= 1 {
-        let positions: Vec<[[f32; 3]; 3]> = raw.triangles.iter().map(|t| t.positions).collect();
         let (piece, pieces) = crate::split::split_instances(&positions, &raw.materials, &raw.material_names);
         for (tri, p) in raw.triangles.iter_mut().zip(piece) {
             tri.instance = FIRST_MESH_INSTANCE + p;
         }
-        raw.categories = Some(pieces.iter().map(|p| p.category).collect());
+        categories = Some(pieces.iter().map(|p| p.category).collect());
         raw.names = pieces.into_iter().map(|p| p.name).collect();
     }
     let plan = Rect::new(0.0, 0.0, extent[0], extent[2]);
-    let positions: Vec<[[f32; 3]; 3]> = raw.triangles.iter().map(|t| t.positions).collect();
     let config = WalkConfig::default();
     let field = HeightField::build(&positions, plan, &config).map_err(|e| {
         format_error(
@@ -1522,7 +1525,6 @@ fn assemble(path: &Path, mut raw: RawMesh, options: &MeshOptions) -> Result<Scen
             p[1] -= level.height;
         }
     }
-    let categories = raw.categories.take();
     let mut instances: Vec<MeshInstance> = raw
         .names
         .iter()

@@ -26,16 +26,6 @@ pub struct Piece {
     pub max: [f32; 3],
 }
 
-fn normal(t: &[[f32; 3]; 3]) -> [f32; 3] {
-    let e1 = [t[1][0] - t[0][0], t[1][1] - t[0][1], t[1][2] - t[0][2]];
-    let e2 = [t[2][0] - t[0][0], t[2][1] - t[0][1], t[2][2] - t[0][2]];
-    [
-        e1[1] * e2[2] - e1[2] * e2[1],
-        e1[2] * e2[0] - e1[0] * e2[2],
-        e1[0] * e2[1] - e1[1] * e2[0],
-    ]
-}
-
 /// What a piece's shape says it is, when its material's name says nothing: flat and wide is a
 /// floor (or ceiling, which is structure too), tall and mostly vertical and either thin or wide
 /// is a wall.
@@ -154,7 +144,7 @@ pub fn split_instances(
         let p = piece_of_component[c];
         piece[i] = p;
         let t = &triangles[i];
-        let nrm = normal(t);
+        let nrm = crate::mesh::triangle_normal(t);
         let area = (nrm[0] * nrm[0] + nrm[1] * nrm[1] + nrm[2] * nrm[2]).sqrt();
         let s = &mut shares[p as usize];
         if area > 0.0 {

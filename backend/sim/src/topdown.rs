@@ -65,8 +65,10 @@ impl FloorPlan {
             plan.fill_rect(b.footprint.min, b.footprint.max, [50, 50, 55]);
         }
         // A mesh scene's objects on its level, outlined over the obstacles they make.
-        for (_, r) in scene.goal_objects().iter().filter(|_| scene.mesh.is_some()) {
-            plan.outline(r.min, r.max, OBJECT_PURPLE);
+        if scene.mesh.is_some() {
+            for (_, r) in scene.goal_objects() {
+                plan.outline(r.min, r.max, OBJECT_PURPLE);
+            }
         }
         plan
     }

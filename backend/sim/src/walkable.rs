@@ -164,21 +164,7 @@ fn span_in_cell(tri: &[[f32; 3]; 3], x0: f32, x1: f32, z0: f32, z1: f32) -> Opti
 }
 
 fn is_flat(tri: &[[f32; 3]; 3], cos_slope: f32) -> bool {
-    let e1 = [
-        tri[1][0] - tri[0][0],
-        tri[1][1] - tri[0][1],
-        tri[1][2] - tri[0][2],
-    ];
-    let e2 = [
-        tri[2][0] - tri[0][0],
-        tri[2][1] - tri[0][1],
-        tri[2][2] - tri[0][2],
-    ];
-    let n = [
-        e1[1] * e2[2] - e1[2] * e2[1],
-        e1[2] * e2[0] - e1[0] * e2[2],
-        e1[0] * e2[1] - e1[1] * e2[0],
-    ];
+    let n = crate::mesh::triangle_normal(tri);
     let len = (n[0] * n[0] + n[1] * n[1] + n[2] * n[2]).sqrt();
     len > 0.0 && n[1].abs() >= cos_slope * len
 }
@@ -223,7 +209,7 @@ impl HeightField {
         }
         let origin = bounds.min;
         let cos_slope = config.max_slope_degrees.to_radians().cos();
-        // Spans bucketed per cell: first counted, then filled (one allocation).
+        // Spans bucketed per cell.
         let mut per_cell: Vec<Vec<Span>> = vec![Vec::new(); nx * nz];
         let index = |v: f32, o: f32, n: usize| (((v - o) / cell).floor().max(0.0) as usize).min(n - 1);
         for tri in triangles {

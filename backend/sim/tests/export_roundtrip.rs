@@ -66,19 +66,29 @@ fn compare(procedural: &Scene, loaded: &Scene) -> (f64, f64) {
     (iou, matched as f64 / wanted.len().max(1) as f64)
 }
 
-fn export_and_load(seed: u64, options: ExportOptions, file: &str, query: &str, dir: &Path) -> (Scene, Scene) {
-    let procedural = format!("procedural:{seed}")
-        .parse::<SceneSource>()
-        .unwrap()
+/// A procedural house of `seed`.
+fn house(seed: u64) -> Scene {
+    SceneSource::Procedural {
+        seed,
+        size: mnav_sim::house::HouseSize::Medium,
+        textures: mnav_sim::texture::TextureStyle::default(),
+    }
+    .build()
+    .unwrap()
+}
+
+/// The mesh file at `path` loaded as a scene, with `query` (`""` or `?level=1`, ...).
+fn load(path: &Path, query: &str) -> Result<Scene, mnav_sim::SimError> {
+    format!("mesh:{}{query}", path.display())
+        .parse::<SceneSource>()?
         .build()
-        .unwrap();
+}
+
+fn export_and_load(seed: u64, options: ExportOptions, file: &str, query: &str, dir: &Path) -> (Scene, Scene) {
+    let procedural = house(seed);
     let path = dir.join(file);
     export_scene(&procedural, &options, &path).unwrap();
-    let loaded = format!("mesh:{}{query}", path.display())
-        .parse::<SceneSource>()
-        .unwrap()
-        .build()
-        .unwrap();
+    let loaded = load(&path, query).unwrap();
     (procedural, loaded)
 }
 
@@ -194,11 +204,7 @@ fn an_exported_house_loads_back_as_the_same_house() {
 #[test]
 fn levels_are_numbered_from_the_lowest_and_a_missing_one_is_named() {
     let dir = tempfile::tempdir().unwrap();
-    let procedural = "procedural:10002"
-        .parse::<SceneSource>()
-        .unwrap()
-        .build()
-        .unwrap();
+    let procedural = house(10_002);
     let path = dir.path().join("two.obj");
     let options = ExportOptions {
         storeys: 2,
@@ -206,12 +212,7 @@ fn levels_are_numbered_from_the_lowest_and_a_missing_one_is_named() {
         ..options()
     };
     let summary = export_scene(&procedural, &options, &path).unwrap();
-    let load = |query: &str| {
-        format!("mesh:{}{query}", path.display())
-            .parse::<SceneSource>()
-            .unwrap()
-            .build()
-    };
+    let load = |query: &str| load(&path, query);
     for (level, floor) in [(0, summary.floor_heights[0]), (1, summary.floor_heights[1])] {
         let scene = load(&format!("?level={level}")).unwrap();
         let origin = scene.mesh.as_ref().unwrap().file_origin();
@@ -232,19 +233,10 @@ fn levels_are_numbered_from_the_lowest_and_a_missing_one_is_named() {
 #[test]
 fn a_house_read_on_its_side_or_at_a_wrong_scale_is_refused_with_the_numbers() {
     let dir = tempfile::tempdir().unwrap();
-    let procedural = "procedural:10003"
-        .parse::<SceneSource>()
-        .unwrap()
-        .build()
-        .unwrap();
+    let procedural = house(10_003);
     let path = dir.path().join("house.obj");
     export_scene(&procedural, &options(), &path).unwrap();
-    let load = |query: &str| {
-        format!("mesh:{}{query}", path.display())
-            .parse::<SceneSource>()
-            .unwrap()
-            .build()
-    };
+    let load = |query: &str| load(&path, query);
     let side = load("?up=z").unwrap_err().to_string();
     assert!(
         side.contains("lying on its side") && side.contains("try ?up=y"),
@@ -269,11 +261,7 @@ fn a_house_read_on_its_side_or_at_a_wrong_scale_is_refused_with_the_numbers() {
 fn column_casting_agrees_with_casting_each_ray() {
     use mnav_sim::render::{CameraSpec, Frame, Pose2, Renderer};
     let dir = tempfile::tempdir().unwrap();
-    let procedural = "procedural:10005"
-        .parse::<SceneSource>()
-        .unwrap()
-        .build()
-        .unwrap();
+    let procedural = house(10_005);
     let path = dir.path().join("dense.glb");
     let options = ExportOptions {
         subdivide: 4,
@@ -281,11 +269,7 @@ fn column_casting_agrees_with_casting_each_ray() {
         ..options()
     };
     export_scene(&procedural, &options, &path).unwrap();
-    let scene = format!("mesh:{}", path.display())
-        .parse::<SceneSource>()
-        .unwrap()
-        .build()
-        .unwrap();
+    let scene = load(&path, "").unwrap();
     let mesh = scene.mesh.as_ref().unwrap();
     let camera = CameraSpec::default();
     let (f, [cx, cy]) = (camera.focal(), camera.principal_point());

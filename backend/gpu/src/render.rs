@@ -12,7 +12,7 @@
 use std::sync::Arc;
 
 use mnav_sim::mesh::MeshGeometry;
-use mnav_sim::render::{CameraSpec, Frame, FrameRenderer, Pose2, Renderer};
+use mnav_sim::render::{CameraSpec, Frame, FrameRenderer, Pose2, Renderer, eye_height};
 use mnav_sim::scene::{CEILING_INSTANCE, Category, FLOOR_INSTANCE, Scene};
 use mnav_sim::texture::Look;
 
@@ -126,6 +126,8 @@ pub struct GpuSceneRenderer {
     camera: wgpu::Buffer,
     bind: wgpu::BindGroup,
     targets: Option<Targets>,
+    /// The mesh, for the floor the camera stands on ([`MeshGeometry::floor_height`]).
+    mesh: Option<Arc<MeshGeometry>>,
 }
 
 impl std::fmt::Debug for GpuSceneRenderer {
@@ -248,6 +250,7 @@ impl GpuSceneRenderer {
             camera,
             bind,
             targets: None,
+            mesh: scene.mesh.clone(),
         })
     }
 
@@ -319,11 +322,12 @@ impl GpuSceneRenderer {
     pub fn render(&mut self, camera: &CameraSpec, pose: &Pose2, frame: &mut Frame) -> Result<()> {
         self.gpu.check()?;
         let (width, height) = (camera.width, camera.height);
+        let eye = eye_height(self.mesh.as_deref(), pose, camera);
         let uniform = CameraUniform {
             position: pose.position(),
             forward: pose.forward(),
             right: pose.right(),
-            eye: camera.mount_height,
+            eye,
             focal: camera.focal(),
             principal: camera.principal_point(),
             size: [width as f32, height as f32],
@@ -405,6 +409,7 @@ impl GpuSceneRenderer {
         let (w, h) = (width as usize, height as usize);
         frame.width = width;
         frame.height = height;
+        frame.eye = eye;
         frame.rgb.resize(w * h * 3, 0);
         frame.depth.resize(w * h, 0.0);
         frame.instance.resize(w * h, 0);

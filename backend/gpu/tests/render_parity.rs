@@ -338,6 +338,49 @@ fn mesh_scenes_render_alike_on_gpu_and_cpu() {
 }
 
 #[test]
+fn a_camera_up_a_ramp_stands_on_the_local_floor_on_the_gpu_too() {
+    // A 9 × 4 m hall whose floor climbs 0.2 m between x = 5 and 7, loaded as a mesh file.
+    let corners: [[f32; 3]; 8] = [
+        [0.0, 0.0, 0.0],
+        [5.0, 0.0, 0.0],
+        [7.0, 0.2, 0.0],
+        [9.0, 0.2, 0.0],
+        [0.0, 0.0, 4.0],
+        [5.0, 0.0, 4.0],
+        [7.0, 0.2, 4.0],
+        [9.0, 0.2, 4.0],
+    ];
+    let mut obj = String::from("o floor\n");
+    for c in corners {
+        obj.push_str(&format!("v {} {} {}\n", c[0], c[1], c[2]));
+    }
+    obj.push_str("f 1 2 6 5\nf 2 3 7 6\nf 3 4 8 7\no ceiling\nv 0 2.5 0\nv 9 2.5 0\nv 9 2.5 4\nv 0 2.5 4\nf 9 10 11 12\n");
+    obj.push_str("o walls\nv 0 0 0\nv 9 0 0\nv 9 2.5 0\nv 0 2.5 0\nv 0 0 4\nv 9 0 4\nv 9 2.5 4\nv 0 2.5 4\n");
+    obj.push_str("f 13 14 15 16\nf 17 18 19 20\nf 13 17 20 16\nf 14 18 19 15\n");
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("ramp.obj");
+    std::fs::write(&path, obj).unwrap();
+    let scene = mnav_sim::mesh::load_mesh_scene(&path, &Default::default()).unwrap();
+    let camera = CameraSpec::default();
+    let mut renderer = GpuSceneRenderer::new(gpu(), &scene).unwrap();
+    let (mut want, mut got) = (Frame::default(), Frame::default());
+    for (x, z, yaw) in [(6.0, 2.0, 0.1), (8.0, 1.5, 3.0), (2.0, 2.0, 0.0)] {
+        let pose = Pose2 { x, z, yaw };
+        Renderer::new().render(&scene, &camera, &pose, &mut want);
+        renderer.render(&camera, &pose, &mut got).unwrap();
+        assert_eq!(got.eye, want.eye, "{pose:?}");
+        assert_eq!(want.eye, scene.eye_height(&pose, &camera));
+        assert_eq!(
+            want.eye > 0.45,
+            x > 5.0,
+            "up the ramp the eye rises: {}",
+            want.eye
+        );
+        assert_parity(&compare(&want, &got), &format!("ramp at {pose:?}"), true);
+    }
+}
+
+#[test]
 fn the_frame_renderer_draws_on_the_gpu_and_hands_over_to_the_cpu() {
     use mnav_gpu::GpuFrameRenderer;
     use mnav_sim::render::FrameRenderer;

@@ -279,13 +279,18 @@ fn placer(loaded: &LoadedMap, odometry: &[Isometry2<f64>]) -> impl Fn(usize, [f3
     let sim = match &loaded.source {
         MapSource::Sim {
             recording, config, ..
-        } => Some((recording.poses.clone(), config.camera.mount_height)),
+        } => Some((
+            recording.poses.clone(),
+            // The rendered frames' eye heights (local floors); the mount height where none were.
+            recording.frames.iter().map(|f| f.eye).collect::<Vec<_>>(),
+            config.camera.mount_height,
+        )),
         MapSource::Images { .. } => None,
     };
     let odometry = odometry.to_vec();
     move |i, p| match &sim {
-        Some((poses, height)) => {
-            let w = camera_to_world(&poses[i], *height, &p);
+        Some((poses, eyes, height)) => {
+            let w = camera_to_world(&poses[i], eyes.get(i).copied().unwrap_or(*height), &p);
             [w[0], -w[2], w[1]]
         }
         None => {

@@ -110,6 +110,8 @@ pub struct EpisodeSetup {
     /// The navigable goal point, and the object it belongs to (if any).
     pub goal: [f32; 2],
     pub goal_instance: Option<u32>,
+    /// The floor's height at the goal point ([`Scene::floor_height`]).
+    pub goal_floor: f32,
     pub start: Pose2,
     /// Geodesic distance from the start to the goal.
     pub shortest_path: f32,
@@ -226,6 +228,7 @@ fn setup_on_route(
         map_frames,
         goal,
         goal_instance,
+        goal_floor: scene.floor_height(goal),
         start,
         shortest_path,
     })

@@ -41,7 +41,7 @@ use std::sync::Arc;
 
 use crate::SimError;
 use crate::scene::{Category, Rect, Room, Scene, SceneBox};
-use crate::walkable::{HeightField, WalkConfig};
+use crate::walkable::{FloorMap, HeightField, WalkConfig};
 
 /// Lowest height above the floor (metres) of geometry that blocks the robot.
 pub const PROXY_LOW: f32 = 0.05;
@@ -220,6 +220,8 @@ pub struct MeshGeometry {
     instances: Vec<MeshInstance>,
     /// The file's point (scaled, Y up) that became the scene's origin.
     file_origin: [f32; 3],
+    /// The chosen level's floor heights where it is not one flat floor (ramps, raised parts).
+    floor: Option<FloorMap>,
 }
 
 impl fmt::Debug for MeshGeometry {
@@ -275,6 +277,7 @@ impl MeshGeometry {
             textures,
             instances,
             file_origin: [0.0; 3],
+            floor: None,
         }
     }
 
@@ -294,6 +297,12 @@ impl MeshGeometry {
     /// floor plan's min corner to x = z = 0 and the chosen level's floor to y = 0.
     pub fn file_origin(&self) -> [f32; 3] {
         self.file_origin
+    }
+
+    /// The height of the chosen level's floor at a floor-plan point (0 where the level is flat, and
+    /// off its walkable region).
+    pub fn floor_height(&self, p: [f32; 2]) -> f32 {
+        self.floor.as_ref().and_then(|f| f.height_at(p)).unwrap_or(0.0)
     }
 
     /// The nearest triangle the ray `origin + t·dir` hits with `t_min < t < t_max` (both sides count).
@@ -1582,8 +1591,11 @@ fn assemble(path: &Path, mut raw: RawMesh, options: &MeshOptions) -> Result<Scen
             name: "scene".into(),
         }];
     }
+    let floor = field.floor_map(level.region, level.height);
     let mut geometry = MeshGeometry::new(raw.triangles, raw.textures, instances);
     geometry.file_origin = [lo[0], level.height, lo[2]];
+    // A flat level keeps the camera at its mount height everywhere, as a procedural house does.
+    geometry.floor = (floor.relief() > FLAT_FLOOR).then_some(floor);
     Ok(Scene {
         name: format!("mesh:{}", path.display()),
         bounds,
@@ -1598,6 +1610,9 @@ fn assemble(path: &Path, mut raw: RawMesh, options: &MeshOptions) -> Result<Scen
         collision,
     })
 }
+
+/// A level whose floor stays within this of its height (metres) is flat.
+pub const FLAT_FLOOR: f32 = 1e-3;
 
 /// A mesh that looks as if lying on its side is refused when its largest floor covers less than
 /// this share of the plan.

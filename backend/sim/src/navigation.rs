@@ -95,12 +95,17 @@ impl NavigationMap {
             recording.run.verify_matches(&mnav_core::VerifyOptions::default());
         }
         let map = PixelMap::build(&recording.run, &BuildOptions::default())?;
-        let goal = goal_region(&recording, config, setup.goal, setup.goal_instance).ok_or(
-            NavigationError::GoalNotSeen {
-                instance: setup.goal_instance,
-                point: setup.goal,
-            },
-        )?;
+        let goal = goal_region(
+            &recording,
+            config,
+            setup.goal,
+            setup.goal_floor,
+            setup.goal_instance,
+        )
+        .ok_or(NavigationError::GoalNotSeen {
+            instance: setup.goal_instance,
+            point: setup.goal,
+        })?;
         Self::from_parts(recording, map, goal, config)
     }
 
@@ -218,11 +223,13 @@ impl NavigationMap {
     }
 }
 
-/// The goal region of an episode in its recorded map frames (see the module notes).
+/// The goal region of an episode in its recorded map frames (see the module notes); `floor` is the
+/// floor's height at `point`.
 pub fn goal_region(
     recording: &TeachRecording,
     config: &TeachConfig,
     point: [f32; 2],
+    floor: f32,
     instance: Option<u32>,
 ) -> Option<Goal> {
     let camera = config.camera;
@@ -247,8 +254,9 @@ pub fn goal_region(
             .flat_map(|y| (0..w).map(move |x| Pixel { x, y }))
             .filter(|&p| {
                 pointmap.get(p).is_some_and(|c| {
-                    let world = camera_to_world(pose, camera.mount_height, &c);
-                    world[1] < 0.05 && (world[0] - point[0]).hypot(world[2] - point[1]) <= GOAL_REGION_RADIUS
+                    let world = camera_to_world(pose, frame.eye, &c);
+                    world[1] < floor + 0.05
+                        && (world[0] - point[0]).hypot(world[2] - point[1]) <= GOAL_REGION_RADIUS
                 })
             })
             .collect();

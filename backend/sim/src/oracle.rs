@@ -42,8 +42,8 @@ pub fn oracle_matches(a: &View, b: &View, stride: u32) -> Vec<(Pixel, Pixel)> {
                 (v as f32 + 0.5 - cya) / fa * z,
                 z,
             ];
-            let world = camera_to_world(&a.pose, a.camera.mount_height, &p);
-            let q = world_to_camera(&b.pose, b.camera.mount_height, &world);
+            let world = camera_to_world(&a.pose, a.frame.eye, &p);
+            let q = world_to_camera(&b.pose, b.frame.eye, &world);
             if q[2] < 0.05 {
                 continue;
             }

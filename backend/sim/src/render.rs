@@ -72,6 +72,12 @@ impl Pose2 {
     }
 }
 
+/// The height of the optical centre of `camera` at `pose` in a scene with `mesh` (or none: a
+/// procedural house's flat floor): its mount height above the floor under it.
+pub fn eye_height(mesh: Option<&MeshGeometry>, pose: &Pose2, camera: &CameraSpec) -> f32 {
+    mesh.map_or(0.0, |m| m.floor_height(pose.position())) + camera.mount_height
+}
+
 /// A camera-frame point (x right, y down, z forward) of a camera at `pose`, to the world (x, y up, z).
 pub fn camera_to_world(pose: &Pose2, mount_height: f32, p: &[f32; 3]) -> [f32; 3] {
     let (f, r) = (pose.forward(), pose.right());
@@ -126,6 +132,9 @@ pub struct Frame {
     pub depth: Vec<f32>,
     /// Instance id of the surface seen (0: nothing).
     pub instance: Vec<u32>,
+    /// World height of the optical centre it was rendered from ([`Scene::eye_height`]): the
+    /// camera's mount height above the floor under it.
+    pub eye: f32,
 }
 
 impl Frame {
@@ -213,6 +222,7 @@ impl Renderer {
         frame.rgb.resize(w * h * 3, 0);
         frame.depth.resize(w * h, 0.0);
         frame.instance.resize(w * h, 0);
+        frame.eye = scene.eye_height(pose, camera);
         if let Some(mesh) = scene.mesh.as_deref() {
             render_mesh(mesh, camera, pose, frame);
             return;
@@ -220,7 +230,7 @@ impl Renderer {
         let f = camera.focal();
         let [cx, cy] = camera.principal_point();
         let (fw, rt) = (pose.forward(), pose.right());
-        let eye = camera.mount_height;
+        let eye = frame.eye;
         let mut texture = Texture::new(scene.floor_texture, Look::of(scene.textures, Category::Floor));
         for u in 0..w {
             let a = (u as f32 + 0.5 - cx) / f;
@@ -353,7 +363,7 @@ fn render_mesh(mesh: &MeshGeometry, camera: &CameraSpec, pose: &Pose2, frame: &m
     let f = camera.focal();
     let [cx, cy] = camera.principal_point();
     let (fw, rt) = (pose.forward(), pose.right());
-    let origin = [pose.x, camera.mount_height, pose.z];
+    let origin = [pose.x, frame.eye, pose.z];
     // Columns `first..first + count` into column-major buffers (depth, instance, rgb).
     let columns = |first: usize, depth: &mut [f32], instance: &mut [u32], rgb: &mut [u8]| {
         let mut scratch = ColumnScratch::default();

@@ -223,6 +223,16 @@ impl Scene {
         self
     }
 
+    /// The floor's height under a floor-plan point: 0 but where a mesh scene's level is not flat.
+    pub fn floor_height(&self, p: [f32; 2]) -> f32 {
+        self.mesh.as_deref().map_or(0.0, |m| m.floor_height(p))
+    }
+
+    /// The height of the optical centre of `camera` at `pose`: its mount height above the local floor.
+    pub fn eye_height(&self, pose: &crate::render::Pose2, camera: &crate::render::CameraSpec) -> f32 {
+        crate::render::eye_height(self.mesh.as_deref(), pose, camera)
+    }
+
     /// Boxes a robot of height `robot_height` can collide with (everything that reaches below it),
     /// the invisible collision proxies of a mesh scene included.
     pub fn obstacles(&self, robot_height: f32) -> impl Iterator<Item = &SceneBox> {

@@ -89,6 +89,43 @@ pub struct Level {
     pub area: f32,
 }
 
+/// The floor's height under each cell of one region (a level), from [`HeightField::floor_map`]:
+/// what the camera stands on, a mount height above it.
+#[derive(Debug, Clone, PartialEq)]
+pub struct FloorMap {
+    origin: [f32; 2],
+    cell: f32,
+    nx: usize,
+    nz: usize,
+    /// Row-major; NaN where the region has no surface.
+    heights: Vec<f32>,
+}
+
+impl FloorMap {
+    /// The floor's height at a floor-plan point: its cell's, `None` outside the region.
+    pub fn height_at(&self, p: [f32; 2]) -> Option<f32> {
+        let fx = (p[0] - self.origin[0]) / self.cell;
+        let fz = (p[1] - self.origin[1]) / self.cell;
+        if !(fx >= 0.0 && fz >= 0.0) {
+            return None;
+        }
+        let (ix, iz) = (fx as usize, fz as usize);
+        if ix >= self.nx || iz >= self.nz {
+            return None;
+        }
+        let h = self.heights[iz * self.nx + ix];
+        (!h.is_nan()).then_some(h)
+    }
+
+    /// Largest distance of the floor from height 0 (metres): 0 for a level that is one flat floor.
+    pub fn relief(&self) -> f32 {
+        self.heights
+            .iter()
+            .filter(|h| !h.is_nan())
+            .fold(0.0, |m: f32, h| m.max(h.abs()))
+    }
+}
+
 /// Walkable surfaces on a grid of cells, and their regions.
 #[derive(Debug, Clone, PartialEq)]
 pub struct HeightField {
@@ -533,6 +570,29 @@ impl HeightField {
         self.surfaces(ix, iz).iter().find(|s| s.region == region)
     }
 
+    /// The heights of `region`'s surfaces over its cell bounds, less `base` (the level's height,
+    /// which the loader moves to y = 0): where the camera stands on a ramp or a raised floor.
+    pub fn floor_map(&self, region: u32, base: f32) -> FloorMap {
+        let [x0, z0, x1, z1] = self.regions[region as usize].cell_bounds;
+        let (nx, nz) = (x1 + 1 - x0, z1 + 1 - z0);
+        let mut heights = Vec::with_capacity(nx * nz);
+        for iz in z0..=z1 {
+            for ix in x0..=x1 {
+                heights.push(
+                    self.surface_in(ix, iz, region)
+                        .map_or(f32::NAN, |s| s.height - base),
+                );
+            }
+        }
+        FloorMap {
+            origin: self.cell_rect(x0, z0).min,
+            cell: self.cell,
+            nx,
+            nz,
+            heights,
+        }
+    }
+
     /// Step 2 of the module docs for one cell, straight from every triangle: the reference the
     /// tests hold [`HeightField::build`] to.
     pub fn brute_force_surfaces(
@@ -611,6 +671,16 @@ mod tests {
         let (ix, iz) = cell_at(4.5, 1.5);
         let rug = field.surface_in(ix, iz, ground).expect("the rug is climbed");
         assert!((rug.height - 0.02).abs() < 1e-6 && rug.covered);
+        // The ground floor's map: the rug raises the floor, under the table is none, and the upper
+        // floor is measured from its own height.
+        let floor = field.floor_map(ground, levels[0].height);
+        assert_eq!(floor.height_at([1.0, 3.0]), Some(0.0));
+        assert!((floor.height_at([4.5, 1.5]).unwrap() - 0.02).abs() < 1e-6);
+        assert_eq!(floor.height_at([2.5, 1.5]), None);
+        assert_eq!(floor.height_at([-1.0, 1.5]), None);
+        assert!((floor.relief() - 0.02).abs() < 1e-6);
+        let upper = field.floor_map(levels[1].region, levels[1].height);
+        assert_eq!((upper.height_at([1.0, 3.0]), upper.relief()), (Some(0.0), 0.0));
         // 24 m² less the table and the cells its sides touch.
         let area = field.area(field.regions[ground as usize].cells);
         assert!((22.5..23.0).contains(&area), "{area}");

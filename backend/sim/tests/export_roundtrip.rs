@@ -197,6 +197,11 @@ fn an_exported_house_loads_back_as_the_same_house() {
             );
             let floors = mesh.instances().iter().filter(|i| i.category == Category::Floor);
             assert!(floors.count() >= 1);
+            // Our houses' floors are flat: the camera stands at its mount height in every room.
+            for room in &loaded.rooms {
+                let c = room.rect.centre();
+                assert_eq!(loaded.floor_height(c), 0.0, "{file}{query} {room:?}");
+            }
         }
     }
 }

@@ -646,3 +646,154 @@ fn teach_runs_and_goals_work_in_a_mesh_scene() {
     assert!(recording.run.validate().is_ok());
     assert!(recording.run.pairs.iter().all(|p| !p.matches.is_empty()));
 }
+
+/// A 9 × 4 m hall, 2.5 m high, whose floor is flat for x < 5, climbs a ramp to 0.2 m by x = 7 and
+/// stays there (a raised floor): one level, not flat.
+fn write_ramp_obj(dir: &Path) -> PathBuf {
+    let (w, d, h, top) = (9.0f32, 4.0f32, 2.5f32, 0.2f32);
+    let quads: Vec<(&str, Quad)> = vec![
+        (
+            "floor",
+            [[0.0, 0.0, 0.0], [5.0, 0.0, 0.0], [5.0, 0.0, d], [0.0, 0.0, d]],
+        ),
+        (
+            "ramp",
+            [[5.0, 0.0, 0.0], [7.0, top, 0.0], [7.0, top, d], [5.0, 0.0, d]],
+        ),
+        (
+            "platform",
+            [[7.0, top, 0.0], [w, top, 0.0], [w, top, d], [7.0, top, d]],
+        ),
+        ("ceiling", [[0.0, h, 0.0], [w, h, 0.0], [w, h, d], [0.0, h, d]]),
+        (
+            "wall_south",
+            [[0.0, 0.0, 0.0], [w, 0.0, 0.0], [w, h, 0.0], [0.0, h, 0.0]],
+        ),
+        ("wall_north", [[0.0, 0.0, d], [w, 0.0, d], [w, h, d], [0.0, h, d]]),
+        (
+            "wall_west",
+            [[0.0, 0.0, 0.0], [0.0, 0.0, d], [0.0, h, d], [0.0, h, 0.0]],
+        ),
+        ("wall_east", [[w, 0.0, 0.0], [w, 0.0, d], [w, h, d], [w, h, 0.0]]),
+    ];
+    let mut obj = String::from("# a hall with a ramp up to a raised floor\n");
+    for (v, (group, q)) in quads.iter().enumerate() {
+        writeln!(obj, "o {group}").unwrap();
+        for p in q {
+            writeln!(obj, "v {} {} {}", p[0], p[1], p[2]).unwrap();
+        }
+        let v = 4 * v + 1;
+        writeln!(obj, "f {} {} {} {}", v, v + 1, v + 2, v + 3).unwrap();
+    }
+    let path = dir.join("ramp.obj");
+    std::fs::write(&path, obj).unwrap();
+    path
+}
+
+#[test]
+fn the_camera_stands_on_the_local_floor_up_a_ramp() {
+    use mnav_sim::oracle::{View, oracle_matches};
+    use mnav_sim::render::camera_to_world;
+    let dir = tempfile::tempdir().unwrap();
+    let scene = load_mesh_scene(&write_ramp_obj(dir.path()), &MeshOptions::default()).unwrap();
+    // The flat part is the larger, so the level's height is its floor's.
+    assert!(scene.floor_height([2.0, 2.0]).abs() < 1e-6);
+    assert!((scene.floor_height([8.0, 2.0]) - 0.2).abs() < 1e-3);
+    // Half way up (a cell's surface is the highest the ramp reaches in it: 2.5 mm up the slope).
+    let half = scene.floor_height([6.0, 2.0]);
+    assert!((0.099..0.104).contains(&half), "{half}");
+
+    // On the raised floor the camera is its mount height above it: the floor straight ahead and
+    // down is where a 0.4 m mount puts it, not 0.2 m nearer.
+    let cam = CameraSpec::default();
+    let on_top = Pose2 {
+        x: 8.0,
+        z: 2.0,
+        yaw: 0.0,
+    };
+    let (frame, _) = render(&scene, on_top);
+    assert!((frame.eye - 0.6).abs() < 1e-3, "{}", frame.eye);
+    let v = cam.height - 1;
+    let b = (v as f32 + 0.5 - cam.principal_point()[1]) / cam.focal();
+    let z = frame.depth[(v * cam.width + cam.width / 2) as usize];
+    assert!(
+        (z - 0.4 / b).abs() < 0.01 * z,
+        "depth {z}, a 0.4 m mount gives {}",
+        0.4 / b
+    );
+    let below = frame.pointmap(&cam);
+    let w = camera_to_world(
+        &on_top,
+        frame.eye,
+        &below.get(mnav_core::Pixel::new(cam.width / 2, v)).unwrap(),
+    );
+    assert!(
+        (w[1] - 0.2).abs() < 1e-3,
+        "the floor ahead lies on the raised floor: {w:?}"
+    );
+
+    // The oracle lifts each view with its own eye: a view from the ramp matches one from the flat
+    // part behind it, every match the same world point seen from both (with one eye for both, most
+    // of the ramp view's pixels land where the other view sees another depth: 1,986 of 4,552 kept).
+    let from_flat = Pose2 {
+        x: 2.5,
+        z: 2.0,
+        yaw: 0.0,
+    };
+    let on_ramp = Pose2 {
+        x: 6.0,
+        z: 1.8,
+        yaw: 0.1,
+    };
+    let (fa, _) = render(&scene, from_flat);
+    let (fb, _) = render(&scene, on_ramp);
+    assert!((fb.eye - fa.eye - half).abs() < 1e-6);
+    let view = |frame, pose| View {
+        frame,
+        pose,
+        camera: cam,
+    };
+    let matches = oracle_matches(&view(&fb, on_ramp), &view(&fa, from_flat), 4);
+    assert!(matches.len() > 4000, "{} matches of 4,800 pixels", matches.len());
+    // Both pixels lifted with their own depth and eye are the same point up to pixel rounding, with
+    // no height between them (one eye for both would put the ramp's 0.1 m there).
+    let (pa, pb) = (fa.pointmap(&cam), fb.pointmap(&cam));
+    let mut rise: Vec<f32> = matches
+        .iter()
+        .map(|(b, a)| {
+            let wa = camera_to_world(&from_flat, fa.eye, &pa.get(*a).unwrap());
+            let wb = camera_to_world(&on_ramp, fb.eye, &pb.get(*b).unwrap());
+            wb[1] - wa[1]
+        })
+        .collect();
+    rise.sort_by(f32::total_cmp);
+    let rise = rise[rise.len() / 2];
+    assert!(rise.abs() < 0.01, "median height difference {rise}");
+
+    // The ramp joins the two floors: the robot drives up it and the goal region of a point on the
+    // raised floor holds that floor's pixels.
+    let robot = RobotSpec::default();
+    let map = mnav_sim::route::robot_geodesics(&scene, &robot);
+    let d = map.distance([2.0, 2.0], [8.0, 2.0]).unwrap();
+    assert!((6.0..6.2).contains(&d), "{d}");
+    let mut pose = from_flat;
+    for _ in 0..110 {
+        robot.step(&scene, &mut pose, 0.05, 0.0);
+    }
+    assert!(pose.x > 7.5, "drove up the ramp: {pose:?}");
+    let recording = mnav_sim::teach::TeachRecording {
+        poses: vec![on_ramp],
+        frames: vec![fb.clone()],
+        ..Default::default()
+    };
+    let config = mnav_sim::teach::TeachConfig::default();
+    let goal = [7.8, 2.0];
+    let floor = scene.floor_height(goal);
+    let region = mnav_sim::navigation::goal_region(&recording, &config, goal, floor, None).unwrap();
+    assert!(region.pixels.len() > 50, "{} pixels", region.pixels.len());
+    assert!(
+        mnav_sim::navigation::goal_region(&recording, &config, goal, 0.0, None)
+            .is_none_or(|g| g.pixels.is_empty()),
+        "with the level's height the raised floor is not floor"
+    );
+}

@@ -532,16 +532,7 @@ impl MastHead {
         } else {
             self.dpt.forward(cfg, list, grid)?
         };
-        // Local features: cat(enc, dec) -> fc1 -> GELU(erf) -> fc2.
-        let x = Tensor::cat(&[first, last], D::Minus1)?;
-        let local = self.fc2.forward(&gelu_erf(&self.fc1.forward(&x)?)?)?; // [1, N, 6400]
-        let c_loc = cfg.desc_dim + 1;
-        // Pixel shuffle: channel c·P² + i·P + j of token (y, x) -> channel c at (P·y+i, P·x+j),
-        // channels last.
-        let shuffled = local
-            .reshape((gh, gw, c_loc, p, p))?
-            .permute((0, 3, 1, 4, 2))?
-            .reshape((gh * p, gw * p, c_loc))?;
+        let (local, shuffled) = self.local_features(first, last, grid)?;
         let pre = Tensor::cat(&[&dpt_head, &shuffled], 2)?;
         let output = postprocess_channels_last(&pre, cfg.desc_dim)?;
         let pre = pre.permute((2, 0, 1))?.unsqueeze(0)?;
@@ -552,6 +543,97 @@ impl MastHead {
             output,
         })
     }
+}
+
+impl MastHead {
+    /// Only the descriptors and their confidences (what matching reads): the local-feature MLP
+    /// without the DPT, the same numbers as [`Self::forward`]'s.
+    pub fn descriptors(
+        &self,
+        list: &[Tensor],
+        grid: (usize, usize),
+        image_hw: (usize, usize),
+    ) -> Result<HeadDescriptors> {
+        let p = self.cfg.patch_size;
+        if image_hw != (grid.0 * p, grid.1 * p) {
+            return Err(HeadError::BadInput(format!(
+                "image {image_hw:?} is not the token grid {grid:?} times {p}"
+            )));
+        }
+        let (first, last) = match (list.first(), list.last()) {
+            (Some(f), Some(l)) if list.len() >= 2 => (f, l),
+            _ => return Err(HeadError::BadInput("head input list too short".into())),
+        };
+        let (_, shuffled) = self.local_features(first, last, grid)?;
+        let (h, w, c) = shuffled.dims3()?;
+        let raw = shuffled.flatten_all()?.to_vec1::<f32>()?;
+        let desc_dim = self.cfg.desc_dim;
+        let (mut desc, mut desc_conf) = (Vec::with_capacity(desc_dim * h * w), Vec::with_capacity(h * w));
+        for px in raw.chunks_exact(c) {
+            push_descriptor(px, desc_dim, &mut desc, &mut desc_conf);
+        }
+        Ok(HeadDescriptors {
+            height: h,
+            width: w,
+            desc_dim,
+            desc,
+            desc_conf,
+        })
+    }
+
+    /// The local-feature MLP on `cat(enc, dec)` tokens (`[1, N, ·]`): its raw output `[1, N,
+    /// (desc_dim+1)·P²]` and that pixel-shuffled, channels last `[H, W, desc_dim + 1]`.
+    fn local_features(
+        &self,
+        first: &Tensor,
+        last: &Tensor,
+        (gh, gw): (usize, usize),
+    ) -> Result<(Tensor, Tensor)> {
+        let p = self.cfg.patch_size;
+        // Local features: cat(enc, dec) -> fc1 -> GELU(erf) -> fc2.
+        let x = Tensor::cat(&[first, last], D::Minus1)?;
+        let local = self.fc2.forward(&gelu_erf(&self.fc1.forward(&x)?)?)?; // [1, N, 6400]
+        let c_loc = self.cfg.desc_dim + 1;
+        // Pixel shuffle: channel c·P² + i·P + j of token (y, x) -> channel c at (P·y+i, P·x+j),
+        // channels last.
+        let shuffled = local
+            .reshape((gh, gw, c_loc, p, p))?
+            .permute((0, 3, 1, 4, 2))?
+            .reshape((gh * p, gw * p, c_loc))?;
+        Ok((local, shuffled))
+    }
+}
+
+/// The descriptor half of a head's outputs ([`MastHead::descriptors`]), channels last.
+#[derive(Debug, Clone, PartialEq)]
+pub struct HeadDescriptors {
+    pub height: usize,
+    pub width: usize,
+    pub desc_dim: usize,
+    /// `[H, W, desc_dim]` unit descriptors.
+    pub desc: Vec<f32>,
+    /// `[H, W]` descriptor confidence, `exp(·)`.
+    pub desc_conf: Vec<f32>,
+}
+
+impl From<HeadOutput> for HeadDescriptors {
+    fn from(o: HeadOutput) -> Self {
+        Self {
+            height: o.height,
+            width: o.width,
+            desc_dim: o.desc_dim,
+            desc: o.desc,
+            desc_conf: o.desc_conf,
+        }
+    }
+}
+
+/// One pixel's raw local channels (`desc_dim` values, then the confidence's) post-processed.
+fn push_descriptor(raw: &[f32], desc_dim: usize, desc: &mut Vec<f32>, desc_conf: &mut Vec<f32>) {
+    let dv = &raw[..desc_dim];
+    let norm = dv.iter().map(|v| v * v).sum::<f32>().sqrt();
+    desc.extend(dv.iter().map(|v| v / norm));
+    desc_conf.push(raw[desc_dim].exp());
 }
 
 /// GELU (erf form); on the CPU through [`crate::kernels`], since candle's runs on one thread with a
@@ -598,10 +680,7 @@ fn postprocess_channels_last(pre: &Tensor, desc_dim: usize) -> Result<HeadOutput
         let s = d.exp_m1() / d.max(1e-8);
         pts3d.extend(xyz.iter().map(|v| v * s));
         conf.push(1.0 + px[3].exp());
-        let dv = &px[4..4 + desc_dim];
-        let norm = dv.iter().map(|v| v * v).sum::<f32>().sqrt();
-        desc.extend(dv.iter().map(|v| v / norm));
-        desc_conf.push(px[4 + desc_dim].exp());
+        push_descriptor(&px[4..], desc_dim, &mut desc, &mut desc_conf);
     }
     Ok(HeadOutput {
         height: h,

@@ -13,8 +13,9 @@
 //! Verified number by number against the official PyTorch code's outputs on the tiny random-weight
 //! fixtures in `shared/fixtures/mast3r-tiny` (see `tests/`), and [`load_image`] prepares images as the
 //! official loader does (Pillow-exact resampling, crop, normalisation). [`Mast3r`] runs
-//! the whole network (`mast3r-nav match` uses it). [`Mast3rMatcher`] is its
-//! [`mnav_core::Matcher`]. Still to come: the GPU feature.
+//! the whole network (`mast3r-nav match` uses it), or its parts for a loop that reuses them
+//! ([`Mast3r::encode`], [`Mast3r::self_geometry`], [`Mast3r::pair_descriptors`]: pairs decoded as
+//! one batch, heads computing only descriptors). [`Mast3rMatcher`] is its [`mnav_core::Matcher`].
 //!
 //! ```no_run
 //! use candle_core::Device;
@@ -58,7 +59,7 @@ pub use weights::{
 };
 
 // Re-exports of the heads and matching (edited by the heads work only):
-pub use head::{HeadConfig, HeadError, HeadOutput, MastHead};
+pub use head::{HeadConfig, HeadDescriptors, HeadError, HeadOutput, MastHead};
 pub use matching::{
     DescMap, DescriptorSearch, MatchError, MatchOptions, Matches, NnBackend, PreparedSearch,
     SymmetricMatches, ViewFeatures, fast_reciprocal_nns, fast_reciprocal_nns_with, sparse_ga_correspondences,

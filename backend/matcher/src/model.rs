@@ -10,7 +10,8 @@ use std::path::Path;
 use candle_core::{Device, Tensor};
 use serde_json::Value;
 
-use crate::head::{HeadConfig, HeadOutput, MastHead};
+use crate::backbone::EncodedView;
+use crate::head::{HeadConfig, HeadDescriptors, HeadOutput, MastHead};
 use crate::weights::MatcherError;
 use crate::{Mast3rBackbone, Mast3rConfig, Mast3rWeights};
 
@@ -56,9 +57,20 @@ impl Mast3r {
     /// Builds the network from loaded weights.
     pub fn from_weights(config: &Mast3rConfig, weights: &Mast3rWeights) -> Result<Self, MatcherError> {
         config.validate()?;
-        let backbone = Mast3rBackbone::load(config, weights)?;
+        Self::assemble(
+            config,
+            Mast3rBackbone::load(config, weights)?,
+            weights.var_builder(),
+        )
+    }
+
+    /// The network from its backbone and the heads' weights under `vb`.
+    fn assemble(
+        config: &Mast3rConfig,
+        backbone: Mast3rBackbone,
+        vb: candle_nn::VarBuilder,
+    ) -> Result<Self, MatcherError> {
         let head_config = HeadConfig::for_network(config);
-        let vb = weights.var_builder();
         let head = |k: usize| {
             MastHead::load(&head_config, vb.pp(format!("downstream_head{k}")))
                 .map_err(|e| MatcherError::Config(e.to_string()))
@@ -69,6 +81,20 @@ impl Mast3r {
             head2: head(2)?,
             backbone,
         })
+    }
+
+    /// The network in `config`'s shapes with random weights (normal, σ 0.02, in the backbone;
+    /// candle's initialisers in the heads): for benchmarks, which time the shapes, not the outputs.
+    pub fn with_random_weights(config: &Mast3rConfig, device: &Device) -> Result<Self, MatcherError> {
+        config.validate()?;
+        let mut tensors = std::collections::HashMap::new();
+        for (name, shape) in Mast3rBackbone::expected_tensors(config) {
+            tensors.insert(name, Tensor::randn(0f32, 0.02, shape, device)?);
+        }
+        let backbone = Mast3rBackbone::load(config, &Mast3rWeights::from_tensors(tensors, device)?)?;
+        let varmap = candle_nn::VarMap::new();
+        let vb = candle_nn::VarBuilder::from_varmap(&varmap, candle_core::DType::F32, device);
+        Self::assemble(config, backbone, vb)
     }
 
     /// Loads a checkpoint (`.pth` or `.safetensors`); sizes from `config` or, when `None`, from the
@@ -103,7 +129,6 @@ impl Mast3r {
             }
             Ok((d[2], d[3]))
         };
-        let head_error = |e: crate::head::HeadError| MatcherError::Config(e.to_string());
         let view1 = self
             .head1
             .forward(&v1.hidden, v1.grid, size(img1)?)
@@ -114,6 +139,85 @@ impl Mast3r {
             .map_err(head_error)?;
         Ok(PairOutput { view1, view2 })
     }
+}
+
+/// The work a navigation loop needs, split where its parts can be reused: the encoder sees one
+/// image at a time, so a map frame's encoding is computed once ([`Mast3r::encode`]); a camera frame
+/// is encoded once, its own pointmap comes from the self-pair ([`Mast3r::self_geometry`]) and its
+/// pairs with the map frames are decoded as one batch, the heads computing only the descriptors
+/// matching reads ([`Mast3r::pair_descriptors`]).
+impl Mast3r {
+    /// The encoder's output for a `[1, 3, H, W]` normalised image.
+    pub fn encode(&self, image: &Tensor) -> Result<EncodedView, MatcherError> {
+        self.backbone.encode(image)
+    }
+
+    /// Head 1's outputs of model(image, image) from the image's encoding: its pointmap in its own
+    /// frame, confidences and descriptors.
+    pub fn self_geometry(&self, view: &EncodedView) -> Result<HeadOutput, MatcherError> {
+        let (v1, _) = self.backbone.decode(view, view)?;
+        self.head1
+            .forward(&v1.hidden, v1.grid, self.image_size(view))
+            .map_err(head_error)
+    }
+
+    /// Both views' descriptors of model(query, other) for every one of `others`, their decoders
+    /// run as one batch.
+    pub fn pair_descriptors(
+        &self,
+        query: &EncodedView,
+        others: &[&EncodedView],
+    ) -> Result<Vec<[HeadDescriptors; 2]>, MatcherError> {
+        if others.is_empty() {
+            return Ok(Vec::new());
+        }
+        if let Some(other) = others.iter().find(|o| o.grid != others[0].grid) {
+            return Err(MatcherError::Config(format!(
+                "a batch of views needs one size: token grids {:?} and {:?}",
+                others[0].grid, other.grid
+            )));
+        }
+        let batch = |views: Vec<&Tensor>| -> Result<Tensor, MatcherError> { Ok(Tensor::cat(&views, 0)?) };
+        let queries = EncodedView {
+            tokens: batch(vec![&query.tokens; others.len()])?,
+            grid: query.grid,
+        };
+        let references = EncodedView {
+            tokens: batch(others.iter().map(|o| &o.tokens).collect())?,
+            grid: others[0].grid,
+        };
+        let (v1, v2) = self.backbone.decode(&queries, &references)?;
+        // Head inputs of batch item `b`: the encoder's and the last decoder layer's tokens.
+        let item = |hidden: &[Tensor], b: usize| -> Result<Vec<Tensor>, MatcherError> {
+            let (Some(first), Some(last)) = (hidden.first(), hidden.last()) else {
+                return Err(MatcherError::Config("empty decoder output".into()));
+            };
+            Ok(vec![first.narrow(0, b, 1)?, last.narrow(0, b, 1)?])
+        };
+        (0..others.len())
+            .map(|b| {
+                let d1 = self
+                    .head1
+                    .descriptors(&item(&v1.hidden, b)?, v1.grid, self.image_size(query))
+                    .map_err(head_error)?;
+                let d2 = self
+                    .head2
+                    .descriptors(&item(&v2.hidden, b)?, v2.grid, self.image_size(others[b]))
+                    .map_err(head_error)?;
+                Ok([d1, d2])
+            })
+            .collect()
+    }
+
+    /// The image size an encoding was made from.
+    fn image_size(&self, view: &EncodedView) -> (usize, usize) {
+        let p = self.config.patch_size;
+        (view.grid.0 * p, view.grid.1 * p)
+    }
+}
+
+fn head_error(e: crate::head::HeadError) -> MatcherError {
+    MatcherError::Config(e.to_string())
 }
 
 /// Reads sizes from JSON: the flat [`Mast3rConfig`] form, or the parity fixture's `config.json` form
@@ -266,7 +370,30 @@ impl mnav_core::Matcher for Mast3rMatcher {
 
     /// The self-pair model(image, image): its first view's points are in the image's own frame.
     fn geometry(&self, image: &Self::Image) -> Result<mnav_core::ImageGeometry, Self::Error> {
-        let out = self.model.infer(&image.tensor, &image.tensor)?.view1;
+        let encoded = self.model.encode(&image.tensor)?;
+        self.geometry_of(&encoded)
+    }
+
+    /// Reciprocal nearest neighbours of model(first, second)'s descriptors.
+    fn correspondences(
+        &self,
+        first: &Self::Image,
+        second: &Self::Image,
+    ) -> Result<mnav_core::PairCorrespondences, Self::Error> {
+        let (a, b) = (
+            self.model.encode(&first.tensor)?,
+            self.model.encode(&second.tensor)?,
+        );
+        let [pair] = <[_; 1]>::try_from(self.model.pair_descriptors(&a, &[&b])?)
+            .map_err(|_| MatcherError::Config("one pair in, not one out".into()))?;
+        self.match_descriptors(&pair)
+    }
+}
+
+impl Mast3rMatcher {
+    /// [`mnav_core::Matcher::geometry`] of an image already encoded ([`Mast3r::encode`]).
+    pub fn geometry_of(&self, encoded: &EncodedView) -> Result<mnav_core::ImageGeometry, MatcherError> {
+        let out = self.model.self_geometry(encoded)?;
         let size = mnav_core::ImageSize::new(out.width as u32, out.height as u32);
         let points = out.pts3d.chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect();
         let pointmap =
@@ -277,15 +404,13 @@ impl mnav_core::Matcher for Mast3rMatcher {
         })
     }
 
-    /// Reciprocal nearest neighbours of model(first, second)'s descriptors.
-    fn correspondences(
+    /// Reciprocal nearest neighbours of a pair's descriptors ([`Mast3r::pair_descriptors`]): pixels
+    /// of the first view with their match in the second.
+    pub fn match_descriptors(
         &self,
-        first: &Self::Image,
-        second: &Self::Image,
-    ) -> Result<mnav_core::PairCorrespondences, Self::Error> {
-        let pair = self.model.infer(&first.tensor, &second.tensor)?;
+        [v1, v2]: &[HeadDescriptors; 2],
+    ) -> Result<mnav_core::PairCorrespondences, MatcherError> {
         let config_error = |e: crate::MatchError| MatcherError::Config(e.to_string());
-        let (v1, v2) = (&pair.view1, &pair.view2);
         let d1 = crate::DescMap::new(v1.height, v1.width, v1.desc_dim, &v1.desc).map_err(config_error)?;
         let d2 = crate::DescMap::new(v2.height, v2.width, v2.desc_dim, &v2.desc).map_err(config_error)?;
         let found = match self.search.as_deref() {

@@ -123,3 +123,58 @@ fn mast3r_is_a_matcher() {
     let again = matcher.correspondences(&a, &b).unwrap();
     assert_eq!(again.matches, pair.matches);
 }
+
+/// The navigation loop's split work (each image encoded once, pairs decoded in one batch, heads
+/// computing only descriptors) gives the whole network's outputs.
+#[test]
+fn encoded_views_batched_pairs_and_descriptor_heads_give_the_networks_outputs() {
+    let Some(dir) = fixtures() else { return };
+    let json = std::fs::read_to_string(dir.join("config.json")).unwrap();
+    let config = config_from_json(&json).unwrap();
+    let model = Mast3r::load(&dir.join("model.safetensors"), Some(&config), &Device::Cpu).unwrap();
+    let img = |pair: u32, v: u32| {
+        load_image(
+            &dir.join(format!("images_model_size/pair{pair}_view{v}.png")),
+            64,
+            &Device::Cpu,
+        )
+        .unwrap()
+    };
+    let query = img(1, 1);
+    // The landscape images (64 × 48), the query itself among them.
+    let others = [img(1, 2), img(3, 1), img(1, 1)];
+    let max_abs = |a: &[f32], b: &[f32]| {
+        assert_eq!(a.len(), b.len());
+        a.iter().zip(b).map(|(x, y)| (x - y).abs()).fold(0.0, f32::max)
+    };
+    let encoded = model.encode(&query.tensor).unwrap();
+    let whole = model.infer(&query.tensor, &query.tensor).unwrap();
+    let own = model.self_geometry(&encoded).unwrap();
+    // The pair's encodings differ from separate ones by the batching's rounding (the backbone
+    // parity test's tolerance).
+    assert!(max_abs(&own.pts3d, &whole.view1.pts3d) <= 1e-4);
+    assert!(max_abs(&own.conf, &whole.view1.conf) <= 5e-5);
+    let encodings: Vec<_> = others.iter().map(|o| model.encode(&o.tensor).unwrap()).collect();
+    let refs: Vec<_> = encodings.iter().collect();
+    let batched = model.pair_descriptors(&encoded, &refs).unwrap();
+    assert_eq!(batched.len(), others.len());
+    for (k, other) in others.iter().enumerate() {
+        let whole = model.infer(&query.tensor, &other.tensor).unwrap();
+        let [d1, d2] = &batched[k];
+        assert!(max_abs(&d1.desc, &whole.view1.desc) <= 5e-5, "pair {k} view 1");
+        assert!(max_abs(&d2.desc, &whole.view2.desc) <= 5e-5, "pair {k} view 2");
+        assert!(max_abs(&d1.desc_conf, &whole.view1.desc_conf) <= 5e-5);
+        assert!(max_abs(&d2.desc_conf, &whole.view2.desc_conf) <= 5e-5);
+        // A batch of one is the same pair.
+        let single = model.pair_descriptors(&encoded, &[&encodings[k]]).unwrap();
+        assert!(
+            max_abs(&single[0][0].desc, &d1.desc) <= 1e-6 && max_abs(&single[0][1].desc, &d2.desc) <= 1e-6
+        );
+    }
+    // Views of different sizes are not one batch (a portrait one, 48 × 64).
+    let portrait = model.encode(&img(2, 1).tensor).unwrap();
+    let err = model
+        .pair_descriptors(&encoded, &[&encodings[0], &portrait])
+        .unwrap_err();
+    assert!(err.to_string().contains("one size"), "{err}");
+}

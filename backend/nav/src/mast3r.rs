@@ -1,6 +1,9 @@
 //! MASt3R for robots that are not the simulator: the loaded model ([`Mast3rService`]; map builds
 //! match recorded frames with it) and the localiser that matches each camera frame with a submap
-//! around the last localisation ([`Mast3rLocaliser`]). Images are resized and cropped to the
+//! around the last localisation ([`Mast3rLocaliser`]). The encoder sees one image at a time, so
+//! each frame is encoded once: a map frame the first time it is matched, a camera frame once for
+//! its self-pair (its pointmap) and its pairs with the submap, decoded as one batch whose heads
+//! compute only the descriptors matching reads ([`Mast3rLoop`]). Images are resized and cropped to the
 //! model's input (512 on the long side for the released checkpoint); maps store the model-size
 //! images, so goal clicks are in their pixels.
 
@@ -14,7 +17,8 @@ use mnav_core::{
 };
 use mnav_matcher::matching::DescriptorSearch;
 use mnav_matcher::{
-    Mast3r, Mast3rMatcher, MatchOptions, PreparedImage, config_from_json, device_by_name, prepare_rgb,
+    EncodedView, Mast3r, Mast3rMatcher, MatchOptions, PreparedImage, config_from_json, device_by_name,
+    prepare_rgb,
 };
 use mnav_protocol::StageSeconds;
 
@@ -58,14 +62,7 @@ impl Mast3rService {
         };
         let device = device_by_name(&settings.device)?;
         let model = Mast3r::load(&settings.weights, config.as_ref(), &device)?;
-        Ok(Self {
-            matcher: Mast3rMatcher {
-                model,
-                options: MatchOptions::default(),
-                search,
-            },
-            size: settings.size,
-        })
+        Ok(Self::new(model, settings.size, search))
     }
 
     /// An RGB image resized and cropped to the model's input.
@@ -79,6 +76,18 @@ impl Mast3rService {
         )?)
     }
 
+    /// A service around a model already built (a benchmark's random weights, say).
+    pub fn new(model: Mast3r, size: u32, search: Option<Arc<dyn DescriptorSearch + Send + Sync>>) -> Self {
+        Self {
+            matcher: Mast3rMatcher {
+                model,
+                options: MatchOptions::default(),
+                search,
+            },
+            size,
+        }
+    }
+
     pub fn geometry(&self, image: &PreparedImage) -> Result<ImageGeometry, NavError> {
         Ok(self.matcher.geometry(image)?)
     }
@@ -90,10 +99,74 @@ impl Mast3rService {
     ) -> Result<PairCorrespondences, NavError> {
         Ok(self.matcher.correspondences(a, b)?)
     }
+
+    /// The encoder's output for an image (a map frame's is computed once and reused).
+    pub fn encode(&self, image: &PreparedImage) -> Result<EncodedView, NavError> {
+        Ok(self.matcher.model.encode(&image.tensor)?)
+    }
+
+    /// An encoded image's own geometry: head 1 of its self-pair.
+    pub fn geometry_of(&self, encoded: &EncodedView) -> Result<ImageGeometry, NavError> {
+        Ok(self.matcher.geometry_of(encoded)?)
+    }
+
+    /// An encoded image's correspondences with each of `others`: the pairs decoded as one batch
+    /// and matched on their descriptors alone.
+    pub fn correspondences_of(
+        &self,
+        encoded: &EncodedView,
+        others: &[&EncodedView],
+    ) -> Result<Vec<PairCorrespondences>, NavError> {
+        self.matcher
+            .model
+            .pair_descriptors(encoded, others)?
+            .iter()
+            .map(|pair| Ok(self.matcher.match_descriptors(pair)?))
+            .collect()
+    }
+
+    /// What the loop did before encodings were reused: the whole network on the self-pair and on
+    /// each pair (both encoders, both heads with their DPTs). Kept so `bench nav` measures the gain.
+    pub fn localise_whole_pairs(
+        &self,
+        query: &PreparedImage,
+        maps: &[&PreparedImage],
+    ) -> Result<(ImageGeometry, Vec<PairCorrespondences>), NavError> {
+        let model = &self.matcher.model;
+        let own = model.infer(&query.tensor, &query.tensor)?.view1;
+        let size = mnav_core::ImageSize::new(own.width as u32, own.height as u32);
+        let points = own.pts3d.chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect();
+        let geometry = ImageGeometry {
+            pointmap: Pointmap::new(size, points)?,
+            confidence: own.conf,
+        };
+        let pairs = maps
+            .iter()
+            .map(|m| {
+                let out = model.infer(&query.tensor, &m.tensor)?;
+                Ok(self
+                    .matcher
+                    .match_descriptors(&[out.view1.into(), out.view2.into()])?)
+            })
+            .collect::<Result<Vec<_>, NavError>>()?;
+        Ok((geometry, pairs))
+    }
 }
 
 /// Map frames matched per camera frame (the published oracle's 2 × radius 4).
 const SUBMAP: usize = 8;
+
+/// How the localiser runs MASt3R per camera frame.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum Mast3rLoop {
+    /// Map frames encoded once; per frame one encoding, the self-pair and one batch of pairs whose
+    /// heads compute only descriptors ([`Mast3rService::geometry_of`],
+    /// [`Mast3rService::correspondences_of`]).
+    #[default]
+    Encoded,
+    /// The whole network per pair, as before ([`Mast3rService::localise_whole_pairs`]).
+    WholePairs,
+}
 
 /// MASt3R localisation: the camera frame matched with the submap around the last localisation.
 pub struct Mast3rLocaliser {
@@ -101,13 +174,18 @@ pub struct Mast3rLocaliser {
     costs: NodeCosts,
     run: TeachRun,
     images: Vec<PreparedImage>,
+    /// The map frames' encodings ([`Mast3rLoop::Encoded`]), each made the first time its frame
+    /// is in a submap.
+    encodings: Vec<Option<EncodedView>>,
     service: Arc<Mast3rService>,
+    mode: Mast3rLoop,
     /// The map frame with the most matches at the previous frame.
     last: Option<usize>,
 }
 
 impl Mast3rLocaliser {
-    /// `images` are the map frames' images as recorded (any size; prepared here).
+    /// `images` are the map frames' images as recorded (any size; prepared here, encoded when
+    /// first matched).
     pub fn new(
         map: PixelMap,
         costs: NodeCosts,
@@ -115,16 +193,31 @@ impl Mast3rLocaliser {
         images: &[(Vec<u8>, u32, u32)],
         service: Arc<Mast3rService>,
     ) -> Result<Self, NavError> {
+        Self::with_loop(map, costs, run, images, service, Mast3rLoop::default())
+    }
+
+    /// [`Self::new`] running MASt3R the way `mode` says.
+    pub fn with_loop(
+        map: PixelMap,
+        costs: NodeCosts,
+        run: TeachRun,
+        images: &[(Vec<u8>, u32, u32)],
+        service: Arc<Mast3rService>,
+        mode: Mast3rLoop,
+    ) -> Result<Self, NavError> {
         let images = images
             .iter()
             .map(|(rgb, w, h)| service.prepare(rgb, *w, *h))
             .collect::<Result<Vec<_>, _>>()?;
+        let encodings = vec![None; images.len()];
         Ok(Self {
             map,
             costs,
             run,
             images,
+            encodings,
             service,
+            mode,
             last: None,
         })
     }
@@ -151,17 +244,42 @@ impl Mast3rLocaliser {
         &mut self,
         camera: &CameraImage,
         compute: &dyn MinPlusBackend,
+        timings: &mut StageSeconds,
     ) -> Result<(QueryCostmap, Pointmap), NavError> {
         let image = self.service.prepare(camera.rgb, camera.width, camera.height)?;
-        let geometry = self.service.geometry(&image)?;
-        let mut references = Vec::new();
-        for c in self.submap() {
-            let found = self.service.correspondences(&image, &self.images[c])?;
-            references.push(ReferenceMatches {
+        let submap = self.submap();
+        let (geometry, found) = match self.mode {
+            Mast3rLoop::Encoded => {
+                let t = Instant::now();
+                for &c in &submap {
+                    if self.encodings[c].is_none() {
+                        self.encodings[c] = Some(self.service.encode(&self.images[c])?);
+                    }
+                }
+                timings.insert("encode_map_frames".into(), t.elapsed().as_secs_f64());
+                let query = self.service.encode(&image)?;
+                let maps: Vec<&EncodedView> = submap
+                    .iter()
+                    .filter_map(|&c| self.encodings[c].as_ref())
+                    .collect();
+                (
+                    self.service.geometry_of(&query)?,
+                    self.service.correspondences_of(&query, &maps)?,
+                )
+            }
+            Mast3rLoop::WholePairs => {
+                let maps: Vec<&PreparedImage> = submap.iter().map(|&c| &self.images[c]).collect();
+                self.service.localise_whole_pairs(&image, &maps)?
+            }
+        };
+        let references: Vec<ReferenceMatches> = submap
+            .iter()
+            .zip(found)
+            .map(|(&c, found)| ReferenceMatches {
                 frame: c as u32,
                 matches: found.matches,
-            });
-        }
+            })
+            .collect();
         self.last = references
             .iter()
             .max_by_key(|r| r.matches.len())
@@ -193,7 +311,7 @@ impl Localiser for Mast3rLocaliser {
             .image
             .ok_or(NavError::Sight("MASt3R localises camera images"))?;
         let t = Instant::now();
-        let result = self.costmap(&camera, compute);
+        let result = self.costmap(&camera, compute, timings);
         timings.insert("localise_and_costmap".into(), t.elapsed().as_secs_f64());
         let (result, pointmap) = result?;
         Ok(Localised {
@@ -214,5 +332,69 @@ impl std::fmt::Debug for Mast3rLocaliser {
         f.debug_struct("Mast3rLocaliser")
             .field("last", &self.last)
             .finish_non_exhaustive()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The tiny fixture's model (random weights from the official code), when beside the repository.
+    fn service() -> Option<(Mast3rService, PathBuf)> {
+        let dir = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../../shared/fixtures/mast3r-tiny");
+        if !dir.join("model.safetensors").exists() {
+            eprintln!("skipped: the MASt3R fixtures are not beside the repository");
+            return None;
+        }
+        let settings = Mast3rSettings {
+            weights: dir.join("model.safetensors"),
+            config: Some(dir.join("config.json")),
+            size: 64,
+            device: "cpu".into(),
+        };
+        Some((Mast3rService::load(&settings, None).unwrap(), dir))
+    }
+
+    #[test]
+    fn the_encoded_loop_finds_what_the_whole_network_per_pair_finds() {
+        let Some((service, dir)) = service() else { return };
+        let image = |name: &str| {
+            let path = dir.join("images_model_size").join(name);
+            mnav_matcher::load_image(&path, 64, &candle_core::Device::Cpu).unwrap()
+        };
+        let query = image("pair1_view1.png");
+        let maps = [
+            image("pair1_view2.png"),
+            image("pair3_view1.png"),
+            image("pair1_view1.png"),
+        ];
+        let refs: Vec<&PreparedImage> = maps.iter().collect();
+        let (whole_geometry, whole) = service.localise_whole_pairs(&query, &refs).unwrap();
+        let encoded = service.encode(&query).unwrap();
+        let map_encodings: Vec<EncodedView> = maps.iter().map(|m| service.encode(m).unwrap()).collect();
+        let geometry = service.geometry_of(&encoded).unwrap();
+        let found = service
+            .correspondences_of(&encoded, &map_encodings.iter().collect::<Vec<_>>())
+            .unwrap();
+        let error = geometry
+            .pointmap
+            .points()
+            .iter()
+            .zip(whole_geometry.pointmap.points())
+            .flat_map(|(a, b)| (0..3).map(move |k| (a[k] - b[k]).abs()))
+            .fold(0.0, f32::max);
+        assert!(error <= 1e-4, "pointmaps differ by {error}");
+        assert_eq!(found.len(), whole.len());
+        for (k, (a, b)) in found.iter().zip(&whole).enumerate() {
+            let theirs: std::collections::HashSet<_> = b.matches.iter().collect();
+            let shared = a.matches.iter().filter(|m| theirs.contains(m)).count();
+            assert!(!b.matches.is_empty());
+            assert!(
+                shared * 100 >= b.matches.len() * 99 && a.matches.len() * 100 <= b.matches.len() * 101,
+                "map frame {k}: {shared} of {} shared, {} found",
+                b.matches.len(),
+                a.matches.len()
+            );
+        }
     }
 }

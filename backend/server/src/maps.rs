@@ -460,10 +460,14 @@ fn build_with_mast3r(
             return Ok(None);
         }
     }
+    // Each frame is encoded once; its pointmap and its pairs with the next frames come from that.
     let mut pointmaps = Vec::with_capacity(n);
     let mut confidences = Vec::with_capacity(n);
+    let mut encodings = Vec::with_capacity(n);
     for image in &images {
-        let geometry = service.geometry(image)?;
+        let encoded = service.encode(image)?;
+        let geometry = service.geometry_of(&encoded)?;
+        encodings.push(encoded);
         pointmaps.push(geometry.pointmap);
         confidences.push(geometry.confidence);
         done += 1;
@@ -473,17 +477,17 @@ fn build_with_mast3r(
     }
     let mut pair_matches = Vec::with_capacity(pairs);
     for a in 0..n {
-        for b in a + 1..(a + 1 + WINDOW).min(n) {
-            let found = service.correspondences(&images[a], &images[b])?;
+        let window: Vec<_> = encodings[a + 1..(a + 1 + WINDOW).min(n)].iter().collect();
+        for (b, found) in (a + 1..).zip(service.correspondences_of(&encodings[a], &window)?) {
             pair_matches.push(mnav_core::PairMatches {
                 frame_a: a as u32,
                 frame_b: b as u32,
                 matches: found.matches,
             });
-            done += 1;
-            if !progress.report(0.8 * done as f64 / total, "MASt3R matches") {
-                return Ok(None);
-            }
+        }
+        done += window.len();
+        if !progress.report(0.8 * done as f64 / total, "MASt3R matches") {
+            return Ok(None);
         }
     }
     seconds.insert("match".into(), t.elapsed().as_secs_f64());

@@ -8,6 +8,7 @@
 
 mod gpu;
 mod link;
+mod mast3r_nav;
 mod rgbd_map;
 
 use std::time::Instant;
@@ -586,16 +587,76 @@ pub struct BenchNavArgs {
     /// Episode seed (an Imitate task: the teach route is the map).
     #[arg(long, default_value_t = 0)]
     seed: u64,
-    /// Frames per controller.
-    #[arg(long, default_value_t = 200)]
-    frames: usize,
-    /// What localises: the simulator's oracle (the view rendered at the ground-truth pose) or the
-    /// RGB-D matcher on the camera frame and its depth.
+    /// Frames per controller (default 200; 3 with MASt3R, whose whole-pair loop takes a minute
+    /// or more a frame on a CPU at 512).
+    #[arg(long)]
+    frames: Option<usize>,
+    /// What localises: the simulator's oracle (the view rendered at the ground-truth pose), the
+    /// RGB-D matcher on the camera frame and its depth, or MASt3R (random weights in the released
+    /// shapes: the time, not the path, is measured) with the loop of encoded map frames beside the
+    /// whole network per pair.
     #[arg(long, value_enum, default_value = "oracle")]
-    matcher: EpisodeMatcher,
+    matcher: NavMatcher,
+    /// Long side of MASt3R's input (the released model's is 512).
+    #[arg(long, default_value_t = 512)]
+    mast3r_size: u32,
     /// Print one JSON line as the last line.
     #[arg(long)]
     json: bool,
+}
+
+/// What localises in `bench nav`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum NavMatcher {
+    Oracle,
+    Rgbd,
+    Mast3r,
+}
+
+/// The robot's camera frames along an Imitate episode's teach route, as the robot sends them
+/// (JPEG, and 16UC1 depth), with their poses.
+struct EpisodeFrames {
+    scene: std::sync::Arc<mnav_sim::scene::Scene>,
+    config: mnav_sim::teach::TeachConfig,
+    setup: mnav_sim::episode::EpisodeSetup,
+    poses: Vec<mnav_sim::render::Pose2>,
+    sent: Vec<(Vec<u8>, mnav_robot::msgs::Image)>,
+}
+
+impl EpisodeFrames {
+    fn render(args: &BenchNavArgs, frames: usize) -> Result<Self> {
+        use mnav_sim::episode::{Task, setup_episode};
+
+        let scene = std::sync::Arc::new(args.scene.build()?);
+        let config = mnav_sim::teach::TeachConfig::default();
+        let geodesics = mnav_sim::route::route_planner(&scene, &config.robot);
+        let setup = setup_episode(&scene, &geodesics, &config, Task::Imitate, args.seed)?;
+        let poses: Vec<_> = setup
+            .teach_trajectory
+            .iter()
+            .step_by((setup.teach_trajectory.len() / frames.max(1)).max(1))
+            .take(frames.max(1))
+            .copied()
+            .collect();
+        let mut renderer = mnav_sim::render::Renderer::new();
+        let mut sent = Vec::with_capacity(poses.len());
+        for pose in &poses {
+            let mut frame = mnav_sim::render::Frame::default();
+            renderer.render(&scene, &config.camera, pose, &mut frame);
+            let jpeg = mnav_server::media::jpeg(&frame.rgb, frame.width, frame.height)?;
+            let size = mnav_core::ImageSize::new(frame.width, frame.height);
+            let depth = mnav_core::DepthImage::from_metres(size, frame.depth)?;
+            let depth = mnav_robot::depth::depth_to_image(Default::default(), &depth);
+            sent.push((jpeg, depth));
+        }
+        Ok(Self {
+            scene,
+            config,
+            setup,
+            poses,
+            sent,
+        })
+    }
 }
 
 /// The navigation loop's work per camera frame (frame → cmd_vel) at 320×240: JPEG decode (what
@@ -605,42 +666,29 @@ pub struct BenchNavArgs {
 /// are rendered and encoded before timing; they are processed back to back, so the rate is what
 /// the loop could sustain.
 pub fn nav(args: BenchNavArgs) -> Result<()> {
-    use mnav_sim::episode::{Task, setup_episode};
     use mnav_sim::navigation::NavigationMap;
-    use mnav_sim::teach::TeachConfig;
 
     if cfg!(debug_assertions) {
         tracing::warn!("debug build: timings are not representative; use --release");
     }
-    let scene = std::sync::Arc::new(args.scene.build()?);
-    let config = TeachConfig::default();
-    let geodesics = mnav_sim::route::route_planner(&scene, &config.robot);
-    let setup = setup_episode(&scene, &geodesics, &config, Task::Imitate, args.seed)?;
-    let poses: Vec<_> = setup
-        .teach_trajectory
-        .iter()
-        .step_by((setup.teach_trajectory.len() / args.frames.max(1)).max(1))
-        .take(args.frames.max(1))
-        .copied()
-        .collect();
-    // The camera frames as the robot sends them: JPEG, and 16UC1 depth for the RGB-D matcher.
-    let mut renderer = mnav_sim::render::Renderer::new();
-    let mut sent = Vec::with_capacity(poses.len());
-    for pose in &poses {
-        let mut frame = mnav_sim::render::Frame::default();
-        renderer.render(&scene, &config.camera, pose, &mut frame);
-        let jpeg = mnav_server::media::jpeg(&frame.rgb, frame.width, frame.height)?;
-        let size = mnav_core::ImageSize::new(frame.width, frame.height);
-        let depth = mnav_core::DepthImage::from_metres(size, frame.depth)?;
-        let depth = mnav_robot::depth::depth_to_image(Default::default(), &depth);
-        sent.push((jpeg, depth));
-    }
+    let matcher = match args.matcher {
+        NavMatcher::Oracle => EpisodeMatcher::Oracle,
+        NavMatcher::Rgbd => EpisodeMatcher::Rgbd,
+        NavMatcher::Mast3r => return mast3r_nav::mast3r_nav(&args),
+    };
+    let EpisodeFrames {
+        scene,
+        config,
+        setup,
+        poses,
+        sent,
+    } = EpisodeFrames::render(&args, args.frames.unwrap_or(200))?;
     let k = mnav_nav::rgbd::sim_intrinsics(&config.camera)?;
     let intrinsics = [k.fx, k.fy, k.cx, k.cy].map(f64::from);
     let mut results = serde_json::Map::new();
     let mut lines = Vec::new();
     for method in [Method::Analytic, Method::PixelReact] {
-        let (localiser, map_frames): (Box<dyn mnav_nav::Localiser>, usize) = match args.matcher {
+        let (localiser, map_frames): (Box<dyn mnav_nav::Localiser>, usize) = match matcher {
             EpisodeMatcher::Oracle => {
                 let nav = NavigationMap::build(&scene, &setup, &config)?;
                 let frames = nav.recording.frames.len();
@@ -660,7 +708,7 @@ pub fn nav(args: BenchNavArgs) -> Result<()> {
         for (pose, (jpeg, depth)) in poses.iter().zip(&sent) {
             let t = Instant::now();
             let decoded = image::load_from_memory_with_format(jpeg, image::ImageFormat::Jpeg)?.into_rgb8();
-            let depth = match args.matcher {
+            let depth = match matcher {
                 EpisodeMatcher::Rgbd => {
                     Some(mnav_robot::depth::depth_from_image(depth).map_err(anyhow::Error::msg)?)
                 }
@@ -711,7 +759,7 @@ pub fn nav(args: BenchNavArgs) -> Result<()> {
         print_json_line(&json!({
             "bench": "nav",
         "simd": mnav_core::simd::SimdPath::current().name(),
-            "matcher": args.matcher.name(),
+            "matcher": matcher.name(),
             "scene": scene.name,
             "width": config.camera.width,
             "height": config.camera.height,

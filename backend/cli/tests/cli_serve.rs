@@ -189,6 +189,19 @@ fn a_zenoh_robot_is_mapped_and_localised_with_mast3r() {
         "model-size frames"
     );
     assert!(info["nodes"].as_u64().unwrap() > 0, "{info}");
+    // Each frame's encoding is stored with the map (f16), for the localiser to read.
+    let encodings = data
+        .path()
+        .join("maps")
+        .join(format!("job-{job_id}"))
+        .join("encodings");
+    let stored = std::fs::read_dir(&encodings).map_or(0, |d| d.count());
+    assert_eq!(
+        Some(stored as u64),
+        info["frames"].as_u64(),
+        "{}",
+        encodings.display()
+    );
     let frame = http(
         &server.addr,
         "GET",

@@ -54,6 +54,40 @@ pub struct EncodedView {
     pub grid: (usize, usize),
 }
 
+impl EncodedView {
+    /// The encoding as safetensors bytes (`tokens` in f16, `grid` as two u32): what a map stores
+    /// per frame so a localiser need not run the encoder on it again. Half the bytes of f32; the
+    /// rounding (a relative 2⁻¹¹) is below what the decoders' layer norms keep apart.
+    pub fn to_f16_safetensors(&self) -> Result<Vec<u8>> {
+        let tokens = self.tokens.to_dtype(DType::F16)?;
+        let grid = Tensor::new(&[self.grid.0 as u32, self.grid.1 as u32], &Device::Cpu)?;
+        safetensors::serialize([("grid", &grid), ("tokens", &tokens)], None)
+            .map_err(|e| MatcherError::Config(format!("encoding not serialised: {e}")))
+    }
+
+    /// Reads [`Self::to_f16_safetensors`]' bytes back, the tokens in f32 on `device`.
+    pub fn from_safetensors(bytes: &[u8], device: &Device) -> Result<Self> {
+        let tensors = candle_core::safetensors::load_buffer(bytes, device)?;
+        let bad = |what: &str| MatcherError::Config(format!("not a stored encoding: {what}"));
+        let grid = tensors
+            .get("grid")
+            .ok_or_else(|| bad("no grid"))?
+            .to_vec1::<u32>()?;
+        let tokens = tensors
+            .get("tokens")
+            .ok_or_else(|| bad("no tokens"))?
+            .to_dtype(DType::F32)?;
+        let [h, w] = grid[..] else {
+            return Err(bad("a grid of two sizes"));
+        };
+        let (h, w) = (h as usize, w as usize);
+        match tokens.dims() {
+            [1, n, _] if *n == h * w => Ok(Self { tokens, grid: (h, w) }),
+            dims => Err(bad(&format!("tokens {dims:?} for a {h} × {w} grid"))),
+        }
+    }
+}
+
 /// Named intermediate tensors, keyed like `intermediates_pair1_fwd12.safetensors`.
 pub type Trace = BTreeMap<String, Tensor>;
 

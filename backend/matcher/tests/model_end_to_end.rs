@@ -178,3 +178,54 @@ fn encoded_views_batched_pairs_and_descriptor_heads_give_the_networks_outputs() 
         .unwrap_err();
     assert!(err.to_string().contains("one size"), "{err}");
 }
+
+/// A map stores each frame's encoding in f16: read back, it decodes to the same matches.
+#[test]
+fn encodings_stored_in_f16_read_back_and_match_alike() {
+    use mnav_matcher::EncodedView;
+    let Some(dir) = fixtures() else { return };
+    let json = std::fs::read_to_string(dir.join("config.json")).unwrap();
+    let config = config_from_json(&json).unwrap();
+    let model = Mast3r::load(&dir.join("model.safetensors"), Some(&config), &Device::Cpu).unwrap();
+    let matcher = mnav_matcher::Mast3rMatcher {
+        model,
+        options: mnav_matcher::MatchOptions::default(),
+        search: None,
+    };
+    let img = |name: &str| load_image(&dir.join("images_model_size").join(name), 64, &Device::Cpu).unwrap();
+    let (query, map) = (img("pair1_view1.png"), img("pair1_view2.png"));
+    let query = matcher.model.encode(&query.tensor).unwrap();
+    let encoded = matcher.model.encode(&map.tensor).unwrap();
+    let bytes = encoded.to_f16_safetensors().unwrap();
+    let read = EncodedView::from_safetensors(&bytes, &Device::Cpu).unwrap();
+    assert_eq!(read.grid, encoded.grid);
+    let (a, b) = (
+        encoded.tokens.flatten_all().unwrap().to_vec1::<f32>().unwrap(),
+        read.tokens.flatten_all().unwrap().to_vec1::<f32>().unwrap(),
+    );
+    assert_eq!(a.len(), b.len());
+    assert!(
+        a.iter()
+            .zip(&b)
+            .all(|(x, y)| (x - y).abs() <= x.abs() * 2f32.powi(-11) + 1e-7)
+    );
+    let pair = |e: &EncodedView| {
+        let [d] = <[_; 1]>::try_from(matcher.model.pair_descriptors(&query, &[e]).unwrap()).unwrap();
+        matcher.match_descriptors(&d).unwrap().matches
+    };
+    let (exact, stored) = (pair(&encoded), pair(&read));
+    let exact_set: std::collections::HashSet<_> = exact.iter().collect();
+    let shared = stored.iter().filter(|m| exact_set.contains(m)).count();
+    assert!(
+        !exact.is_empty() && shared * 100 >= exact.len() * 99,
+        "{shared} of {}",
+        exact.len()
+    );
+    // Other bytes are refused with a reason.
+    assert!(EncodedView::from_safetensors(b"not safetensors", &Device::Cpu).is_err());
+    let mut wrong = std::collections::HashMap::new();
+    wrong.insert("tokens".to_string(), encoded.tokens.clone());
+    let only_tokens = safetensors::serialize(wrong.iter().map(|(k, v)| (k.as_str(), v)), None).unwrap();
+    let err = EncodedView::from_safetensors(&only_tokens, &Device::Cpu).unwrap_err();
+    assert!(err.to_string().contains("no grid"), "{err}");
+}

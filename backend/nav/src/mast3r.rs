@@ -7,7 +7,7 @@
 //! model's input (512 on the long side for the released checkpoint); maps store the model-size
 //! images, so goal clicks are in their pixels.
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use std::time::Instant;
 
@@ -105,6 +105,38 @@ impl Mast3rService {
         Ok(self.matcher.model.encode(&image.tensor)?)
     }
 
+    /// An image's encoding read from `stored` (a map's, [`encoding_file`]) when that holds one for
+    /// the image's size, else computed (a file that does not fit is warned about).
+    pub fn stored_or_encode(
+        &self,
+        image: &PreparedImage,
+        stored: Option<&Path>,
+    ) -> Result<EncodedView, NavError> {
+        if let Some(path) = stored {
+            match std::fs::read(path) {
+                Ok(bytes) => {
+                    let model = &self.matcher.model;
+                    let p = model.config().patch_size as u32;
+                    let grid = ((image.height / p) as usize, (image.width / p) as usize);
+                    match EncodedView::from_safetensors(&bytes, model.device()) {
+                        Ok(e) if e.grid == grid => return Ok(e),
+                        Ok(e) => tracing::warn!(
+                            "{}: stored for a {:?} token grid, not this {}×{} image's {grid:?}; encoding it again",
+                            path.display(),
+                            e.grid,
+                            image.width,
+                            image.height
+                        ),
+                        Err(e) => tracing::warn!("{}: {e}; encoding the frame again", path.display()),
+                    }
+                }
+                Err(e) if e.kind() == std::io::ErrorKind::NotFound => {}
+                Err(e) => tracing::warn!("{}: {e}; encoding the frame again", path.display()),
+            }
+        }
+        self.encode(image)
+    }
+
     /// An encoded image's own geometry: head 1 of its self-pair.
     pub fn geometry_of(&self, encoded: &EncodedView) -> Result<ImageGeometry, NavError> {
         Ok(self.matcher.geometry_of(encoded)?)
@@ -153,6 +185,15 @@ impl Mast3rService {
     }
 }
 
+/// Folder of a map's stored encodings (one f16 safetensors file per frame,
+/// [`EncodedView::to_f16_safetensors`]).
+pub const ENCODINGS_DIR: &str = "encodings";
+
+/// The file of map frame `index`'s stored encoding in the map folder `dir`.
+pub fn encoding_file(dir: &Path, index: usize) -> PathBuf {
+    dir.join(ENCODINGS_DIR).join(format!("{index:06}.safetensors"))
+}
+
 /// Map frames matched per camera frame (the published oracle's 2 × radius 4).
 const SUBMAP: usize = 8;
 
@@ -179,6 +220,8 @@ pub struct Mast3rLocaliser {
     encodings: Vec<Option<EncodedView>>,
     service: Arc<Mast3rService>,
     mode: Mast3rLoop,
+    /// The map folder whose stored encodings are read before any frame is encoded here.
+    stored: Option<PathBuf>,
     /// The map frame with the most matches at the previous frame.
     last: Option<usize>,
 }
@@ -218,8 +261,16 @@ impl Mast3rLocaliser {
             encodings,
             service,
             mode,
+            stored: None,
             last: None,
         })
+    }
+
+    /// Reads map frames' encodings from the map folder `dir` (written by the map build) where
+    /// they are there and fit the image size; the others are encoded when first matched.
+    pub fn with_stored_encodings(mut self, dir: PathBuf) -> Self {
+        self.stored = Some(dir);
+        self
     }
 
     /// The submap: every map frame while lost (at most [`SUBMAP`], evenly spread), else the frames
@@ -253,7 +304,11 @@ impl Mast3rLocaliser {
                 let t = Instant::now();
                 for &c in &submap {
                     if self.encodings[c].is_none() {
-                        self.encodings[c] = Some(self.service.encode(&self.images[c])?);
+                        let stored = self.stored.as_deref().map(|dir| encoding_file(dir, c));
+                        self.encodings[c] = Some(
+                            self.service
+                                .stored_or_encode(&self.images[c], stored.as_deref())?,
+                        );
                     }
                 }
                 timings.insert("encode_map_frames".into(), t.elapsed().as_secs_f64());
@@ -353,6 +408,55 @@ mod tests {
             device: "cpu".into(),
         };
         Some((Mast3rService::load(&settings, None).unwrap(), dir))
+    }
+
+    #[test]
+    fn a_stored_encoding_is_read_when_it_fits_and_computed_when_not() {
+        let Some((service, dir)) = service() else { return };
+        let image = |name: &str| {
+            let path = dir.join("images_model_size").join(name);
+            mnav_matcher::load_image(&path, 64, &candle_core::Device::Cpu).unwrap()
+        };
+        let (frame, other, portrait) = (
+            image("pair1_view1.png"),
+            image("pair3_view1.png"),
+            image("pair2_view1.png"),
+        );
+        let folder = tempfile::tempdir().unwrap();
+        let path = encoding_file(folder.path(), 3);
+        let tokens = |e: &EncodedView| e.tokens.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        let computed = tokens(&service.encode(&frame).unwrap());
+        // No file: computed.
+        assert_eq!(
+            tokens(&service.stored_or_encode(&frame, Some(&path)).unwrap()),
+            computed
+        );
+        // A file is read (here another frame's encoding of the same size, so the read shows).
+        std::fs::create_dir_all(path.parent().unwrap()).unwrap();
+        let stored = service.encode(&other).unwrap();
+        std::fs::write(&path, stored.to_f16_safetensors().unwrap()).unwrap();
+        let read = tokens(&service.stored_or_encode(&frame, Some(&path)).unwrap());
+        assert_ne!(read, computed);
+        assert!(
+            read.iter()
+                .zip(tokens(&stored))
+                .all(|(a, b)| (a - b).abs() <= b.abs() * 1e-3 + 1e-6)
+        );
+        // A file for another size, or not an encoding: computed again.
+        std::fs::write(
+            &path,
+            service.encode(&portrait).unwrap().to_f16_safetensors().unwrap(),
+        )
+        .unwrap();
+        assert_eq!(
+            tokens(&service.stored_or_encode(&frame, Some(&path)).unwrap()),
+            computed
+        );
+        std::fs::write(&path, b"torn").unwrap();
+        assert_eq!(
+            tokens(&service.stored_or_encode(&frame, Some(&path)).unwrap()),
+            computed
+        );
     }
 
     #[test]

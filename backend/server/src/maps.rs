@@ -273,6 +273,7 @@ fn build(
             poses_json: Some(&poses_json),
             matcher: MapMatcher::Oracle,
             features: None,
+            encodings: None,
         },
         seconds,
     )
@@ -430,6 +431,7 @@ fn build_with_rgbd(
             poses_json: poses_json.as_deref(),
             matcher: MapMatcher::Rgbd,
             features: Some(&prepared),
+            encodings: None,
         },
         seconds,
     )
@@ -515,6 +517,7 @@ fn build_with_mast3r(
             poses_json: None,
             matcher: MapMatcher::Mast3r,
             features: None,
+            encodings: Some(&encodings),
         },
         seconds,
     )
@@ -530,6 +533,8 @@ struct MapParts<'a> {
     matcher: MapMatcher,
     /// The RGB-D matcher's map frames (their depth and features are stored with the map).
     features: Option<&'a [mnav_rgbd::PreparedImage]>,
+    /// MASt3R's encodings of the frames (stored with the map, f16, for the localiser).
+    encodings: Option<&'a [mnav_matcher::EncodedView]>,
 }
 
 /// Builds the graph and writes the map folder (bundle, frames, graph, simulator poses), then
@@ -593,6 +598,15 @@ fn finish(
             &dir.join(FEATURES_FILE),
             &mnav_rgbd::encode_features(&features),
         )?;
+    }
+    if let Some(encodings) = parts.encodings {
+        std::fs::create_dir_all(dir.join(mnav_nav::mast3r::ENCODINGS_DIR))?;
+        for (i, e) in encodings.iter().enumerate() {
+            mnav_core::atomic_write::write_atomic(
+                &mnav_nav::mast3r::encoding_file(&dir, i),
+                &e.to_f16_safetensors()?,
+            )?;
+        }
     }
     let bytes = map.save(&dir.join(MAP_FILE), &format!("recording {id}"))?;
     seconds.insert("write".into(), t.elapsed().as_secs_f64());

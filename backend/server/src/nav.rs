@@ -206,9 +206,11 @@ impl Navigator {
                             anyhow!("map {map_id} was matched by MASt3R: start the server with --mast3r-weights to navigate it")
                         })?;
                         let costs = plan(&run.loaded.map)?;
+                        let dir = run.loaded.row.dir.clone();
                         Box::new(
                             Mast3rLocaliser::new(run.loaded.map, costs, teach, &images, service)
-                                .context("preparing the map's images for MASt3R")?,
+                                .context("preparing the map's images for MASt3R")?
+                                .with_stored_encodings(dir),
                         )
                     }
                 };

@@ -67,6 +67,7 @@ pub struct GpuCompute {
     lost: Arc<AtomicBool>,
     error: Arc<Mutex<Option<String>>>,
     max_binding: u64,
+    pub(crate) max_storage_buffers: u32,
 }
 
 impl std::fmt::Debug for GpuCompute {
@@ -134,6 +135,8 @@ impl GpuCompute {
             required_limits: wgpu::Limits {
                 max_storage_buffer_binding_size: limits.max_storage_buffer_binding_size,
                 max_buffer_size: limits.max_buffer_size,
+                // The attention kernel binds 8 (q, k, v, four RoPE tables, the output).
+                max_storage_buffers_per_shader_stage: limits.max_storage_buffers_per_shader_stage,
                 ..wgpu::Limits::downlevel_defaults()
             },
             ..Default::default()
@@ -185,6 +188,7 @@ impl GpuCompute {
             lost,
             error,
             max_binding: limits.max_storage_buffer_binding_size,
+            max_storage_buffers: limits.max_storage_buffers_per_shader_stage,
         };
         gpu.check()?;
         Ok(gpu)

@@ -13,6 +13,9 @@
 //!   nearest neighbours; `search` offers them as a [`mnav_matcher::matching::DescriptorSearch`]
 //!   ([`GpuDescriptorSearch`]) so that `fast_reciprocal_nns_with` runs its rounds on the GPU with
 //!   identical matches.
+//! - `nn`: [`GpuNn`], the transformer's kernels MASt3R is built of (matrix products, layer norm,
+//!   GELU, attention with RoPE2D fused) on tensors resident on the device ([`GpuTensor`]), held to
+//!   `mnav_matcher::kernels`; the whole network on them is still to come (issue 25).
 //! - `render`: [`GpuSceneRenderer`], the simulator's camera (RGB, metric depth, instance ids) as an
 //!   offscreen render pipeline over the same scene data as `mnav_sim::render::Renderer`; depth within
 //!   float rounding of the CPU ray caster and the same instance ids.
@@ -37,6 +40,7 @@ mod device;
 mod error;
 mod min_plus;
 mod nearest;
+pub mod nn;
 mod render;
 mod search;
 
@@ -44,5 +48,6 @@ pub use backend::{ComputeBackend, ResolvedCompute};
 pub use device::{AdapterChoice, AdapterSummary, GpuCompute};
 pub use error::{GpuError, Result};
 pub use nearest::{MAX_DIM, UploadedTargets};
+pub use nn::{GpuNn, GpuTensor};
 pub use render::{GpuFrameRenderer, GpuSceneRenderer};
 pub use search::GpuDescriptorSearch;

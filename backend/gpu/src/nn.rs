@@ -1,0 +1,363 @@
+//! The transformer's building blocks as WGSL compute (`shaders/nn/`), the first layer of MASt3R on
+//! wgpu (issue 25): tensors resident on the device ([`GpuTensor`]), and the kernels MASt3R's
+//! encoder and decoders are made of — [`GpuNn::linear`] (tiled matrix product in workgroup memory,
+//! PyTorch's `Linear` layout, bias and residual folded in), [`GpuNn::layer_norm`],
+//! [`GpuNn::gelu`] (erf form) and [`GpuNn::attention`] (RoPE2D fused into reading q and k,
+//! flash-style: no score matrix). All in f32; each is held to `mnav_matcher::kernels` on the
+//! software adapter (`tests/nn_parity.rs`).
+//!
+//! Each call records its dispatch and submits it: the queue runs them in order, and nothing is
+//! read back until [`GpuNn::read`].
+
+use std::sync::Arc;
+
+use wgpu::util::DeviceExt;
+
+use crate::{GpuCompute, GpuError, Result};
+
+/// Largest head dimension [`GpuNn::attention`] holds per invocation.
+pub const MAX_HEAD_DIM: usize = 64;
+/// Storage buffers the attention kernel binds.
+const ATTENTION_BUFFERS: u32 = 8;
+/// Workgroups per dispatch row (the WebGPU minimum of the per-dimension limit).
+const MAX_GROUPS_X: u32 = 65_535;
+
+/// f32 values on the device.
+#[derive(Debug)]
+pub struct GpuTensor {
+    buffer: wgpu::Buffer,
+    len: usize,
+}
+
+impl GpuTensor {
+    pub fn len(&self) -> usize {
+        self.len
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.len == 0
+    }
+}
+
+/// One operand of [`GpuNn::attention`]: heads side by side in the rows of a tensor, head `h` of
+/// token `t` of batch item `b` at `(b·tokens + t)·stride + offset + h·head_dim`.
+#[derive(Debug, Clone, Copy)]
+pub struct Heads<'a> {
+    pub tensor: &'a GpuTensor,
+    /// Floats per token row.
+    pub stride: usize,
+    /// Start of head 0 within a row.
+    pub offset: usize,
+    /// Tokens per batch item.
+    pub tokens: usize,
+}
+
+/// RoPE2D tables of the tokens' positions, `[tokens, head_dim]` each
+/// (`mnav_matcher::RopeTables::rows`).
+#[derive(Debug, Clone, Copy)]
+pub struct Rope<'a> {
+    pub cos: &'a GpuTensor,
+    pub sin: &'a GpuTensor,
+}
+
+/// The kernels on one device.
+pub struct GpuNn {
+    gpu: Arc<GpuCompute>,
+    linear: wgpu::ComputePipeline,
+    layer_norm: wgpu::ComputePipeline,
+    gelu: wgpu::ComputePipeline,
+    attention: wgpu::ComputePipeline,
+    /// Bound where an optional operand is absent.
+    empty: wgpu::Buffer,
+}
+
+impl std::fmt::Debug for GpuNn {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("GpuNn")
+            .field("adapter", self.gpu.adapter())
+            .finish_non_exhaustive()
+    }
+}
+
+impl GpuNn {
+    /// Builds the pipelines on `gpu`.
+    pub fn new(gpu: Arc<GpuCompute>) -> Result<Self> {
+        gpu.check()?;
+        if gpu.max_storage_buffers < ATTENTION_BUFFERS {
+            return Err(GpuError::Device(format!(
+                "{}: {} storage buffers per shader stage, the attention kernel binds {ATTENTION_BUFFERS}",
+                gpu.adapter(),
+                gpu.max_storage_buffers
+            )));
+        }
+        let device = &gpu.device;
+        let pipeline = |label: &str, source: &str| {
+            let module = device.create_shader_module(wgpu::ShaderModuleDescriptor {
+                label: Some(label),
+                source: wgpu::ShaderSource::Wgsl(source.into()),
+            });
+            device.create_compute_pipeline(&wgpu::ComputePipelineDescriptor {
+                label: Some(label),
+                layout: None,
+                module: &module,
+                entry_point: Some("main"),
+                compilation_options: Default::default(),
+                cache: None,
+            })
+        };
+        let nn = Self {
+            linear: pipeline("nn linear", include_str!("shaders/nn/linear.wgsl")),
+            layer_norm: pipeline("nn layer_norm", include_str!("shaders/nn/layer_norm.wgsl")),
+            gelu: pipeline("nn gelu", include_str!("shaders/nn/gelu.wgsl")),
+            attention: pipeline("nn attention", include_str!("shaders/nn/attention.wgsl")),
+            empty: gpu.storage("empty", &[0u8; 16])?,
+            gpu,
+        };
+        nn.gpu.check()?;
+        Ok(nn)
+    }
+
+    /// Copies `values` to the device.
+    pub fn upload(&self, values: &[f32]) -> Result<GpuTensor> {
+        let buffer = self.gpu.buffer(
+            "tensor",
+            bytemuck::cast_slice(values),
+            wgpu::BufferUsages::STORAGE | wgpu::BufferUsages::COPY_SRC | wgpu::BufferUsages::COPY_DST,
+        )?;
+        Ok(GpuTensor {
+            buffer,
+            len: values.len(),
+        })
+    }
+
+    /// `len` zeros on the device.
+    pub fn zeros(&self, len: usize) -> Result<GpuTensor> {
+        self.upload(&vec![0.0; len])
+    }
+
+    /// Copies a tensor back.
+    pub fn read(&self, tensor: &GpuTensor) -> Result<Vec<f32>> {
+        self.gpu.check()?;
+        let size = (4 * tensor.len).max(4) as u64;
+        let readback = self.gpu.device.create_buffer(&wgpu::BufferDescriptor {
+            label: Some("readback"),
+            size,
+            usage: wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST,
+            mapped_at_creation: false,
+        });
+        let mut encoder = self.gpu.device.create_command_encoder(&Default::default());
+        encoder.copy_buffer_to_buffer(&tensor.buffer, 0, &readback, 0, size);
+        let bytes = self.gpu.submit_and_read(encoder, &readback)?;
+        Ok(bytemuck::cast_slice::<u8, f32>(&bytes)[..tensor.len].to_vec())
+    }
+
+    /// `out[rows, n] ← x[rows, k] · w[n, k]ᵀ + bias` (PyTorch's `Linear`), or `out += …` with
+    /// `accumulate` (a residual connection).
+    #[allow(clippy::too_many_arguments)]
+    pub fn linear(
+        &self,
+        x: &GpuTensor,
+        rows: usize,
+        w: &GpuTensor,
+        bias: Option<&GpuTensor>,
+        (n, k): (usize, usize),
+        out: &GpuTensor,
+        accumulate: bool,
+    ) -> Result<()> {
+        check_len("linear input", x, rows * k)?;
+        check_len("linear weight", w, n * k)?;
+        check_len("linear output", out, rows * n)?;
+        if let Some(b) = bias {
+            check_len("linear bias", b, n)?;
+        }
+        let flags = u32::from(bias.is_some()) | (u32::from(accumulate) << 1);
+        let params = [u32_of(rows)?, u32_of(n)?, u32_of(k)?, flags];
+        let groups = (u32_of(n.div_ceil(64))?, u32_of(rows.div_ceil(64))?);
+        if groups.0 > MAX_GROUPS_X || groups.1 > MAX_GROUPS_X {
+            return Err(GpuError::Input(format!(
+                "a {rows} × {n} product is too large for one dispatch"
+            )));
+        }
+        let bias = bias.map_or(&self.empty, |b| &b.buffer);
+        self.dispatch(
+            &self.linear,
+            bytemuck::cast_slice(&params),
+            &[&x.buffer, &w.buffer, bias, &out.buffer],
+            (groups.0.max(1), groups.1.max(1)),
+        )
+    }
+
+    /// Layer norm of each `w.len()`-wide row of `x` into `out` (as PyTorch: biased variance).
+    pub fn layer_norm(
+        &self,
+        x: &GpuTensor,
+        w: &GpuTensor,
+        b: &GpuTensor,
+        eps: f32,
+        out: &GpuTensor,
+    ) -> Result<()> {
+        let cols = w.len;
+        if cols == 0 || b.len != cols || !x.len.is_multiple_of(cols) || out.len != x.len {
+            return Err(GpuError::Input(format!(
+                "layer norm of {} floats with {} weights, {} biases into {} floats",
+                x.len, cols, b.len, out.len
+            )));
+        }
+        let rows = x.len / cols;
+        let (gx, gy) = split(rows)?;
+        let params: [u32; 4] = [u32_of(rows)?, u32_of(cols)?, eps.to_bits(), gx];
+        self.dispatch(
+            &self.layer_norm,
+            bytemuck::cast_slice(&params),
+            &[&x.buffer, &w.buffer, &b.buffer, &out.buffer],
+            (gx, gy),
+        )
+    }
+
+    /// GELU (erf form) in place.
+    pub fn gelu(&self, x: &GpuTensor) -> Result<()> {
+        let (gx, gy) = split(x.len.div_ceil(256))?;
+        let params: [u32; 4] = [u32_of(x.len)?, gx * 256, 0, 0];
+        self.dispatch(&self.gelu, bytemuck::cast_slice(&params), &[&x.buffer], (gx, gy))
+    }
+
+    /// Multi-head attention `softmax(q'·k'ᵀ)·v` for `batch` items of `heads` heads of `head_dim`,
+    /// where q' is q rotated by RoPE2D with `q_rope` and times `scale`, k' is k rotated with
+    /// `k_rope`; `out` is `[batch · q.tokens, heads · head_dim]`, row-major.
+    #[allow(clippy::too_many_arguments)]
+    pub fn attention(
+        &self,
+        (q, q_rope): (Heads<'_>, Rope<'_>),
+        (k, k_rope): (Heads<'_>, Rope<'_>),
+        v: Heads<'_>,
+        (batch, heads, head_dim): (usize, usize, usize),
+        scale: f32,
+        out: &GpuTensor,
+    ) -> Result<()> {
+        let d = head_dim;
+        if d == 0 || d > MAX_HEAD_DIM || !d.is_multiple_of(4) {
+            return Err(GpuError::Input(format!(
+                "head dimension {d}: a multiple of 4 up to {MAX_HEAD_DIM}"
+            )));
+        }
+        if v.tokens != k.tokens {
+            return Err(GpuError::Input(format!(
+                "attention keys have {} tokens, values {}",
+                k.tokens, v.tokens
+            )));
+        }
+        for (what, x) in [("queries", q), ("keys", k), ("values", v)] {
+            if x.offset + heads * d > x.stride || x.tensor.len < batch * x.tokens * x.stride {
+                return Err(GpuError::Input(format!(
+                    "attention {what}: {heads} heads of {d} at {} in rows of {} over {} × {} tokens, {} floats",
+                    x.offset, x.stride, batch, x.tokens, x.tensor.len
+                )));
+            }
+        }
+        for (what, rope, tokens) in [("query", q_rope, q.tokens), ("key", k_rope, k.tokens)] {
+            check_len(&format!("{what} RoPE cos"), rope.cos, tokens * d)?;
+            check_len(&format!("{what} RoPE sin"), rope.sin, tokens * d)?;
+        }
+        check_len("attention output", out, batch * q.tokens * heads * d)?;
+        let params: [u32; 12] = [
+            u32_of(q.tokens)?,
+            u32_of(k.tokens)?,
+            u32_of(heads)?,
+            u32_of(d)?,
+            u32_of(q.stride)?,
+            u32_of(q.offset)?,
+            u32_of(k.stride)?,
+            u32_of(k.offset)?,
+            u32_of(v.stride)?,
+            u32_of(v.offset)?,
+            scale.to_bits(),
+            0,
+        ];
+        let groups = (u32_of(q.tokens.div_ceil(64))?, u32_of(batch * heads)?);
+        if groups.0 > MAX_GROUPS_X || groups.1 > MAX_GROUPS_X {
+            return Err(GpuError::Input("attention too large for one dispatch".into()));
+        }
+        self.dispatch(
+            &self.attention,
+            bytemuck::cast_slice(&params),
+            &[
+                &q.tensor.buffer,
+                &k.tensor.buffer,
+                &v.tensor.buffer,
+                &q_rope.cos.buffer,
+                &q_rope.sin.buffer,
+                &k_rope.cos.buffer,
+                &k_rope.sin.buffer,
+                &out.buffer,
+            ],
+            (groups.0.max(1), groups.1.max(1)),
+        )
+    }
+
+    /// Records and submits one dispatch of `pipeline` with the uniform `params` at binding 0 and
+    /// `buffers` at bindings 1, 2, …
+    fn dispatch(
+        &self,
+        pipeline: &wgpu::ComputePipeline,
+        params: &[u8],
+        buffers: &[&wgpu::Buffer],
+        (gx, gy): (u32, u32),
+    ) -> Result<()> {
+        self.gpu.check()?;
+        let device = &self.gpu.device;
+        let uniform = device.create_buffer_init(&wgpu::util::BufferInitDescriptor {
+            label: Some("params"),
+            contents: params,
+            usage: wgpu::BufferUsages::UNIFORM,
+        });
+        let mut entries = vec![wgpu::BindGroupEntry {
+            binding: 0,
+            resource: uniform.as_entire_binding(),
+        }];
+        entries.extend(
+            buffers
+                .iter()
+                .zip(1u32..)
+                .map(|(b, binding)| wgpu::BindGroupEntry {
+                    binding,
+                    resource: b.as_entire_binding(),
+                }),
+        );
+        let bind = device.create_bind_group(&wgpu::BindGroupDescriptor {
+            label: None,
+            layout: &pipeline.get_bind_group_layout(0),
+            entries: &entries,
+        });
+        let mut encoder = device.create_command_encoder(&Default::default());
+        {
+            let mut pass = encoder.begin_compute_pass(&Default::default());
+            pass.set_pipeline(pipeline);
+            pass.set_bind_group(0, &bind, &[]);
+            pass.dispatch_workgroups(gx, gy, 1);
+        }
+        self.gpu.queue.submit([encoder.finish()]);
+        self.gpu.check()
+    }
+}
+
+fn check_len(what: &str, t: &GpuTensor, want: usize) -> Result<()> {
+    if t.len == want {
+        Ok(())
+    } else {
+        Err(GpuError::Input(format!(
+            "{what}: {} floats, expected {want}",
+            t.len
+        )))
+    }
+}
+
+fn u32_of(v: usize) -> Result<u32> {
+    u32::try_from(v).map_err(|_| GpuError::Input(format!("{v} is too large for the GPU kernels")))
+}
+
+/// `n` workgroups as (per dispatch row, rows).
+fn split(n: usize) -> Result<(u32, u32)> {
+    let n = u32_of(n.max(1))?;
+    let x = n.min(MAX_GROUPS_X);
+    Ok((x, n.div_ceil(x)))
+}

@@ -1,0 +1,90 @@
+// y[m, n] = x[m, k] · w[n, k]ᵀ (+ bias[n]) (+ y[m, n] when accumulating: a residual), PyTorch's
+// Linear layout. Each workgroup of 16 × 16 invocations computes a 64 × 64 tile of y, 4 × 4 values
+// an invocation, through 64 × 16 tiles of x and w staged in workgroup memory (8 KiB, within the
+// downlevel 16 KiB limit). f32 throughout.
+
+struct Params {
+    m: u32,
+    n: u32,
+    k: u32,
+    // bit 0: add bias; bit 1: add into y.
+    flags: u32,
+}
+
+@group(0) @binding(0) var<uniform> p: Params;
+@group(0) @binding(1) var<storage, read> x: array<f32>;
+@group(0) @binding(2) var<storage, read> w: array<f32>;
+@group(0) @binding(3) var<storage, read> bias: array<f32>;
+@group(0) @binding(4) var<storage, read_write> y: array<f32>;
+
+const TILE: u32 = 64u;
+const TK: u32 = 16u;
+
+var<workgroup> xs: array<f32, 1024>;
+var<workgroup> ws: array<f32, 1024>;
+
+@compute @workgroup_size(16, 16)
+fn main(
+    @builtin(workgroup_id) group: vec3<u32>,
+    @builtin(local_invocation_id) local: vec3<u32>,
+    @builtin(local_invocation_index) li: u32,
+) {
+    let row0 = group.y * TILE;
+    let col0 = group.x * TILE;
+    var acc: array<f32, 16>;
+    for (var i = 0u; i < 16u; i++) {
+        acc[i] = 0.0;
+    }
+    let tiles = (p.k + TK - 1u) / TK;
+    for (var t = 0u; t < tiles; t++) {
+        let k0 = t * TK;
+        // 256 invocations stage 1,024 values of each operand, 4 each.
+        for (var e = 0u; e < 4u; e++) {
+            let idx = li + e * 256u;
+            let r = idx / TK;
+            let kk = idx % TK;
+            let gk = k0 + kk;
+            var xv = 0.0;
+            if (row0 + r < p.m && gk < p.k) {
+                xv = x[(row0 + r) * p.k + gk];
+            }
+            xs[r * TK + kk] = xv;
+            var wv = 0.0;
+            if (col0 + r < p.n && gk < p.k) {
+                wv = w[(col0 + r) * p.k + gk];
+            }
+            ws[r * TK + kk] = wv;
+        }
+        workgroupBarrier();
+        for (var kk = 0u; kk < TK; kk++) {
+            var a: array<f32, 4>;
+            var b: array<f32, 4>;
+            for (var i = 0u; i < 4u; i++) {
+                a[i] = xs[(local.y * 4u + i) * TK + kk];
+                b[i] = ws[(local.x * 4u + i) * TK + kk];
+            }
+            for (var i = 0u; i < 4u; i++) {
+                for (var j = 0u; j < 4u; j++) {
+                    acc[i * 4u + j] = fma(a[i], b[j], acc[i * 4u + j]);
+                }
+            }
+        }
+        workgroupBarrier();
+    }
+    for (var i = 0u; i < 4u; i++) {
+        let r = row0 + local.y * 4u + i;
+        for (var j = 0u; j < 4u; j++) {
+            let c = col0 + local.x * 4u + j;
+            if (r < p.m && c < p.n) {
+                var v = acc[i * 4u + j];
+                if ((p.flags & 1u) != 0u) {
+                    v += bias[c];
+                }
+                if ((p.flags & 2u) != 0u) {
+                    v += y[r * p.n + c];
+                }
+                y[r * p.n + c] = v;
+            }
+        }
+    }
+}

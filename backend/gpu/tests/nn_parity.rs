@@ -1,0 +1,247 @@
+//! The transformer kernels (`mnav_gpu::nn`) against the CPU kernels MASt3R runs on
+//! (`mnav_matcher::kernels`), on the software adapter, at sizes that are not multiples of the tiles
+//! and at MASt3R's head sizes. f32 on both sides: the differences are summation order.
+//!
+//! Needs a software Vulkan or GL adapter (`mesa-vulkan-drivers`; `.ci/run` installs it) and fails
+//! without one rather than pass vacuously.
+
+#![allow(clippy::unwrap_used, clippy::expect_used)]
+
+use std::sync::{Arc, OnceLock};
+
+use mnav_gpu::nn::{Heads, Rope};
+use mnav_gpu::{AdapterChoice, GpuCompute, GpuNn};
+use mnav_matcher::kernels::{self, HeadsIn, MatMut, MatRef, Threads};
+
+fn nn() -> &'static GpuNn {
+    static NN: OnceLock<GpuNn> = OnceLock::new();
+    NN.get_or_init(|| {
+        let gpu = GpuCompute::new(AdapterChoice::Software)
+            .expect("a software wgpu adapter (install mesa-vulkan-drivers)");
+        GpuNn::new(Arc::new(gpu)).unwrap()
+    })
+}
+
+/// Values in [−1, 1) from a seed.
+fn values(n: usize, seed: u64) -> Vec<f32> {
+    let mut s = seed.wrapping_mul(0x9e37_79b9_7f4a_7c15) | 1;
+    (0..n)
+        .map(|_| {
+            s ^= s << 13;
+            s ^= s >> 7;
+            s ^= s << 17;
+            ((s >> 40) as f32 / (1u64 << 24) as f32) * 2.0 - 1.0
+        })
+        .collect()
+}
+
+/// Largest |a − b| / (1 + |b|).
+fn error(a: &[f32], b: &[f32]) -> f32 {
+    assert_eq!(a.len(), b.len());
+    a.iter()
+        .zip(b)
+        .map(|(x, y)| (x - y).abs() / (1.0 + y.abs()))
+        .fold(0.0, f32::max)
+}
+
+#[test]
+fn linear_layers_agree_with_the_cpu_product() {
+    let nn = nn();
+    // (rows, out, in): ragged tiles, a single row, and a MASt3R-like block (1024 → 256 of 77 rows).
+    for (m, n, k, seed) in [
+        (77, 96, 50, 1),
+        (1, 7, 3, 2),
+        (130, 65, 129, 3),
+        (77, 256, 1024, 4),
+    ] {
+        let (x, w, b) = (
+            values(m * k, seed),
+            values(n * k, seed + 10),
+            values(n, seed + 20),
+        );
+        let residual = values(m * n, seed + 30);
+        let mut want = residual.clone();
+        kernels::matmul(
+            MatMut::row_major(&mut want, m, n).unwrap(),
+            MatRef::row_major(&x, m, k).unwrap(),
+            MatRef::row_major(&w, n, k).unwrap().t(),
+            true,
+            Threads::One,
+        )
+        .unwrap();
+        kernels::add_bias_rows(&mut want, &b);
+        let (gx, gw, gb) = (
+            nn.upload(&x).unwrap(),
+            nn.upload(&w).unwrap(),
+            nn.upload(&b).unwrap(),
+        );
+        let out = nn.upload(&residual).unwrap();
+        nn.linear(&gx, m, &gw, Some(&gb), (n, k), &out, true).unwrap();
+        let got = nn.read(&out).unwrap();
+        let e = error(&got, &want);
+        assert!(e <= 2e-6 * (k as f32).sqrt(), "{m}×{n}×{k}: {e:e}");
+        // Without bias or residual: the bare product.
+        let bare = nn.zeros(m * n).unwrap();
+        nn.linear(&gx, m, &gw, None, (n, k), &bare, false).unwrap();
+        let mut product = vec![0f32; m * n];
+        kernels::matmul(
+            MatMut::row_major(&mut product, m, n).unwrap(),
+            MatRef::row_major(&x, m, k).unwrap(),
+            MatRef::row_major(&w, n, k).unwrap().t(),
+            false,
+            Threads::One,
+        )
+        .unwrap();
+        assert!(error(&nn.read(&bare).unwrap(), &product) <= 2e-6 * (k as f32).sqrt());
+    }
+    // Shapes that do not fit are refused, naming the operand.
+    let x = nn.zeros(12).unwrap();
+    let err = nn.linear(&x, 3, &x, None, (2, 5), &x, false).unwrap_err();
+    assert!(err.to_string().contains("linear input"), "{err}");
+}
+
+#[test]
+fn layer_norm_and_gelu_agree_with_the_cpu_kernels() {
+    let nn = nn();
+    for (rows, cols) in [(5, 1024), (33, 768), (2, 7)] {
+        let x: Vec<f32> = values(rows * cols, 7).iter().map(|v| 3.0 * v + 0.5).collect();
+        let (w, b) = (values(cols, 8), values(cols, 9));
+        let mut want = vec![0f32; x.len()];
+        kernels::layer_norm(&x, &w, &b, 1e-6, &mut want).unwrap();
+        let (gx, gw, gb) = (
+            nn.upload(&x).unwrap(),
+            nn.upload(&w).unwrap(),
+            nn.upload(&b).unwrap(),
+        );
+        let out = nn.zeros(x.len()).unwrap();
+        nn.layer_norm(&gx, &gw, &gb, 1e-6, &out).unwrap();
+        let e = error(&nn.read(&out).unwrap(), &want);
+        assert!(e <= 1e-5, "{rows}×{cols}: {e:e}");
+    }
+    // GELU over the erf polynomial's whole range and past it.
+    let x: Vec<f32> = values(70_001, 11).iter().map(|v| 7.0 * v).collect();
+    let mut want = x.clone();
+    kernels::gelu_erf_in_place(&mut want);
+    let gx = nn.upload(&x).unwrap();
+    nn.gelu(&gx).unwrap();
+    let e = error(&nn.read(&gx).unwrap(), &want);
+    assert!(e <= 1e-6, "GELU: {e:e}");
+}
+
+/// The CPU path of one attention: RoPE2D on copies of q and k (q also scaled), then attention.
+#[allow(clippy::too_many_arguments)]
+fn cpu_attention(
+    (q, q_stride, q_offset, nq): (&[f32], usize, usize, usize),
+    (kv, k_stride, k_offset, v_offset, nk): (&[f32], usize, usize, usize, usize),
+    (batch, heads, d): (usize, usize, usize),
+    q_tables: &mnav_matcher::RopeTables,
+    k_tables: &mnav_matcher::RopeTables,
+    scale: f32,
+) -> Vec<f32> {
+    let (mut q, mut k) = (q.to_vec(), kv.to_vec());
+    let (cq, sq) = q_tables.rows();
+    let (ck, sk) = k_tables.rows();
+    kernels::rope_in_place(&mut q, q_stride, q_offset, heads, d, nq, cq, sq, scale).unwrap();
+    kernels::rope_in_place(&mut k, k_stride, k_offset, heads, d, nk, ck, sk, 1.0).unwrap();
+    let heads_in = |data, row_stride, offset, tokens| HeadsIn {
+        data,
+        row_stride,
+        offset,
+        tokens,
+    };
+    kernels::attention(
+        heads_in(&q, q_stride, q_offset, nq),
+        heads_in(&k, k_stride, k_offset, nk),
+        heads_in(kv, k_stride, v_offset, nk),
+        batch,
+        heads,
+        d,
+    )
+    .unwrap()
+}
+
+#[test]
+fn attention_with_rope_agrees_with_the_cpu_kernels() {
+    let nn = nn();
+    let rope = mnav_matcher::Rope2d::default();
+    let cpu = candle_core::Device::Cpu;
+    // Self-attention read in place from qkv rows (the encoder's), 16 heads of 64 on a 6 × 8 grid,
+    // two batch items; and cross-attention (the decoders') with keys of another grid, 12 heads of 64,
+    // 61 queries (not a multiple of the workgroup's 64) against 35 keys (not of the tile's 16).
+    for (grid_q, grid_k, heads, d, batch, cross) in [
+        ((6, 8), (6, 8), 16, 64, 2, false),
+        ((1, 61), (5, 7), 12, 64, 1, true),
+        ((3, 3), (2, 2), 2, 16, 3, true),
+    ] {
+        let (nq, nk) = (grid_q.0 * grid_q.1, grid_k.0 * grid_k.1);
+        let c = heads * d;
+        let scale = 1.0 / (d as f32).sqrt();
+        let qt = rope
+            .tables(&mnav_matcher::rope::grid_positions(grid_q.0, grid_q.1), d, &cpu)
+            .unwrap();
+        let kt = rope
+            .tables(&mnav_matcher::rope::grid_positions(grid_k.0, grid_k.1), d, &cpu)
+            .unwrap();
+        // Self-attention: one qkv buffer [batch·n, 3c]; cross: q [batch·nq, c], kv [batch·nk, 2c].
+        let (q, q_stride, kv, kv_stride, k_offset, v_offset) = if cross {
+            (
+                values(batch * nq * c, 21),
+                c,
+                values(batch * nk * 2 * c, 22),
+                2 * c,
+                0,
+                c,
+            )
+        } else {
+            let qkv = values(batch * nq * 3 * c, 23);
+            (qkv.clone(), 3 * c, qkv, 3 * c, c, 2 * c)
+        };
+        let want = cpu_attention(
+            (&q, q_stride, 0, nq),
+            (&kv, kv_stride, k_offset, v_offset, nk),
+            (batch, heads, d),
+            &qt,
+            &kt,
+            scale,
+        );
+        let (gq, gkv) = (nn.upload(&q).unwrap(), nn.upload(&kv).unwrap());
+        let tables = |t: &mnav_matcher::RopeTables| {
+            let (c, s) = t.rows();
+            (nn.upload(c).unwrap(), nn.upload(s).unwrap())
+        };
+        let ((qc, qs), (kc, ks)) = (tables(&qt), tables(&kt));
+        let out = nn.zeros(batch * nq * c).unwrap();
+        let heads_of = |tensor, stride, offset, tokens| Heads {
+            tensor,
+            stride,
+            offset,
+            tokens,
+        };
+        nn.attention(
+            (heads_of(&gq, q_stride, 0, nq), Rope { cos: &qc, sin: &qs }),
+            (
+                heads_of(&gkv, kv_stride, k_offset, nk),
+                Rope { cos: &kc, sin: &ks },
+            ),
+            heads_of(&gkv, kv_stride, v_offset, nk),
+            (batch, heads, d),
+            scale,
+            &out,
+        )
+        .unwrap();
+        let e = error(&nn.read(&out).unwrap(), &want);
+        assert!(e <= 1e-5, "{grid_q:?} × {grid_k:?}, {heads} heads of {d}: {e:e}");
+    }
+    // A head too wide for an invocation is refused.
+    let x = nn.zeros(128).unwrap();
+    let t = nn.zeros(128).unwrap();
+    let h = Heads {
+        tensor: &x,
+        stride: 128,
+        offset: 0,
+        tokens: 1,
+    };
+    let r = Rope { cos: &t, sin: &t };
+    let err = nn.attention((h, r), (h, r), h, (1, 1, 128), 1.0, &x).unwrap_err();
+    assert!(err.to_string().contains("head dimension"), "{err}");
+}

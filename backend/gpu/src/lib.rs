@@ -15,7 +15,8 @@
 //!   identical matches.
 //! - `nn`: [`GpuNn`], the transformer's kernels MASt3R is built of (matrix products, layer norm,
 //!   GELU, attention with RoPE2D fused) on tensors resident on the device ([`GpuTensor`]), held to
-//!   `mnav_matcher::kernels`; the whole network on them is still to come (issue 25).
+//!   `mnav_matcher::kernels`; `mast3r`: [`mast3r::GpuEncoder`], MASt3R's encoder built of them
+//!   (the decoders and heads are still to come, issue 25).
 //! - `render`: [`GpuSceneRenderer`], the simulator's camera (RGB, metric depth, instance ids) as an
 //!   offscreen render pipeline over the same scene data as `mnav_sim::render::Renderer`; depth within
 //!   float rounding of the CPU ray caster and the same instance ids.
@@ -38,6 +39,7 @@
 mod backend;
 mod device;
 mod error;
+pub mod mast3r;
 mod min_plus;
 mod nearest;
 pub mod nn;

@@ -245,3 +245,58 @@ fn attention_with_rope_agrees_with_the_cpu_kernels() {
     let err = nn.attention((h, r), (h, r), h, (1, 1, 128), 1.0, &x).unwrap_err();
     assert!(err.to_string().contains("head dimension"), "{err}");
 }
+
+/// The tiny fixture (random weights from the official code), when beside the repository.
+fn fixture() -> Option<std::path::PathBuf> {
+    let dir =
+        std::path::PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../../shared/fixtures/mast3r-tiny");
+    if dir.join("model.safetensors").exists() {
+        Some(dir)
+    } else {
+        eprintln!("skipped: the MASt3R fixtures are not beside the repository");
+        None
+    }
+}
+
+#[test]
+fn the_encoder_on_the_gpu_gives_the_official_encodings() {
+    let Some(dir) = fixture() else { return };
+    let cpu = candle_core::Device::Cpu;
+    let config = mnav_matcher::Mast3rConfig::tiny_fixture();
+    let weights = mnav_matcher::Mast3rWeights::load(dir.join("model.safetensors"), &cpu).unwrap();
+    let encoder = mnav_gpu::mast3r::GpuEncoder::load(nn(), &config, &weights).unwrap();
+    let backbone = mnav_matcher::Mast3rBackbone::load(&config, &weights).unwrap();
+    let load = |name: &str| {
+        let bytes = std::fs::read(dir.join(name)).unwrap();
+        candle_core::safetensors::load_buffer(&bytes, &cpu).unwrap()
+    };
+    let inputs = load("inputs.safetensors");
+    let expected = load("intermediates_pair1_fwd12.safetensors");
+    let floats = |t: &candle_core::Tensor| t.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+    let max_abs = |a: &[f32], b: &[f32]| {
+        assert_eq!(a.len(), b.len());
+        a.iter().zip(b).map(|(x, y)| (x - y).abs()).fold(0.0, f32::max)
+    };
+    for (k, view) in ["pair1.view1.img", "pair1.view2.img"].iter().enumerate() {
+        let img = &inputs[*view];
+        let ours = encoder.encode(img).unwrap();
+        let theirs = expected["enc_norm"].narrow(0, k, 1).unwrap();
+        let cpu_path = backbone.encode(img).unwrap();
+        assert_eq!(ours.grid, cpu_path.grid);
+        let (e_official, e_cpu) = (
+            max_abs(&floats(&ours.tokens), &floats(&theirs)),
+            max_abs(&floats(&ours.tokens), &floats(&cpu_path.tokens)),
+        );
+        eprintln!("{view}: max-abs {e_official:.2e} to the official enc_norm, {e_cpu:.2e} to the CPU path");
+        // The CPU path's tolerance to the official numbers (README §6 of the fixtures).
+        assert!(
+            e_official <= 1e-4 && e_cpu <= 1e-4,
+            "{view}: {e_official:e} / {e_cpu:e}"
+        );
+    }
+    // Both views as one batch: the same tokens.
+    let both =
+        candle_core::Tensor::cat(&[&inputs["pair1.view1.img"], &inputs["pair1.view2.img"]], 0).unwrap();
+    let batched = encoder.encode(&both).unwrap();
+    assert!(max_abs(&floats(&batched.tokens), &floats(&expected["enc_norm"])) <= 1e-4);
+}

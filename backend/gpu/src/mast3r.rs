@@ -1,11 +1,14 @@
 //! MASt3R's backbone on wgpu, built of [`crate::nn`]'s kernels, with the weights uploaded once.
 //! [`GpuEncoder`]: patch embedding (the image's patches gathered on the CPU, their projection on
 //! the device), the ViT blocks (pre-norm self-attention with RoPE2D, GELU MLP) and `enc_norm`;
-//! its output is `mnav_matcher::EncodedView`, what the CPU encoder gives (held to the official
-//! fixture's numbers in `tests/nn_parity.rs`). The decoders and heads are still to come.
+//! its output is `mnav_matcher::EncodedView`, what the CPU encoder gives. [`GpuDecoder`]: the two
+//! cross-attending decoders (`decoder_embed`, blocks of self-attention, cross-attention to the
+//! other view and MLP, `dec_norm`), giving the heads' input lists as `mnav_matcher::ViewTokens`.
+//! Both are held to the official fixture's numbers in `tests/nn_parity.rs`. The heads are still
+//! to come.
 
 use candle_core::{DType, Tensor};
-use mnav_matcher::{EncodedView, Mast3rConfig, Mast3rWeights, Rope2d};
+use mnav_matcher::{EncodedView, Mast3rConfig, Mast3rWeights, Rope2d, ViewTokens};
 
 use crate::nn::{GpuNn, GpuTensor, Heads, Rope};
 use crate::{GpuError, Result};
@@ -56,23 +59,149 @@ impl GpuNorm {
     }
 }
 
-/// One pre-norm ViT block: `x += attn(norm1(x))`, `x += mlp(norm2(x))`.
+/// Self-attention with RoPE2D: `qkv` projection, attention read in place from its rows, `proj`.
 #[derive(Debug)]
-struct GpuEncoderBlock {
-    norm1: GpuNorm,
+struct GpuSelfAttention {
     qkv: GpuLinear,
     proj: GpuLinear,
-    norm2: GpuNorm,
+}
+
+impl GpuSelfAttention {
+    fn load(nn: &GpuNn, weights: &Mast3rWeights, name: &str, dim: usize) -> Result<Self> {
+        Ok(Self {
+            qkv: GpuLinear::load(nn, weights, &format!("{name}.qkv"), dim, 3 * dim)?,
+            proj: GpuLinear::load(nn, weights, &format!("{name}.proj"), dim, dim)?,
+        })
+    }
+
+    /// `x += proj(attention(x_normed))` for `batch` items of `tokens` tokens.
+    fn add_into(
+        &self,
+        nn: &GpuNn,
+        normed: &GpuTensor,
+        tokens: Tokens<'_>,
+        s: &Scratch,
+        x: &GpuTensor,
+    ) -> Result<()> {
+        let c = self.proj.out;
+        let rows = tokens.batch * tokens.count;
+        self.qkv.apply(nn, normed, rows, &s.qkv, false)?;
+        let part = |offset| Heads {
+            tensor: &s.qkv,
+            stride: 3 * c,
+            offset,
+            tokens: tokens.count,
+        };
+        nn.attention(
+            (part(0), tokens.rope),
+            (part(c), tokens.rope),
+            part(2 * c),
+            (tokens.batch, tokens.heads, c / tokens.heads),
+            scale(c / tokens.heads),
+            &s.merged,
+        )?;
+        self.proj.apply(nn, &s.merged, rows, x, true)
+    }
+}
+
+/// `x += fc2(gelu(fc1(x_normed)))`.
+#[derive(Debug)]
+struct GpuMlp {
     fc1: GpuLinear,
     fc2: GpuLinear,
 }
 
-/// Scratch of one forward, sized for `rows` tokens.
+impl GpuMlp {
+    fn load(nn: &GpuNn, weights: &Mast3rWeights, name: &str, dim: usize, hidden: usize) -> Result<Self> {
+        Ok(Self {
+            fc1: GpuLinear::load(nn, weights, &format!("{name}.fc1"), dim, hidden)?,
+            fc2: GpuLinear::load(nn, weights, &format!("{name}.fc2"), hidden, dim)?,
+        })
+    }
+
+    fn add_into(
+        &self,
+        nn: &GpuNn,
+        normed: &GpuTensor,
+        rows: usize,
+        s: &Scratch,
+        x: &GpuTensor,
+    ) -> Result<()> {
+        self.fc1.apply(nn, normed, rows, &s.hidden, false)?;
+        nn.gelu(&s.hidden)?;
+        self.fc2.apply(nn, &s.hidden, rows, x, true)
+    }
+}
+
+/// Tokens of one view in a forward: batch items, tokens per item, heads and their RoPE tables.
+#[derive(Clone, Copy)]
+struct Tokens<'a> {
+    batch: usize,
+    count: usize,
+    heads: usize,
+    rope: Rope<'a>,
+}
+
+/// One pre-norm ViT block: `x += attn(norm1(x))`, `x += mlp(norm2(x))`.
+#[derive(Debug)]
+struct GpuEncoderBlock {
+    norm1: GpuNorm,
+    attn: GpuSelfAttention,
+    norm2: GpuNorm,
+    mlp: GpuMlp,
+}
+
+/// Scratch of one forward, sized for its rows.
 struct Scratch {
     normed: GpuTensor,
     qkv: GpuTensor,
     merged: GpuTensor,
     hidden: GpuTensor,
+}
+
+impl Scratch {
+    fn new(nn: &GpuNn, rows: usize, dim: usize, hidden: usize) -> Result<Self> {
+        Ok(Self {
+            normed: nn.zeros(rows * dim)?,
+            qkv: nn.zeros(rows * 3 * dim)?,
+            merged: nn.zeros(rows * dim)?,
+            hidden: nn.zeros(rows * hidden)?,
+        })
+    }
+}
+
+/// RoPE2D tables of a token grid on the device.
+struct GpuRope {
+    cos: GpuTensor,
+    sin: GpuTensor,
+}
+
+impl GpuRope {
+    fn new(nn: &GpuNn, config: &Mast3rConfig, grid: (usize, usize), head_dim: usize) -> Result<Self> {
+        let tables = Rope2d::new(config.rope_base, config.rope_f0)
+            .tables(
+                &mnav_matcher::rope::grid_positions(grid.0, grid.1),
+                head_dim,
+                &candle_core::Device::Cpu,
+            )
+            .map_err(matcher_error)?;
+        let (cos, sin) = tables.rows();
+        Ok(Self {
+            cos: nn.upload(cos)?,
+            sin: nn.upload(sin)?,
+        })
+    }
+
+    fn get(&self) -> Rope<'_> {
+        Rope {
+            cos: &self.cos,
+            sin: &self.sin,
+        }
+    }
+}
+
+fn scale(head_dim: usize) -> f32 {
+    (1.0 / (head_dim as f64).sqrt()) as f32
 }
 
 /// The encoder on the device.
@@ -96,11 +225,9 @@ impl<'a> GpuEncoder<'a> {
                 let b = format!("enc_blocks.{i}");
                 Ok(GpuEncoderBlock {
                     norm1: GpuNorm::load(nn, weights, &format!("{b}.norm1"), e, eps)?,
-                    qkv: GpuLinear::load(nn, weights, &format!("{b}.attn.qkv"), e, 3 * e)?,
-                    proj: GpuLinear::load(nn, weights, &format!("{b}.attn.proj"), e, e)?,
+                    attn: GpuSelfAttention::load(nn, weights, &format!("{b}.attn"), e)?,
                     norm2: GpuNorm::load(nn, weights, &format!("{b}.norm2"), e, eps)?,
-                    fc1: GpuLinear::load(nn, weights, &format!("{b}.mlp.fc1"), e, config.enc_mlp_hidden())?,
-                    fc2: GpuLinear::load(nn, weights, &format!("{b}.mlp.fc2"), config.enc_mlp_hidden(), e)?,
+                    mlp: GpuMlp::load(nn, weights, &format!("{b}.mlp"), e, config.enc_mlp_hidden())?,
                 })
             })
             .collect::<Result<Vec<_>>>()?;
@@ -148,49 +275,19 @@ impl<'a> GpuEncoder<'a> {
         let patches = nn.upload(&floats(&patches)?)?;
         let x = nn.zeros(rows * e)?;
         self.patch.apply(nn, &patches, rows, &x, false)?;
-        let heads = self.config.enc_num_heads;
-        let d = self.config.enc_head_dim();
-        let rope = Rope2d::new(self.config.rope_base, self.config.rope_f0)
-            .tables(
-                &mnav_matcher::rope::grid_positions(gh, gw),
-                d,
-                &candle_core::Device::Cpu,
-            )
-            .map_err(matcher_error)?;
-        let (cos, sin) = rope.rows();
-        let (cos, sin) = (nn.upload(cos)?, nn.upload(sin)?);
-        let rope = Rope { cos: &cos, sin: &sin };
-        let scratch = Scratch {
-            normed: nn.zeros(rows * e)?,
-            qkv: nn.zeros(rows * 3 * e)?,
-            merged: nn.zeros(rows * e)?,
-            hidden: nn.zeros(rows * self.config.enc_mlp_hidden())?,
+        let rope = GpuRope::new(nn, &self.config, (gh, gw), self.config.enc_head_dim())?;
+        let tokens = Tokens {
+            batch: b,
+            count: n,
+            heads: self.config.enc_num_heads,
+            rope: rope.get(),
         };
-        let scale = (1.0 / (d as f64).sqrt()) as f32;
+        let scratch = Scratch::new(nn, rows, e, self.config.enc_mlp_hidden())?;
         for block in &self.blocks {
             block.norm1.apply(nn, &x, &scratch.normed)?;
-            block.qkv.apply(nn, &scratch.normed, rows, &scratch.qkv, false)?;
-            let part = |offset| Heads {
-                tensor: &scratch.qkv,
-                stride: 3 * e,
-                offset,
-                tokens: n,
-            };
-            nn.attention(
-                (part(0), rope),
-                (part(e), rope),
-                part(2 * e),
-                (b, heads, d),
-                scale,
-                &scratch.merged,
-            )?;
-            block.proj.apply(nn, &scratch.merged, rows, &x, true)?;
+            block.attn.add_into(nn, &scratch.normed, tokens, &scratch, &x)?;
             block.norm2.apply(nn, &x, &scratch.normed)?;
-            block
-                .fc1
-                .apply(nn, &scratch.normed, rows, &scratch.hidden, false)?;
-            nn.gelu(&scratch.hidden)?;
-            block.fc2.apply(nn, &scratch.hidden, rows, &x, true)?;
+            block.mlp.add_into(nn, &scratch.normed, rows, &scratch, &x)?;
         }
         self.norm.apply(nn, &x, &scratch.normed)?;
         let tokens = Tensor::from_vec(nn.read(&scratch.normed)?, (b, n, e), &candle_core::Device::Cpu)
@@ -199,6 +296,234 @@ impl<'a> GpuEncoder<'a> {
             tokens,
             grid: (gh, gw),
         })
+    }
+}
+
+/// Cross-attention of a view's tokens to the other view's (normed) tokens, RoPE2D on both.
+#[derive(Debug)]
+struct GpuCrossAttention {
+    projq: GpuLinear,
+    projk: GpuLinear,
+    projv: GpuLinear,
+    proj: GpuLinear,
+}
+
+/// A decoder block: `x += attn(norm1(x))`, `x += cross(norm2(x), norm_y(y))`, `x += mlp(norm3(x))`.
+#[derive(Debug)]
+struct GpuDecoderBlock {
+    norm1: GpuNorm,
+    attn: GpuSelfAttention,
+    norm2: GpuNorm,
+    norm_y: GpuNorm,
+    cross: GpuCrossAttention,
+    norm3: GpuNorm,
+    mlp: GpuMlp,
+}
+
+/// Scratch of one view in a decoder forward: the block's, and the cross-attention's (its keys and
+/// values over the other view's rows).
+struct CrossScratch {
+    block: Scratch,
+    q: GpuTensor,
+    mem: GpuTensor,
+    k: GpuTensor,
+    v: GpuTensor,
+}
+
+impl GpuDecoderBlock {
+    fn load(nn: &GpuNn, weights: &Mast3rWeights, name: &str, config: &Mast3rConfig) -> Result<Self> {
+        let (dd, eps) = (config.dec_embed_dim, config.layernorm_eps);
+        let norm = |n: &str| GpuNorm::load(nn, weights, &format!("{name}.{n}"), dd, eps);
+        let lin = |n: &str| GpuLinear::load(nn, weights, &format!("{name}.cross_attn.{n}"), dd, dd);
+        Ok(Self {
+            norm1: norm("norm1")?,
+            attn: GpuSelfAttention::load(nn, weights, &format!("{name}.attn"), dd)?,
+            norm2: norm("norm2")?,
+            norm_y: norm("norm_y")?,
+            cross: GpuCrossAttention {
+                projq: lin("projq")?,
+                projk: lin("projk")?,
+                projv: lin("projv")?,
+                proj: lin("proj")?,
+            },
+            norm3: norm("norm3")?,
+            mlp: GpuMlp::load(nn, weights, &format!("{name}.mlp"), dd, config.dec_mlp_hidden())?,
+        })
+    }
+
+    /// The block on `x` (tokens `xt`), attending to `y` (tokens `yt`), in place.
+    fn forward(
+        &self,
+        nn: &GpuNn,
+        (x, xt): (&GpuTensor, Tokens<'_>),
+        (y, yt): (&GpuTensor, Tokens<'_>),
+        s: &CrossScratch,
+    ) -> Result<()> {
+        let (rows, y_rows) = (xt.batch * xt.count, yt.batch * yt.count);
+        let c = self.cross.proj.out;
+        self.norm1.apply(nn, x, &s.block.normed)?;
+        self.attn.add_into(nn, &s.block.normed, xt, &s.block, x)?;
+        self.norm_y.apply(nn, y, &s.mem)?;
+        self.norm2.apply(nn, x, &s.block.normed)?;
+        self.cross.projq.apply(nn, &s.block.normed, rows, &s.q, false)?;
+        self.cross.projk.apply(nn, &s.mem, y_rows, &s.k, false)?;
+        self.cross.projv.apply(nn, &s.mem, y_rows, &s.v, false)?;
+        let heads = |tensor, tokens| Heads {
+            tensor,
+            stride: c,
+            offset: 0,
+            tokens,
+        };
+        nn.attention(
+            (heads(&s.q, xt.count), xt.rope),
+            (heads(&s.k, yt.count), yt.rope),
+            heads(&s.v, yt.count),
+            (xt.batch, xt.heads, c / xt.heads),
+            scale(c / xt.heads),
+            &s.block.merged,
+        )?;
+        self.cross.proj.apply(nn, &s.block.merged, rows, x, true)?;
+        self.norm3.apply(nn, x, &s.block.normed)?;
+        self.mlp.add_into(nn, &s.block.normed, rows, &s.block, x)
+    }
+}
+
+/// The two decoders on the device.
+#[derive(Debug)]
+pub struct GpuDecoder<'a> {
+    nn: &'a GpuNn,
+    config: Mast3rConfig,
+    embed: GpuLinear,
+    blocks1: Vec<GpuDecoderBlock>,
+    blocks2: Vec<GpuDecoderBlock>,
+    norm: GpuNorm,
+}
+
+impl<'a> GpuDecoder<'a> {
+    /// Uploads both decoders' weights.
+    pub fn load(nn: &'a GpuNn, config: &Mast3rConfig, weights: &Mast3rWeights) -> Result<Self> {
+        config.validate().map_err(matcher_error)?;
+        let blocks = |dec: &str| {
+            (0..config.dec_depth)
+                .map(|i| GpuDecoderBlock::load(nn, weights, &format!("{dec}.{i}"), config))
+                .collect::<Result<Vec<_>>>()
+        };
+        Ok(Self {
+            nn,
+            config: config.clone(),
+            embed: GpuLinear::load(
+                nn,
+                weights,
+                "decoder_embed",
+                config.enc_embed_dim,
+                config.dec_embed_dim,
+            )?,
+            blocks1: blocks("dec_blocks")?,
+            blocks2: blocks("dec_blocks2")?,
+            norm: GpuNorm::load(
+                nn,
+                weights,
+                "dec_norm",
+                config.dec_embed_dim,
+                config.layernorm_eps,
+            )?,
+        })
+    }
+
+    /// Both decoders on two encoded views (the same batch size): the heads' input lists, as
+    /// `mnav_matcher::Mast3rBackbone::decode` gives them.
+    pub fn decode(&self, v1: &EncodedView, v2: &EncodedView) -> Result<(ViewTokens, ViewTokens)> {
+        let nn = self.nn;
+        let (b, n1, e) = v1.tokens.dims3().map_err(candle_error)?;
+        let (b2, n2, e2) = v2.tokens.dims3().map_err(candle_error)?;
+        if b != b2 || e != e2 || e != self.config.enc_embed_dim {
+            return Err(GpuError::Input(format!(
+                "both views need the same batch size and width {}: [{b}, {n1}, {e}] and [{b2}, {n2}, {e2}]",
+                self.config.enc_embed_dim
+            )));
+        }
+        let (dd, heads, hd) = (
+            self.config.dec_embed_dim,
+            self.config.dec_num_heads,
+            self.config.dec_head_dim(),
+        );
+        let hidden = self.config.dec_mlp_hidden();
+        let (rows1, rows2) = (b * n1, b * n2);
+        let (r1, r2) = (
+            GpuRope::new(nn, &self.config, v1.grid, hd)?,
+            GpuRope::new(nn, &self.config, v2.grid, hd)?,
+        );
+        let t1 = Tokens {
+            batch: b,
+            count: n1,
+            heads,
+            rope: r1.get(),
+        };
+        let t2 = Tokens {
+            batch: b,
+            count: n2,
+            heads,
+            rope: r2.get(),
+        };
+        let scratch = |rows: usize, other: usize| -> Result<CrossScratch> {
+            Ok(CrossScratch {
+                block: Scratch::new(nn, rows, dd, hidden)?,
+                q: nn.zeros(rows * dd)?,
+                mem: nn.zeros(other * dd)?,
+                k: nn.zeros(other * dd)?,
+                v: nn.zeros(other * dd)?,
+            })
+        };
+        let (s1, s2) = (scratch(rows1, rows2)?, scratch(rows2, rows1)?);
+        let (f1, f2, next1) = (
+            nn.zeros(rows1 * dd)?,
+            nn.zeros(rows2 * dd)?,
+            nn.zeros(rows1 * dd)?,
+        );
+        self.embed
+            .apply(nn, &nn.upload(&floats(&v1.tokens)?)?, rows1, &f1, false)?;
+        self.embed
+            .apply(nn, &nn.upload(&floats(&v2.tokens)?)?, rows2, &f2, false)?;
+        let cpu = candle_core::Device::Cpu;
+        let tensor = |t: &GpuTensor, n: usize| -> Result<Tensor> {
+            Tensor::from_vec(nn.read(t)?, (b, n, dd), &cpu).map_err(candle_error)
+        };
+        let (mut hidden1, mut hidden2) = (vec![v1.tokens.clone()], vec![v2.tokens.clone()]);
+        for (blk1, blk2) in self.blocks1.iter().zip(&self.blocks2) {
+            // Both views read the other's previous layer: view 1 is updated in a copy.
+            nn.copy(&f1, &next1)?;
+            blk1.forward(nn, (&next1, t1), (&f2, t2), &s1)?;
+            blk2.forward(nn, (&f2, t2), (&f1, t1), &s2)?;
+            nn.copy(&next1, &f1)?;
+            hidden1.push(tensor(&f1, n1)?);
+            hidden2.push(tensor(&f2, n2)?);
+        }
+        // dec_depth >= 1 (validated): the last entries become the normed last layers.
+        self.norm.apply(nn, &f1, &s1.block.normed)?;
+        self.norm.apply(nn, &f2, &s2.block.normed)?;
+        if let (Some(l1), Some(l2)) = (hidden1.last_mut(), hidden2.last_mut()) {
+            *l1 = tensor(&s1.block.normed, n1)?;
+            *l2 = tensor(&s2.block.normed, n2)?;
+        }
+        let positions = |grid: (usize, usize)| -> Result<Tensor> {
+            let flat: Vec<i64> = mnav_matcher::rope::grid_positions(grid.0, grid.1)
+                .into_iter()
+                .flat_map(|(y, x)| [y as i64, x as i64])
+                .collect();
+            Tensor::from_vec(flat, (grid.0 * grid.1, 2), &cpu).map_err(candle_error)
+        };
+        Ok((
+            ViewTokens {
+                hidden: hidden1,
+                positions: positions(v1.grid)?,
+                grid: v1.grid,
+            },
+            ViewTokens {
+                hidden: hidden2,
+                positions: positions(v2.grid)?,
+                grid: v2.grid,
+            },
+        ))
     }
 }
 

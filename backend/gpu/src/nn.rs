@@ -151,6 +151,16 @@ impl GpuNn {
         Ok(bytemuck::cast_slice::<u8, f32>(&bytes)[..tensor.len].to_vec())
     }
 
+    /// `dst ← src` (same length).
+    pub fn copy(&self, src: &GpuTensor, dst: &GpuTensor) -> Result<()> {
+        check_len("copy destination", dst, src.len)?;
+        self.gpu.check()?;
+        let mut encoder = self.gpu.device.create_command_encoder(&Default::default());
+        encoder.copy_buffer_to_buffer(&src.buffer, 0, &dst.buffer, 0, (4 * src.len) as u64);
+        self.gpu.queue.submit([encoder.finish()]);
+        self.gpu.check()
+    }
+
     /// `out[rows, n] ← x[rows, k] · w[n, k]ᵀ + bias` (PyTorch's `Linear`), or `out += …` with
     /// `accumulate` (a residual connection).
     #[allow(clippy::too_many_arguments)]

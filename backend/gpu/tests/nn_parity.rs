@@ -300,3 +300,66 @@ fn the_encoder_on_the_gpu_gives_the_official_encodings() {
     let batched = encoder.encode(&both).unwrap();
     assert!(max_abs(&floats(&batched.tokens), &floats(&expected["enc_norm"])) <= 1e-4);
 }
+
+#[test]
+fn the_decoders_on_the_gpu_give_the_official_layers() {
+    let Some(dir) = fixture() else { return };
+    let cpu = candle_core::Device::Cpu;
+    let config = mnav_matcher::Mast3rConfig::tiny_fixture();
+    let weights = mnav_matcher::Mast3rWeights::load(dir.join("model.safetensors"), &cpu).unwrap();
+    let encoder = mnav_gpu::mast3r::GpuEncoder::load(nn(), &config, &weights).unwrap();
+    let decoder = mnav_gpu::mast3r::GpuDecoder::load(nn(), &config, &weights).unwrap();
+    let backbone = mnav_matcher::Mast3rBackbone::load(&config, &weights).unwrap();
+    let bytes = |name: &str| std::fs::read(dir.join(name)).unwrap();
+    let inputs = candle_core::safetensors::load_buffer(&bytes("inputs.safetensors"), &cpu).unwrap();
+    let expected =
+        candle_core::safetensors::load_buffer(&bytes("intermediates_pair1_fwd12.safetensors"), &cpu).unwrap();
+    let max_abs = |a: &candle_core::Tensor, b: &candle_core::Tensor| {
+        let (a, b) = (
+            a.flatten_all().unwrap().to_vec1::<f32>().unwrap(),
+            b.flatten_all().unwrap().to_vec1::<f32>().unwrap(),
+        );
+        assert_eq!(a.len(), b.len());
+        a.iter().zip(&b).map(|(x, y)| (x - y).abs()).fold(0.0, f32::max)
+    };
+    let e1 = encoder.encode(&inputs["pair1.view1.img"]).unwrap();
+    let e2 = encoder.encode(&inputs["pair1.view2.img"]).unwrap();
+    let (g1, g2) = decoder.decode(&e1, &e2).unwrap();
+    let (c1, c2) = backbone.decode(&e1, &e2).unwrap();
+    let depth = config.dec_depth;
+    assert_eq!((g1.hidden.len(), g2.hidden.len()), (depth + 1, depth + 1));
+    let mut worst: f32 = 0.0;
+    for i in 1..=depth {
+        let (want1, want2) = if i == depth {
+            (
+                expected["dec_norm.view1"].clone(),
+                expected["dec_norm.view2"].clone(),
+            )
+        } else {
+            (
+                expected[&format!("dec_blocks.{}", i - 1)].clone(),
+                expected[&format!("dec_blocks2.{}", i - 1)].clone(),
+            )
+        };
+        for (got, want, cpu_path) in [
+            (&g1.hidden[i], &want1, &c1.hidden[i]),
+            (&g2.hidden[i], &want2, &c2.hidden[i]),
+        ] {
+            let (official, ours) = (max_abs(got, want), max_abs(got, cpu_path));
+            worst = worst.max(official).max(ours);
+            assert!(
+                official <= 1e-4 && ours <= 1e-4,
+                "layer {i}: {official:e} / {ours:e}"
+            );
+        }
+    }
+    eprintln!("decoders: worst max-abs {worst:.2e} to the official layers and the CPU path");
+    assert_eq!((g1.grid, g2.grid), (c1.grid, c2.grid));
+    assert_eq!(
+        max_abs(
+            &g1.positions.to_dtype(candle_core::DType::F32).unwrap(),
+            &c1.positions.to_dtype(candle_core::DType::F32).unwrap()
+        ),
+        0.0
+    );
+}

@@ -4,11 +4,14 @@
 //! its output is `mnav_matcher::EncodedView`, what the CPU encoder gives. [`GpuDecoder`]: the two
 //! cross-attending decoders (`decoder_embed`, blocks of self-attention, cross-attention to the
 //! other view and MLP, `dec_norm`), giving the heads' input lists as `mnav_matcher::ViewTokens`.
-//! Both are held to the official fixture's numbers in `tests/nn_parity.rs`. The heads are still
-//! to come.
+//! [`GpuLocalFeatures`]: a head's local-feature MLP, the descriptors matching reads (pixel shuffle
+//! and normalisation on the CPU, `mnav_matcher::descriptors_from_local`). All are held to the
+//! official fixture's numbers in `tests/nn_parity.rs`. The DPT (the pointmaps) is still to come.
 
 use candle_core::{DType, Tensor};
-use mnav_matcher::{EncodedView, Mast3rConfig, Mast3rWeights, Rope2d, ViewTokens};
+use mnav_matcher::{
+    EncodedView, HeadConfig, HeadDescriptors, Mast3rConfig, Mast3rWeights, Rope2d, ViewTokens,
+};
 
 use crate::nn::{GpuNn, GpuTensor, Heads, Rope};
 use crate::{GpuError, Result};
@@ -524,6 +527,84 @@ impl<'a> GpuDecoder<'a> {
                 grid: v2.grid,
             },
         ))
+    }
+}
+
+/// A head's local-feature MLP (`fc2(gelu(fc1(cat(enc, dec))))`) on the device; `fc1` is split by
+/// its input columns so the encoder's and the last decoder layer's tokens need no concatenation.
+#[derive(Debug)]
+pub struct GpuLocalFeatures<'a> {
+    nn: &'a GpuNn,
+    config: HeadConfig,
+    fc1_enc: GpuLinear,
+    fc1_dec: GpuTensor,
+    fc2: GpuLinear,
+}
+
+impl<'a> GpuLocalFeatures<'a> {
+    /// Uploads head `index`'s (1 or 2) local-feature MLP.
+    pub fn load(nn: &'a GpuNn, config: &HeadConfig, weights: &Mast3rWeights, index: usize) -> Result<Self> {
+        let name = format!("downstream_head{index}.head_local_features");
+        let (e, dd, hidden) = (config.enc_dim, config.dec_dim, config.local_feat_hidden);
+        let w = weights
+            .get_with_shape(&format!("{name}.fc1.weight"), &[hidden, e + dd])
+            .map_err(matcher_error)?;
+        let columns = |from, count| -> Result<GpuTensor> {
+            let part = w
+                .narrow(1, from, count)
+                .and_then(|t| t.contiguous())
+                .map_err(candle_error)?;
+            nn.upload(&floats(&part)?)
+        };
+        Ok(Self {
+            nn,
+            config: config.clone(),
+            fc1_enc: GpuLinear {
+                w: columns(0, e)?,
+                b: upload(nn, weights, &format!("{name}.fc1.bias"), &[hidden])?,
+                out: hidden,
+                inp: e,
+            },
+            fc1_dec: columns(e, dd)?,
+            fc2: GpuLinear::load(
+                nn,
+                weights,
+                &format!("{name}.fc2"),
+                hidden,
+                config.local_feat_out(),
+            )?,
+        })
+    }
+
+    /// The descriptors of batch item `item` of a view's head inputs.
+    pub fn descriptors(&self, tokens: &ViewTokens, item: usize) -> Result<HeadDescriptors> {
+        let nn = self.nn;
+        let (Some(first), Some(last)) = (tokens.hidden.first(), tokens.hidden.last()) else {
+            return Err(GpuError::Input("empty head input list".into()));
+        };
+        let rows = tokens.grid.0 * tokens.grid.1;
+        let row = |t: &Tensor| -> Result<GpuTensor> {
+            let t = t.narrow(0, item, 1).map_err(candle_error)?;
+            nn.upload(&floats(&t)?)
+        };
+        let (enc, dec) = (row(first)?, row(last)?);
+        let c = &self.config;
+        let hidden = nn.zeros(rows * c.local_feat_hidden)?;
+        self.fc1_enc.apply(nn, &enc, rows, &hidden, false)?;
+        nn.linear(
+            &dec,
+            rows,
+            &self.fc1_dec,
+            None,
+            (c.local_feat_hidden, c.dec_dim),
+            &hidden,
+            true,
+        )?;
+        nn.gelu(&hidden)?;
+        let local = nn.zeros(rows * c.local_feat_out())?;
+        self.fc2.apply(nn, &hidden, rows, &local, false)?;
+        mnav_matcher::descriptors_from_local(&nn.read(&local)?, tokens.grid, c.patch_size, c.desc_dim)
+            .map_err(|e| GpuError::Input(e.to_string()))
     }
 }
 

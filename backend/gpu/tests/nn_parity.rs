@@ -363,3 +363,70 @@ fn the_decoders_on_the_gpu_give_the_official_layers() {
         0.0
     );
 }
+
+/// What the navigation loop needs of a pair, all on the GPU: encoder, decoders, both heads'
+/// local-feature MLPs; the descriptors are the official ones, and so are the matches.
+#[test]
+fn a_pairs_descriptors_on_the_gpu_are_the_official_ones() {
+    let Some(dir) = fixture() else { return };
+    let cpu = candle_core::Device::Cpu;
+    let config = mnav_matcher::Mast3rConfig::tiny_fixture();
+    let weights = mnav_matcher::Mast3rWeights::load(dir.join("model.safetensors"), &cpu).unwrap();
+    let encoder = mnav_gpu::mast3r::GpuEncoder::load(nn(), &config, &weights).unwrap();
+    let decoder = mnav_gpu::mast3r::GpuDecoder::load(nn(), &config, &weights).unwrap();
+    let head = mnav_matcher::HeadConfig::tiny_fixture();
+    let heads = [1, 2].map(|k| mnav_gpu::mast3r::GpuLocalFeatures::load(nn(), &head, &weights, k).unwrap());
+    let bytes = |name: &str| std::fs::read(dir.join(name)).unwrap();
+    let inputs = candle_core::safetensors::load_buffer(&bytes("inputs.safetensors"), &cpu).unwrap();
+    let outputs = candle_core::safetensors::load_buffer(&bytes("outputs_pair1.safetensors"), &cpu).unwrap();
+    let e1 = encoder.encode(&inputs["pair1.view1.img"]).unwrap();
+    let e2 = encoder.encode(&inputs["pair1.view2.img"]).unwrap();
+    let (v1, v2) = decoder.decode(&e1, &e2).unwrap();
+    let (d1, d2) = (
+        heads[0].descriptors(&v1, 0).unwrap(),
+        heads[1].descriptors(&v2, 0).unwrap(),
+    );
+    let worst = |ours: &[f32], key: &str| {
+        let theirs = outputs[key].flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        assert_eq!(ours.len(), theirs.len(), "{key}");
+        ours.iter()
+            .zip(&theirs)
+            .map(|(a, b)| (a - b).abs())
+            .fold(0.0, f32::max)
+    };
+    for (ours, key) in [
+        (&d1.desc, "fwd12.view1.desc"),
+        (&d1.desc_conf, "fwd12.view1.desc_conf"),
+        (&d2.desc, "fwd12.view2.desc"),
+        (&d2.desc_conf, "fwd12.view2.desc_conf"),
+    ] {
+        let e = worst(ours, key);
+        assert!(e <= 5e-5, "{key}: max-abs {e:e}");
+    }
+    // Matched as the CPU path matches them: the official matches.
+    fn desc(d: &mnav_matcher::HeadDescriptors) -> mnav_matcher::DescMap<'_> {
+        mnav_matcher::DescMap::new(d.height, d.width, d.desc_dim, &d.desc).unwrap()
+    }
+    let found =
+        mnav_matcher::fast_reciprocal_nns(&desc(&d1), &desc(&d2), &mnav_matcher::MatchOptions::default())
+            .unwrap();
+    let official = candle_core::safetensors::load_buffer(&bytes("matches.safetensors"), &cpu).unwrap();
+    let xy1 = official["pair1.readme_dot_s8.xy_view1"].to_vec2::<i64>().unwrap();
+    let xy2 = official["pair1.readme_dot_s8.xy_view2"].to_vec2::<i64>().unwrap();
+    let theirs: std::collections::HashSet<[usize; 4]> = xy1
+        .iter()
+        .zip(&xy2)
+        .map(|(p, q)| [p[0] as usize, p[1] as usize, q[0] as usize, q[1] as usize])
+        .collect();
+    let shared = found
+        .xy1
+        .iter()
+        .zip(&found.xy2)
+        .filter(|(p, q)| theirs.contains(&[p[0], p[1], q[0], q[1]]))
+        .count();
+    assert!(
+        shared * 100 >= theirs.len() * 99,
+        "{shared} of {} official matches",
+        theirs.len()
+    );
+}

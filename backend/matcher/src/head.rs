@@ -564,21 +564,9 @@ impl MastHead {
             (Some(f), Some(l)) if list.len() >= 2 => (f, l),
             _ => return Err(HeadError::BadInput("head input list too short".into())),
         };
-        let (_, shuffled) = self.local_features(first, last, grid)?;
-        let (h, w, c) = shuffled.dims3()?;
-        let raw = shuffled.flatten_all()?.to_vec1::<f32>()?;
-        let desc_dim = self.cfg.desc_dim;
-        let (mut desc, mut desc_conf) = (Vec::with_capacity(desc_dim * h * w), Vec::with_capacity(h * w));
-        for px in raw.chunks_exact(c) {
-            push_descriptor(px, desc_dim, &mut desc, &mut desc_conf);
-        }
-        Ok(HeadDescriptors {
-            height: h,
-            width: w,
-            desc_dim,
-            desc,
-            desc_conf,
-        })
+        let (local, _) = self.local_features(first, last, grid)?;
+        let local = local.flatten_all()?.to_vec1::<f32>()?;
+        descriptors_from_local(&local, grid, self.cfg.patch_size, self.cfg.desc_dim)
     }
 
     /// The local-feature MLP on `cat(enc, dec)` tokens (`[1, N, ·]`): its raw output `[1, N,
@@ -626,6 +614,44 @@ impl From<HeadOutput> for HeadDescriptors {
             desc_conf: o.desc_conf,
         }
     }
+}
+
+/// The descriptors of a head's raw local-feature MLP output (`[N, (desc_dim+1)·P²]` for the
+/// tokens of `grid`, row-major): pixel-shuffled (channel `c·P² + i·P + j` of token `(y, x)` is
+/// channel `c` of pixel `(P·y + i, P·x + j)`) and post-processed, as [`MastHead::forward`] does.
+pub fn descriptors_from_local(
+    local: &[f32],
+    (gh, gw): (usize, usize),
+    patch: usize,
+    desc_dim: usize,
+) -> Result<HeadDescriptors> {
+    let (p, c) = (patch, desc_dim + 1);
+    if local.len() != gh * gw * c * p * p {
+        return Err(HeadError::BadInput(format!(
+            "{} local-feature values for a {gh} × {gw} grid of {c} channels of {p} × {p}",
+            local.len()
+        )));
+    }
+    let (h, w) = (gh * p, gw * p);
+    let (mut desc, mut desc_conf) = (Vec::with_capacity(desc_dim * h * w), Vec::with_capacity(h * w));
+    let mut px = vec![0f32; c];
+    for y in 0..h {
+        for x in 0..w {
+            let token = &local[((y / p) * gw + x / p) * c * p * p..][..c * p * p];
+            let within = (y % p) * p + x % p;
+            for (ch, v) in px.iter_mut().enumerate() {
+                *v = token[ch * p * p + within];
+            }
+            push_descriptor(&px, desc_dim, &mut desc, &mut desc_conf);
+        }
+    }
+    Ok(HeadDescriptors {
+        height: h,
+        width: w,
+        desc_dim,
+        desc,
+        desc_conf,
+    })
 }
 
 /// One pixel's raw local channels (`desc_dim` values, then the confidence's) post-processed.

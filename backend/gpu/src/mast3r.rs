@@ -6,11 +6,14 @@
 //! other view and MLP, `dec_norm`), giving the heads' input lists as `mnav_matcher::ViewTokens`.
 //! [`GpuLocalFeatures`]: a head's local-feature MLP, the descriptors matching reads (pixel shuffle
 //! and normalisation on the CPU, `mnav_matcher::descriptors_from_local`). All are held to the
-//! official fixture's numbers in `tests/nn_parity.rs`. The DPT (the pointmaps) is still to come.
+//! official fixture's numbers in `tests/nn_parity.rs`. [`GpuHead`]: a whole head, the DPT
+//! (convolutions as implicit matrix products, transposed patch convolutions as products then depth
+//! to space, ×2 bilinear upsampling, fusion blocks) beside the local features, post-processed on
+//! the CPU as `mnav_matcher::MastHead` does.
 
 use candle_core::{DType, Tensor};
 use mnav_matcher::{
-    EncodedView, HeadConfig, HeadDescriptors, Mast3rConfig, Mast3rWeights, Rope2d, ViewTokens,
+    EncodedView, HeadConfig, HeadDescriptors, HeadOutput, Mast3rConfig, Mast3rWeights, Rope2d, ViewTokens,
 };
 
 use crate::nn::{GpuNn, GpuTensor, Heads, Rope};
@@ -605,6 +608,367 @@ impl<'a> GpuLocalFeatures<'a> {
         self.fc2.apply(nn, &hidden, rows, &local, false)?;
         mnav_matcher::descriptors_from_local(&nn.read(&local)?, tokens.grid, c.patch_size, c.desc_dim)
             .map_err(|e| GpuError::Input(e.to_string()))
+    }
+}
+
+/// A channels-last `[h, w, c]` feature map on the device.
+struct Map {
+    t: GpuTensor,
+    h: usize,
+    w: usize,
+    c: usize,
+}
+
+impl Map {
+    fn of(&self) -> (&GpuTensor, usize, usize, usize) {
+        (&self.t, self.h, self.w, self.c)
+    }
+}
+
+/// A square convolution: weight `[c_out, k·k·c_in]`, the reduction in (ky, kx, c_in) order.
+#[derive(Debug)]
+struct GpuConv {
+    w: GpuTensor,
+    b: Option<GpuTensor>,
+    c_in: usize,
+    c_out: usize,
+    k: usize,
+    stride: usize,
+    pad: usize,
+}
+
+impl GpuConv {
+    fn load(
+        nn: &GpuNn,
+        weights: &Mast3rWeights,
+        name: &str,
+        (c_in, c_out, k): (usize, usize, usize),
+        (stride, pad): (usize, usize),
+        bias: bool,
+    ) -> Result<Self> {
+        let w = weights
+            .get_with_shape(&format!("{name}.weight"), &[c_out, c_in, k, k])
+            .and_then(|t| Ok(t.permute((0, 2, 3, 1))?.contiguous()?))
+            .map_err(matcher_error)?;
+        Ok(Self {
+            w: nn.upload(&floats(&w)?)?,
+            b: bias
+                .then(|| upload(nn, weights, &format!("{name}.bias"), &[c_out]))
+                .transpose()?,
+            c_in,
+            c_out,
+            k,
+            stride,
+            pad,
+        })
+    }
+
+    fn same3(
+        nn: &GpuNn,
+        weights: &Mast3rWeights,
+        name: &str,
+        (c_in, c_out): (usize, usize),
+        bias: bool,
+    ) -> Result<Self> {
+        Self::load(nn, weights, name, (c_in, c_out, 3), (1, 1), bias)
+    }
+
+    fn one(nn: &GpuNn, weights: &Mast3rWeights, name: &str, (c_in, c_out): (usize, usize)) -> Result<Self> {
+        Self::load(nn, weights, name, (c_in, c_out, 1), (1, 0), true)
+    }
+
+    fn apply(&self, nn: &GpuNn, x: &Map, relu_input: bool, residual: Option<&Map>) -> Result<Map> {
+        let (h, w) = (
+            (x.h + 2 * self.pad - self.k) / self.stride + 1,
+            (x.w + 2 * self.pad - self.k) / self.stride + 1,
+        );
+        let t = nn.zeros(h * w * self.c_out)?;
+        nn.conv2d(
+            (&x.t, x.h, x.w, self.c_in),
+            &self.w,
+            self.b.as_ref(),
+            (self.c_out, self.k, self.stride, self.pad),
+            relu_input,
+            residual.map(|r| &r.t),
+            &t,
+        )?;
+        Ok(Map {
+            t,
+            h,
+            w,
+            c: self.c_out,
+        })
+    }
+}
+
+/// A transposed convolution whose stride is its kernel: one product to `[h·w, k·k·c_out]`, then
+/// depth to space.
+#[derive(Debug)]
+struct GpuPatchUp {
+    linear: GpuLinear,
+    k: usize,
+    c_out: usize,
+}
+
+impl GpuPatchUp {
+    fn load(
+        nn: &GpuNn,
+        weights: &Mast3rWeights,
+        name: &str,
+        (c_in, c_out, k): (usize, usize, usize),
+    ) -> Result<Self> {
+        // [c_in, c_out, ky, kx] → rows (ky, kx, c_out) of c_in.
+        let w = weights
+            .get_with_shape(&format!("{name}.weight"), &[c_in, c_out, k, k])
+            .and_then(|t| Ok(t.permute((2, 3, 1, 0))?.contiguous()?))
+            .map_err(matcher_error)?;
+        let b = floats(
+            &weights
+                .get_with_shape(&format!("{name}.bias"), &[c_out])
+                .map_err(matcher_error)?,
+        )?;
+        let repeated: Vec<f32> = (0..k * k).flat_map(|_| b.iter().copied()).collect();
+        Ok(Self {
+            linear: GpuLinear {
+                w: nn.upload(&floats(&w)?)?,
+                b: nn.upload(&repeated)?,
+                out: k * k * c_out,
+                inp: c_in,
+            },
+            k,
+            c_out,
+        })
+    }
+
+    fn apply(&self, nn: &GpuNn, x: &Map) -> Result<Map> {
+        let wide = nn.zeros(x.h * x.w * self.linear.out)?;
+        self.linear.apply(nn, &x.t, x.h * x.w, &wide, false)?;
+        let (h, w) = (self.k * x.h, self.k * x.w);
+        let t = nn.zeros(h * w * self.c_out)?;
+        nn.depth_to_space((&wide, x.h, x.w, self.c_out), self.k, &t)?;
+        Ok(Map {
+            t,
+            h,
+            w,
+            c: self.c_out,
+        })
+    }
+}
+
+/// `x + conv2(relu(conv1(relu(x))))`.
+#[derive(Debug)]
+struct GpuResidualUnit {
+    conv1: GpuConv,
+    conv2: GpuConv,
+}
+
+impl GpuResidualUnit {
+    fn load(nn: &GpuNn, weights: &Mast3rWeights, name: &str, f: usize) -> Result<Self> {
+        Ok(Self {
+            conv1: GpuConv::same3(nn, weights, &format!("{name}.conv1"), (f, f), true)?,
+            conv2: GpuConv::same3(nn, weights, &format!("{name}.conv2"), (f, f), true)?,
+        })
+    }
+
+    fn apply(&self, nn: &GpuNn, x: &Map) -> Result<Map> {
+        let y = self.conv1.apply(nn, x, true, None)?;
+        self.conv2.apply(nn, &y, true, Some(x))
+    }
+}
+
+/// A DPT fusion block: `out_conv(up2(res2(x + res1(skip))))` (`refinenet4` has no skip).
+#[derive(Debug)]
+struct GpuFusion {
+    res1: Option<GpuResidualUnit>,
+    res2: GpuResidualUnit,
+    out_conv: GpuConv,
+}
+
+impl GpuFusion {
+    fn apply(&self, nn: &GpuNn, x: &Map, skip: Option<&Map>) -> Result<Map> {
+        let out = match (&self.res1, skip) {
+            (Some(res1), Some(skip)) => {
+                let sum = res1.apply(nn, skip)?;
+                nn.add(&x.t, &sum.t)?;
+                self.res2.apply(nn, &sum)?
+            }
+            _ => self.res2.apply(nn, x)?,
+        };
+        let up = Map {
+            t: nn.zeros(4 * out.h * out.w * out.c)?,
+            h: 2 * out.h,
+            w: 2 * out.w,
+            c: out.c,
+        };
+        nn.upsample2(out.of(), &up.t)?;
+        self.out_conv.apply(nn, &up, false, None)
+    }
+}
+
+/// Second stage of `act_postprocess`.
+#[derive(Debug)]
+enum GpuResample {
+    Up(GpuPatchUp),
+    None,
+    Down(GpuConv),
+}
+
+/// A whole MASt3R head on the device: the DPT (points and confidences) and the local features.
+#[derive(Debug)]
+pub struct GpuHead<'a> {
+    nn: &'a GpuNn,
+    config: HeadConfig,
+    act_conv: Vec<GpuConv>,
+    act_resample: Vec<GpuResample>,
+    layer_rn: Vec<GpuConv>,
+    /// refinenet1..4.
+    refinenet: Vec<GpuFusion>,
+    head0: GpuConv,
+    head2: GpuConv,
+    head4: GpuConv,
+    local: GpuLocalFeatures<'a>,
+}
+
+impl<'a> GpuHead<'a> {
+    /// Uploads head `index` (1 or 2).
+    pub fn load(nn: &'a GpuNn, cfg: &HeadConfig, weights: &Mast3rWeights, index: usize) -> Result<Self> {
+        let dpt = format!("downstream_head{index}.dpt");
+        let f = cfg.feature_dim;
+        let mut act_conv = Vec::with_capacity(4);
+        let mut act_resample = Vec::with_capacity(4);
+        let mut layer_rn = Vec::with_capacity(4);
+        for i in 0..4 {
+            let (d, name) = (cfg.layer_dims[i], format!("{dpt}.act_postprocess.{i}"));
+            act_conv.push(GpuConv::one(
+                nn,
+                weights,
+                &format!("{name}.0"),
+                (cfg.dim_tokens[i], d),
+            )?);
+            act_resample.push(match i {
+                0 => GpuResample::Up(GpuPatchUp::load(nn, weights, &format!("{name}.1"), (d, d, 4))?),
+                1 => GpuResample::Up(GpuPatchUp::load(nn, weights, &format!("{name}.1"), (d, d, 2))?),
+                2 => GpuResample::None,
+                _ => GpuResample::Down(GpuConv::load(
+                    nn,
+                    weights,
+                    &format!("{name}.1"),
+                    (d, d, 3),
+                    (2, 1),
+                    true,
+                )?),
+            });
+            let rn = format!("{dpt}.scratch.layer{}_rn", i + 1);
+            layer_rn.push(GpuConv::same3(nn, weights, &rn, (d, f), false)?);
+        }
+        let refinenet = (1..=4)
+            .map(|i| {
+                let name = format!("{dpt}.scratch.refinenet{i}");
+                Ok(GpuFusion {
+                    res1: (i != 4)
+                        .then(|| GpuResidualUnit::load(nn, weights, &format!("{name}.resConfUnit1"), f))
+                        .transpose()?,
+                    res2: GpuResidualUnit::load(nn, weights, &format!("{name}.resConfUnit2"), f)?,
+                    out_conv: GpuConv::one(nn, weights, &format!("{name}.out_conv"), (f, f))?,
+                })
+            })
+            .collect::<Result<Vec<_>>>()?;
+        Ok(Self {
+            nn,
+            config: cfg.clone(),
+            act_conv,
+            act_resample,
+            layer_rn,
+            refinenet,
+            head0: GpuConv::same3(nn, weights, &format!("{dpt}.head.0"), (f, f / 2), true)?,
+            head2: GpuConv::same3(nn, weights, &format!("{dpt}.head.2"), (f / 2, cfg.last_dim), true)?,
+            head4: GpuConv::one(nn, weights, &format!("{dpt}.head.4"), (cfg.last_dim, 4))?,
+            local: GpuLocalFeatures::load(nn, cfg, weights, index)?,
+        })
+    }
+
+    /// The head's post-processed outputs for batch item `item` of a view's head inputs.
+    pub fn forward(&self, tokens: &ViewTokens, item: usize) -> Result<HeadOutput> {
+        let nn = self.nn;
+        let cfg = &self.config;
+        let (gh, gw) = tokens.grid;
+        let mut rn = Vec::with_capacity(4);
+        for i in 0..4 {
+            let layer = tokens.hidden.get(cfg.hooks[i]).ok_or_else(|| {
+                GpuError::Input(format!(
+                    "hook {} beyond a list of {}",
+                    cfg.hooks[i],
+                    tokens.hidden.len()
+                ))
+            })?;
+            let layer = layer.narrow(0, item, 1).map_err(candle_error)?;
+            let x = Map {
+                t: nn.upload(&floats(&layer)?)?,
+                h: gh,
+                w: gw,
+                c: cfg.dim_tokens[i],
+            };
+            check_len_map(&x)?;
+            let x = self.act_conv[i].apply(nn, &x, false, None)?;
+            let x = match &self.act_resample[i] {
+                GpuResample::Up(up) => up.apply(nn, &x)?,
+                GpuResample::None => x,
+                GpuResample::Down(conv) => conv.apply(nn, &x, false, None)?,
+            };
+            rn.push(self.layer_rn[i].apply(nn, &x, false, None)?);
+        }
+        let p4_full = self.refinenet[3].apply(nn, &rn[3], None)?;
+        let p4 = Map {
+            t: nn.zeros(rn[2].h * rn[2].w * p4_full.c)?,
+            h: rn[2].h,
+            w: rn[2].w,
+            c: p4_full.c,
+        };
+        nn.crop(p4_full.of(), (p4.h, p4.w), &p4.t)?;
+        let p3 = self.refinenet[2].apply(nn, &p4, Some(&rn[2]))?;
+        let p2 = self.refinenet[1].apply(nn, &p3, Some(&rn[1]))?;
+        let p1 = self.refinenet[0].apply(nn, &p2, Some(&rn[0]))?;
+        let y = self.head0.apply(nn, &p1, false, None)?;
+        let up = Map {
+            t: nn.zeros(4 * y.h * y.w * y.c)?,
+            h: 2 * y.h,
+            w: 2 * y.w,
+            c: y.c,
+        };
+        nn.upsample2(y.of(), &up.t)?;
+        let y = self.head2.apply(nn, &up, false, None)?;
+        let raw = self.head4.apply(nn, &y, true, None)?;
+        let (pts3d, conf) = mnav_matcher::points_from_dpt(&nn.read(&raw.t)?);
+        let d = self.local.descriptors(tokens, item)?;
+        if (d.height, d.width) != (raw.h, raw.w) {
+            return Err(GpuError::Input(format!(
+                "the DPT gave {}×{}, the local features {}×{}",
+                raw.h, raw.w, d.height, d.width
+            )));
+        }
+        Ok(HeadOutput {
+            height: d.height,
+            width: d.width,
+            desc_dim: d.desc_dim,
+            pts3d,
+            conf,
+            desc: d.desc,
+            desc_conf: d.desc_conf,
+        })
+    }
+}
+
+fn check_len_map(m: &Map) -> Result<()> {
+    if m.t.len() == m.h * m.w * m.c {
+        Ok(())
+    } else {
+        Err(GpuError::Input(format!(
+            "a {}×{}×{} map of {} floats",
+            m.h,
+            m.w,
+            m.c,
+            m.t.len()
+        )))
     }
 }
 

@@ -67,6 +67,8 @@ pub struct GpuNn {
     layer_norm: wgpu::ComputePipeline,
     gelu: wgpu::ComputePipeline,
     attention: wgpu::ComputePipeline,
+    conv: wgpu::ComputePipeline,
+    maps: wgpu::ComputePipeline,
     /// Bound where an optional operand is absent.
     empty: wgpu::Buffer,
 }
@@ -110,6 +112,8 @@ impl GpuNn {
             layer_norm: pipeline("nn layer_norm", include_str!("shaders/nn/layer_norm.wgsl")),
             gelu: pipeline("nn gelu", include_str!("shaders/nn/gelu.wgsl")),
             attention: pipeline("nn attention", include_str!("shaders/nn/attention.wgsl")),
+            conv: pipeline("nn conv", include_str!("shaders/nn/conv.wgsl")),
+            maps: pipeline("nn maps", include_str!("shaders/nn/maps.wgsl")),
             empty: gpu.storage("empty", &[0u8; 16])?,
             gpu,
         };
@@ -304,6 +308,143 @@ impl GpuNn {
         )
     }
 
+    /// A square convolution (zero padding `pad`, stride `stride`) of the channels-last map `x` into
+    /// `out`: `weight` is `[c_out, k·k·c_in]` with the reduction in (ky, kx, c_in) order; ReLU on
+    /// the input as read with `relu_input`, `residual` (the output's shape) added. Returns the
+    /// output's `(h, w)`.
+    #[allow(clippy::too_many_arguments)]
+    pub fn conv2d(
+        &self,
+        (x, h, w, c_in): (&GpuTensor, usize, usize, usize),
+        weight: &GpuTensor,
+        bias: Option<&GpuTensor>,
+        (c_out, k, stride, pad): (usize, usize, usize, usize),
+        relu_input: bool,
+        residual: Option<&GpuTensor>,
+        out: &GpuTensor,
+    ) -> Result<(usize, usize)> {
+        if k == 0 || stride == 0 || h + 2 * pad < k || w + 2 * pad < k {
+            return Err(GpuError::Input(format!(
+                "a {k}×{k} convolution of stride {stride}, padding {pad} over a {h}×{w} map"
+            )));
+        }
+        let (ho, wo) = ((h + 2 * pad - k) / stride + 1, (w + 2 * pad - k) / stride + 1);
+        check_len("convolution input", x, h * w * c_in)?;
+        check_len("convolution weight", weight, c_out * k * k * c_in)?;
+        check_len("convolution output", out, ho * wo * c_out)?;
+        if let Some(b) = bias {
+            check_len("convolution bias", b, c_out)?;
+        }
+        if let Some(r) = residual {
+            check_len("convolution residual", r, ho * wo * c_out)?;
+        }
+        let flags =
+            u32::from(bias.is_some()) | (u32::from(relu_input) << 1) | (u32::from(residual.is_some()) << 2);
+        let params: [u32; 12] = [
+            u32_of(h)?,
+            u32_of(w)?,
+            u32_of(c_in)?,
+            u32_of(ho)?,
+            u32_of(wo)?,
+            u32_of(c_out)?,
+            u32_of(k)?,
+            u32_of(stride)?,
+            u32_of(pad)?,
+            flags,
+            0,
+            0,
+        ];
+        let groups = (u32_of(c_out.div_ceil(64))?, u32_of((ho * wo).div_ceil(64))?);
+        if groups.0 > MAX_GROUPS_X || groups.1 > MAX_GROUPS_X {
+            return Err(GpuError::Input(format!(
+                "a {ho}×{wo}×{c_out} convolution is too large for one dispatch"
+            )));
+        }
+        self.dispatch(
+            &self.conv,
+            bytemuck::cast_slice(&params),
+            &[
+                &x.buffer,
+                &weight.buffer,
+                bias.map_or(&self.empty, |b| &b.buffer),
+                residual.map_or(&self.empty, |r| &r.buffer),
+                &out.buffer,
+            ],
+            (groups.0.max(1), groups.1.max(1)),
+        )?;
+        Ok((ho, wo))
+    }
+
+    /// `out` ← the ×2 bilinear upsampling (aligned corners) of the `[h, w, c]` map `x`.
+    pub fn upsample2(&self, (x, h, w, c): (&GpuTensor, usize, usize, usize), out: &GpuTensor) -> Result<()> {
+        if h == 0 || w == 0 {
+            return Err(GpuError::Input("cannot upsample an empty map".into()));
+        }
+        self.map_op(MapOp::Upsample2, (x, h, w, c), (2 * h, 2 * w), 1, out)
+    }
+
+    /// `out` ← the top-left `ho × wo` of the `[h, w, c]` map `x`.
+    pub fn crop(
+        &self,
+        (x, h, w, c): (&GpuTensor, usize, usize, usize),
+        (ho, wo): (usize, usize),
+        out: &GpuTensor,
+    ) -> Result<()> {
+        if ho > h || wo > w {
+            return Err(GpuError::Input(format!("cannot crop a {h}×{w} map to {ho}×{wo}")));
+        }
+        self.map_op(MapOp::Crop, (x, h, w, c), (ho, wo), 1, out)
+    }
+
+    /// `out` ← `[f·h, f·w, c]` from the `[h, w, f·f·c]` map `x` (channel `(i·f + j)·c + ch` of
+    /// pixel `(y, x)` to channel `ch` of pixel `(f·y + i, f·x + j)`).
+    pub fn depth_to_space(
+        &self,
+        (x, h, w, c): (&GpuTensor, usize, usize, usize),
+        f: usize,
+        out: &GpuTensor,
+    ) -> Result<()> {
+        check_len("depth-to-space input", x, h * w * f * f * c)?;
+        self.map_op(MapOp::DepthToSpace, (x, h, w, c), (f * h, f * w), f, out)
+    }
+
+    /// `y += x` (same length).
+    pub fn add(&self, x: &GpuTensor, y: &GpuTensor) -> Result<()> {
+        check_len("sum", y, x.len)?;
+        self.map_op(MapOp::Add, (x, 1, 1, x.len), (1, 1), 1, y)
+    }
+
+    fn map_op(
+        &self,
+        op: MapOp,
+        (x, h, w, c): (&GpuTensor, usize, usize, usize),
+        (ho, wo): (usize, usize),
+        factor: usize,
+        out: &GpuTensor,
+    ) -> Result<()> {
+        if op != MapOp::DepthToSpace {
+            check_len("map input", x, h * w * c)?;
+        }
+        check_len("map output", out, ho * wo * c)?;
+        let (gx, gy) = split((ho * wo * c).div_ceil(256))?;
+        let params: [u32; 8] = [
+            op as u32,
+            u32_of(h)?,
+            u32_of(w)?,
+            u32_of(c)?,
+            u32_of(ho)?,
+            u32_of(wo)?,
+            u32_of(factor)?,
+            gx * 256,
+        ];
+        self.dispatch(
+            &self.maps,
+            bytemuck::cast_slice(&params),
+            &[&x.buffer, &out.buffer],
+            (gx, gy),
+        )
+    }
+
     /// Records and submits one dispatch of `pipeline` with the uniform `params` at binding 0 and
     /// `buffers` at bindings 1, 2, …
     fn dispatch(
@@ -348,6 +489,15 @@ impl GpuNn {
         self.gpu.queue.submit([encoder.finish()]);
         self.gpu.check()
     }
+}
+
+/// The modes of `shaders/nn/maps.wgsl`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum MapOp {
+    Upsample2 = 0,
+    Crop = 1,
+    DepthToSpace = 2,
+    Add = 3,
 }
 
 fn check_len(what: &str, t: &GpuTensor, want: usize) -> Result<()> {

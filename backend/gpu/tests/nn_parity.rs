@@ -430,3 +430,147 @@ fn a_pairs_descriptors_on_the_gpu_are_the_official_ones() {
         theirs.len()
     );
 }
+
+/// The whole network on the GPU — encoder, both decoders, both heads (DPT and local features) —
+/// gives the official outputs of all three fixture pairs (one of two shapes) within the CPU path's
+/// tolerances (README §6: pts3d 1e-4, the others 5e-5).
+#[test]
+fn the_whole_network_on_the_gpu_gives_the_official_outputs() {
+    let Some(dir) = fixture() else { return };
+    let cpu = candle_core::Device::Cpu;
+    let config = mnav_matcher::Mast3rConfig::tiny_fixture();
+    let weights = mnav_matcher::Mast3rWeights::load(dir.join("model.safetensors"), &cpu).unwrap();
+    let encoder = mnav_gpu::mast3r::GpuEncoder::load(nn(), &config, &weights).unwrap();
+    let decoder = mnav_gpu::mast3r::GpuDecoder::load(nn(), &config, &weights).unwrap();
+    let head = mnav_matcher::HeadConfig::tiny_fixture();
+    let [h1, h2] = [1, 2].map(|k| mnav_gpu::mast3r::GpuHead::load(nn(), &head, &weights, k).unwrap());
+    for pair in 1..=3 {
+        let img = |v: u32| {
+            let path = dir.join(format!("images_model_size/pair{pair}_view{v}.png"));
+            mnav_matcher::load_image(&path, 64, &cpu).unwrap()
+        };
+        let (a, b) = (img(1), img(2));
+        let (e1, e2) = (
+            encoder.encode(&a.tensor).unwrap(),
+            encoder.encode(&b.tensor).unwrap(),
+        );
+        let (v1, v2) = decoder.decode(&e1, &e2).unwrap();
+        let (o1, o2) = (h1.forward(&v1, 0).unwrap(), h2.forward(&v2, 0).unwrap());
+        let file = std::fs::read(dir.join(format!("outputs_pair{pair}.safetensors"))).unwrap();
+        let expected = candle_core::safetensors::load_buffer(&file, &cpu).unwrap();
+        let check = |ours: &[f32], key: &str, tolerance: f32| {
+            let theirs = expected[key].flatten_all().unwrap().to_vec1::<f32>().unwrap();
+            assert_eq!(ours.len(), theirs.len(), "pair {pair} {key}");
+            let e = ours
+                .iter()
+                .zip(&theirs)
+                .map(|(x, y)| (x - y).abs())
+                .fold(0.0, f32::max);
+            assert!(e <= tolerance, "pair {pair} {key}: max-abs {e:e}");
+        };
+        check(&o1.pts3d, "fwd12.view1.pts3d", 1e-4);
+        check(&o1.conf, "fwd12.view1.conf", 5e-5);
+        check(&o1.desc, "fwd12.view1.desc", 5e-5);
+        check(&o1.desc_conf, "fwd12.view1.desc_conf", 5e-5);
+        check(&o2.pts3d, "fwd12.view2.pts3d_in_other_view", 1e-4);
+        check(&o2.conf, "fwd12.view2.conf", 5e-5);
+        check(&o2.desc, "fwd12.view2.desc", 5e-5);
+        check(&o2.desc_conf, "fwd12.view2.desc_conf", 5e-5);
+    }
+}
+
+#[test]
+fn convolutions_and_map_kernels_agree_with_the_cpu() {
+    use candle_core::{Device, Tensor};
+    let nn = nn();
+    let cpu = Device::Cpu;
+    // (h, w, c_in, c_out, k, stride, pad): the DPT's 3×3 same, its stride-2 3×3 and 1×1, ragged.
+    for (h, w, ci, co, k, stride, pad, seed) in [
+        (7, 9, 5, 70, 3, 1, 1, 1u64),
+        (12, 16, 64, 64, 3, 2, 1, 2),
+        (5, 3, 48, 8, 1, 1, 0, 3),
+    ] {
+        let x = values(h * w * ci, seed);
+        let weight = values(co * ci * k * k, seed + 1);
+        let bias = values(co, seed + 2);
+        // Reference: candle's NCHW convolution of the ReLU'd input.
+        let nchw = Tensor::from_vec(x.clone(), (1, h, w, ci), &cpu)
+            .unwrap()
+            .relu()
+            .unwrap()
+            .permute((0, 3, 1, 2))
+            .unwrap()
+            .contiguous()
+            .unwrap();
+        let wt = Tensor::from_vec(weight.clone(), (co, ci, k, k), &cpu).unwrap();
+        let want = nchw
+            .conv2d(&wt, pad, stride, 1, 1)
+            .unwrap()
+            .broadcast_add(&Tensor::from_vec(bias.clone(), (1, co, 1, 1), &cpu).unwrap())
+            .unwrap();
+        let (_, _, ho, wo) = want.dims4().unwrap();
+        let residual = values(ho * wo * co, seed + 3);
+        let want: Vec<f32> = want
+            .permute((0, 2, 3, 1))
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1::<f32>()
+            .unwrap()
+            .iter()
+            .zip(&residual)
+            .map(|(a, r)| a + r)
+            .collect();
+        let reordered = wt
+            .permute((0, 2, 3, 1))
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1::<f32>()
+            .unwrap();
+        let out = nn.zeros(ho * wo * co).unwrap();
+        let got_hw = nn
+            .conv2d(
+                (&nn.upload(&x).unwrap(), h, w, ci),
+                &nn.upload(&reordered).unwrap(),
+                Some(&nn.upload(&bias).unwrap()),
+                (co, k, stride, pad),
+                true,
+                Some(&nn.upload(&residual).unwrap()),
+                &out,
+            )
+            .unwrap();
+        assert_eq!(got_hw, (ho, wo));
+        let e = error(&nn.read(&out).unwrap(), &want);
+        assert!(e <= 1e-5, "{h}×{w}×{ci} → {co}, {k}×{k}/{stride}: {e:e}");
+    }
+    // ×2 upsampling with aligned corners, as the CPU path's.
+    let (h, w, c) = (5, 7, 3);
+    let x = values(h * w * c, 9);
+    let want =
+        mnav_matcher::nhwc::upsample2_align_corners(&Tensor::from_vec(x.clone(), (h, w, c), &cpu).unwrap())
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1::<f32>()
+            .unwrap();
+    let out = nn.zeros(4 * h * w * c).unwrap();
+    nn.upsample2((&nn.upload(&x).unwrap(), h, w, c), &out).unwrap();
+    assert!(error(&nn.read(&out).unwrap(), &want) <= 1e-6);
+    // Crop and depth to space are data movement: exact.
+    let gx = nn.upload(&x).unwrap();
+    let cropped = nn.zeros(3 * 4 * c).unwrap();
+    nn.crop((&gx, h, w, c), (3, 4), &cropped).unwrap();
+    let want: Vec<f32> = (0..3).flat_map(|y| x[y * w * c..][..4 * c].to_vec()).collect();
+    assert_eq!(nn.read(&cropped).unwrap(), want);
+    let (f, cc) = (2, 2);
+    let deep = values(3 * 2 * f * f * cc, 10);
+    let spread = nn.zeros(deep.len()).unwrap();
+    nn.depth_to_space((&nn.upload(&deep).unwrap(), 3, 2, cc), f, &spread)
+        .unwrap();
+    let got = nn.read(&spread).unwrap();
+    for (y, x, i, j, ch) in [(0, 0, 0, 0, 0), (2, 1, 1, 0, 1), (1, 0, 1, 1, 0)] {
+        let want = deep[(y * 2 + x) * f * f * cc + (i * f + j) * cc + ch];
+        assert_eq!(got[((f * y + i) * (f * 2) + f * x + j) * cc + ch], want);
+    }
+}

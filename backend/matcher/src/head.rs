@@ -654,6 +654,27 @@ pub fn descriptors_from_local(
     })
 }
 
+/// The points and confidences of a DPT's raw `[H, W, 4]` output (channels last), post-processed as
+/// [`MastHead::forward`] does: `(pts3d [H·W·3], conf [H·W])`.
+pub fn points_from_dpt(raw: &[f32]) -> (Vec<f32>, Vec<f32>) {
+    let n = raw.len() / 4;
+    let (mut pts3d, mut conf) = (Vec::with_capacity(3 * n), Vec::with_capacity(n));
+    for px in raw.chunks_exact(4) {
+        push_point(px, &mut pts3d, &mut conf);
+    }
+    (pts3d, conf)
+}
+
+/// One pixel's raw point channels (x, y, z, confidence) post-processed: the point scaled by
+/// `expm1(‖p‖) / ‖p‖`, the confidence `1 + exp(·)`.
+fn push_point(px: &[f32], pts3d: &mut Vec<f32>, conf: &mut Vec<f32>) {
+    let xyz = &px[0..3];
+    let d = (xyz[0] * xyz[0] + xyz[1] * xyz[1] + xyz[2] * xyz[2]).sqrt();
+    let s = d.exp_m1() / d.max(1e-8);
+    pts3d.extend(xyz.iter().map(|v| v * s));
+    conf.push(1.0 + px[3].exp());
+}
+
 /// One pixel's raw local channels (`desc_dim` values, then the confidence's) post-processed.
 fn push_descriptor(raw: &[f32], desc_dim: usize, desc: &mut Vec<f32>, desc_conf: &mut Vec<f32>) {
     let dv = &raw[..desc_dim];
@@ -701,11 +722,7 @@ fn postprocess_channels_last(pre: &Tensor, desc_dim: usize) -> Result<HeadOutput
     let mut desc = Vec::with_capacity(desc_dim * n);
     let mut desc_conf = Vec::with_capacity(n);
     for px in raw.chunks_exact(c) {
-        let xyz = &px[0..3];
-        let d = (xyz[0] * xyz[0] + xyz[1] * xyz[1] + xyz[2] * xyz[2]).sqrt();
-        let s = d.exp_m1() / d.max(1e-8);
-        pts3d.extend(xyz.iter().map(|v| v * s));
-        conf.push(1.0 + px[3].exp());
+        push_point(px, &mut pts3d, &mut conf);
         push_descriptor(&px[4..], desc_dim, &mut desc, &mut desc_conf);
     }
     Ok(HeadOutput {

@@ -59,7 +59,9 @@ pub use weights::{
 };
 
 // Re-exports of the heads and matching (edited by the heads work only):
-pub use head::{HeadConfig, HeadDescriptors, HeadError, HeadOutput, MastHead, descriptors_from_local};
+pub use head::{
+    HeadConfig, HeadDescriptors, HeadError, HeadOutput, MastHead, descriptors_from_local, points_from_dpt,
+};
 pub use matching::{
     DescMap, DescriptorSearch, MatchError, MatchOptions, Matches, NnBackend, PreparedSearch,
     SymmetricMatches, ViewFeatures, fast_reciprocal_nns, fast_reciprocal_nns_with, sparse_ga_correspondences,

@@ -7,8 +7,8 @@ use anyhow::{Context, Result, bail};
 use clap::Args;
 use mnav_core::{ImageSize, PairMatches, Pixel, Pointmap, TeachRun};
 use mnav_matcher::{
-    DescMap, Mast3r, MatchOptions, config_from_json, device_by_name, fast_reciprocal_nns,
-    fast_reciprocal_nns_with, load_image,
+    DescMap, Mast3r, Mast3rWeights, MatchOptions, config_from_json, device_by_name, fast_reciprocal_nns,
+    fast_reciprocal_nns_with, infer_config, load_image,
 };
 use serde_json::json;
 
@@ -27,9 +27,11 @@ pub struct MatchArgs {
     /// Long side the images are resized to (the released model works at 512).
     #[arg(long, default_value_t = 512)]
     size: u32,
-    /// Where the network runs: cpu, or cuda / cuda:N in a build with the `cuda` feature.
+    /// Where the network runs: cpu; wgpu (a real GPU, an error without one); auto (wgpu on a real
+    /// GPU if there is one, else the CPU, saying why); wgpu:software (a software adapter, tests);
+    /// cuda / cuda:N in a build with the `cuda` feature.
     #[arg(long, default_value = "cpu")]
-    device: String,
+    device: mnav_gpu::mast3r::Mast3rDevice,
     /// Where the reciprocal nearest-neighbour search runs: auto (a real GPU through wgpu if there
     /// is one, else the CPU), gpu or cpu. Both give the same matches.
     #[arg(long, default_value = "cpu")]
@@ -55,7 +57,7 @@ pub struct MatchArgs {
 
 pub fn run(args: MatchArgs) -> Result<()> {
     let mut stages = Stages::default();
-    let device = device_by_name(&args.device)?;
+    let device = device_by_name(args.device.candle_name())?;
     let clock = Instant::now();
     let config = match &args.config {
         Some(path) => {
@@ -65,7 +67,16 @@ pub fn run(args: MatchArgs) -> Result<()> {
         }
         None => None,
     };
-    let model = Mast3r::load(&args.weights, config.as_ref(), &device)?;
+    let weights = Mast3rWeights::load(&args.weights, &device)?;
+    let config = match config {
+        Some(c) => c,
+        None => infer_config(&weights)?,
+    };
+    let model = match args.device.accelerate(&config, &weights)? {
+        Some(gpu) => Network::Gpu(gpu),
+        None => Network::Cpu(Box::new(Mast3r::from_weights(&config, &weights)?)),
+    };
+    drop(weights);
     stages.insert("load", clock.elapsed().as_secs_f64());
     let clock = Instant::now();
     let a = load_image(&args.img1, args.size, &device)?;
@@ -164,6 +175,7 @@ pub fn run(args: MatchArgs) -> Result<()> {
         "matches": matches.xy1.len(),
         "width": a.width,
         "height": a.height,
+        "device": model.describe(),
         "seconds": stages.into_map(),
     });
     if args.json {
@@ -177,6 +189,28 @@ pub fn run(args: MatchArgs) -> Result<()> {
             args.out.display()
         );
         Ok(())
+    }
+}
+
+/// The network where `--device` put it.
+enum Network {
+    Cpu(Box<Mast3r>),
+    Gpu(std::sync::Arc<mnav_gpu::mast3r::GpuMast3r>),
+}
+
+impl Network {
+    fn infer(&self, a: &candle_core::Tensor, b: &candle_core::Tensor) -> Result<mnav_matcher::PairOutput> {
+        Ok(match self {
+            Network::Cpu(m) => m.infer(a, b)?,
+            Network::Gpu(g) => g.infer(a, b)?,
+        })
+    }
+
+    fn describe(&self) -> String {
+        match self {
+            Network::Cpu(m) => mnav_matcher::Mast3rBackend::describe(m.as_ref()),
+            Network::Gpu(g) => mnav_matcher::Mast3rBackend::describe(g.as_ref()),
+        }
     }
 }
 

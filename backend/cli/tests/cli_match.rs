@@ -20,6 +20,13 @@ fn fixtures() -> Option<PathBuf> {
 #[test]
 fn match_writes_a_bundle_raw_outputs_and_the_official_matches() {
     let Some(dir) = fixtures() else { return };
+    // The network on the CPU, and on wgpu's software adapter (the GPU kernels).
+    for device in ["cpu", "wgpu:software"] {
+        match_on(&dir, device);
+    }
+}
+
+fn match_on(dir: &std::path::Path, device: &str) {
     let tmp = tempfile::tempdir().unwrap();
     let out = tmp.path().join("pair1");
     let img = |v: u32| dir.join(format!("images_model_size/pair1_view{v}.png"));
@@ -37,6 +44,8 @@ fn match_writes_a_bundle_raw_outputs_and_the_official_matches() {
             "--json",
             "--compute",
             "auto",
+            "--device",
+            device,
             "--out",
         ])
         .arg(&out)
@@ -121,6 +130,8 @@ fn match_writes_a_bundle_raw_outputs_and_the_official_matches() {
         theirs.len()
     );
     assert_eq!(report["matches"].as_u64().unwrap() as usize, ours.len());
+    let ran_on = report["device"].as_str().unwrap();
+    assert_eq!(ran_on.starts_with("wgpu"), device.starts_with("wgpu"), "{ran_on}");
 }
 
 #[test]

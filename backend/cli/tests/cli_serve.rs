@@ -115,6 +115,13 @@ fn fixtures() -> Option<std::path::PathBuf> {
 #[test]
 fn a_zenoh_robot_is_mapped_and_localised_with_mast3r() {
     let Some(fixtures) = fixtures() else { return };
+    // The network on the CPU, and on wgpu's software adapter (the GPU kernels).
+    for device in ["cpu", "wgpu:software"] {
+        mapped_and_localised_on(&fixtures, device);
+    }
+}
+
+fn mapped_and_localised_on(fixtures: &std::path::Path, device: &str) {
     let endpoint = format!("tcp/127.0.0.1:{}", common::free_port());
     let _robot = common::sim_robot(&endpoint, &[]);
     let data = tempfile::tempdir().unwrap();
@@ -133,6 +140,8 @@ fn a_zenoh_robot_is_mapped_and_localised_with_mast3r() {
             config.to_str().unwrap(),
             "--mast3r-size",
             "64",
+            "--mast3r-device",
+            device,
         ],
     );
     server.wait_for("the robot over zenoh", |s| {

@@ -66,7 +66,7 @@ pub struct GpuCompute {
     pub(crate) nearest: wgpu::ComputePipeline,
     lost: Arc<AtomicBool>,
     error: Arc<Mutex<Option<String>>>,
-    max_binding: u64,
+    pub(crate) max_binding: u64,
     pub(crate) max_storage_buffers: u32,
 }
 

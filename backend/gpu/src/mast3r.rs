@@ -11,6 +11,8 @@
 //! to space, ×2 bilinear upsampling, fusion blocks) beside the local features, post-processed on
 //! the CPU as `mnav_matcher::MastHead` does.
 
+use std::sync::Arc;
+
 use candle_core::{DType, Tensor};
 use mnav_matcher::{
     EncodedView, HeadConfig, HeadDescriptors, HeadOutput, Mast3rConfig, Mast3rWeights, Rope2d, ViewTokens,
@@ -19,28 +21,62 @@ use mnav_matcher::{
 use crate::nn::{GpuNn, GpuTensor, Heads, Rope};
 use crate::{GpuError, Result};
 
-/// A `Linear` layer on the device: weight `[out, in]` (PyTorch's layout) and bias.
+/// A `Linear` layer on the device: weight `[out, in]` (PyTorch's layout) and bias, in blocks of
+/// output features where the whole weight exceeds one binding (the local-feature MLP's `fc2` of
+/// 184 MB against lavapipe's 128 MiB).
 #[derive(Debug)]
 struct GpuLinear {
-    w: GpuTensor,
-    b: GpuTensor,
+    /// (first output feature, weight rows, bias) of each block.
+    blocks: Vec<(usize, GpuTensor, GpuTensor)>,
     out: usize,
     inp: usize,
 }
 
 impl GpuLinear {
     fn load(nn: &GpuNn, weights: &Mast3rWeights, name: &str, inp: usize, out: usize) -> Result<Self> {
-        Ok(Self {
-            w: upload(nn, weights, &format!("{name}.weight"), &[out, inp])?,
-            b: upload(nn, weights, &format!("{name}.bias"), &[out])?,
-            out,
-            inp,
-        })
+        let w = weights
+            .get_with_shape(&format!("{name}.weight"), &[out, inp])
+            .map_err(matcher_error)?;
+        let b = floats(
+            &weights
+                .get_with_shape(&format!("{name}.bias"), &[out])
+                .map_err(matcher_error)?,
+        )?;
+        Self::from_rows(nn, &floats(&w)?, &b, inp)
+    }
+
+    /// From a row-major `[out, inp]` weight and its bias.
+    fn from_rows(nn: &GpuNn, w: &[f32], b: &[f32], inp: usize) -> Result<Self> {
+        let out = b.len();
+        let per = (nn.max_binding_floats() / inp.max(1)).clamp(1, out.max(1));
+        let blocks = (0..out)
+            .step_by(per)
+            .map(|first| {
+                let n = per.min(out - first);
+                Ok((
+                    first,
+                    nn.upload(&w[first * inp..(first + n) * inp])?,
+                    nn.upload(&b[first..first + n])?,
+                ))
+            })
+            .collect::<Result<Vec<_>>>()?;
+        Ok(Self { blocks, out, inp })
     }
 
     /// `y ← x·wᵀ + b` over `rows` rows, or `y += …` with `residual`.
     fn apply(&self, nn: &GpuNn, x: &GpuTensor, rows: usize, y: &GpuTensor, residual: bool) -> Result<()> {
-        nn.linear(x, rows, &self.w, Some(&self.b), (self.out, self.inp), y, residual)
+        for (first, w, b) in &self.blocks {
+            nn.linear_columns(
+                x,
+                rows,
+                w,
+                Some(b),
+                (b.len(), self.inp),
+                (y, self.out, *first),
+                residual,
+            )?;
+        }
+        Ok(())
     }
 }
 
@@ -212,17 +248,17 @@ fn scale(head_dim: usize) -> f32 {
 
 /// The encoder on the device.
 #[derive(Debug)]
-pub struct GpuEncoder<'a> {
-    nn: &'a GpuNn,
+pub struct GpuEncoder {
+    nn: Arc<GpuNn>,
     config: Mast3rConfig,
     patch: GpuLinear,
     blocks: Vec<GpuEncoderBlock>,
     norm: GpuNorm,
 }
 
-impl<'a> GpuEncoder<'a> {
+impl GpuEncoder {
     /// Uploads the encoder's weights (the checkpoint's names, `config`'s shapes).
-    pub fn load(nn: &'a GpuNn, config: &Mast3rConfig, weights: &Mast3rWeights) -> Result<Self> {
+    pub fn load(nn: &Arc<GpuNn>, config: &Mast3rConfig, weights: &Mast3rWeights) -> Result<Self> {
         config.validate().map_err(matcher_error)?;
         let (e, p) = (config.enc_embed_dim, config.patch_size);
         let eps = config.layernorm_eps;
@@ -242,14 +278,14 @@ impl<'a> GpuEncoder<'a> {
             .get_with_shape("patch_embed.proj.weight", &[e, 3, p, p])
             .and_then(|t| Ok(t.reshape((e, 3 * p * p))?))
             .map_err(matcher_error)?;
-        let patch = GpuLinear {
-            w: nn.upload(&floats(&patch_w)?)?,
-            b: upload(nn, weights, "patch_embed.proj.bias", &[e])?,
-            out: e,
-            inp: 3 * p * p,
-        };
+        let patch_b = floats(
+            &weights
+                .get_with_shape("patch_embed.proj.bias", &[e])
+                .map_err(matcher_error)?,
+        )?;
+        let patch = GpuLinear::from_rows(nn, &floats(&patch_w)?, &patch_b, 3 * p * p)?;
         Ok(Self {
-            nn,
+            nn: nn.clone(),
             config: config.clone(),
             patch,
             blocks,
@@ -259,7 +295,7 @@ impl<'a> GpuEncoder<'a> {
 
     /// The encoder's output for `[B, 3, H, W]` normalised images (H and W multiples of the patch).
     pub fn encode(&self, img: &Tensor) -> Result<EncodedView> {
-        let nn = self.nn;
+        let nn = &*self.nn;
         let (b, c, hh, ww) = img.dims4().map_err(candle_error)?;
         let p = self.config.patch_size;
         if c != 3 || hh == 0 || ww == 0 || !hh.is_multiple_of(p) || !ww.is_multiple_of(p) {
@@ -396,8 +432,8 @@ impl GpuDecoderBlock {
 
 /// The two decoders on the device.
 #[derive(Debug)]
-pub struct GpuDecoder<'a> {
-    nn: &'a GpuNn,
+pub struct GpuDecoder {
+    nn: Arc<GpuNn>,
     config: Mast3rConfig,
     embed: GpuLinear,
     blocks1: Vec<GpuDecoderBlock>,
@@ -405,9 +441,9 @@ pub struct GpuDecoder<'a> {
     norm: GpuNorm,
 }
 
-impl<'a> GpuDecoder<'a> {
+impl GpuDecoder {
     /// Uploads both decoders' weights.
-    pub fn load(nn: &'a GpuNn, config: &Mast3rConfig, weights: &Mast3rWeights) -> Result<Self> {
+    pub fn load(nn: &Arc<GpuNn>, config: &Mast3rConfig, weights: &Mast3rWeights) -> Result<Self> {
         config.validate().map_err(matcher_error)?;
         let blocks = |dec: &str| {
             (0..config.dec_depth)
@@ -415,7 +451,7 @@ impl<'a> GpuDecoder<'a> {
                 .collect::<Result<Vec<_>>>()
         };
         Ok(Self {
-            nn,
+            nn: nn.clone(),
             config: config.clone(),
             embed: GpuLinear::load(
                 nn,
@@ -439,7 +475,7 @@ impl<'a> GpuDecoder<'a> {
     /// Both decoders on two encoded views (the same batch size): the heads' input lists, as
     /// `mnav_matcher::Mast3rBackbone::decode` gives them.
     pub fn decode(&self, v1: &EncodedView, v2: &EncodedView) -> Result<(ViewTokens, ViewTokens)> {
-        let nn = self.nn;
+        let nn = &*self.nn;
         let (b, n1, e) = v1.tokens.dims3().map_err(candle_error)?;
         let (b2, n2, e2) = v2.tokens.dims3().map_err(candle_error)?;
         if b != b2 || e != e2 || e != self.config.enc_embed_dim {
@@ -536,39 +572,40 @@ impl<'a> GpuDecoder<'a> {
 /// A head's local-feature MLP (`fc2(gelu(fc1(cat(enc, dec))))`) on the device; `fc1` is split by
 /// its input columns so the encoder's and the last decoder layer's tokens need no concatenation.
 #[derive(Debug)]
-pub struct GpuLocalFeatures<'a> {
-    nn: &'a GpuNn,
+pub struct GpuLocalFeatures {
+    nn: Arc<GpuNn>,
     config: HeadConfig,
     fc1_enc: GpuLinear,
-    fc1_dec: GpuTensor,
+    fc1_dec: GpuLinear,
     fc2: GpuLinear,
 }
 
-impl<'a> GpuLocalFeatures<'a> {
+impl GpuLocalFeatures {
     /// Uploads head `index`'s (1 or 2) local-feature MLP.
-    pub fn load(nn: &'a GpuNn, config: &HeadConfig, weights: &Mast3rWeights, index: usize) -> Result<Self> {
+    pub fn load(nn: &Arc<GpuNn>, config: &HeadConfig, weights: &Mast3rWeights, index: usize) -> Result<Self> {
         let name = format!("downstream_head{index}.head_local_features");
         let (e, dd, hidden) = (config.enc_dim, config.dec_dim, config.local_feat_hidden);
         let w = weights
             .get_with_shape(&format!("{name}.fc1.weight"), &[hidden, e + dd])
             .map_err(matcher_error)?;
-        let columns = |from, count| -> Result<GpuTensor> {
+        let columns = |from, count| -> Result<Vec<f32>> {
             let part = w
                 .narrow(1, from, count)
                 .and_then(|t| t.contiguous())
                 .map_err(candle_error)?;
-            nn.upload(&floats(&part)?)
+            floats(&part)
         };
+        let bias = floats(
+            &weights
+                .get_with_shape(&format!("{name}.fc1.bias"), &[hidden])
+                .map_err(matcher_error)?,
+        )?;
         Ok(Self {
-            nn,
+            nn: nn.clone(),
             config: config.clone(),
-            fc1_enc: GpuLinear {
-                w: columns(0, e)?,
-                b: upload(nn, weights, &format!("{name}.fc1.bias"), &[hidden])?,
-                out: hidden,
-                inp: e,
-            },
-            fc1_dec: columns(e, dd)?,
+            fc1_enc: GpuLinear::from_rows(nn, &columns(0, e)?, &bias, e)?,
+            // Added to fc1_enc's output: no bias of its own.
+            fc1_dec: GpuLinear::from_rows(nn, &columns(e, dd)?, &vec![0.0; hidden], dd)?,
             fc2: GpuLinear::load(
                 nn,
                 weights,
@@ -581,7 +618,7 @@ impl<'a> GpuLocalFeatures<'a> {
 
     /// The descriptors of batch item `item` of a view's head inputs.
     pub fn descriptors(&self, tokens: &ViewTokens, item: usize) -> Result<HeadDescriptors> {
-        let nn = self.nn;
+        let nn = &*self.nn;
         let (Some(first), Some(last)) = (tokens.hidden.first(), tokens.hidden.last()) else {
             return Err(GpuError::Input("empty head input list".into()));
         };
@@ -594,15 +631,7 @@ impl<'a> GpuLocalFeatures<'a> {
         let c = &self.config;
         let hidden = nn.zeros(rows * c.local_feat_hidden)?;
         self.fc1_enc.apply(nn, &enc, rows, &hidden, false)?;
-        nn.linear(
-            &dec,
-            rows,
-            &self.fc1_dec,
-            None,
-            (c.local_feat_hidden, c.dec_dim),
-            &hidden,
-            true,
-        )?;
+        self.fc1_dec.apply(nn, &dec, rows, &hidden, true)?;
         nn.gelu(&hidden)?;
         let local = nn.zeros(rows * c.local_feat_out())?;
         self.fc2.apply(nn, &hidden, rows, &local, false)?;
@@ -729,12 +758,7 @@ impl GpuPatchUp {
         )?;
         let repeated: Vec<f32> = (0..k * k).flat_map(|_| b.iter().copied()).collect();
         Ok(Self {
-            linear: GpuLinear {
-                w: nn.upload(&floats(&w)?)?,
-                b: nn.upload(&repeated)?,
-                out: k * k * c_out,
-                inp: c_in,
-            },
+            linear: GpuLinear::from_rows(nn, &floats(&w)?, &repeated, c_in)?,
             k,
             c_out,
         })
@@ -815,8 +839,8 @@ enum GpuResample {
 
 /// A whole MASt3R head on the device: the DPT (points and confidences) and the local features.
 #[derive(Debug)]
-pub struct GpuHead<'a> {
-    nn: &'a GpuNn,
+pub struct GpuHead {
+    nn: Arc<GpuNn>,
     config: HeadConfig,
     act_conv: Vec<GpuConv>,
     act_resample: Vec<GpuResample>,
@@ -826,12 +850,12 @@ pub struct GpuHead<'a> {
     head0: GpuConv,
     head2: GpuConv,
     head4: GpuConv,
-    local: GpuLocalFeatures<'a>,
+    local: GpuLocalFeatures,
 }
 
-impl<'a> GpuHead<'a> {
+impl GpuHead {
     /// Uploads head `index` (1 or 2).
-    pub fn load(nn: &'a GpuNn, cfg: &HeadConfig, weights: &Mast3rWeights, index: usize) -> Result<Self> {
+    pub fn load(nn: &Arc<GpuNn>, cfg: &HeadConfig, weights: &Mast3rWeights, index: usize) -> Result<Self> {
         let dpt = format!("downstream_head{index}.dpt");
         let f = cfg.feature_dim;
         let mut act_conv = Vec::with_capacity(4);
@@ -874,7 +898,7 @@ impl<'a> GpuHead<'a> {
             })
             .collect::<Result<Vec<_>>>()?;
         Ok(Self {
-            nn,
+            nn: nn.clone(),
             config: cfg.clone(),
             act_conv,
             act_resample,
@@ -889,7 +913,7 @@ impl<'a> GpuHead<'a> {
 
     /// The head's post-processed outputs for batch item `item` of a view's head inputs.
     pub fn forward(&self, tokens: &ViewTokens, item: usize) -> Result<HeadOutput> {
-        let nn = self.nn;
+        let nn = &*self.nn;
         let cfg = &self.config;
         let (gh, gw) = tokens.grid;
         let mut rn = Vec::with_capacity(4);
@@ -956,6 +980,185 @@ impl<'a> GpuHead<'a> {
             desc_conf: d.desc_conf,
         })
     }
+}
+
+/// Where MASt3R runs (`serve --mast3r-device`, `match --device`, `bench mast3r --device`).
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum Mast3rDevice {
+    /// candle's devices: `cpu`, or `cuda` / `cuda:N` in a build with the `cuda` feature.
+    Candle(String),
+    /// wgpu: `wgpu` on a real GPU (an error without one), `wgpu:software` on a software adapter
+    /// such as lavapipe (tests; slower than the CPU path).
+    Wgpu(crate::AdapterChoice),
+    /// wgpu on a real GPU if there is one, else the CPU, saying why.
+    Auto,
+}
+
+impl std::str::FromStr for Mast3rDevice {
+    type Err = String;
+    fn from_str(s: &str) -> std::result::Result<Self, String> {
+        match s {
+            "auto" => Ok(Self::Auto),
+            "wgpu" => Ok(Self::Wgpu(crate::AdapterChoice::Auto)),
+            "wgpu:software" => Ok(Self::Wgpu(crate::AdapterChoice::Software)),
+            "cpu" | "cuda" => Ok(Self::Candle(s.into())),
+            _ if s
+                .strip_prefix("cuda:")
+                .is_some_and(|n| n.parse::<usize>().is_ok()) =>
+            {
+                Ok(Self::Candle(s.into()))
+            }
+            _ => Err(format!(
+                "unknown MASt3R device {s:?} (expected auto, cpu, cuda, cuda:N, wgpu or wgpu:software)"
+            )),
+        }
+    }
+}
+
+impl Mast3rDevice {
+    /// The candle device the network's weights load on (the CPU unless candle runs it).
+    pub fn candle_name(&self) -> &str {
+        match self {
+            Self::Candle(name) => name,
+            Self::Wgpu(_) | Self::Auto => "cpu",
+        }
+    }
+
+    /// The network on the GPU this choice asks for, from the loaded weights: `None` for candle's
+    /// devices, and for `auto` without a real GPU (logged with the reason).
+    pub fn accelerate(
+        &self,
+        config: &Mast3rConfig,
+        weights: &Mast3rWeights,
+    ) -> Result<Option<Arc<GpuMast3r>>> {
+        let choice = match self {
+            Self::Candle(_) => return Ok(None),
+            Self::Wgpu(choice) => *choice,
+            Self::Auto => crate::AdapterChoice::Auto,
+        };
+        let built =
+            crate::GpuCompute::new(choice).and_then(|gpu| GpuMast3r::load(Arc::new(gpu), config, weights));
+        match (built, self) {
+            (Ok(model), _) => Ok(Some(Arc::new(model))),
+            (Err(e), Self::Auto) => {
+                tracing::warn!("MASt3R on the CPU ({e})");
+                Ok(None)
+            }
+            (Err(e), _) => Err(e),
+        }
+    }
+}
+
+/// The whole network on the device (weights uploaded once): the loop's work as a
+/// `mnav_matcher::Mast3rBackend`, and the whole forward of a pair ([`Self::infer`]).
+#[derive(Debug)]
+pub struct GpuMast3r {
+    encoder: GpuEncoder,
+    decoder: GpuDecoder,
+    head1: GpuHead,
+    head2: GpuHead,
+    adapter: String,
+}
+
+impl GpuMast3r {
+    /// Uploads the network in `config`'s shapes from `weights` to `gpu`.
+    pub fn load(gpu: Arc<crate::GpuCompute>, config: &Mast3rConfig, weights: &Mast3rWeights) -> Result<Self> {
+        let adapter = gpu.adapter().to_string();
+        let nn = Arc::new(GpuNn::new(gpu)?);
+        let head = HeadConfig::for_network(config);
+        Ok(Self {
+            encoder: GpuEncoder::load(&nn, config, weights)?,
+            decoder: GpuDecoder::load(&nn, config, weights)?,
+            head1: GpuHead::load(&nn, &head, weights, 1)?,
+            head2: GpuHead::load(&nn, &head, weights, 2)?,
+            adapter,
+        })
+    }
+
+    /// model(img1, img2) for `[1, 3, H, W]` normalised images, as `mnav_matcher::Mast3r::infer`.
+    pub fn infer(&self, img1: &Tensor, img2: &Tensor) -> Result<mnav_matcher::PairOutput> {
+        let (e1, e2) = (self.encoder.encode(img1)?, self.encoder.encode(img2)?);
+        let (v1, v2) = self.decoder.decode(&e1, &e2)?;
+        Ok(mnav_matcher::PairOutput {
+            view1: self.head1.forward(&v1, 0)?,
+            view2: self.head2.forward(&v2, 0)?,
+        })
+    }
+
+    /// The encoder alone.
+    pub fn encoder(&self) -> &GpuEncoder {
+        &self.encoder
+    }
+
+    /// The decoders alone.
+    pub fn decoder(&self) -> &GpuDecoder {
+        &self.decoder
+    }
+
+    /// Head 1 or 2.
+    pub fn head(&self, index: usize) -> Option<&GpuHead> {
+        match index {
+            1 => Some(&self.head1),
+            2 => Some(&self.head2),
+            _ => None,
+        }
+    }
+}
+
+impl mnav_matcher::Mast3rBackend for GpuMast3r {
+    fn describe(&self) -> String {
+        format!("wgpu: {}", self.adapter)
+    }
+
+    fn encode(&self, image: &Tensor) -> std::result::Result<EncodedView, mnav_matcher::MatcherError> {
+        self.encoder.encode(image).map_err(gpu_failed)
+    }
+
+    fn self_geometry(
+        &self,
+        view: &EncodedView,
+    ) -> std::result::Result<HeadOutput, mnav_matcher::MatcherError> {
+        let (v1, _) = self.decoder.decode(view, view).map_err(gpu_failed)?;
+        self.head1.forward(&v1, 0).map_err(gpu_failed)
+    }
+
+    fn pair_descriptors(
+        &self,
+        query: &EncodedView,
+        others: &[&EncodedView],
+    ) -> std::result::Result<Vec<[HeadDescriptors; 2]>, mnav_matcher::MatcherError> {
+        if others.is_empty() {
+            return Ok(Vec::new());
+        }
+        if let Some(other) = others.iter().find(|o| o.grid != others[0].grid) {
+            return Err(mnav_matcher::MatcherError::Config(format!(
+                "a batch of views needs one size: token grids {:?} and {:?}",
+                others[0].grid, other.grid
+            )));
+        }
+        let batch = |views: Vec<&Tensor>| Tensor::cat(&views, 0).map_err(mnav_matcher::MatcherError::from);
+        let queries = EncodedView {
+            tokens: batch(vec![&query.tokens; others.len()])?,
+            grid: query.grid,
+        };
+        let references = EncodedView {
+            tokens: batch(others.iter().map(|o| &o.tokens).collect())?,
+            grid: others[0].grid,
+        };
+        let (v1, v2) = self.decoder.decode(&queries, &references).map_err(gpu_failed)?;
+        (0..others.len())
+            .map(|b| {
+                Ok([
+                    self.head1.local.descriptors(&v1, b).map_err(gpu_failed)?,
+                    self.head2.local.descriptors(&v2, b).map_err(gpu_failed)?,
+                ])
+            })
+            .collect()
+    }
+}
+
+fn gpu_failed(e: GpuError) -> mnav_matcher::MatcherError {
+    mnav_matcher::MatcherError::Config(format!("MASt3R on the GPU: {e}"))
 }
 
 fn check_len_map(m: &Map) -> Result<()> {

@@ -121,6 +121,11 @@ impl GpuNn {
         Ok(nn)
     }
 
+    /// Largest tensor (floats) one binding takes on this adapter.
+    pub fn max_binding_floats(&self) -> usize {
+        (self.gpu.max_binding / 4) as usize
+    }
+
     /// Copies `values` to the device.
     pub fn upload(&self, values: &[f32]) -> Result<GpuTensor> {
         let buffer = self.gpu.buffer(
@@ -178,14 +183,44 @@ impl GpuNn {
         out: &GpuTensor,
         accumulate: bool,
     ) -> Result<()> {
+        self.linear_columns(x, rows, w, bias, (n, k), (out, n, 0), accumulate)
+    }
+
+    /// [`Self::linear`] into columns `col0..col0 + n` of `out`'s rows of `stride` floats.
+    #[allow(clippy::too_many_arguments)]
+    pub fn linear_columns(
+        &self,
+        x: &GpuTensor,
+        rows: usize,
+        w: &GpuTensor,
+        bias: Option<&GpuTensor>,
+        (n, k): (usize, usize),
+        (out, stride, col0): (&GpuTensor, usize, usize),
+        accumulate: bool,
+    ) -> Result<()> {
         check_len("linear input", x, rows * k)?;
         check_len("linear weight", w, n * k)?;
-        check_len("linear output", out, rows * n)?;
+        check_len("linear output", out, rows * stride)?;
+        if col0 + n > stride {
+            return Err(GpuError::Input(format!(
+                "linear output columns {col0}..{} of rows of {stride}",
+                col0 + n
+            )));
+        }
         if let Some(b) = bias {
             check_len("linear bias", b, n)?;
         }
         let flags = u32::from(bias.is_some()) | (u32::from(accumulate) << 1);
-        let params = [u32_of(rows)?, u32_of(n)?, u32_of(k)?, flags];
+        let params = [
+            u32_of(rows)?,
+            u32_of(n)?,
+            u32_of(k)?,
+            flags,
+            u32_of(stride)?,
+            u32_of(col0)?,
+            0,
+            0,
+        ];
         let groups = (u32_of(n.div_ceil(64))?, u32_of(rows.div_ceil(64))?);
         if groups.0 > MAX_GROUPS_X || groups.1 > MAX_GROUPS_X {
             return Err(GpuError::Input(format!(

@@ -13,12 +13,12 @@ use mnav_gpu::nn::{Heads, Rope};
 use mnav_gpu::{AdapterChoice, GpuCompute, GpuNn};
 use mnav_matcher::kernels::{self, HeadsIn, MatMut, MatRef, Threads};
 
-fn nn() -> &'static GpuNn {
-    static NN: OnceLock<GpuNn> = OnceLock::new();
+fn nn() -> &'static Arc<GpuNn> {
+    static NN: OnceLock<Arc<GpuNn>> = OnceLock::new();
     NN.get_or_init(|| {
         let gpu = GpuCompute::new(AdapterChoice::Software)
             .expect("a software wgpu adapter (install mesa-vulkan-drivers)");
-        GpuNn::new(Arc::new(gpu)).unwrap()
+        Arc::new(GpuNn::new(Arc::new(gpu)).unwrap())
     })
 }
 
@@ -94,6 +94,29 @@ fn linear_layers_agree_with_the_cpu_product() {
         .unwrap();
         assert!(error(&nn.read(&bare).unwrap(), &product) <= 2e-6 * (k as f32).sqrt());
     }
+    // A layer run as blocks of its output columns (weights past one binding) gives the whole.
+    let (m, n, k) = (9, 70, 33);
+    let (x, w, b) = (values(m * k, 40), values(n * k, 41), values(n, 42));
+    let gx = nn.upload(&x).unwrap();
+    let whole = nn.zeros(m * n).unwrap();
+    nn.linear(
+        &gx,
+        m,
+        &nn.upload(&w).unwrap(),
+        Some(&nn.upload(&b).unwrap()),
+        (n, k),
+        &whole,
+        false,
+    )
+    .unwrap();
+    let blocks = nn.zeros(m * n).unwrap();
+    for (first, count) in [(0, 30), (30, 40)] {
+        let wb = nn.upload(&w[first * k..(first + count) * k]).unwrap();
+        let bb = nn.upload(&b[first..first + count]).unwrap();
+        nn.linear_columns(&gx, m, &wb, Some(&bb), (count, k), (&blocks, n, first), false)
+            .unwrap();
+    }
+    assert_eq!(nn.read(&blocks).unwrap(), nn.read(&whole).unwrap());
     // Shapes that do not fit are refused, naming the operand.
     let x = nn.zeros(12).unwrap();
     let err = nn.linear(&x, 3, &x, None, (2, 5), &x, false).unwrap_err();

@@ -10,7 +10,7 @@ use std::path::Path;
 use candle_core::{Device, Tensor};
 use serde_json::Value;
 
-use crate::backbone::EncodedView;
+use crate::backbone::{EncodedView, ViewTokens};
 use crate::head::{HeadConfig, HeadDescriptors, HeadOutput, MastHead};
 use crate::weights::MatcherError;
 use crate::{Mast3rBackbone, Mast3rConfig, Mast3rWeights};
@@ -86,15 +86,7 @@ impl Mast3r {
     /// The network in `config`'s shapes with random weights (normal, σ 0.02, in the backbone;
     /// candle's initialisers in the heads): for benchmarks, which time the shapes, not the outputs.
     pub fn with_random_weights(config: &Mast3rConfig, device: &Device) -> Result<Self, MatcherError> {
-        config.validate()?;
-        let mut tensors = std::collections::HashMap::new();
-        for (name, shape) in Mast3rBackbone::expected_tensors(config) {
-            tensors.insert(name, Tensor::randn(0f32, 0.02, shape, device)?);
-        }
-        let backbone = Mast3rBackbone::load(config, &Mast3rWeights::from_tensors(tensors, device)?)?;
-        let varmap = candle_nn::VarMap::new();
-        let vb = candle_nn::VarBuilder::from_varmap(&varmap, candle_core::DType::F32, device);
-        Self::assemble(config, backbone, vb)
+        Self::from_weights(config, &random_weights(config, device)?)
     }
 
     /// Loads a checkpoint (`.pth` or `.safetensors`); sizes from `config` or, when `None`, from the
@@ -115,6 +107,25 @@ impl Mast3r {
     /// The device the weights live on (inputs must be prepared there).
     pub fn device(&self) -> &Device {
         self.backbone.device()
+    }
+
+    /// The backbone (encoder and decoders).
+    pub fn backbone(&self) -> &Mast3rBackbone {
+        &self.backbone
+    }
+
+    /// Both heads on the decoders' outputs of a pair (batch of one).
+    pub fn heads(&self, v1: &ViewTokens, v2: &ViewTokens) -> Result<(HeadOutput, HeadOutput), MatcherError> {
+        let p = self.config.patch_size;
+        let size = |v: &ViewTokens| (v.grid.0 * p, v.grid.1 * p);
+        Ok((
+            self.head1
+                .forward(&v1.hidden, v1.grid, size(v1))
+                .map_err(head_error)?,
+            self.head2
+                .forward(&v2.hidden, v2.grid, size(v2))
+                .map_err(head_error)?,
+        ))
     }
 
     /// model(img1, img2) for `[1, 3, H, W]` normalised images.
@@ -213,6 +224,79 @@ impl Mast3r {
     fn image_size(&self, view: &EncodedView) -> (usize, usize) {
         let p = self.config.patch_size;
         (view.grid.0 * p, view.grid.1 * p)
+    }
+}
+
+/// Every tensor of the network in `config`'s shapes, random (normal, σ 0.02, in the backbone;
+/// candle's initialisers in the heads), under the checkpoint's names: for benchmarks of any
+/// backend.
+pub fn random_weights(config: &Mast3rConfig, device: &Device) -> Result<Mast3rWeights, MatcherError> {
+    config.validate()?;
+    let mut tensors = std::collections::HashMap::new();
+    for (name, shape) in Mast3rBackbone::expected_tensors(config) {
+        tensors.insert(name, Tensor::randn(0f32, 0.02, shape, device)?);
+    }
+    let varmap = candle_nn::VarMap::new();
+    let vb = candle_nn::VarBuilder::from_varmap(&varmap, candle_core::DType::F32, device);
+    let head_config = HeadConfig::for_network(config);
+    for k in [1, 2] {
+        MastHead::load(&head_config, vb.pp(format!("downstream_head{k}")))
+            .map_err(|e| MatcherError::Config(e.to_string()))?;
+    }
+    let vars = varmap
+        .data()
+        .lock()
+        .map_err(|_| MatcherError::Config("the heads' variables are poisoned".into()))?;
+    for (name, var) in vars.iter() {
+        tensors.insert(name.clone(), var.as_tensor().clone());
+    }
+    drop(vars);
+    Mast3rWeights::from_tensors(tensors, device)
+}
+
+/// Where the work of a navigation loop's MASt3R runs ([`Mast3r`]'s split of it): this crate's
+/// network (CPU, or candle's CUDA), or another — the wgpu one in `mnav-gpu`. Encodings and outputs
+/// are on the CPU between calls, so any backend can take over from another.
+pub trait Mast3rBackend: Send + Sync {
+    /// One line naming where it runs.
+    fn describe(&self) -> String;
+    /// [`Mast3r::encode`].
+    fn encode(&self, image: &Tensor) -> Result<EncodedView, MatcherError>;
+    /// [`Mast3r::self_geometry`].
+    fn self_geometry(&self, view: &EncodedView) -> Result<HeadOutput, MatcherError>;
+    /// [`Mast3r::pair_descriptors`].
+    fn pair_descriptors(
+        &self,
+        query: &EncodedView,
+        others: &[&EncodedView],
+    ) -> Result<Vec<[HeadDescriptors; 2]>, MatcherError>;
+}
+
+impl std::fmt::Debug for dyn Mast3rBackend {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(&self.describe())
+    }
+}
+
+impl Mast3rBackend for Mast3r {
+    fn describe(&self) -> String {
+        format!("{:?}", self.device())
+    }
+
+    fn encode(&self, image: &Tensor) -> Result<EncodedView, MatcherError> {
+        Mast3r::encode(self, image)
+    }
+
+    fn self_geometry(&self, view: &EncodedView) -> Result<HeadOutput, MatcherError> {
+        Mast3r::self_geometry(self, view)
+    }
+
+    fn pair_descriptors(
+        &self,
+        query: &EncodedView,
+        others: &[&EncodedView],
+    ) -> Result<Vec<[HeadDescriptors; 2]>, MatcherError> {
+        Mast3r::pair_descriptors(self, query, others)
     }
 }
 
@@ -393,7 +477,11 @@ impl mnav_core::Matcher for Mast3rMatcher {
 impl Mast3rMatcher {
     /// [`mnav_core::Matcher::geometry`] of an image already encoded ([`Mast3r::encode`]).
     pub fn geometry_of(&self, encoded: &EncodedView) -> Result<mnav_core::ImageGeometry, MatcherError> {
-        let out = self.model.self_geometry(encoded)?;
+        Self::geometry_from(self.model.self_geometry(encoded)?)
+    }
+
+    /// The image geometry (pointmap and confidences) of a self-pair's head 1 outputs.
+    pub fn geometry_from(out: HeadOutput) -> Result<mnav_core::ImageGeometry, MatcherError> {
         let size = mnav_core::ImageSize::new(out.width as u32, out.height as u32);
         let points = out.pts3d.chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect();
         let pointmap =

@@ -9,6 +9,7 @@
 
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Instant;
 
 use mnav_core::{
@@ -17,8 +18,8 @@ use mnav_core::{
 };
 use mnav_matcher::matching::DescriptorSearch;
 use mnav_matcher::{
-    EncodedView, Mast3r, Mast3rMatcher, MatchOptions, PreparedImage, config_from_json, device_by_name,
-    prepare_rgb,
+    EncodedView, Mast3r, Mast3rBackend, Mast3rConfig, Mast3rMatcher, Mast3rWeights, MatchOptions,
+    PreparedImage, config_from_json, device_by_name, infer_config, prepare_rgb,
 };
 use mnav_protocol::StageSeconds;
 
@@ -42,6 +43,10 @@ pub struct Mast3rSettings {
 pub struct Mast3rService {
     matcher: Mast3rMatcher,
     size: u32,
+    /// Where the loop's encodings, self-pairs and pair batches run when not on `matcher`'s model
+    /// (a GPU through wgpu); the model takes over for good at its first failure.
+    backend: Option<Arc<dyn Mast3rBackend>>,
+    backend_failed: AtomicBool,
 }
 
 impl Mast3rService {
@@ -49,6 +54,16 @@ impl Mast3rService {
     pub fn load(
         settings: &Mast3rSettings,
         search: Option<Arc<dyn DescriptorSearch + Send + Sync>>,
+    ) -> Result<Self, NavError> {
+        Self::load_with(settings, search, |_, _| Ok(None))
+    }
+
+    /// [`Self::load`], then `accelerate` may build a backend for the loop's work from the loaded
+    /// sizes and weights ([`Self::with_backend`]: a GPU through wgpu, say).
+    pub fn load_with(
+        settings: &Mast3rSettings,
+        search: Option<Arc<dyn DescriptorSearch + Send + Sync>>,
+        accelerate: impl FnOnce(&Mast3rConfig, &Mast3rWeights) -> Result<Option<Arc<dyn Mast3rBackend>>, NavError>,
     ) -> Result<Self, NavError> {
         let config = match &settings.config {
             Some(path) => {
@@ -61,8 +76,17 @@ impl Mast3rService {
             None => None,
         };
         let device = device_by_name(&settings.device)?;
-        let model = Mast3r::load(&settings.weights, config.as_ref(), &device)?;
-        Ok(Self::new(model, settings.size, search))
+        let weights = Mast3rWeights::load(&settings.weights, &device)?;
+        let config = match config {
+            Some(c) => c,
+            None => infer_config(&weights)?,
+        };
+        let model = Mast3r::from_weights(&config, &weights)?;
+        let service = Self::new(model, settings.size, search);
+        Ok(match accelerate(&config, &weights)? {
+            Some(backend) => service.with_backend(backend),
+            None => service,
+        })
     }
 
     /// An RGB image resized and cropped to the model's input.
@@ -85,7 +109,51 @@ impl Mast3rService {
                 search,
             },
             size,
+            backend: None,
+            backend_failed: AtomicBool::new(false),
         }
+    }
+
+    /// Runs the loop's work (encodings, self-pairs, pair batches) on `backend`, the loaded model
+    /// standing by.
+    pub fn with_backend(mut self, backend: Arc<dyn Mast3rBackend>) -> Self {
+        tracing::info!("MASt3R runs on {}", backend.describe());
+        self.backend = Some(backend);
+        self
+    }
+
+    /// Where the loop's work runs now.
+    pub fn describe(&self) -> String {
+        match self.active() {
+            Some(b) => b.describe(),
+            None => Mast3rBackend::describe(&self.matcher.model),
+        }
+    }
+
+    fn active(&self) -> Option<&dyn Mast3rBackend> {
+        self.backend
+            .as_deref()
+            .filter(|_| !self.backend_failed.load(Ordering::Relaxed))
+    }
+
+    /// `work` on the backend, or on the loaded model when there is none or it fails (from then on).
+    fn on_backend<T>(
+        &self,
+        work: impl Fn(&dyn Mast3rBackend) -> Result<T, mnav_matcher::MatcherError>,
+    ) -> Result<T, NavError> {
+        if let Some(backend) = self.active() {
+            match work(backend) {
+                Ok(v) => return Ok(v),
+                Err(e) => {
+                    tracing::warn!(
+                        "MASt3R on {} failed ({e}); the CPU takes over",
+                        backend.describe()
+                    );
+                    self.backend_failed.store(true, Ordering::Relaxed);
+                }
+            }
+        }
+        Ok(work(&self.matcher.model)?)
     }
 
     pub fn geometry(&self, image: &PreparedImage) -> Result<ImageGeometry, NavError> {
@@ -102,7 +170,7 @@ impl Mast3rService {
 
     /// The encoder's output for an image (a map frame's is computed once and reused).
     pub fn encode(&self, image: &PreparedImage) -> Result<EncodedView, NavError> {
-        Ok(self.matcher.model.encode(&image.tensor)?)
+        self.on_backend(|b| b.encode(&image.tensor))
     }
 
     /// An image's encoding read from `stored` (a map's, [`encoding_file`]) when that holds one for
@@ -139,7 +207,8 @@ impl Mast3rService {
 
     /// An encoded image's own geometry: head 1 of its self-pair.
     pub fn geometry_of(&self, encoded: &EncodedView) -> Result<ImageGeometry, NavError> {
-        Ok(self.matcher.geometry_of(encoded)?)
+        let out = self.on_backend(|b| b.self_geometry(encoded))?;
+        Ok(Mast3rMatcher::geometry_from(out)?)
     }
 
     /// An encoded image's correspondences with each of `others`: the pairs decoded as one batch
@@ -149,9 +218,7 @@ impl Mast3rService {
         encoded: &EncodedView,
         others: &[&EncodedView],
     ) -> Result<Vec<PairCorrespondences>, NavError> {
-        self.matcher
-            .model
-            .pair_descriptors(encoded, others)?
+        self.on_backend(|b| b.pair_descriptors(encoded, others))?
             .iter()
             .map(|pair| Ok(self.matcher.match_descriptors(pair)?))
             .collect()

@@ -90,9 +90,11 @@ pub struct ServeArgs {
     /// Long side of MASt3R's input images.
     #[arg(long, default_value_t = 512)]
     pub mast3r_size: u32,
-    /// Where MASt3R runs: cpu, or cuda / cuda:N in a build with the `cuda` feature.
+    /// Where MASt3R runs: cpu; wgpu (a real GPU through Vulkan / Metal / DX12, an error without
+    /// one); auto (wgpu on a real GPU if there is one, else the CPU, saying why); wgpu:software
+    /// (a software adapter, for tests); cuda / cuda:N in a build with the `cuda` feature.
     #[arg(long, default_value = "cpu")]
-    pub mast3r_device: String,
+    pub mast3r_device: mnav_gpu::mast3r::Mast3rDevice,
     /// Where per-frame costmaps are computed: auto (a real GPU through wgpu if there is one, else
     /// the CPU), gpu (fail without one) or cpu.
     #[arg(long, env = "MNAV_COMPUTE", default_value = "auto")]
@@ -318,14 +320,22 @@ impl App {
         control.set_lease_timeout(std::time::Duration::from_secs_f64(settings.lease_timeout_seconds));
         let mast3r = match &args.mast3r_weights {
             Some(weights) => Some(Arc::new(
-                mnav_nav::mast3r::Mast3rService::load(
+                mnav_nav::mast3r::Mast3rService::load_with(
                     &mnav_nav::mast3r::Mast3rSettings {
                         weights: weights.clone(),
                         config: args.mast3r_config.clone(),
                         size: args.mast3r_size,
-                        device: args.mast3r_device.clone(),
+                        device: args.mast3r_device.candle_name().into(),
                     },
                     compute.descriptor_search(),
+                    |config, weights| {
+                        let gpu = args.mast3r_device.accelerate(config, weights).map_err(|e| {
+                            mnav_nav::NavError::Mast3r(mnav_matcher::MatcherError::Config(format!(
+                                "MASt3R on wgpu: {e}"
+                            )))
+                        })?;
+                        Ok(gpu.map(|g| g as Arc<dyn mnav_matcher::Mast3rBackend>))
+                    },
                 )
                 .with_context(|| format!("loading MASt3R from {}", weights.display()))?,
             )),

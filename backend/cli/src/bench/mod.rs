@@ -478,6 +478,24 @@ pub struct BenchMast3rArgs {
     width: usize,
     #[arg(long, default_value_t = 384)]
     height: usize,
+    /// Long side instead of --width / --height: SIZE × 3/4·SIZE (a multiple of 16 each).
+    #[arg(long)]
+    size: Option<usize>,
+    /// Where the network runs: cpu, or wgpu (the WGSL kernels; --adapter picks the adapter).
+    #[arg(long, value_enum, default_value = "cpu")]
+    device: BenchDevice,
+    /// The wgpu adapter: auto (a real GPU, an error without one) or software (lavapipe).
+    #[arg(long, default_value = "auto")]
+    adapter: mnav_gpu::AdapterChoice,
+    /// Also time the navigation loop's work per camera frame with cached encodings: the
+    /// self-pair and this many pairs decoded as one batch, heads computing only descriptors
+    /// (0: not timed).
+    #[arg(long, default_value_t = 0)]
+    batch: usize,
+    /// With --device wgpu: also run the pair on the CPU path and report (and hold to 1e-3) the
+    /// largest difference of each output, relative to 1 + |CPU value|.
+    #[arg(long)]
+    check: bool,
     /// Forward passes to time after one untimed warm-up pass (the median is reported).
     #[arg(long, default_value_t = 3)]
     repeats: usize,
@@ -486,88 +504,236 @@ pub struct BenchMast3rArgs {
     json: bool,
 }
 
-/// A full-size MASt3R forward pass on one image pair, random weights in the released shapes.
+/// Where `bench mast3r` runs the network.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum BenchDevice {
+    Cpu,
+    Wgpu,
+}
+
+/// A full-size MASt3R forward pass on one image pair, random weights in the released shapes, on
+/// the CPU or on wgpu, stage by stage; with `--batch`, the navigation loop's work per frame too.
 pub fn mast3r(args: BenchMast3rArgs) -> Result<()> {
-    use candle_core::{DType, Device, Tensor};
-    use mnav_matcher::{HeadConfig, Mast3rBackbone, Mast3rConfig, Mast3rWeights, MastHead};
+    use candle_core::{Device, Tensor};
+    use mnav_matcher::{Mast3rBackend, Mast3rConfig, random_weights};
 
     if cfg!(debug_assertions) {
         tracing::warn!("debug build: timings are not representative; use --release");
     }
+    let (width, height) = match args.size {
+        Some(s) => (s, (s * 3 / 4) / 16 * 16),
+        None => (args.width, args.height),
+    };
+    ensure!(
+        width > 0 && height > 0 && width % 16 == 0 && height % 16 == 0,
+        "{width}x{height}: both sides must be non-zero multiples of 16"
+    );
     let device = Device::Cpu;
     let config = Mast3rConfig::default();
     let clock = Instant::now();
-    let mut tensors = std::collections::HashMap::new();
-    for (name, shape) in Mast3rBackbone::expected_tensors(&config) {
-        tensors.insert(name, Tensor::randn(0f32, 0.02, shape, &device)?);
-    }
-    let weights = Mast3rWeights::from_tensors(tensors, &device)?;
-    let backbone = Mast3rBackbone::load(&config, &weights)?;
-    let varmap = candle_nn::VarMap::new();
-    let vb = candle_nn::VarBuilder::from_varmap(&varmap, DType::F32, &device);
-    let heads = [1, 2].map(|k| MastHead::load(&HeadConfig::released(), vb.pp(format!("downstream_head{k}"))));
-    let [Ok(head1), Ok(head2)] = heads else {
-        anyhow::bail!("building the full-size heads failed");
+    let weights = random_weights(&config, &device)?;
+    let network = match args.device {
+        BenchDevice::Cpu => {
+            BenchNetwork::Cpu(Box::new(mnav_matcher::Mast3r::from_weights(&config, &weights)?))
+        }
+        BenchDevice::Wgpu => {
+            let gpu = std::sync::Arc::new(mnav_gpu::GpuCompute::new(args.adapter)?);
+            BenchNetwork::Gpu(Box::new(mnav_gpu::mast3r::GpuMast3r::load(
+                gpu, &config, &weights,
+            )?))
+        }
     };
     let build_seconds = clock.elapsed().as_secs_f64();
-    let img1 = Tensor::randn(0f32, 0.5, (1, 3, args.height, args.width), &device)?;
-    let img2 = Tensor::randn(0f32, 0.5, (1, 3, args.height, args.width), &device)?;
-    let mut runs = Vec::new();
+    let img1 = Tensor::randn(0f32, 0.5, (1, 3, height, width), &device)?;
+    let img2 = Tensor::randn(0f32, 0.5, (1, 3, height, width), &device)?;
+    let mut runs: Vec<(f64, Stages3, Option<u64>)> = Vec::new();
     // Pass 0 is the warm-up: the first pass also pays for growing the heap to its peak (page faults
     // of fresh memory, about 0.4 s per GiB on this machine), which steady-state matching does not.
     for _ in 0..=args.repeats.max(1) {
         let faults_before = minor_page_faults();
         let clock = Instant::now();
-        let (v1, v2) = backbone.forward(&img1, &img2)?;
-        let backbone_seconds = clock.elapsed().as_secs_f64();
-        let hw = (args.height, args.width);
-        let o1 = head1
-            .forward(&v1.hidden, v1.grid, hw)
-            .map_err(|e| anyhow::anyhow!("{e}"))?;
-        let o2 = head2
-            .forward(&v2.hidden, v2.grid, hw)
-            .map_err(|e| anyhow::anyhow!("{e}"))?;
-        ensure!(o1.pts3d.len() == args.height * args.width * 3 && o2.conf.len() == args.height * args.width);
+        let stages = network.forward(&img1, &img2, (height, width))?;
         let faults = match (faults_before, minor_page_faults()) {
             (Some(a), Some(b)) => Some(b.saturating_sub(a)),
             _ => None,
         };
-        runs.push((clock.elapsed().as_secs_f64(), backbone_seconds, faults));
+        runs.push((clock.elapsed().as_secs_f64(), stages, faults));
     }
     let first_seconds = runs[0].0;
     let mut timed = runs.split_off(1);
     timed.sort_by(|a, b| a.0.total_cmp(&b.0));
-    let (total, backbone_seconds, faults) = timed[timed.len() / 2];
+    let (total, stages, faults) = timed[timed.len() / 2];
+    // The loop's work per camera frame, encodings cached (not timed).
+    let looped = if args.batch > 0 {
+        let backend: &dyn Mast3rBackend = network.backend();
+        let query = backend.encode(&img1)?;
+        let others: Vec<_> = (0..args.batch)
+            .map(|k| {
+                backend
+                    .encode(&(&img2 * (1.0 - 0.01 * k as f64))?)
+                    .map_err(anyhow::Error::from)
+            })
+            .collect::<Result<_>>()?;
+        let refs: Vec<_> = others.iter().collect();
+        let mut seconds = Vec::new();
+        for _ in 0..=args.repeats.max(1) {
+            let clock = Instant::now();
+            std::hint::black_box(backend.self_geometry(&query)?);
+            std::hint::black_box(backend.pair_descriptors(&query, &refs)?);
+            seconds.push(clock.elapsed().as_secs_f64());
+        }
+        let mut timed = seconds.split_off(1);
+        Some(median(&mut timed))
+    } else {
+        None
+    };
+    // The GPU's outputs against the CPU path's on the same pair.
+    let parity = match (&network, args.check) {
+        (BenchNetwork::Gpu(gpu), true) => {
+            let cpu = mnav_matcher::Mast3r::from_weights(&config, &weights)?;
+            let (ours, theirs) = (gpu.infer(&img1, &img2)?, cpu.infer(&img1, &img2)?);
+            let worst = |a: &[f32], b: &[f32]| {
+                a.iter()
+                    .zip(b)
+                    .map(|(x, y)| ((x - y).abs() / (1.0 + y.abs())) as f64)
+                    .fold(0.0, f64::max)
+            };
+            let mut parity = serde_json::Map::new();
+            for (view, o, t) in [
+                ("view1", &ours.view1, &theirs.view1),
+                ("view2", &ours.view2, &theirs.view2),
+            ] {
+                for (what, a, b) in [
+                    ("pts3d", &o.pts3d, &t.pts3d),
+                    ("conf", &o.conf, &t.conf),
+                    ("desc", &o.desc, &t.desc),
+                    ("desc_conf", &o.desc_conf, &t.desc_conf),
+                ] {
+                    parity.insert(format!("{view}.{what}"), json!(worst(a, b)));
+                }
+            }
+            Some(parity)
+        }
+        _ => None,
+    };
+    drop(weights);
     let report = json!({
         "bench": "mast3r",
         "simd": mnav_core::simd::SimdPath::current().name(),
-        "width": args.width,
-        "height": args.height,
+        "device": network.describe(),
+        "width": width,
+        "height": height,
         "threads": std::thread::available_parallelism().map_or(1, |n| n.get()),
         "build_seconds": build_seconds,
         "forward_seconds": total,
         "first_forward_seconds": first_seconds,
         "repeats": timed.len(),
-        "backbone_seconds": backbone_seconds,
-        "heads_seconds": total - backbone_seconds,
+        "encoder_seconds": stages.encoder,
+        "decoder_seconds": stages.decoder,
+        "backbone_seconds": stages.encoder + stages.decoder,
+        "heads_seconds": stages.heads,
         "page_faults_per_forward": faults,
+        "batch": args.batch,
+        "loop_seconds_per_frame": looped,
+        "loop_seconds_per_pair": looped.map(|s| s / args.batch as f64),
+        "parity_to_cpu": parity,
     });
     println!(
-        "MASt3R ViT-L/ViT-B, {}x{} pair, random weights: {:.1} s per forward, median of {} after a warm-up \
-         ({:.1} s encoder + decoders, {:.1} s heads); first (cold) forward {:.1} s; {} page faults per forward",
-        args.width,
-        args.height,
+        "MASt3R ViT-L/ViT-B on {}, {width}x{height} pair, random weights: {:.2} s per forward, median of {} after a \
+         warm-up ({:.2} s encoder, {:.2} s decoders, {:.2} s heads); first (cold) forward {:.2} s; {} page faults per forward",
+        network.describe(),
         total,
         timed.len(),
-        backbone_seconds,
-        total - backbone_seconds,
+        stages.encoder,
+        stages.decoder,
+        stages.heads,
         first_seconds,
         faults.map_or_else(|| "?".to_string(), |f| f.to_string()),
     );
+    if let Some(s) = looped {
+        println!(
+            "the loop per camera frame, encodings cached: {s:.2} s for the self-pair and {} pairs ({:.3} s a pair)",
+            args.batch,
+            s / args.batch as f64
+        );
+    }
     if args.json {
         print_json_line(&report)?;
     }
+    if let Some(parity) = &report["parity_to_cpu"].as_object() {
+        let worst = parity.values().filter_map(Value::as_f64).fold(0.0, f64::max);
+        println!("largest difference to the CPU path, relative to 1 + |value|: {worst:.2e}");
+        ensure!(
+            worst <= 1e-3,
+            "the GPU's outputs differ from the CPU path's by {worst:e} (> 1e-3)"
+        );
+    }
     Ok(())
+}
+
+/// Seconds of one forward's stages.
+#[derive(Debug, Clone, Copy)]
+struct Stages3 {
+    encoder: f64,
+    decoder: f64,
+    heads: f64,
+}
+
+/// The network `bench mast3r` times.
+enum BenchNetwork {
+    Cpu(Box<mnav_matcher::Mast3r>),
+    Gpu(Box<mnav_gpu::mast3r::GpuMast3r>),
+}
+
+impl BenchNetwork {
+    fn backend(&self) -> &dyn mnav_matcher::Mast3rBackend {
+        match self {
+            Self::Cpu(m) => m.as_ref(),
+            Self::Gpu(g) => g.as_ref(),
+        }
+    }
+
+    fn describe(&self) -> String {
+        self.backend().describe()
+    }
+
+    /// One whole forward of a pair (both images encoded, both decoders, both whole heads).
+    fn forward(
+        &self,
+        img1: &candle_core::Tensor,
+        img2: &candle_core::Tensor,
+        hw: (usize, usize),
+    ) -> Result<Stages3> {
+        let backend = self.backend();
+        let clock = Instant::now();
+        let (e1, e2) = (backend.encode(img1)?, backend.encode(img2)?);
+        let encoder = clock.elapsed().as_secs_f64();
+        let clock = Instant::now();
+        let (o1, o2, decoder) = match self {
+            Self::Cpu(m) => {
+                let (v1, v2) = m.backbone().decode(&e1, &e2)?;
+                let decoder = clock.elapsed().as_secs_f64();
+                let (o1, o2) = m.heads(&v1, &v2)?;
+                (o1, o2, decoder)
+            }
+            Self::Gpu(g) => {
+                let (v1, v2) = g.decoder().decode(&e1, &e2)?;
+                let decoder = clock.elapsed().as_secs_f64();
+                let head = |k: usize, v| -> Result<mnav_matcher::HeadOutput> {
+                    let h = g.head(k).ok_or_else(|| anyhow::anyhow!("no head {k}"))?;
+                    Ok(h.forward(v, 0)?)
+                };
+                (head(1, &v1)?, head(2, &v2)?, decoder)
+            }
+        };
+        let heads = clock.elapsed().as_secs_f64() - decoder;
+        ensure!(o1.pts3d.len() == hw.0 * hw.1 * 3 && o2.conf.len() == hw.0 * hw.1);
+        Ok(Stages3 {
+            encoder,
+            decoder,
+            heads,
+        })
+    }
 }
 
 /// Minor page faults of this process so far (Linux `/proc/self/stat`, field 10); `None` elsewhere.

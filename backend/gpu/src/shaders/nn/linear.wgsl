@@ -1,5 +1,6 @@
 // y[m, n] = x[m, k] · w[n, k]ᵀ (+ bias[n]) (+ y[m, n] when accumulating: a residual), PyTorch's
-// Linear layout. Each workgroup of 16 × 16 invocations computes a 64 × 64 tile of y, 4 × 4 values
+// Linear layout; y's rows are `y_stride` wide and these n columns start at `y_col0` (a layer whose
+// weight exceeds a binding is run as several of its output columns). Each workgroup of 16 × 16 invocations computes a 64 × 64 tile of y, 4 × 4 values
 // an invocation, through 64 × 16 tiles of x and w staged in workgroup memory (8 KiB, within the
 // downlevel 16 KiB limit). f32 throughout.
 
@@ -9,6 +10,10 @@ struct Params {
     k: u32,
     // bit 0: add bias; bit 1: add into y.
     flags: u32,
+    y_stride: u32,
+    y_col0: u32,
+    pad0: u32,
+    pad1: u32,
 }
 
 @group(0) @binding(0) var<uniform> p: Params;
@@ -80,10 +85,11 @@ fn main(
                 if ((p.flags & 1u) != 0u) {
                     v += bias[c];
                 }
+                let at = r * p.y_stride + p.y_col0 + c;
                 if ((p.flags & 2u) != 0u) {
-                    v += y[r * p.n + c];
+                    v += y[at];
                 }
-                y[r * p.n + c] = v;
+                y[at] = v;
             }
         }
     }

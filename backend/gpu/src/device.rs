@@ -162,20 +162,7 @@ impl GpuCompute {
                 }
             }));
         }
-        let pipeline = |label: &str, source: &str| {
-            let module = device.create_shader_module(wgpu::ShaderModuleDescriptor {
-                label: Some(label),
-                source: wgpu::ShaderSource::Wgsl(source.into()),
-            });
-            device.create_compute_pipeline(&wgpu::ComputePipelineDescriptor {
-                label: Some(label),
-                layout: None,
-                module: &module,
-                entry_point: Some("main"),
-                compilation_options: Default::default(),
-                cache: None,
-            })
-        };
+        let pipeline = |label: &str, source: &str| compute_pipeline(&device, label, source);
         let min_plus = pipeline("min_plus", include_str!("shaders/min_plus.wgsl"));
         let nearest = pipeline("nearest_dot", include_str!("shaders/nearest_dot.wgsl"));
         tracing::info!("GPU compute on {info}");
@@ -373,4 +360,20 @@ impl GpuCompute {
         readback.unmap();
         Ok(bytes)
     }
+}
+
+/// A compute pipeline of the WGSL `source`'s `main`, its bind group layout derived from the shader.
+pub(crate) fn compute_pipeline(device: &wgpu::Device, label: &str, source: &str) -> wgpu::ComputePipeline {
+    let module = device.create_shader_module(wgpu::ShaderModuleDescriptor {
+        label: Some(label),
+        source: wgpu::ShaderSource::Wgsl(source.into()),
+    });
+    device.create_compute_pipeline(&wgpu::ComputePipelineDescriptor {
+        label: Some(label),
+        layout: None,
+        module: &module,
+        entry_point: Some("main"),
+        compilation_options: Default::default(),
+        cache: None,
+    })
 }

@@ -652,6 +652,18 @@ impl Map {
     fn of(&self) -> (&GpuTensor, usize, usize, usize) {
         (&self.t, self.h, self.w, self.c)
     }
+
+    /// The map upsampled ×2 (bilinear, aligned corners).
+    fn upsampled(&self, nn: &GpuNn) -> Result<Map> {
+        let up = Map {
+            t: nn.zeros(4 * self.h * self.w * self.c)?,
+            h: 2 * self.h,
+            w: 2 * self.w,
+            c: self.c,
+        };
+        nn.upsample2(self.of(), &up.t)?;
+        Ok(up)
+    }
 }
 
 /// A square convolution: weight `[c_out, k·k·c_in]`, the reduction in (ky, kx, c_in) order.
@@ -818,14 +830,7 @@ impl GpuFusion {
             }
             _ => self.res2.apply(nn, x)?,
         };
-        let up = Map {
-            t: nn.zeros(4 * out.h * out.w * out.c)?,
-            h: 2 * out.h,
-            w: 2 * out.w,
-            c: out.c,
-        };
-        nn.upsample2(out.of(), &up.t)?;
-        self.out_conv.apply(nn, &up, false, None)
+        self.out_conv.apply(nn, &out.upsampled(nn)?, false, None)
     }
 }
 
@@ -953,14 +958,7 @@ impl GpuHead {
         let p2 = self.refinenet[1].apply(nn, &p3, Some(&rn[1]))?;
         let p1 = self.refinenet[0].apply(nn, &p2, Some(&rn[0]))?;
         let y = self.head0.apply(nn, &p1, false, None)?;
-        let up = Map {
-            t: nn.zeros(4 * y.h * y.w * y.c)?,
-            h: 2 * y.h,
-            w: 2 * y.w,
-            c: y.c,
-        };
-        nn.upsample2(y.of(), &up.t)?;
-        let y = self.head2.apply(nn, &up, false, None)?;
+        let y = self.head2.apply(nn, &y.upsampled(nn)?, false, None)?;
         let raw = self.head4.apply(nn, &y, true, None)?;
         let (pts3d, conf) = mnav_matcher::points_from_dpt(&nn.read(&raw.t)?);
         let d = self.local.descriptors(tokens, item)?;
@@ -1127,23 +1125,8 @@ impl mnav_matcher::Mast3rBackend for GpuMast3r {
         query: &EncodedView,
         others: &[&EncodedView],
     ) -> std::result::Result<Vec<[HeadDescriptors; 2]>, mnav_matcher::MatcherError> {
-        if others.is_empty() {
+        let Some((queries, references)) = mnav_matcher::batch_pairs(query, others)? else {
             return Ok(Vec::new());
-        }
-        if let Some(other) = others.iter().find(|o| o.grid != others[0].grid) {
-            return Err(mnav_matcher::MatcherError::Config(format!(
-                "a batch of views needs one size: token grids {:?} and {:?}",
-                others[0].grid, other.grid
-            )));
-        }
-        let batch = |views: Vec<&Tensor>| Tensor::cat(&views, 0).map_err(mnav_matcher::MatcherError::from);
-        let queries = EncodedView {
-            tokens: batch(vec![&query.tokens; others.len()])?,
-            grid: query.grid,
-        };
-        let references = EncodedView {
-            tokens: batch(others.iter().map(|o| &o.tokens).collect())?,
-            grid: others[0].grid,
         };
         let (v1, v2) = self.decoder.decode(&queries, &references).map_err(gpu_failed)?;
         (0..others.len())

@@ -93,26 +93,25 @@ impl GpuNn {
             )));
         }
         let device = &gpu.device;
-        let pipeline = |label: &str, source: &str| {
-            let module = device.create_shader_module(wgpu::ShaderModuleDescriptor {
-                label: Some(label),
-                source: wgpu::ShaderSource::Wgsl(source.into()),
-            });
-            device.create_compute_pipeline(&wgpu::ComputePipelineDescriptor {
-                label: Some(label),
-                layout: None,
-                module: &module,
-                entry_point: Some("main"),
-                compilation_options: Default::default(),
-                cache: None,
-            })
-        };
+        let pipeline = |label: &str, source: &str| crate::device::compute_pipeline(device, label, source);
         let nn = Self {
-            linear: pipeline("nn linear", include_str!("shaders/nn/linear.wgsl")),
+            linear: pipeline(
+                "nn linear",
+                concat!(
+                    include_str!("shaders/nn/tile.wgsl"),
+                    include_str!("shaders/nn/linear.wgsl")
+                ),
+            ),
             layer_norm: pipeline("nn layer_norm", include_str!("shaders/nn/layer_norm.wgsl")),
             gelu: pipeline("nn gelu", include_str!("shaders/nn/gelu.wgsl")),
             attention: pipeline("nn attention", include_str!("shaders/nn/attention.wgsl")),
-            conv: pipeline("nn conv", include_str!("shaders/nn/conv.wgsl")),
+            conv: pipeline(
+                "nn conv",
+                concat!(
+                    include_str!("shaders/nn/tile.wgsl"),
+                    include_str!("shaders/nn/conv.wgsl")
+                ),
+            ),
             maps: pipeline("nn maps", include_str!("shaders/nn/maps.wgsl")),
             empty: gpu.storage("empty", &[0u8; 16])?,
             gpu,

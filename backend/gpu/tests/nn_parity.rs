@@ -281,12 +281,24 @@ fn fixture() -> Option<std::path::PathBuf> {
     }
 }
 
+/// The fixture's folder, sizes and weights.
+fn tiny() -> Option<(
+    std::path::PathBuf,
+    mnav_matcher::Mast3rConfig,
+    mnav_matcher::Mast3rWeights,
+)> {
+    let dir = fixture()?;
+    let weights =
+        mnav_matcher::Mast3rWeights::load(dir.join("model.safetensors"), &candle_core::Device::Cpu).unwrap();
+    Some((dir, mnav_matcher::Mast3rConfig::tiny_fixture(), weights))
+}
+
 #[test]
 fn the_encoder_on_the_gpu_gives_the_official_encodings() {
-    let Some(dir) = fixture() else { return };
+    let Some((dir, config, weights)) = tiny() else {
+        return;
+    };
     let cpu = candle_core::Device::Cpu;
-    let config = mnav_matcher::Mast3rConfig::tiny_fixture();
-    let weights = mnav_matcher::Mast3rWeights::load(dir.join("model.safetensors"), &cpu).unwrap();
     let encoder = mnav_gpu::mast3r::GpuEncoder::load(nn(), &config, &weights).unwrap();
     let backbone = mnav_matcher::Mast3rBackbone::load(&config, &weights).unwrap();
     let load = |name: &str| {
@@ -326,10 +338,10 @@ fn the_encoder_on_the_gpu_gives_the_official_encodings() {
 
 #[test]
 fn the_decoders_on_the_gpu_give_the_official_layers() {
-    let Some(dir) = fixture() else { return };
+    let Some((dir, config, weights)) = tiny() else {
+        return;
+    };
     let cpu = candle_core::Device::Cpu;
-    let config = mnav_matcher::Mast3rConfig::tiny_fixture();
-    let weights = mnav_matcher::Mast3rWeights::load(dir.join("model.safetensors"), &cpu).unwrap();
     let encoder = mnav_gpu::mast3r::GpuEncoder::load(nn(), &config, &weights).unwrap();
     let decoder = mnav_gpu::mast3r::GpuDecoder::load(nn(), &config, &weights).unwrap();
     let backbone = mnav_matcher::Mast3rBackbone::load(&config, &weights).unwrap();
@@ -391,10 +403,10 @@ fn the_decoders_on_the_gpu_give_the_official_layers() {
 /// local-feature MLPs; the descriptors are the official ones, and so are the matches.
 #[test]
 fn a_pairs_descriptors_on_the_gpu_are_the_official_ones() {
-    let Some(dir) = fixture() else { return };
+    let Some((dir, config, weights)) = tiny() else {
+        return;
+    };
     let cpu = candle_core::Device::Cpu;
-    let config = mnav_matcher::Mast3rConfig::tiny_fixture();
-    let weights = mnav_matcher::Mast3rWeights::load(dir.join("model.safetensors"), &cpu).unwrap();
     let encoder = mnav_gpu::mast3r::GpuEncoder::load(nn(), &config, &weights).unwrap();
     let decoder = mnav_gpu::mast3r::GpuDecoder::load(nn(), &config, &weights).unwrap();
     let head = mnav_matcher::HeadConfig::tiny_fixture();
@@ -459,10 +471,10 @@ fn a_pairs_descriptors_on_the_gpu_are_the_official_ones() {
 /// tolerances (README §6: pts3d 1e-4, the others 5e-5).
 #[test]
 fn the_whole_network_on_the_gpu_gives_the_official_outputs() {
-    let Some(dir) = fixture() else { return };
+    let Some((dir, config, weights)) = tiny() else {
+        return;
+    };
     let cpu = candle_core::Device::Cpu;
-    let config = mnav_matcher::Mast3rConfig::tiny_fixture();
-    let weights = mnav_matcher::Mast3rWeights::load(dir.join("model.safetensors"), &cpu).unwrap();
     let encoder = mnav_gpu::mast3r::GpuEncoder::load(nn(), &config, &weights).unwrap();
     let decoder = mnav_gpu::mast3r::GpuDecoder::load(nn(), &config, &weights).unwrap();
     let head = mnav_matcher::HeadConfig::tiny_fixture();

@@ -179,23 +179,8 @@ impl Mast3r {
         query: &EncodedView,
         others: &[&EncodedView],
     ) -> Result<Vec<[HeadDescriptors; 2]>, MatcherError> {
-        if others.is_empty() {
+        let Some((queries, references)) = batch_pairs(query, others)? else {
             return Ok(Vec::new());
-        }
-        if let Some(other) = others.iter().find(|o| o.grid != others[0].grid) {
-            return Err(MatcherError::Config(format!(
-                "a batch of views needs one size: token grids {:?} and {:?}",
-                others[0].grid, other.grid
-            )));
-        }
-        let batch = |views: Vec<&Tensor>| -> Result<Tensor, MatcherError> { Ok(Tensor::cat(&views, 0)?) };
-        let queries = EncodedView {
-            tokens: batch(vec![&query.tokens; others.len()])?,
-            grid: query.grid,
-        };
-        let references = EncodedView {
-            tokens: batch(others.iter().map(|o| &o.tokens).collect())?,
-            grid: others[0].grid,
         };
         let (v1, v2) = self.backbone.decode(&queries, &references)?;
         // Head inputs of batch item `b`: the encoder's and the last decoder layer's tokens.
@@ -298,6 +283,34 @@ impl Mast3rBackend for Mast3r {
     ) -> Result<Vec<[HeadDescriptors; 2]>, MatcherError> {
         Mast3r::pair_descriptors(self, query, others)
     }
+}
+
+/// The pairs (query, other) for every one of `others` as one batch of each view: the query
+/// repeated, the others stacked (one token grid among them); `None` for no others.
+pub fn batch_pairs(
+    query: &EncodedView,
+    others: &[&EncodedView],
+) -> Result<Option<(EncodedView, EncodedView)>, MatcherError> {
+    let Some(first) = others.first() else {
+        return Ok(None);
+    };
+    if let Some(other) = others.iter().find(|o| o.grid != first.grid) {
+        return Err(MatcherError::Config(format!(
+            "a batch of views needs one size: token grids {:?} and {:?}",
+            first.grid, other.grid
+        )));
+    }
+    let batch = |views: Vec<&Tensor>| -> Result<Tensor, MatcherError> { Ok(Tensor::cat(&views, 0)?) };
+    Ok(Some((
+        EncodedView {
+            tokens: batch(vec![&query.tokens; others.len()])?,
+            grid: query.grid,
+        },
+        EncodedView {
+            tokens: batch(others.iter().map(|o| &o.tokens).collect())?,
+            grid: first.grid,
+        },
+    )))
 }
 
 fn head_error(e: crate::head::HeadError) -> MatcherError {

@@ -2,7 +2,7 @@
 // rows (M = h_out·w_out), output channels columns (N = c_out), and the reduction runs over
 // (ky, kx, c_in) (K = k·k·c_in), the input patch gathered while staging (no patch matrix). Zero
 // padding; optionally ReLU on the input as read, a bias, and a residual map added to the output.
-// Tiles as `linear.wgsl`: 64 × 64 outputs a workgroup, 4 × 4 an invocation, K in steps of 16.
+// The tile is `tile.wgsl`'s, as `linear.wgsl`'s.
 
 struct Params {
     h_in: u32,
@@ -27,12 +27,6 @@ struct Params {
 @group(0) @binding(3) var<storage, read> bias: array<f32>;
 @group(0) @binding(4) var<storage, read> residual: array<f32>;
 @group(0) @binding(5) var<storage, read_write> y: array<f32>;
-
-const TILE: u32 = 64u;
-const TK: u32 = 16u;
-
-var<workgroup> xs: array<f32, 1024>;
-var<workgroup> ws: array<f32, 1024>;
 
 fn input_at(m: u32, kidx: u32) -> f32 {
     let oy = m / p.w_out;
@@ -88,19 +82,7 @@ fn main(
             ws[r * TK + kk] = wv;
         }
         workgroupBarrier();
-        for (var kk = 0u; kk < TK; kk++) {
-            var a: array<f32, 4>;
-            var b: array<f32, 4>;
-            for (var i = 0u; i < 4u; i++) {
-                a[i] = xs[(local.y * 4u + i) * TK + kk];
-                b[i] = ws[(local.x * 4u + i) * TK + kk];
-            }
-            for (var i = 0u; i < 4u; i++) {
-                for (var j = 0u; j < 4u; j++) {
-                    acc[i * 4u + j] = fma(a[i], b[j], acc[i * 4u + j]);
-                }
-            }
-        }
+        multiply_staged(local, &acc);
         workgroupBarrier();
     }
     for (var i = 0u; i < 4u; i++) {

@@ -1,8 +1,7 @@
 // y[m, n] = x[m, k] · w[n, k]ᵀ (+ bias[n]) (+ y[m, n] when accumulating: a residual), PyTorch's
 // Linear layout; y's rows are `y_stride` wide and these n columns start at `y_col0` (a layer whose
-// weight exceeds a binding is run as several of its output columns). Each workgroup of 16 × 16 invocations computes a 64 × 64 tile of y, 4 × 4 values
-// an invocation, through 64 × 16 tiles of x and w staged in workgroup memory (8 KiB, within the
-// downlevel 16 KiB limit). f32 throughout.
+// weight exceeds a binding is run as several of its output columns). The tile is `tile.wgsl`'s;
+// f32 throughout.
 
 struct Params {
     m: u32,
@@ -21,12 +20,6 @@ struct Params {
 @group(0) @binding(2) var<storage, read> w: array<f32>;
 @group(0) @binding(3) var<storage, read> bias: array<f32>;
 @group(0) @binding(4) var<storage, read_write> y: array<f32>;
-
-const TILE: u32 = 64u;
-const TK: u32 = 16u;
-
-var<workgroup> xs: array<f32, 1024>;
-var<workgroup> ws: array<f32, 1024>;
 
 @compute @workgroup_size(16, 16)
 fn main(
@@ -61,19 +54,7 @@ fn main(
             ws[r * TK + kk] = wv;
         }
         workgroupBarrier();
-        for (var kk = 0u; kk < TK; kk++) {
-            var a: array<f32, 4>;
-            var b: array<f32, 4>;
-            for (var i = 0u; i < 4u; i++) {
-                a[i] = xs[(local.y * 4u + i) * TK + kk];
-                b[i] = ws[(local.x * 4u + i) * TK + kk];
-            }
-            for (var i = 0u; i < 4u; i++) {
-                for (var j = 0u; j < 4u; j++) {
-                    acc[i * 4u + j] = fma(a[i], b[j], acc[i * 4u + j]);
-                }
-            }
-        }
+        multiply_staged(local, &acc);
         workgroupBarrier();
     }
     for (var i = 0u; i < 4u; i++) {

@@ -68,6 +68,8 @@ pub struct GpuCompute {
     error: Arc<Mutex<Option<String>>>,
     pub(crate) max_binding: u64,
     pub(crate) max_storage_buffers: u32,
+    /// The device has `shader-f16`.
+    pub(crate) shader_f16: bool,
 }
 
 impl std::fmt::Debug for GpuCompute {
@@ -139,6 +141,8 @@ impl GpuCompute {
                 max_storage_buffers_per_shader_stage: limits.max_storage_buffers_per_shader_stage,
                 ..wgpu::Limits::downlevel_defaults()
             },
+            // f16 storage where the adapter has it (MASt3R's weights on the GPU, `crate::nn`).
+            required_features: adapter.features() & wgpu::Features::SHADER_F16,
             ..Default::default()
         }))
         .map_err(|e| GpuError::Device(e.to_string()))?;
@@ -176,9 +180,15 @@ impl GpuCompute {
             error,
             max_binding: limits.max_storage_buffer_binding_size,
             max_storage_buffers: limits.max_storage_buffers_per_shader_stage,
+            shader_f16: adapter.features().contains(wgpu::Features::SHADER_F16),
         };
         gpu.check()?;
         Ok(gpu)
+    }
+
+    /// Whether the device stores and reads f16 (`shader-f16`).
+    pub fn has_f16(&self) -> bool {
+        self.shader_f16
     }
 
     /// The adapter in use.

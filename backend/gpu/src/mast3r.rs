@@ -18,7 +18,7 @@ use mnav_matcher::{
     EncodedView, HeadConfig, HeadDescriptors, HeadOutput, Mast3rConfig, Mast3rWeights, Rope2d, ViewTokens,
 };
 
-use crate::nn::{GpuNn, GpuTensor, Heads, Rope};
+use crate::nn::{GpuNn, GpuTensor, Heads, Rope, WeightStorage};
 use crate::{GpuError, Result};
 
 /// A `Linear` layer on the device: weight `[out, in]` (PyTorch's layout) and bias, in blocks of
@@ -55,7 +55,7 @@ impl GpuLinear {
                 let n = per.min(out - first);
                 Ok((
                     first,
-                    nn.upload(&w[first * inp..(first + n) * inp])?,
+                    nn.upload_weights(&w[first * inp..(first + n) * inp])?,
                     nn.upload(&b[first..first + n])?,
                 ))
             })
@@ -1034,8 +1034,15 @@ impl Mast3rDevice {
             Self::Wgpu(choice) => *choice,
             Self::Auto => crate::AdapterChoice::Auto,
         };
-        let built =
-            crate::GpuCompute::new(choice).and_then(|gpu| GpuMast3r::load(Arc::new(gpu), config, weights));
+        // f16 weights on a real GPU with shader-f16; the software adapter (tests) keeps f32.
+        let built = crate::GpuCompute::new(choice).and_then(|gpu| {
+            let storage = if gpu.has_f16() && choice == crate::AdapterChoice::Auto {
+                WeightStorage::F16
+            } else {
+                WeightStorage::F32
+            };
+            GpuMast3r::load(Arc::new(gpu), config, weights, storage)
+        });
         match (built, self) {
             (Ok(model), _) => Ok(Some(Arc::new(model))),
             (Err(e), Self::Auto) => {
@@ -1059,10 +1066,23 @@ pub struct GpuMast3r {
 }
 
 impl GpuMast3r {
-    /// Uploads the network in `config`'s shapes from `weights` to `gpu`.
-    pub fn load(gpu: Arc<crate::GpuCompute>, config: &Mast3rConfig, weights: &Mast3rWeights) -> Result<Self> {
-        let adapter = gpu.adapter().to_string();
-        let nn = Arc::new(GpuNn::new(gpu)?);
+    /// Uploads the network in `config`'s shapes from `weights` to `gpu`, the linear layers'
+    /// weights stored as `storage` says.
+    pub fn load(
+        gpu: Arc<crate::GpuCompute>,
+        config: &Mast3rConfig,
+        weights: &Mast3rWeights,
+        storage: WeightStorage,
+    ) -> Result<Self> {
+        let adapter = format!(
+            "{}, {} weights",
+            gpu.adapter(),
+            match storage {
+                WeightStorage::F32 => "f32",
+                WeightStorage::F16 => "f16",
+            }
+        );
+        let nn = Arc::new(GpuNn::with_weights(gpu, storage)?);
         let head = HeadConfig::for_network(config);
         Ok(Self {
             encoder: GpuEncoder::load(&nn, config, weights)?,

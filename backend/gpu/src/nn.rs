@@ -22,11 +22,13 @@ const ATTENTION_BUFFERS: u32 = 8;
 /// Workgroups per dispatch row (the WebGPU minimum of the per-dimension limit).
 const MAX_GROUPS_X: u32 = 65_535;
 
-/// f32 values on the device.
+/// Values on the device: f32, or f16 for weights ([`GpuNn::upload_weights`]).
 #[derive(Debug)]
 pub struct GpuTensor {
     buffer: wgpu::Buffer,
+    /// Elements.
     len: usize,
+    f16: bool,
 }
 
 impl GpuTensor {
@@ -60,10 +62,24 @@ pub struct Rope<'a> {
     pub sin: &'a GpuTensor,
 }
 
+/// How [`GpuNn::upload_weights`] stores weights.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum WeightStorage {
+    /// f32: the CPU path's numbers up to summation order.
+    #[default]
+    F32,
+    /// f16 (half the memory and the weight traffic; `shader-f16` devices), read into f32
+    /// arithmetic: each weight rounded to 11 significant bits.
+    F16,
+}
+
 /// The kernels on one device.
 pub struct GpuNn {
     gpu: Arc<GpuCompute>,
+    weights: WeightStorage,
     linear: wgpu::ComputePipeline,
+    /// The matrix product over f16 weights, where the device has `shader-f16`.
+    linear_f16: Option<wgpu::ComputePipeline>,
     layer_norm: wgpu::ComputePipeline,
     gelu: wgpu::ComputePipeline,
     attention: wgpu::ComputePipeline,
@@ -82,9 +98,20 @@ impl std::fmt::Debug for GpuNn {
 }
 
 impl GpuNn {
-    /// Builds the pipelines on `gpu`.
+    /// Builds the pipelines on `gpu`, weights stored in f32.
     pub fn new(gpu: Arc<GpuCompute>) -> Result<Self> {
+        Self::with_weights(gpu, WeightStorage::F32)
+    }
+
+    /// [`Self::new`] storing weights as `weights` says (f16 needs `shader-f16`).
+    pub fn with_weights(gpu: Arc<GpuCompute>, weights: WeightStorage) -> Result<Self> {
         gpu.check()?;
+        if weights == WeightStorage::F16 && !gpu.shader_f16 {
+            return Err(GpuError::Device(format!(
+                "{}: no shader-f16 for f16 weights",
+                gpu.adapter()
+            )));
+        }
         if gpu.max_storage_buffers < ATTENTION_BUFFERS {
             return Err(GpuError::Device(format!(
                 "{}: {} storage buffers per shader stage, the attention kernel binds {ATTENTION_BUFFERS}",
@@ -94,7 +121,18 @@ impl GpuNn {
         }
         let device = &gpu.device;
         let pipeline = |label: &str, source: &str| crate::device::compute_pipeline(device, label, source);
+        let tile = include_str!("shaders/nn/tile.wgsl");
+        let linear = include_str!("shaders/nn/linear.wgsl");
+        let linear_f16 = gpu.shader_f16.then(|| {
+            let source = format!(
+                "enable f16;\n{tile}{}",
+                linear.replace("alias Weight = f32;", "alias Weight = f16;")
+            );
+            pipeline("nn linear f16", &source)
+        });
         let nn = Self {
+            weights,
+            linear_f16,
             linear: pipeline(
                 "nn linear",
                 concat!(
@@ -135,7 +173,35 @@ impl GpuNn {
         Ok(GpuTensor {
             buffer,
             len: values.len(),
+            f16: false,
         })
+    }
+
+    /// Copies a layer's weights to the device as this [`GpuNn`] stores them ([`WeightStorage`]).
+    pub fn upload_weights(&self, values: &[f32]) -> Result<GpuTensor> {
+        if self.weights == WeightStorage::F32 {
+            return self.upload(values);
+        }
+        // Rounded to nearest; an odd count padded to whole 32-bit words.
+        let mut halves: Vec<u16> = values.iter().map(|&v| half::f16::from_f32(v).to_bits()).collect();
+        if halves.len() % 2 == 1 {
+            halves.push(0);
+        }
+        let buffer = self.gpu.buffer(
+            "weights f16",
+            bytemuck::cast_slice(&halves),
+            wgpu::BufferUsages::STORAGE | wgpu::BufferUsages::COPY_SRC,
+        )?;
+        Ok(GpuTensor {
+            buffer,
+            len: values.len(),
+            f16: true,
+        })
+    }
+
+    /// How weights are stored.
+    pub fn weight_storage(&self) -> WeightStorage {
+        self.weights
     }
 
     /// `len` zeros on the device.
@@ -145,6 +211,9 @@ impl GpuNn {
 
     /// Copies a tensor back.
     pub fn read(&self, tensor: &GpuTensor) -> Result<Vec<f32>> {
+        if tensor.f16 {
+            return Err(GpuError::Input("f16 weights are not read back".into()));
+        }
         self.gpu.check()?;
         let size = (4 * tensor.len).max(4) as u64;
         let readback = self.gpu.device.create_buffer(&wgpu::BufferDescriptor {
@@ -198,7 +267,7 @@ impl GpuNn {
         accumulate: bool,
     ) -> Result<()> {
         check_len("linear input", x, rows * k)?;
-        check_len("linear weight", w, n * k)?;
+        check_weight_len("linear weight", w, n * k)?;
         check_len("linear output", out, rows * stride)?;
         if col0 + n > stride {
             return Err(GpuError::Input(format!(
@@ -227,8 +296,17 @@ impl GpuNn {
             )));
         }
         let bias = bias.map_or(&self.empty, |b| &b.buffer);
+        let pipeline = match (w.f16, &self.linear_f16) {
+            (false, _) => &self.linear,
+            (true, Some(p)) => p,
+            (true, None) => {
+                return Err(GpuError::Input(
+                    "f16 weights on a device without shader-f16".into(),
+                ));
+            }
+        };
         self.dispatch(
-            &self.linear,
+            pipeline,
             bytemuck::cast_slice(&params),
             &[&x.buffer, &w.buffer, bias, &out.buffer],
             (groups.0.max(1), groups.1.max(1)),
@@ -264,6 +342,7 @@ impl GpuNn {
 
     /// GELU (erf form) in place.
     pub fn gelu(&self, x: &GpuTensor) -> Result<()> {
+        check_len("GELU input", x, x.len)?;
         let (gx, gy) = split(x.len.div_ceil(256))?;
         let params: [u32; 4] = [u32_of(x.len)?, gx * 256, 0, 0];
         self.dispatch(&self.gelu, bytemuck::cast_slice(&params), &[&x.buffer], (gx, gy))
@@ -534,7 +613,16 @@ enum MapOp {
     Add = 3,
 }
 
+/// `t` holds `want` f32 values (f16 weights go only where [`check_weight_len`] checks).
 fn check_len(what: &str, t: &GpuTensor, want: usize) -> Result<()> {
+    if t.f16 {
+        return Err(GpuError::Input(format!("{what}: f16 values where f32 are read")));
+    }
+    check_weight_len(what, t, want)
+}
+
+/// `t` holds `want` values, f32 or f16.
+fn check_weight_len(what: &str, t: &GpuTensor, want: usize) -> Result<()> {
     if t.len == want {
         Ok(())
     } else {

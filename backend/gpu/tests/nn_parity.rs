@@ -609,3 +609,133 @@ fn convolutions_and_map_kernels_agree_with_the_cpu() {
         assert_eq!(got[((f * y + i) * (f * 2) + f * x + j) * cc + ch], want);
     }
 }
+
+/// f16 weights (where the device has `shader-f16`, which lavapipe has): the product is the CPU's
+/// over the same rounded weights, to f32 summation order.
+#[test]
+fn linear_layers_over_f16_weights_agree_with_the_rounded_product() {
+    let gpu = GpuCompute::new(AdapterChoice::Software).unwrap();
+    assert!(gpu.has_f16(), "lavapipe offers shader-f16");
+    let half = GpuNn::with_weights(Arc::new(gpu), mnav_gpu::nn::WeightStorage::F16).unwrap();
+    for (m, n, k, seed) in [(77, 96, 50, 1), (1, 7, 3, 2), (33, 257, 1024, 3)] {
+        let (x, w, b) = (
+            values(m * k, seed),
+            values(n * k, seed + 10),
+            values(n, seed + 20),
+        );
+        let rounded: Vec<f32> = w.iter().map(|&v| half::f16::from_f32(v).to_f32()).collect();
+        let mut want = vec![0f32; m * n];
+        kernels::matmul(
+            MatMut::row_major(&mut want, m, n).unwrap(),
+            MatRef::row_major(&x, m, k).unwrap(),
+            MatRef::row_major(&rounded, n, k).unwrap().t(),
+            false,
+            Threads::One,
+        )
+        .unwrap();
+        kernels::add_bias_rows(&mut want, &b);
+        let out = half.zeros(m * n).unwrap();
+        let gw = half.upload_weights(&w).unwrap();
+        half.linear(
+            &half.upload(&x).unwrap(),
+            m,
+            &gw,
+            Some(&half.upload(&b).unwrap()),
+            (n, k),
+            &out,
+            false,
+        )
+        .unwrap();
+        let e = error(&half.read(&out).unwrap(), &want);
+        assert!(e <= 2e-6 * (k as f32).sqrt(), "{m}×{n}×{k}: {e:e}");
+        // f16 values are not read where f32 are.
+        assert!(half.read(&gw).is_err());
+        assert!(half.gelu(&gw).is_err() && half.add(&gw, &out).is_err());
+    }
+}
+
+/// The whole network with its linear layers' weights in f16 (what `serve --mast3r-device wgpu`
+/// uses on a real GPU with shader-f16): outputs within the tolerances below of the official ones
+/// on all three pairs, and the official matches kept.
+#[test]
+fn the_whole_network_over_f16_weights_stays_near_the_official_outputs() {
+    let Some((dir, config, weights)) = tiny() else {
+        return;
+    };
+    let cpu = candle_core::Device::Cpu;
+    let gpu = Arc::new(GpuCompute::new(AdapterChoice::Software).unwrap());
+    let model =
+        mnav_gpu::mast3r::GpuMast3r::load(gpu, &config, &weights, mnav_gpu::nn::WeightStorage::F16).unwrap();
+    let mut worst = std::collections::BTreeMap::new();
+    for pair in 1..=3 {
+        let img = |v: u32| {
+            let path = dir.join(format!("images_model_size/pair{pair}_view{v}.png"));
+            mnav_matcher::load_image(&path, 64, &cpu).unwrap()
+        };
+        let out = model.infer(&img(1).tensor, &img(2).tensor).unwrap();
+        let file = std::fs::read(dir.join(format!("outputs_pair{pair}.safetensors"))).unwrap();
+        let expected = candle_core::safetensors::load_buffer(&file, &cpu).unwrap();
+        for (ours, key) in [
+            (&out.view1.pts3d, "fwd12.view1.pts3d"),
+            (&out.view1.conf, "fwd12.view1.conf"),
+            (&out.view1.desc, "fwd12.view1.desc"),
+            (&out.view2.pts3d, "fwd12.view2.pts3d_in_other_view"),
+            (&out.view2.conf, "fwd12.view2.conf"),
+            (&out.view2.desc, "fwd12.view2.desc"),
+        ] {
+            let theirs = expected[key].flatten_all().unwrap().to_vec1::<f32>().unwrap();
+            let e = error(ours, &theirs);
+            let w = worst.entry(key).or_insert(0f32);
+            *w = w.max(e);
+        }
+    }
+    eprintln!("f16 weights, worst |ours − official| / (1 + |official|): {worst:?}");
+    for (key, e) in &worst {
+        let tolerance = if key.contains("pts3d") {
+            F16_POINTS
+        } else {
+            F16_OTHERS
+        };
+        assert!(*e <= tolerance, "{key}: {e:e}");
+    }
+    // The descriptors still give the official matches.
+    let out = model
+        .infer(
+            &mnav_matcher::load_image(&dir.join("images_model_size/pair1_view1.png"), 64, &cpu)
+                .unwrap()
+                .tensor,
+            &mnav_matcher::load_image(&dir.join("images_model_size/pair1_view2.png"), 64, &cpu)
+                .unwrap()
+                .tensor,
+        )
+        .unwrap();
+    fn desc(o: &mnav_matcher::HeadOutput) -> mnav_matcher::DescMap<'_> {
+        mnav_matcher::DescMap::new(o.height, o.width, o.desc_dim, &o.desc).unwrap()
+    }
+    let found =
+        mnav_matcher::fast_reciprocal_nns(&desc(&out.view1), &desc(&out.view2), &Default::default()).unwrap();
+    let official =
+        candle_core::safetensors::load_buffer(&std::fs::read(dir.join("matches.safetensors")).unwrap(), &cpu)
+            .unwrap();
+    let xy1 = official["pair1.readme_dot_s8.xy_view1"].to_vec2::<i64>().unwrap();
+    let xy2 = official["pair1.readme_dot_s8.xy_view2"].to_vec2::<i64>().unwrap();
+    let theirs: std::collections::HashSet<[usize; 4]> = xy1
+        .iter()
+        .zip(&xy2)
+        .map(|(p, q)| [p[0] as usize, p[1] as usize, q[0] as usize, q[1] as usize])
+        .collect();
+    let shared = found
+        .xy1
+        .iter()
+        .zip(&found.xy2)
+        .filter(|(p, q)| theirs.contains(&[p[0], p[1], q[0], q[1]]))
+        .count();
+    eprintln!("f16 weights: {shared} of {} official matches", theirs.len());
+    assert!(shared * 100 >= theirs.len() * 99, "{shared} of {}", theirs.len());
+}
+
+/// Tolerances of f16 weights, relative to 1 + |official value|: each weight is rounded by up to
+/// 2⁻¹¹ (4.9e-4) of itself and the fixture's ~40 layers compound that; measured 2026-12-24 on
+/// lavapipe: pts3d 1.6e-3, descriptors 7.6e-4, confidences 2.1e-4 — twice that is allowed.
+const F16_POINTS: f32 = 3.2e-3;
+const F16_OTHERS: f32 = 1.6e-3;

@@ -492,6 +492,10 @@ pub struct BenchMast3rArgs {
     /// (0: not timed).
     #[arg(long, default_value_t = 0)]
     batch: usize,
+    /// With --device wgpu: how the linear layers' weights are stored (auto: f16 on a real GPU
+    /// with shader-f16, as `serve` does; f32 otherwise).
+    #[arg(long, value_enum, default_value = "auto")]
+    storage: BenchStorage,
     /// With --device wgpu: also run the pair on the CPU path and report (and hold to 1e-3) the
     /// largest difference of each output, relative to 1 + |CPU value|.
     #[arg(long)]
@@ -502,6 +506,14 @@ pub struct BenchMast3rArgs {
     /// Print one JSON line as the last line.
     #[arg(long)]
     json: bool,
+}
+
+/// `bench mast3r --storage`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum BenchStorage {
+    Auto,
+    F32,
+    F16,
 }
 
 /// Where `bench mast3r` runs the network.
@@ -538,9 +550,20 @@ pub fn mast3r(args: BenchMast3rArgs) -> Result<()> {
         }
         BenchDevice::Wgpu => {
             let gpu = std::sync::Arc::new(mnav_gpu::GpuCompute::new(args.adapter)?);
-            BenchNetwork::Gpu(Box::new(mnav_gpu::mast3r::GpuMast3r::load(
-                gpu, &config, &weights,
-            )?))
+            {
+                let storage = match args.storage {
+                    BenchStorage::F32 => mnav_gpu::nn::WeightStorage::F32,
+                    BenchStorage::F16 => mnav_gpu::nn::WeightStorage::F16,
+                    // As `serve --mast3r-device wgpu`: f16 on a real GPU that has it.
+                    BenchStorage::Auto if gpu.has_f16() && args.adapter == mnav_gpu::AdapterChoice::Auto => {
+                        mnav_gpu::nn::WeightStorage::F16
+                    }
+                    BenchStorage::Auto => mnav_gpu::nn::WeightStorage::F32,
+                };
+                BenchNetwork::Gpu(Box::new(mnav_gpu::mast3r::GpuMast3r::load(
+                    gpu, &config, &weights, storage,
+                )?))
+            }
         }
     };
     let build_seconds = clock.elapsed().as_secs_f64();
@@ -663,8 +686,10 @@ pub fn mast3r(args: BenchMast3rArgs) -> Result<()> {
     if let Some(parity) = &report["parity_to_cpu"].as_object() {
         let worst = parity.values().filter_map(Value::as_f64).fold(0.0, f64::max);
         println!("largest difference to the CPU path, relative to 1 + |value|: {worst:.2e}");
+        // The bound holds f32 weights; f16 weights round each by up to 2⁻¹¹ (their
+        // figures are reported, and bounded on the fixture in `tests/nn_parity.rs`).
         ensure!(
-            worst <= 1e-3,
+            network.describe().contains("f16 weights") || worst <= 1e-3,
             "the GPU's outputs differ from the CPU path's by {worst:e} (> 1e-3)"
         );
     }

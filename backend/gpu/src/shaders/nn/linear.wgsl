@@ -1,7 +1,8 @@
 // y[m, n] = x[m, k] · w[n, k]ᵀ (+ bias[n]) (+ y[m, n] when accumulating: a residual), PyTorch's
 // Linear layout; y's rows are `y_stride` wide and these n columns start at `y_col0` (a layer whose
-// weight exceeds a binding is run as several of its output columns). The tile is `tile.wgsl`'s;
-// f32 throughout.
+// weight exceeds a binding is run as several of its output columns). The tile is `tile.wgsl`'s.
+// The weights are `Weight`s: f32, or f16 where the device has `shader-f16` (the pipeline is then
+// built with `enable f16;` and the alias swapped, `crate::nn`); arithmetic is f32 either way.
 
 struct Params {
     m: u32,
@@ -17,7 +18,8 @@ struct Params {
 
 @group(0) @binding(0) var<uniform> p: Params;
 @group(0) @binding(1) var<storage, read> x: array<f32>;
-@group(0) @binding(2) var<storage, read> w: array<f32>;
+alias Weight = f32;
+@group(0) @binding(2) var<storage, read> w: array<Weight>;
 @group(0) @binding(3) var<storage, read> bias: array<f32>;
 @group(0) @binding(4) var<storage, read_write> y: array<f32>;
 
@@ -49,7 +51,7 @@ fn main(
             xs[r * TK + kk] = xv;
             var wv = 0.0;
             if (col0 + r < p.n && gk < p.k) {
-                wv = w[(col0 + r) * p.k + gk];
+                wv = f32(w[(col0 + r) * p.k + gk]);
             }
             ws[r * TK + kk] = wv;
         }

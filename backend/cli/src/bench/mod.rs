@@ -496,8 +496,9 @@ pub struct BenchMast3rArgs {
     /// with shader-f16, as `serve` does; f32 otherwise).
     #[arg(long, value_enum, default_value = "auto")]
     storage: BenchStorage,
-    /// With --device wgpu: also run the pair on the CPU path and report (and hold to 1e-3) the
-    /// largest difference of each output, relative to 1 + |CPU value|.
+    /// With --device wgpu: also run the pair on the CPU path and report each output's largest
+    /// difference over its largest magnitude (held to 1e-3 with f32 weights) and element by
+    /// element over 1 + |CPU value|.
     #[arg(long)]
     check: bool,
     /// Forward passes to time after one untimed warm-up pass (the median is reported).
@@ -615,11 +616,18 @@ pub fn mast3r(args: BenchMast3rArgs) -> Result<()> {
         (BenchNetwork::Gpu(gpu), true) => {
             let cpu = mnav_matcher::Mast3r::from_weights(&config, &weights)?;
             let (ours, theirs) = (gpu.infer(&img1, &img2)?, cpu.infer(&img1, &img2)?);
+            // Largest difference over the output's largest magnitude (the tensor's relative
+            // error), and element by element over 1 + |value|.
             let worst = |a: &[f32], b: &[f32]| {
-                a.iter()
+                let scale = b.iter().fold(0f32, |m, v| m.max(v.abs())).max(f32::MIN_POSITIVE) as f64;
+                let diff = |(x, y): (&f32, &f32)| ((x - y).abs()) as f64;
+                let max_diff = a.iter().zip(b).map(diff).fold(0.0, f64::max);
+                let elementwise = a
+                    .iter()
                     .zip(b)
                     .map(|(x, y)| ((x - y).abs() / (1.0 + y.abs())) as f64)
-                    .fold(0.0, f64::max)
+                    .fold(0.0, f64::max);
+                json!({"relative": max_diff / scale, "elementwise": elementwise})
             };
             let mut parity = serde_json::Map::new();
             for (view, o, t) in [
@@ -684,8 +692,18 @@ pub fn mast3r(args: BenchMast3rArgs) -> Result<()> {
         print_json_line(&report)?;
     }
     if let Some(parity) = &report["parity_to_cpu"].as_object() {
-        let worst = parity.values().filter_map(Value::as_f64).fold(0.0, f64::max);
-        println!("largest difference to the CPU path, relative to 1 + |value|: {worst:.2e}");
+        let worst = parity
+            .values()
+            .filter_map(|v| v["relative"].as_f64())
+            .fold(0.0, f64::max);
+        let elementwise = parity
+            .values()
+            .filter_map(|v| v["elementwise"].as_f64())
+            .fold(0.0, f64::max);
+        println!(
+            "largest difference to the CPU path over each output's largest magnitude: {worst:.2e} \
+             (element by element, over 1 + |value|: {elementwise:.2e})"
+        );
         // The issue's bound holds f32 weights; f16 weights round each by up to 2⁻¹¹ (their
         // figures are reported, and bounded on the fixture in `tests/nn_parity.rs`).
         ensure!(

@@ -54,7 +54,9 @@ app.state.subscribe((s) => {
   showLink();
   if (!s) return;
   compute.textContent = `compute: ${s.compute.backend}`;
-  compute.title = `Where costmaps are computed: ${s.compute.description}`;
+  compute.title =
+    `Where costmaps are computed: ${s.compute.description}` +
+    (s.compute.mast3r ? `\nMASt3R runs on: ${s.compute.mast3r}` : "");
   mode.textContent = s.control.mode;
   mode.dataset.mode = s.control.mode;
   showWarnings(robotWarnings(s.robot));

@@ -558,6 +558,10 @@ pub struct ComputeStatus {
     pub backend: String,
     /// The GPU adapter, or why the CPU (not chosen, no GPU, or the GPU failed).
     pub description: String,
+    /// Where MASt3R runs (`--mast3r-device`: the CPU, or a GPU through wgpu with its adapter);
+    /// `null` when no MASt3R weights were loaded.
+    #[serde(default)]
+    pub mast3r: Option<String>,
 }
 
 /// Messages a client sends on `/api/v1/ws` (JSON text).

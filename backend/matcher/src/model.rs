@@ -265,7 +265,11 @@ impl std::fmt::Debug for dyn Mast3rBackend {
 
 impl Mast3rBackend for Mast3r {
     fn describe(&self) -> String {
-        format!("{:?}", self.device())
+        match self.device() {
+            Device::Cpu => "cpu".into(),
+            Device::Cuda(_) => "cuda".into(),
+            Device::Metal(_) => "metal".into(),
+        }
     }
 
     fn encode(&self, image: &Tensor) -> Result<EncodedView, MatcherError> {

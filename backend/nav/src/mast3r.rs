@@ -9,7 +9,7 @@
 
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
-use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Mutex;
 use std::time::Instant;
 
 use mnav_core::{
@@ -46,7 +46,8 @@ pub struct Mast3rService {
     /// Where the loop's encodings, self-pairs and pair batches run when not on `matcher`'s model
     /// (a GPU through wgpu); the model takes over for good at its first failure.
     backend: Option<Arc<dyn Mast3rBackend>>,
-    backend_failed: AtomicBool,
+    /// Why the backend was given up, once it failed.
+    backend_failure: Mutex<Option<String>>,
 }
 
 impl Mast3rService {
@@ -110,7 +111,7 @@ impl Mast3rService {
             },
             size,
             backend: None,
-            backend_failed: AtomicBool::new(false),
+            backend_failure: Mutex::new(None),
         }
     }
 
@@ -122,18 +123,22 @@ impl Mast3rService {
         self
     }
 
-    /// Where the loop's work runs now.
+    /// Where the loop's work runs now (and why the CPU, when a GPU was given up).
     pub fn describe(&self) -> String {
-        match self.active() {
-            Some(b) => b.describe(),
-            None => Mast3rBackend::describe(&self.matcher.model),
+        let model = Mast3rBackend::describe(&self.matcher.model);
+        match (self.active(), self.failure()) {
+            (Some(b), _) => b.describe(),
+            (None, Some(why)) => format!("{model} ({why})"),
+            (None, None) => model,
         }
     }
 
+    fn failure(&self) -> Option<String> {
+        self.backend_failure.lock().ok().and_then(|f| f.clone())
+    }
+
     fn active(&self) -> Option<&dyn Mast3rBackend> {
-        self.backend
-            .as_deref()
-            .filter(|_| !self.backend_failed.load(Ordering::Relaxed))
+        self.backend.as_deref().filter(|_| self.failure().is_none())
     }
 
     /// `work` on the backend, or on the loaded model when there is none or it fails (from then on).
@@ -145,11 +150,11 @@ impl Mast3rService {
             match work(backend) {
                 Ok(v) => return Ok(v),
                 Err(e) => {
-                    tracing::warn!(
-                        "MASt3R on {} failed ({e}); the CPU takes over",
-                        backend.describe()
-                    );
-                    self.backend_failed.store(true, Ordering::Relaxed);
+                    let why = format!("{} failed: {e}", backend.describe());
+                    tracing::warn!("MASt3R on {why}; the CPU takes over");
+                    if let Ok(mut f) = self.backend_failure.lock() {
+                        f.get_or_insert(why);
+                    }
                 }
             }
         }
@@ -475,6 +480,55 @@ mod tests {
             device: "cpu".into(),
         };
         Some((Mast3rService::load(&settings, None).unwrap(), dir))
+    }
+
+    /// A GPU that fails at once.
+    struct Broken;
+
+    impl Mast3rBackend for Broken {
+        fn describe(&self) -> String {
+            "wgpu: a lost GPU".into()
+        }
+        fn encode(&self, _: &candle_core::Tensor) -> Result<EncodedView, mnav_matcher::MatcherError> {
+            Err(mnav_matcher::MatcherError::Config("device lost".into()))
+        }
+        fn self_geometry(
+            &self,
+            _: &EncodedView,
+        ) -> Result<mnav_matcher::HeadOutput, mnav_matcher::MatcherError> {
+            unreachable!("given up after the first failure")
+        }
+        fn pair_descriptors(
+            &self,
+            _: &EncodedView,
+            _: &[&EncodedView],
+        ) -> Result<Vec<[mnav_matcher::HeadDescriptors; 2]>, mnav_matcher::MatcherError> {
+            unreachable!("given up after the first failure")
+        }
+    }
+
+    #[test]
+    fn a_failing_backend_hands_the_loop_to_the_cpu_for_good_and_says_why() {
+        let Some((service, dir)) = service() else { return };
+        let path = dir.join("images_model_size/pair1_view1.png");
+        let image = mnav_matcher::load_image(&path, 64, &candle_core::Device::Cpu).unwrap();
+        let want = service.encode(&image).unwrap();
+        assert_eq!(service.describe(), "cpu");
+        let service = service.with_backend(Arc::new(Broken));
+        assert_eq!(service.describe(), "wgpu: a lost GPU");
+        let got = service.encode(&image).unwrap();
+        assert_eq!(
+            got.tokens.flatten_all().unwrap().to_vec1::<f32>().unwrap(),
+            want.tokens.flatten_all().unwrap().to_vec1::<f32>().unwrap()
+        );
+        let described = service.describe();
+        assert!(
+            described.starts_with("cpu (wgpu: a lost GPU failed: ") && described.contains("device lost"),
+            "{described}"
+        );
+        // Geometry and pairs run on the CPU from now on (the broken backend would panic).
+        assert!(service.geometry_of(&got).is_ok());
+        assert_eq!(service.correspondences_of(&got, &[&got]).unwrap().len(), 1);
     }
 
     #[test]

@@ -135,6 +135,7 @@ pub fn state_message(app: &App, client: Option<&Session>) -> ServerMessage {
         compute: mnav_protocol::api::ComputeStatus {
             backend: app.compute.backend().into(),
             description: app.compute.description(),
+            mast3r: app.mast3r.as_ref().map(|m| m.describe()),
         },
         storage: app.storage_status(),
         you,

@@ -1930,6 +1930,12 @@ export interface components {
             backend: string;
             /** @description The GPU adapter, or why the CPU (not chosen, no GPU, or the GPU failed). */
             description: string;
+            /**
+             * @description Where MASt3R runs (`--mast3r-device`: the CPU, or a GPU through wgpu with its adapter);
+             *     `null` when no MASt3R weights were loaded.
+             * @default null
+             */
+            mast3r: string | null;
         };
         /** @description Who moves the robot right now. */
         ControlMode: ("teleop" | "autonomy") | "idle" | "estop";

@@ -7,8 +7,8 @@ use anyhow::{Context, Result, bail};
 use clap::Args;
 use mnav_core::{ImageSize, PairMatches, Pixel, Pointmap, TeachRun};
 use mnav_matcher::{
-    DescMap, Mast3r, Mast3rWeights, MatchOptions, config_from_json, device_by_name, fast_reciprocal_nns,
-    fast_reciprocal_nns_with, infer_config, load_image,
+    DescMap, Mast3r, MatchOptions, config_from_json, device_by_name, fast_reciprocal_nns,
+    fast_reciprocal_nns_with, load_checkpoint, load_image,
 };
 use serde_json::json;
 
@@ -67,11 +67,7 @@ pub fn run(args: MatchArgs) -> Result<()> {
         }
         None => None,
     };
-    let weights = Mast3rWeights::load(&args.weights, &device)?;
-    let config = match config {
-        Some(c) => c,
-        None => infer_config(&weights)?,
-    };
+    let (config, weights) = load_checkpoint(&args.weights, config.as_ref(), &device)?;
     let model = match args.device.accelerate(&config, &weights)? {
         Some(gpu) => Network::Gpu(gpu),
         None => Network::Cpu(Box::new(Mast3r::from_weights(&config, &weights)?)),

@@ -226,13 +226,7 @@ impl GpuCompute {
         bytes: &[u8],
         usage: wgpu::BufferUsages,
     ) -> Result<wgpu::Buffer> {
-        if usage.contains(wgpu::BufferUsages::STORAGE) && bytes.len() as u64 > self.max_binding {
-            return Err(GpuError::Input(format!(
-                "{label}: {} bytes exceed the adapter's {} byte storage binding limit",
-                bytes.len(),
-                self.max_binding
-            )));
-        }
+        self.check_binding(label, bytes.len() as u64, usage)?;
         // Zero-length bindings are invalid: keep at least one element.
         let data: &[u8] = if bytes.is_empty() { &[0u8; 16] } else { bytes };
         Ok(self.device.create_buffer_init(&wgpu::util::BufferInitDescriptor {
@@ -240,6 +234,29 @@ impl GpuCompute {
             contents: data,
             usage,
         }))
+    }
+
+    /// A zeroed buffer of `size` bytes (wgpu clears new buffers: nothing is sent from the host).
+    pub(crate) fn zeroed(&self, label: &str, size: u64, usage: wgpu::BufferUsages) -> Result<wgpu::Buffer> {
+        self.check_binding(label, size, usage)?;
+        Ok(self.device.create_buffer(&wgpu::BufferDescriptor {
+            label: Some(label),
+            // Zero-length bindings are invalid: keep at least one element.
+            size: size.max(16),
+            usage,
+            mapped_at_creation: false,
+        }))
+    }
+
+    /// Storage buffers must fit the adapter's binding limit.
+    fn check_binding(&self, label: &str, size: u64, usage: wgpu::BufferUsages) -> Result<()> {
+        if usage.contains(wgpu::BufferUsages::STORAGE) && size > self.max_binding {
+            return Err(GpuError::Input(format!(
+                "{label}: {size} bytes exceed the adapter's {} byte storage binding limit",
+                self.max_binding
+            )));
+        }
+        Ok(())
     }
 
     /// Dispatch grid for `n` invocations in groups of `group`: (x groups, y groups, invocations per

@@ -34,15 +34,9 @@ struct GpuLinear {
 
 impl GpuLinear {
     fn load(nn: &GpuNn, weights: &Mast3rWeights, name: &str, inp: usize, out: usize) -> Result<Self> {
-        let w = weights
-            .get_with_shape(&format!("{name}.weight"), &[out, inp])
-            .map_err(matcher_error)?;
-        let b = floats(
-            &weights
-                .get_with_shape(&format!("{name}.bias"), &[out])
-                .map_err(matcher_error)?,
-        )?;
-        Self::from_rows(nn, &floats(&w)?, &b, inp)
+        let w = weight_floats(weights, &format!("{name}.weight"), &[out, inp])?;
+        let b = weight_floats(weights, &format!("{name}.bias"), &[out])?;
+        Self::from_rows(nn, &w, &b, inp)
     }
 
     /// From a row-major `[out, inp]` weight and its bias.
@@ -278,11 +272,7 @@ impl GpuEncoder {
             .get_with_shape("patch_embed.proj.weight", &[e, 3, p, p])
             .and_then(|t| Ok(t.reshape((e, 3 * p * p))?))
             .map_err(matcher_error)?;
-        let patch_b = floats(
-            &weights
-                .get_with_shape("patch_embed.proj.bias", &[e])
-                .map_err(matcher_error)?,
-        )?;
+        let patch_b = weight_floats(weights, "patch_embed.proj.bias", &[e])?;
         let patch = GpuLinear::from_rows(nn, &floats(&patch_w)?, &patch_b, 3 * p * p)?;
         Ok(Self {
             nn: nn.clone(),
@@ -475,6 +465,21 @@ impl GpuDecoder {
     /// Both decoders on two encoded views (the same batch size): the heads' input lists, as
     /// `mnav_matcher::Mast3rBackbone::decode` gives them.
     pub fn decode(&self, v1: &EncodedView, v2: &EncodedView) -> Result<(ViewTokens, ViewTokens)> {
+        self.decode_keeping(v1, v2, true)
+    }
+
+    /// [`Self::decode`] reading back only what the local features read: each list holds the
+    /// encoder's tokens and the last (normed) decoder layer, not the layers between.
+    pub fn decode_ends(&self, v1: &EncodedView, v2: &EncodedView) -> Result<(ViewTokens, ViewTokens)> {
+        self.decode_keeping(v1, v2, false)
+    }
+
+    fn decode_keeping(
+        &self,
+        v1: &EncodedView,
+        v2: &EncodedView,
+        every_layer: bool,
+    ) -> Result<(ViewTokens, ViewTokens)> {
         let nn = &*self.nn;
         let (b, n1, e) = v1.tokens.dims3().map_err(candle_error)?;
         let (b2, n2, e2) = v2.tokens.dims3().map_err(candle_error)?;
@@ -537,23 +542,17 @@ impl GpuDecoder {
             blk1.forward(nn, (&next1, t1), (&f2, t2), &s1)?;
             blk2.forward(nn, (&f2, t2), (&f1, t1), &s2)?;
             nn.copy(&next1, &f1)?;
-            hidden1.push(tensor(&f1, n1)?);
-            hidden2.push(tensor(&f2, n2)?);
+            // The last layer is read after dec_norm, below (dec_depth >= 1, validated).
+            if every_layer && hidden1.len() < self.blocks1.len() {
+                hidden1.push(tensor(&f1, n1)?);
+                hidden2.push(tensor(&f2, n2)?);
+            }
         }
-        // dec_depth >= 1 (validated): the last entries become the normed last layers.
         self.norm.apply(nn, &f1, &s1.block.normed)?;
         self.norm.apply(nn, &f2, &s2.block.normed)?;
-        if let (Some(l1), Some(l2)) = (hidden1.last_mut(), hidden2.last_mut()) {
-            *l1 = tensor(&s1.block.normed, n1)?;
-            *l2 = tensor(&s2.block.normed, n2)?;
-        }
-        let positions = |grid: (usize, usize)| -> Result<Tensor> {
-            let flat: Vec<i64> = mnav_matcher::rope::grid_positions(grid.0, grid.1)
-                .into_iter()
-                .flat_map(|(y, x)| [y as i64, x as i64])
-                .collect();
-            Tensor::from_vec(flat, (grid.0 * grid.1, 2), &cpu).map_err(candle_error)
-        };
+        hidden1.push(tensor(&s1.block.normed, n1)?);
+        hidden2.push(tensor(&s2.block.normed, n2)?);
+        let positions = |grid| mnav_matcher::backbone::positions_tensor(grid, &cpu).map_err(matcher_error);
         Ok((
             ViewTokens {
                 hidden: hidden1,
@@ -595,11 +594,7 @@ impl GpuLocalFeatures {
                 .map_err(candle_error)?;
             floats(&part)
         };
-        let bias = floats(
-            &weights
-                .get_with_shape(&format!("{name}.fc1.bias"), &[hidden])
-                .map_err(matcher_error)?,
-        )?;
+        let bias = weight_floats(weights, &format!("{name}.fc1.bias"), &[hidden])?;
         Ok(Self {
             nn: nn.clone(),
             config: config.clone(),
@@ -763,11 +758,7 @@ impl GpuPatchUp {
             .get_with_shape(&format!("{name}.weight"), &[c_in, c_out, k, k])
             .and_then(|t| Ok(t.permute((2, 3, 1, 0))?.contiguous()?))
             .map_err(matcher_error)?;
-        let b = floats(
-            &weights
-                .get_with_shape(&format!("{name}.bias"), &[c_out])
-                .map_err(matcher_error)?,
-        )?;
+        let b = weight_floats(weights, &format!("{name}.bias"), &[c_out])?;
         let repeated: Vec<f32> = (0..k * k).flat_map(|_| b.iter().copied()).collect();
         Ok(Self {
             linear: GpuLinear::from_rows(nn, &floats(&w)?, &repeated, c_in)?,
@@ -1034,13 +1025,8 @@ impl Mast3rDevice {
             Self::Wgpu(choice) => *choice,
             Self::Auto => crate::AdapterChoice::Auto,
         };
-        // f16 weights on a real GPU with shader-f16; the software adapter (tests) keeps f32.
         let built = crate::GpuCompute::new(choice).and_then(|gpu| {
-            let storage = if gpu.has_f16() && choice == crate::AdapterChoice::Auto {
-                WeightStorage::F16
-            } else {
-                WeightStorage::F32
-            };
+            let storage = WeightStorage::best_for(&gpu);
             GpuMast3r::load(Arc::new(gpu), config, weights, storage)
         });
         match (built, self) {
@@ -1074,14 +1060,7 @@ impl GpuMast3r {
         weights: &Mast3rWeights,
         storage: WeightStorage,
     ) -> Result<Self> {
-        let adapter = format!(
-            "{}, {} weights",
-            gpu.adapter(),
-            match storage {
-                WeightStorage::F32 => "f32",
-                WeightStorage::F16 => "f16",
-            }
-        );
+        let adapter = format!("{}, {} weights", gpu.adapter(), storage.name());
         let nn = Arc::new(GpuNn::with_weights(gpu, storage)?);
         let head = HeadConfig::for_network(config);
         Ok(Self {
@@ -1101,6 +1080,11 @@ impl GpuMast3r {
             view1: self.head1.forward(&v1, 0)?,
             view2: self.head2.forward(&v2, 0)?,
         })
+    }
+
+    /// How the linear layers' weights are stored.
+    pub fn weight_storage(&self) -> WeightStorage {
+        self.encoder.nn.weight_storage()
     }
 
     /// The encoder alone.
@@ -1148,7 +1132,10 @@ impl mnav_matcher::Mast3rBackend for GpuMast3r {
         let Some((queries, references)) = mnav_matcher::batch_pairs(query, others)? else {
             return Ok(Vec::new());
         };
-        let (v1, v2) = self.decoder.decode(&queries, &references).map_err(gpu_failed)?;
+        let (v1, v2) = self
+            .decoder
+            .decode_ends(&queries, &references)
+            .map_err(gpu_failed)?;
         (0..others.len())
             .map(|b| {
                 Ok([
@@ -1179,8 +1166,12 @@ fn check_len_map(m: &Map) -> Result<()> {
 }
 
 fn upload(nn: &GpuNn, weights: &Mast3rWeights, name: &str, shape: &[usize]) -> Result<GpuTensor> {
-    let t = weights.get_with_shape(name, shape).map_err(matcher_error)?;
-    nn.upload(&floats(&t)?)
+    nn.upload(&weight_floats(weights, name, shape)?)
+}
+
+/// A checkpoint tensor of `shape` as f32 values.
+fn weight_floats(weights: &Mast3rWeights, name: &str, shape: &[usize]) -> Result<Vec<f32>> {
+    floats(&weights.get_with_shape(name, shape).map_err(matcher_error)?)
 }
 
 fn floats(t: &Tensor) -> Result<Vec<f32>> {

@@ -17,6 +17,10 @@ use crate::{GpuCompute, GpuError, Result};
 
 /// Largest head dimension [`GpuNn::attention`] holds per invocation.
 pub const MAX_HEAD_DIM: usize = 64;
+/// What a tensor's buffer is used for: bound by kernels, copied to read-back and between tensors.
+const TENSOR_USAGE: wgpu::BufferUsages = wgpu::BufferUsages::STORAGE
+    .union(wgpu::BufferUsages::COPY_SRC)
+    .union(wgpu::BufferUsages::COPY_DST);
 /// Storage buffers the attention kernel binds.
 const ATTENTION_BUFFERS: u32 = 8;
 /// Workgroups per dispatch row (the WebGPU minimum of the per-dimension limit).
@@ -71,6 +75,25 @@ pub enum WeightStorage {
     /// f16 (half the memory and the weight traffic; `shader-f16` devices), read into f32
     /// arithmetic: each weight rounded to 11 significant bits.
     F16,
+}
+
+impl WeightStorage {
+    /// f16 on a real GPU with `shader-f16`, f32 elsewhere (a software adapter keeps the CPU
+    /// path's tolerances).
+    pub fn best_for(gpu: &GpuCompute) -> Self {
+        if gpu.has_f16() && !gpu.adapter().software {
+            Self::F16
+        } else {
+            Self::F32
+        }
+    }
+
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::F32 => "f32",
+            Self::F16 => "f16",
+        }
+    }
 }
 
 /// The kernels on one device.
@@ -133,22 +156,13 @@ impl GpuNn {
         let nn = Self {
             weights,
             linear_f16,
-            linear: pipeline(
-                "nn linear",
-                concat!(
-                    include_str!("shaders/nn/tile.wgsl"),
-                    include_str!("shaders/nn/linear.wgsl")
-                ),
-            ),
+            linear: pipeline("nn linear", &format!("{tile}{linear}")),
             layer_norm: pipeline("nn layer_norm", include_str!("shaders/nn/layer_norm.wgsl")),
             gelu: pipeline("nn gelu", include_str!("shaders/nn/gelu.wgsl")),
             attention: pipeline("nn attention", include_str!("shaders/nn/attention.wgsl")),
             conv: pipeline(
                 "nn conv",
-                concat!(
-                    include_str!("shaders/nn/tile.wgsl"),
-                    include_str!("shaders/nn/conv.wgsl")
-                ),
+                &format!("{tile}{}", include_str!("shaders/nn/conv.wgsl")),
             ),
             maps: pipeline("nn maps", include_str!("shaders/nn/maps.wgsl")),
             empty: gpu.storage("empty", &[0u8; 16])?,
@@ -165,11 +179,9 @@ impl GpuNn {
 
     /// Copies `values` to the device.
     pub fn upload(&self, values: &[f32]) -> Result<GpuTensor> {
-        let buffer = self.gpu.buffer(
-            "tensor",
-            bytemuck::cast_slice(values),
-            wgpu::BufferUsages::STORAGE | wgpu::BufferUsages::COPY_SRC | wgpu::BufferUsages::COPY_DST,
-        )?;
+        let buffer = self
+            .gpu
+            .buffer("tensor", bytemuck::cast_slice(values), TENSOR_USAGE)?;
         Ok(GpuTensor {
             buffer,
             len: values.len(),
@@ -206,7 +218,11 @@ impl GpuNn {
 
     /// `len` zeros on the device.
     pub fn zeros(&self, len: usize) -> Result<GpuTensor> {
-        self.upload(&vec![0.0; len])
+        Ok(GpuTensor {
+            buffer: self.gpu.zeroed("tensor", 4 * len as u64, TENSOR_USAGE)?,
+            len,
+            f16: false,
+        })
     }
 
     /// Copies a tensor back.

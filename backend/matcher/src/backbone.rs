@@ -889,8 +889,8 @@ impl Mast3rBackbone {
     }
 }
 
-/// `[N, 2]` i64 row-major `(y, x)` positions of a grid.
-fn positions_tensor(grid: (usize, usize), device: &Device) -> Result<Tensor> {
+/// `[N, 2]` i64 row-major `(y, x)` positions of a grid ([`ViewTokens::positions`]).
+pub fn positions_tensor(grid: (usize, usize), device: &Device) -> Result<Tensor> {
     let flat: Vec<i64> = grid_positions(grid.0, grid.1)
         .into_iter()
         .flat_map(|(y, x)| [y as i64, x as i64])

@@ -70,6 +70,6 @@ pub use matching::{
 // Re-exports of the preprocessing (edited by the preprocessing work only):
 pub use model::{
     Mast3r, Mast3rBackend, Mast3rMatcher, PairOutput, batch_pairs, config_from_json, device_by_name,
-    infer_config, random_weights,
+    infer_config, load_checkpoint, random_weights,
 };
 pub use preprocess::{PreparedImage, PreprocessError, ResampleFilter, load_image, prepare_rgb};

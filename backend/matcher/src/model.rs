@@ -92,11 +92,7 @@ impl Mast3r {
     /// Loads a checkpoint (`.pth` or `.safetensors`); sizes from `config` or, when `None`, from the
     /// checkpoint's shapes.
     pub fn load(path: &Path, config: Option<&Mast3rConfig>, device: &Device) -> Result<Self, MatcherError> {
-        let weights = Mast3rWeights::load(path, device)?;
-        let config = match config {
-            Some(c) => c.clone(),
-            None => infer_config(&weights)?,
-        };
+        let (config, weights) = load_checkpoint(path, config, device)?;
         Self::from_weights(&config, &weights)
     }
 
@@ -116,38 +112,20 @@ impl Mast3r {
 
     /// Both heads on the decoders' outputs of a pair (batch of one).
     pub fn heads(&self, v1: &ViewTokens, v2: &ViewTokens) -> Result<(HeadOutput, HeadOutput), MatcherError> {
-        let p = self.config.patch_size;
-        let size = |v: &ViewTokens| (v.grid.0 * p, v.grid.1 * p);
         Ok((
             self.head1
-                .forward(&v1.hidden, v1.grid, size(v1))
+                .forward(&v1.hidden, v1.grid, self.image_size(v1.grid))
                 .map_err(head_error)?,
             self.head2
-                .forward(&v2.hidden, v2.grid, size(v2))
+                .forward(&v2.hidden, v2.grid, self.image_size(v2.grid))
                 .map_err(head_error)?,
         ))
     }
 
-    /// model(img1, img2) for `[1, 3, H, W]` normalised images.
+    /// model(img1, img2) for `[1, 3, H, W]` normalised images (the backbone checks their shape).
     pub fn infer(&self, img1: &Tensor, img2: &Tensor) -> Result<PairOutput, MatcherError> {
         let (v1, v2) = self.backbone.forward(img1, img2)?;
-        let size = |t: &Tensor| -> Result<(usize, usize), MatcherError> {
-            let d = t.dims();
-            if d.len() != 4 {
-                return Err(MatcherError::Config(format!(
-                    "expected an image tensor [1, 3, H, W], found {d:?}"
-                )));
-            }
-            Ok((d[2], d[3]))
-        };
-        let view1 = self
-            .head1
-            .forward(&v1.hidden, v1.grid, size(img1)?)
-            .map_err(head_error)?;
-        let view2 = self
-            .head2
-            .forward(&v2.hidden, v2.grid, size(img2)?)
-            .map_err(head_error)?;
+        let (view1, view2) = self.heads(&v1, &v2)?;
         Ok(PairOutput { view1, view2 })
     }
 }
@@ -168,7 +146,7 @@ impl Mast3r {
     pub fn self_geometry(&self, view: &EncodedView) -> Result<HeadOutput, MatcherError> {
         let (v1, _) = self.backbone.decode(view, view)?;
         self.head1
-            .forward(&v1.hidden, v1.grid, self.image_size(view))
+            .forward(&v1.hidden, v1.grid, self.image_size(view.grid))
             .map_err(head_error)
     }
 
@@ -194,22 +172,37 @@ impl Mast3r {
             .map(|b| {
                 let d1 = self
                     .head1
-                    .descriptors(&item(&v1.hidden, b)?, v1.grid, self.image_size(query))
+                    .descriptors(&item(&v1.hidden, b)?, v1.grid, self.image_size(query.grid))
                     .map_err(head_error)?;
                 let d2 = self
                     .head2
-                    .descriptors(&item(&v2.hidden, b)?, v2.grid, self.image_size(others[b]))
+                    .descriptors(&item(&v2.hidden, b)?, v2.grid, self.image_size(others[b].grid))
                     .map_err(head_error)?;
                 Ok([d1, d2])
             })
             .collect()
     }
 
-    /// The image size an encoding was made from.
-    fn image_size(&self, view: &EncodedView) -> (usize, usize) {
+    /// The image size of a token grid.
+    fn image_size(&self, (gh, gw): (usize, usize)) -> (usize, usize) {
         let p = self.config.patch_size;
-        (view.grid.0 * p, view.grid.1 * p)
+        (gh * p, gw * p)
     }
+}
+
+/// A checkpoint's weights (`.pth` or `.safetensors`) and the network's sizes: `config` when
+/// given, else read off the weights' shapes ([`infer_config`]).
+pub fn load_checkpoint(
+    path: &Path,
+    config: Option<&Mast3rConfig>,
+    device: &Device,
+) -> Result<(Mast3rConfig, Mast3rWeights), MatcherError> {
+    let weights = Mast3rWeights::load(path, device)?;
+    let config = match config {
+        Some(c) => c.clone(),
+        None => infer_config(&weights)?,
+    };
+    Ok((config, weights))
 }
 
 /// Every tensor of the network in `config`'s shapes, random (normal, σ 0.02, in the backbone;

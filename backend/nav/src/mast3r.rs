@@ -13,13 +13,13 @@ use std::sync::Mutex;
 use std::time::Instant;
 
 use mnav_core::{
-    ImageGeometry, Matcher, MinPlusBackend, NodeCosts, PairCorrespondences, PixelMap, Pointmap, Query,
-    QueryCostmap, ReferenceMatches, TeachRun, VerifyOptions,
+    ImageGeometry, MinPlusBackend, NodeCosts, PairCorrespondences, PixelMap, Pointmap, Query, QueryCostmap,
+    ReferenceMatches, TeachRun, VerifyOptions,
 };
 use mnav_matcher::matching::DescriptorSearch;
 use mnav_matcher::{
     EncodedView, Mast3r, Mast3rBackend, Mast3rConfig, Mast3rMatcher, Mast3rWeights, MatchOptions,
-    PreparedImage, config_from_json, device_by_name, infer_config, prepare_rgb,
+    PreparedImage, config_from_json, device_by_name, load_checkpoint, prepare_rgb,
 };
 use mnav_protocol::StageSeconds;
 
@@ -77,11 +77,7 @@ impl Mast3rService {
             None => None,
         };
         let device = device_by_name(&settings.device)?;
-        let weights = Mast3rWeights::load(&settings.weights, &device)?;
-        let config = match config {
-            Some(c) => c,
-            None => infer_config(&weights)?,
-        };
+        let (config, weights) = load_checkpoint(&settings.weights, config.as_ref(), &device)?;
         let model = Mast3r::from_weights(&config, &weights)?;
         let service = Self::new(model, settings.size, search);
         Ok(match accelerate(&config, &weights)? {
@@ -161,18 +157,6 @@ impl Mast3rService {
         Ok(work(&self.matcher.model)?)
     }
 
-    pub fn geometry(&self, image: &PreparedImage) -> Result<ImageGeometry, NavError> {
-        Ok(self.matcher.geometry(image)?)
-    }
-
-    pub fn correspondences(
-        &self,
-        a: &PreparedImage,
-        b: &PreparedImage,
-    ) -> Result<PairCorrespondences, NavError> {
-        Ok(self.matcher.correspondences(a, b)?)
-    }
-
     /// The encoder's output for an image (a map frame's is computed once and reused).
     pub fn encode(&self, image: &PreparedImage) -> Result<EncodedView, NavError> {
         self.on_backend(|b| b.encode(&image.tensor))
@@ -237,13 +221,7 @@ impl Mast3rService {
         maps: &[&PreparedImage],
     ) -> Result<(ImageGeometry, Vec<PairCorrespondences>), NavError> {
         let model = &self.matcher.model;
-        let own = model.infer(&query.tensor, &query.tensor)?.view1;
-        let size = mnav_core::ImageSize::new(own.width as u32, own.height as u32);
-        let points = own.pts3d.chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect();
-        let geometry = ImageGeometry {
-            pointmap: Pointmap::new(size, points)?,
-            confidence: own.conf,
-        };
+        let geometry = Mast3rMatcher::geometry_from(model.infer(&query.tensor, &query.tensor)?.view1)?;
         let pairs = maps
             .iter()
             .map(|m| {

@@ -75,7 +75,13 @@ impl Pose2 {
 /// The height of the optical centre of `camera` at `pose` in a scene with `mesh` (or none: a
 /// procedural house's flat floor): its mount height above the floor under it.
 pub fn eye_height(mesh: Option<&MeshGeometry>, pose: &Pose2, camera: &CameraSpec) -> f32 {
-    mesh.map_or(0.0, |m| m.floor_height(pose.position())) + camera.mount_height
+    floor_height(mesh, pose.position()) + camera.mount_height
+}
+
+/// The floor's height under a floor-plan point of a scene with `mesh`: 0 but where a mesh
+/// scene's level is not flat ([`MeshGeometry::floor_height`]).
+pub fn floor_height(mesh: Option<&MeshGeometry>, p: [f32; 2]) -> f32 {
+    mesh.map_or(0.0, |m| m.floor_height(p))
 }
 
 /// A camera-frame point (x right, y down, z forward) of a camera at `pose`, to the world (x, y up, z).

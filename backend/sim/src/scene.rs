@@ -225,7 +225,7 @@ impl Scene {
 
     /// The floor's height under a floor-plan point: 0 but where a mesh scene's level is not flat.
     pub fn floor_height(&self, p: [f32; 2]) -> f32 {
-        self.mesh.as_deref().map_or(0.0, |m| m.floor_height(p))
+        crate::render::floor_height(self.mesh.as_deref(), p)
     }
 
     /// The height of the optical centre of `camera` at `pose`: its mount height above the local floor.

@@ -555,11 +555,8 @@ pub fn mast3r(args: BenchMast3rArgs) -> Result<()> {
                 let storage = match args.storage {
                     BenchStorage::F32 => mnav_gpu::nn::WeightStorage::F32,
                     BenchStorage::F16 => mnav_gpu::nn::WeightStorage::F16,
-                    // As `serve --mast3r-device wgpu`: f16 on a real GPU that has it.
-                    BenchStorage::Auto if gpu.has_f16() && args.adapter == mnav_gpu::AdapterChoice::Auto => {
-                        mnav_gpu::nn::WeightStorage::F16
-                    }
-                    BenchStorage::Auto => mnav_gpu::nn::WeightStorage::F32,
+                    // As `serve --mast3r-device wgpu`.
+                    BenchStorage::Auto => mnav_gpu::nn::WeightStorage::best_for(&gpu),
                 };
                 BenchNetwork::Gpu(Box::new(mnav_gpu::mast3r::GpuMast3r::load(
                     gpu, &config, &weights, storage,
@@ -707,7 +704,8 @@ pub fn mast3r(args: BenchMast3rArgs) -> Result<()> {
         // The bound holds f32 weights; f16 weights round each by up to 2⁻¹¹ (their
         // figures are reported, and bounded on the fixture in `tests/nn_parity.rs`).
         ensure!(
-            network.describe().contains("f16 weights") || worst <= 1e-3,
+            matches!(&network, BenchNetwork::Gpu(g) if g.weight_storage() == mnav_gpu::nn::WeightStorage::F16)
+                || worst <= 1e-3,
             "the GPU's outputs differ from the CPU path's by {worst:e} (> 1e-3)"
         );
     }

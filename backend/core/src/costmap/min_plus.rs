@@ -697,6 +697,7 @@ fn evaluate_group<S: Simd, const G: usize>(
         bp[g] = simd.sub_f32s(b[g], c0);
         a[g] = lane_term(simd, p2[g], bp[g]);
     }
+    let every_lane = lane_count_mask::<S>();
     for m in 0..t.q.len() {
         let (gx, gy, gz, gc, neg_q) = (
             simd.splat_f32s(t.gx[m]),
@@ -705,6 +706,10 @@ fn evaluate_group<S: Simd, const G: usize>(
             simd.splat_f32s(t.gc[m]),
             simd.splat_f32s(-t.q[m]),
         );
+        // The tests of all `G` vectors first and one branch for them: nearly every candidate is
+        // hopeless on every lane of the group.
+        let mut hopeless = [0u32; G];
+        let mut all_hopeless = every_lane;
         for g in 0..G {
             // `lane + dot > −q` is `lane + dot + q > 0`, one addition fewer per lane; the margin
             // covers the different rounding.
@@ -712,9 +717,15 @@ fn evaluate_group<S: Simd, const G: usize>(
             test = simd.mul_add_e_f32s(gy, qy[g], test);
             test = simd.mul_add_e_f32s(gz, qz[g], test);
             test = simd.mul_add_e_f32s(gc, bp[g], test);
-            // `!(test > −q)` rather than `test <= −q`: a NaN test is evaluated.
-            let hopeless = simd.greater_than_f32s(test, neg_q);
-            if mask_bits::<S>(simd.not_m32s(hopeless)) != 0 {
+            // Lanes where `test > −q`; the others (a NaN test among them) are evaluated.
+            hopeless[g] = mask_bits(simd, simd.greater_than_f32s(test, neg_q));
+            all_hopeless &= hopeless[g];
+        }
+        if all_hopeless == every_lane {
+            continue;
+        }
+        for g in 0..G {
+            if hopeless[g] != every_lane {
                 let v = exact_value(simd, hx[first + g], hy[first + g], hz[first + g], t, m);
                 b[g] = simd.select_f32s(simd.less_than_f32s(v, b[g]), v, b[g]);
                 bp[g] = simd.sub_f32s(b[g], c0);
@@ -728,12 +739,18 @@ fn evaluate_group<S: Simd, const G: usize>(
 /// Keeps the sources of `parent` that may be the minimum somewhere in `bbox`; returns the index in
 /// `out` of `k`, the best source at the box centre (always kept).
 ///
-/// With `c` the box centre, `r` its half-diagonal and `k` the best source at `c`, a source `m` loses
-/// to `k` everywhere in the box when `v_m(c) − v_k(c) > r · G`, where `G` bounds the gradient of
-/// `|u − m| − |u − k|` over the ball of radius `r`: `|û_m − û_k| + 2r/|c − m| + 2r/|c − k|` (each unit
-/// vector turns by at most `2r/d`), and never more than 2. Sources in nearly the same direction as
-/// `k` — the many near-ties that a distance-like cost field produces — get a small `G` and are
-/// dropped unless they nearly tie at `c`; a plain box bound (slack ≈ 2r for every source) cannot.
+/// With `c` the box centre, `h` its half-extents, `r = |h|` and `k` the best source at `c`, write
+/// `u = c + δ` and `f(u) = |u − m| − |u − k|`. `|u − m|` is convex, so it is at least
+/// `|c − m| + û_m·δ` (`û` the unit vector from the source to `c`); `|u − k|` bends by at most its
+/// Hessian `1/|u − k| ≤ 1/(d_k − r)` over the ball, so it is at most `d_k + û_k·δ + r²/2(d_k − r)`.
+/// Hence `f(u) − f(c) ≥ −Σ_j |û_m − û_k|_j h_j − r²/2(d_k − r)`, and `m` loses to `k` everywhere in
+/// the box when `v_m(c) − v_k(c)` exceeds that; never more than `2r` (`f` changes at most twice as
+/// fast as `u`), the only bound when `k` is within `r` of `c`. Sources in nearly the same direction
+/// as `k` — the many near-ties that a distance-like cost field produces — are dropped unless they
+/// tie at `c` within the box's curvature term, which is second order in its size. On `bench map`'s
+/// 320×240 query this leaves 116 candidates per pixel at the leaves; a Lipschitz bound on `f` over
+/// the ball (`r·(|û_m − û_k| + 2r/d_m + 2r/d_k)`) left 176, and a plain box bound (slack ≈ 2r for
+/// every source) nearly all.
 #[derive(Debug)]
 struct Prune<'s> {
     parent: &'s Candidates,
@@ -759,17 +776,31 @@ const IOTA: [f32; PAD] = [
 /// The lanes of `mask` as bits (bit `j` = lane `j`). (Not `Simd::first_true_m32s`: in pulp 0.22 it
 /// counts leading zeros of bit masks, which is the wrong end for AVX-512 and scalar masks.)
 #[inline(always)]
-fn mask_bits<S: Simd>(mask: S::m32s) -> u32 {
+fn mask_bits<S: Simd>(simd: S, mask: S::m32s) -> u32 {
     let bytes = pulp::bytemuck::bytes_of(&mask);
+    #[cfg(target_arch = "x86_64")]
+    if let Some(v3) = (&simd as &dyn core::any::Any).downcast_ref::<pulp::x86::V3>()
+        && let Ok(words) = <[u8; 32]>::try_from(bytes)
+    {
+        // AVX2: one instruction gathers the lanes' sign bits.
+        return v3.avx._mm256_movemask_ps(pulp::cast(words)) as u32;
+    }
+    let _ = simd;
     let lanes = S::F32_LANES;
     if bytes.len() * 8 == lanes && bytes.len() == 2 {
         // AVX-512: already a bit mask (read as exactly its two bytes, so the store forwards).
         u32::from(u16::from_le_bytes([bytes[0], bytes[1]]))
     } else {
-        // One all-ones or all-zeros element per lane (AVX2 words, scalar `bool`).
+        // One all-ones or all-zeros element per lane (scalar `bool`).
         let per = bytes.len() / lanes;
         (0..lanes).fold(0, |bits, j| bits | (u32::from(bytes[j * per] != 0) << j))
     }
+}
+
+/// [`mask_bits`] of a mask with every lane set.
+#[inline(always)]
+fn lane_count_mask<S: Simd>() -> u32 {
+    (1u32 << S::F32_LANES) - 1
 }
 
 #[inline(always)]
@@ -828,7 +859,7 @@ fn prune<S: Simd>(
     let vk_s = simd.splat_f32s(vk);
     let k = (0..values.len())
         .find_map(|i| {
-            let bits = mask_bits::<S>(simd.equal_f32s(values[i], vk_s));
+            let bits = mask_bits(simd, simd.equal_f32s(values[i], vk_s));
             (bits != 0).then_some(i * lanes + bits.trailing_zeros() as usize)
         })
         .unwrap_or(0);
@@ -843,25 +874,21 @@ fn prune<S: Simd>(
     // Bounds and final values round differently; the margins keep every test conservative.
     let margin = (vk.abs() + r) * 1e-5 + 1e-6;
     let two_r = 2.0 * r;
-    let k_term = if dk > two_r { two_r * inv_dk } else { 2.0 };
     let cap = two_r * (1.0 + 1e-4) + 1e-6;
+    // `r² / 2(d_k − r)` bounds the bending of `|u − k|` over the ball; with `k` within it (or
+    // nearly), only the cap bounds the change.
+    let curvature = if dk > r * (1.0 + 1e-4) + 1e-6 {
+        r * r / (2.0 * (dk - r))
+    } else {
+        f32::INFINITY
+    };
     let splat = |v: f32| simd.splat_f32s(v);
     let (ukx, uky, ukz) = (splat(unit_k[0]), splat(unit_k[1]), splat(unit_k[2]));
-    let (vk_margin, two_r_s, k_term_s, cap_s, r_s) = (
-        splat(vk + margin),
-        splat(two_r),
-        splat(k_term),
-        splat(cap),
-        splat(r),
-    );
-    let (zero, one, two, tiny, hair) = (
-        splat(0.0),
-        splat(1.0),
-        splat(2.0),
-        splat(1e-30),
-        splat(1.0 + 1e-4),
-    );
-    let micro = splat(1e-6);
+    let (vk_margin, curvature_s, cap_s) = (splat(vk + margin), splat(curvature), splat(cap));
+    let half = |j: usize| splat(0.5 * (bbox.max[j] - bbox.min[j]));
+    let (hx, hy, hz) = (half(0), half(1), half(2));
+    let rounding = splat(r * TURN_SLACK);
+    let (one, tiny, hair, micro) = (splat(1.0), splat(1e-30), splat(1.0 + 1e-4), splat(1e-6));
     let keep_bits = &mut scratch.keep_bits[..xs.len()];
     // Masks first, without branches, so that the divider's and square root's latencies overlap
     // across vectors; compaction after.
@@ -873,23 +900,20 @@ fn prune<S: Simd>(
         let ex = simd.sub_f32s(simd.mul_f32s(simd.sub_f32s(cx, xs[i]), inv), ukx);
         let ey = simd.sub_f32s(simd.mul_f32s(simd.sub_f32s(cy, ys[i]), inv), uky);
         let ez = simd.sub_f32s(simd.mul_f32s(simd.sub_f32s(cz, zs[i]), inv), ukz);
-        let turn = simd.sqrt_f32s(simd.add_f32s(
-            simd.add_f32s(simd.mul_f32s(ex, ex), simd.mul_f32s(ey, ey)),
-            simd.mul_f32s(ez, ez),
-        ));
-        let g = simd.add_f32s(simd.add_f32s(turn, simd.mul_f32s(two_r_s, inv)), k_term_s);
-        let gradient = simd.select_f32s(simd.less_than_f32s(g, two), g, two);
-        // Unit vectors carry rounding of their own: the bound is widened by a relative hair.
-        let bound = simd.add_f32s(simd.mul_f32s(simd.mul_f32s(r_s, gradient), hair), micro);
-        let within_gradient = simd.less_than_or_equal_f32s(slack, bound);
-        // `d <= 2r`: the gradient may reach its cap of 2, so only the cap decides.
-        let near = simd.less_than_or_equal_f32s(d, two_r_s);
-        let capped = simd.and_m32s(
-            simd.less_than_or_equal_f32s(slack, cap_s),
-            simd.or_m32s(near, within_gradient),
+        // The first-order change over the box: `Σ |e_j| h_j`. Unit vectors carry rounding of
+        // their own: the bound is widened by an absolute slack on the turn and a relative hair on
+        // the whole.
+        let linear = simd.mul_add_e_f32s(
+            simd.abs_f32s(ez),
+            hz,
+            simd.mul_add_e_f32s(simd.abs_f32s(ey), hy, simd.mul_f32s(simd.abs_f32s(ex), hx)),
         );
-        let kept = simd.or_m32s(simd.less_than_or_equal_f32s(slack, zero), capped);
-        keep_bits[i] = mask_bits::<S>(simd.and_m32s(kept, valid(i))) as u16;
+        let change = simd.add_f32s(simd.add_f32s(linear, rounding), curvature_s);
+        let bound = simd.add_f32s(simd.mul_f32s(change, hair), micro);
+        let bound = simd.select_f32s(simd.less_than_f32s(bound, cap_s), bound, cap_s);
+        // `bound > 0`, so the sources that tie or beat `k` at the centre are kept too.
+        let kept = simd.less_than_or_equal_f32s(slack, bound);
+        keep_bits[i] = mask_bits(simd, simd.and_m32s(kept, valid(i))) as u16;
     }
     let w = compact(simd, parent, n, keep_bits, out);
     // `k` is kept (its slack is −margin): its place is the number kept before it.
@@ -935,6 +959,30 @@ fn compact<S: Simd>(
         }
         return w;
     }
+    #[cfg(target_arch = "x86_64")]
+    if let Some(v3) = (&simd as &dyn core::any::Any).downcast_ref::<pulp::x86::V3>() {
+        // AVX2 has no compress: a permutation looked up by the 8-bit mask moves the kept lanes to
+        // the front, and the whole vector is stored (the arrays have spare room past the end).
+        use core::arch::x86_64::{__m256, __m256i};
+        let lanes_of = |from: &[f32], i: usize| -> __m256 {
+            pulp::cast(<[f32; 8]>::try_from(&from[8 * i..8 * i + 8]).unwrap_or([0.0; 8]))
+        };
+        for (i, &bits) in keep_bits.iter().enumerate() {
+            let bits = usize::from(bits & 0xff);
+            let order: __m256i = pulp::cast(COMPRESS_8[bits]);
+            for (from, to) in [
+                (&parent.x, &mut out.x),
+                (&parent.y, &mut out.y),
+                (&parent.z, &mut out.z),
+                (&parent.c, &mut out.c),
+            ] {
+                let packed: [f32; 8] = pulp::cast(v3.avx2._mm256_permutevar8x32_ps(lanes_of(from, i), order));
+                to[w..w + 8].copy_from_slice(&packed);
+            }
+            w += bits.count_ones() as usize;
+        }
+        return w;
+    }
     let (ox, oy, oz, oc) = (&mut out.x[..n], &mut out.y[..n], &mut out.z[..n], &mut out.c[..n]);
     let (px, py, pz, pc) = (&parent.x[..n], &parent.y[..n], &parent.z[..n], &parent.c[..n]);
     for (i, &bits) in keep_bits.iter().enumerate() {
@@ -948,6 +996,30 @@ fn compact<S: Simd>(
     }
     w
 }
+
+/// For each 8-bit lane mask, the indices of its set lanes in order, then zeros: the permutation
+/// that packs the kept lanes of an AVX2 vector to its front.
+const COMPRESS_8: [[u32; 8]; 256] = {
+    let mut table = [[0u32; 8]; 256];
+    let mut bits = 0;
+    while bits < 256 {
+        let (mut lane, mut w) = (0, 0);
+        while lane < 8 {
+            if bits & (1 << lane) != 0 {
+                table[bits][w] = lane as u32;
+                w += 1;
+            }
+            lane += 1;
+        }
+        bits += 1;
+    }
+    table
+};
+
+/// Absolute allowance for the rounding of the unit vectors' difference in [`prune`]: each component
+/// of a unit vector is within a few ulps (a division or square root and a product), so their
+/// difference's length within about 1e-6; ten times that.
+const TURN_SLACK: f32 = 1e-5;
 
 /// Reused buffers of [`prune`], as long as the full source set (plus padding).
 #[derive(Debug, Default)]
@@ -1055,6 +1127,120 @@ mod tests {
             let slow = dense_costmap_brute_force(&pm, &sources);
             for (px, c) in pixels.iter().zip(fast) {
                 prop_assert_eq!(c.to_bits(), slow.at(*px).to_bits());
+            }
+        }
+    }
+
+    /// A box (some of them flat or a point) and sources: scattered ones with random costs and,
+    /// mostly, a distance field from a goal (`c = |m − g|`, jittered by a few ulps), whose sources
+    /// near each line to the goal nearly tie everywhere: the case the pruning bound is tightest on.
+    fn box_and_sources() -> impl Strategy<Value = (Aabb, Vec<Point3>, Vec<f32>, u64)> {
+        (any::<u64>(), 1usize..400).prop_map(|(seed, m)| {
+            let mut rng = crate::rng::SplitMix64::new(seed);
+            let scale = [0.01, 1.0, 100.0][rng.below(3)];
+            let centre = [rng.unit() * scale, rng.unit() * scale, rng.unit() * scale];
+            let mut half = [0.0f32; 3];
+            for h in &mut half {
+                *h = match rng.below(4) {
+                    0 => 0.0,
+                    1 => 1e-3 * scale * rng.unit(),
+                    _ => 0.2 * scale * rng.unit(),
+                };
+            }
+            let bbox = Aabb {
+                min: [centre[0] - half[0], centre[1] - half[1], centre[2] - half[2]],
+                max: [centre[0] + half[0], centre[1] + half[1], centre[2] + half[2]],
+            };
+            let goal = [
+                centre[0] + (rng.unit() - 0.5) * 20.0 * scale,
+                centre[1] + (rng.unit() - 0.5) * 20.0 * scale,
+                centre[2] + (rng.unit() - 0.5) * 20.0 * scale,
+            ];
+            let mut points = Vec::new();
+            let mut costs = Vec::new();
+            for _ in 0..m {
+                if rng.below(4) == 0 {
+                    let p = [
+                        centre[0] + (rng.unit() - 0.5) * 4.0 * scale,
+                        centre[1] + (rng.unit() - 0.5) * 4.0 * scale,
+                        centre[2] + (rng.unit() - 0.5) * 4.0 * scale,
+                    ];
+                    points.push(p);
+                    costs.push(rng.unit() * 3.0 * scale);
+                } else {
+                    // Between the box and the goal, near or on the lines that join them: from a
+                    // corner, the centre or a random point (some of the test's samples).
+                    let t = rng.unit();
+                    let from = match rng.below(3) {
+                        0 => {
+                            let corner = rng.below(8);
+                            let pick = |j: usize| {
+                                if corner >> j & 1 == 0 {
+                                    bbox.min[j]
+                                } else {
+                                    bbox.max[j]
+                                }
+                            };
+                            [pick(0), pick(1), pick(2)]
+                        }
+                        1 => centre,
+                        _ => [
+                            centre[0] + (rng.unit() - 0.5) * 2.0 * half[0],
+                            centre[1] + (rng.unit() - 0.5) * 2.0 * half[1],
+                            centre[2] + (rng.unit() - 0.5) * 2.0 * half[2],
+                        ],
+                    };
+                    let wobble = [0.0, 1e-5, 1e-3][rng.below(3)] * scale * (rng.unit() - 0.5);
+                    let p = [
+                        from[0] + t * (goal[0] - from[0]) + wobble,
+                        from[1] + t * (goal[1] - from[1]),
+                        from[2] + t * (goal[2] - from[2]),
+                    ];
+                    let c = distance(&p, &goal);
+                    let ulps = rng.below(9) as i32 - 4;
+                    costs.push(f32::from_bits((c.to_bits() as i32 + ulps).max(0) as u32));
+                    points.push(p);
+                }
+            }
+            (bbox, points, costs, rng.next_u64())
+        })
+    }
+
+    proptest! {
+        #![proptest_config(ProptestConfig::with_cases(256))]
+        /// The pruning is sound: everywhere in the box (its corners, its centre, random points), the
+        /// least value over the kept sources is the least over all of them, bit for bit, on every
+        /// instruction set.
+        #[test]
+        fn pruning_keeps_the_minimum_everywhere_in_the_box((bbox, points, costs, seed) in box_and_sources()) {
+            let sources = CostSources::new(&points, &costs);
+            let all = Workspace::new(&sources, 0);
+            let mut rng = crate::rng::SplitMix64::new(seed);
+            let mut samples: Vec<Point3> = (0..8)
+                .map(|corner| {
+                    let pick = |j: usize| if corner >> j & 1 == 0 { bbox.min[j] } else { bbox.max[j] };
+                    [pick(0), pick(1), pick(2)]
+                })
+                .collect();
+            samples.push(box_centre(&bbox));
+            for _ in 0..200 {
+                let lerp = |j: usize, t: f32| bbox.min[j] + t * (bbox.max[j] - bbox.min[j]);
+                samples.push([lerp(0, rng.unit()), lerp(1, rng.unit()), lerp(2, rng.unit())]);
+            }
+            let least = |c: &Candidates, u: &Point3| {
+                (0..c.len()).fold(f32::INFINITY, |best, m| {
+                    best.min(distance(u, &[c.x[m], c.y[m], c.z[m]]) + c.c[m])
+                })
+            };
+            for path in SimdPath::available() {
+                let mut out = Candidates::with_capacity(sources.len());
+                let mut scratch = PruneScratch::with_capacity(sources.len());
+                let k = path.dispatch(Prune { parent: &all.levels[0], bbox: &bbox, out: &mut out, scratch: &mut scratch });
+                prop_assert!(k < out.len().max(1));
+                for u in &samples {
+                    prop_assert_eq!(least(&out, u).to_bits(), least(&all.levels[0], u).to_bits(),
+                        "{:?} at {:?}: kept {} of {}", path, u, out.len(), sources.len());
+                }
             }
         }
     }

@@ -308,3 +308,52 @@ fn bench_map_quick_prints_a_json_table() {
         assert_eq!(d["max_abs_diff"], 0.0);
     }
 }
+
+/// `bench map --published`: the Python baseline (networkx + scipy + numpy) builds the same graph
+/// from the same bundle as ours — the same nodes, the same tree weight in every frame, the same
+/// reachability (checked inside the bench, which fails otherwise) — and nearly every node costs
+/// the same (equal-weight trees may break exact ties differently).
+#[test]
+fn bench_map_published_builds_the_same_graph_as_the_python_baseline() {
+    let out = ok(&[
+        "bench",
+        "map",
+        "--quick",
+        "--published",
+        "--repeats",
+        "1",
+        "--json",
+    ]);
+    let report: serde_json::Value = last_json(&out);
+    let p = &report["published"];
+    let nodes = p["nodes"].as_u64().unwrap();
+    assert!(nodes > 1000, "{p}");
+    assert_eq!(p["python"]["nodes"].as_u64(), Some(nodes), "{p}");
+    assert_eq!(p["python"]["edges"].as_u64(), p["edges"].as_u64(), "{p}");
+    assert_eq!(p["python"]["reachable_nodes"].as_u64(), Some(nodes), "{p}");
+    assert_eq!(p["agreement"]["nodes"].as_u64(), Some(nodes), "{p}");
+    let same = p["agreement"]["nodes_within_1e-4"].as_u64().unwrap();
+    assert!(same * 100 >= nodes * 99, "{p}");
+    assert!(
+        p["agreement"]["largest_tree_weight_difference"].as_f64().unwrap() <= 1e-5,
+        "{p}"
+    );
+    assert_eq!(
+        p["ours_build_and_dijkstra_seconds"].as_array().map(Vec::len),
+        Some(2),
+        "{p}"
+    );
+
+    let err = fails(&[
+        "bench",
+        "map",
+        "--quick",
+        "--published",
+        "--python",
+        "/nonexistent/python3",
+    ]);
+    assert!(
+        err.contains("/nonexistent/python3") && err.contains("numpy, scipy and networkx"),
+        "{err}"
+    );
+}

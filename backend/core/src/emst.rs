@@ -25,61 +25,111 @@ pub fn euclidean_mst(points: &[Point3]) -> Vec<(u32, u32)> {
 }
 
 /// Prim's algorithm over structure-of-arrays with the tree's points swapped out of the working set,
-/// so both inner loops (relax, then find the minimum) run over dense `f32` lanes.
+/// so its one inner loop (relax, and the running minimum) runs over dense `f32` lanes; compiled for
+/// the widest instruction set the CPU has (the same operations in the same order on every path, so
+/// the same tree).
 fn prim_dense(points: &[Point3]) -> Vec<(u32, u32)> {
+    crate::simd::SimdPath::current().dispatch(PrimDense { points })
+}
+
+struct PrimDense<'p> {
+    points: &'p [Point3],
+}
+
+impl pulp::WithSimd for PrimDense<'_> {
+    type Output = Vec<(u32, u32)>;
+
+    #[inline(always)]
+    fn with_simd<S: pulp::Simd>(self, simd: S) -> Self::Output {
+        prim_dense_loop(simd, self.points)
+    }
+}
+
+/// `0, 1, 2, …`: lane numbers.
+const IOTA: [f32; 16] = [
+    0.0, 1.0, 2.0, 3.0, 4.0, 5.0, 6.0, 7.0, 8.0, 9.0, 10.0, 11.0, 12.0, 13.0, 14.0, 15.0,
+];
+
+#[inline(always)]
+fn prim_dense_loop<S: pulp::Simd>(simd: S, points: &[Point3]) -> Vec<(u32, u32)> {
     let n = points.len();
     if n < 2 {
         return Vec::new();
     }
-    let mut xs: Vec<f32> = points[1..].iter().map(|p| p[0]).collect();
-    let mut ys: Vec<f32> = points[1..].iter().map(|p| p[1]).collect();
-    let mut zs: Vec<f32> = points[1..].iter().map(|p| p[2]).collect();
-    let mut ids: Vec<u32> = (1..n as u32).collect();
-    let mut best = vec![f32::INFINITY; n - 1];
-    let mut parent = vec![0u32; n - 1];
+    let lanes = S::F32_LANES;
+    // Working set `0..len` of the points not yet in the tree, padded to whole vectors; a padding
+    // slot has NaN coordinates (so it never relaxes) and an infinite best (so it is never least).
+    // Ids and parents are below 2²⁴ (`PRIM_MAX_POINTS`), so `f32` holds them exactly.
+    let padded = (n - 1).next_multiple_of(lanes);
+    let column = |k: usize| {
+        let mut v: Vec<f32> = points[1..].iter().map(|p| p[k]).collect();
+        v.resize(padded, f32::NAN);
+        v
+    };
+    let (mut xs, mut ys, mut zs) = (column(0), column(1), column(2));
+    let mut ids: Vec<f32> = (1..n).map(|i| i as f32).collect();
+    ids.resize(padded, 0.0);
+    let mut best = vec![f32::INFINITY; padded];
+    let mut parent = vec![0f32; padded];
     let mut edges = Vec::with_capacity(n - 1);
-    let (mut cx, mut cy, mut cz, mut current) = (points[0][0], points[0][1], points[0][2], 0u32);
-    while !ids.is_empty() {
-        let len = ids.len();
-        // Equal-length slices let the compiler drop bounds checks and vectorise the loop.
-        let (x, y, z) = (&xs[..len], &ys[..len], &zs[..len]);
-        let (b, par) = (&mut best[..len], &mut parent[..len]);
-        for j in 0..len {
-            let (dx, dy, dz) = (x[j] - cx, y[j] - cy, z[j] - cz);
-            let d = dx * dx + dy * dy + dz * dz;
-            let closer = d < b[j];
-            b[j] = if closer { d } else { b[j] };
-            par[j] = if closer { current } else { par[j] };
+    let (mut cx, mut cy, mut cz, mut current) = (points[0][0], points[0][1], points[0][2], 0f32);
+    let iota = simd.partial_load_f32s(&IOTA[..lanes]);
+    let step = simd.splat_f32s(lanes as f32);
+    let inf = simd.splat_f32s(f32::INFINITY);
+    for len in (1..n).rev() {
+        // Relax every point against the newest tree point and keep, per lane, the least best and
+        // the first position holding it.
+        let vectors = len.div_ceil(lanes);
+        let (x, _) = S::as_simd_f32s(&xs[..vectors * lanes]);
+        let (y, _) = S::as_simd_f32s(&ys[..vectors * lanes]);
+        let (z, _) = S::as_simd_f32s(&zs[..vectors * lanes]);
+        let (b, _) = S::as_mut_simd_f32s(&mut best[..vectors * lanes]);
+        let (par, _) = S::as_mut_simd_f32s(&mut parent[..vectors * lanes]);
+        let (px, py, pz, pc) = (
+            simd.splat_f32s(cx),
+            simd.splat_f32s(cy),
+            simd.splat_f32s(cz),
+            simd.splat_f32s(current),
+        );
+        let (mut lane_best, mut lane_at, mut at) = (inf, inf, iota);
+        for v in 0..vectors {
+            let (dx, dy, dz) = (
+                simd.sub_f32s(x[v], px),
+                simd.sub_f32s(y[v], py),
+                simd.sub_f32s(z[v], pz),
+            );
+            // Separate products and sums, no fused multiply-add: the same bits on every path.
+            let d = simd.add_f32s(
+                simd.add_f32s(simd.mul_f32s(dx, dx), simd.mul_f32s(dy, dy)),
+                simd.mul_f32s(dz, dz),
+            );
+            let closer = simd.less_than_f32s(d, b[v]);
+            b[v] = simd.select_f32s(closer, d, b[v]);
+            par[v] = simd.select_f32s(closer, pc, par[v]);
+            let lower = simd.less_than_f32s(b[v], lane_best);
+            lane_best = simd.select_f32s(lower, b[v], lane_best);
+            lane_at = simd.select_f32s(lower, at, lane_at);
+            at = simd.add_f32s(at, step);
         }
-        let minimum = lane_minimum(&best[..len]);
-        let k = best[..len].iter().position(|&b| b == minimum).unwrap_or(0);
-        edges.push((parent[k].min(ids[k]), parent[k].max(ids[k])));
+        // The first position of the least value, as a scan from the front finds it.
+        let minimum = simd.reduce_min_f32s(lane_best);
+        let first = simd.select_f32s(simd.equal_f32s(lane_best, simd.splat_f32s(minimum)), lane_at, inf);
+        let k = simd.reduce_min_f32s(first);
+        // Infinite only when every distance is infinite or NaN (points must be finite).
+        let k = if k.is_finite() { k as usize } else { 0 };
+        let (a, b) = (parent[k] as u32, ids[k] as u32);
+        edges.push((a.min(b), a.max(b)));
         (cx, cy, cz, current) = (xs[k], ys[k], zs[k], ids[k]);
-        xs.swap_remove(k);
-        ys.swap_remove(k);
-        zs.swap_remove(k);
-        ids.swap_remove(k);
-        best.swap_remove(k);
-        parent.swap_remove(k);
+        // Remove `k`: the last point of the working set takes its place, its slot becomes padding.
+        let last = len - 1;
+        for column in [&mut xs, &mut ys, &mut zs] {
+            column[k] = column[last];
+            column[last] = f32::NAN;
+        }
+        (ids[k], best[k], parent[k]) = (ids[last], best[last], parent[last]);
+        best[last] = f32::INFINITY;
     }
     edges
-}
-
-/// Minimum of non-NaN values with eight independent accumulators (vectorises without fast-math).
-pub(crate) fn lane_minimum(values: &[f32]) -> f32 {
-    let mut lanes = [f32::INFINITY; 8];
-    let chunks = values.chunks_exact(8);
-    let rest = chunks.remainder();
-    for chunk in chunks {
-        for k in 0..8 {
-            lanes[k] = if chunk[k] < lanes[k] { chunk[k] } else { lanes[k] };
-        }
-    }
-    let mut m = f32::INFINITY;
-    for v in lanes.iter().chain(rest) {
-        m = if *v < m { *v } else { m };
-    }
-    m
 }
 
 /// Prim's algorithm on the complete graph with lexicographic tie-breaking: the reference the fast path is tested against, and the
@@ -323,8 +373,48 @@ mod tests {
         )
     }
 
+    /// Prim's dense loop as a plain scan (relax, then the first position of the least best), the
+    /// order of choices every SIMD path must reproduce.
+    fn prim_dense_scan(points: &[Point3]) -> Vec<(u32, u32)> {
+        let n = points.len();
+        if n < 2 {
+            return Vec::new();
+        }
+        let mut rest: Vec<(Point3, u32, f32, u32)> =
+            (1..n).map(|i| (points[i], i as u32, f32::INFINITY, 0)).collect();
+        let mut edges = Vec::new();
+        let mut current = (points[0], 0u32);
+        while !rest.is_empty() {
+            for (p, _, best, parent) in rest.iter_mut() {
+                let (dx, dy, dz) = (p[0] - current.0[0], p[1] - current.0[1], p[2] - current.0[2]);
+                let d = dx * dx + dy * dy + dz * dz;
+                if d < *best {
+                    (*best, *parent) = (d, current.1);
+                }
+            }
+            let minimum = rest.iter().map(|r| r.2).fold(f32::INFINITY, f32::min);
+            let k = rest.iter().position(|r| r.2 == minimum).unwrap_or(0);
+            let (p, id, _, parent) = rest.swap_remove(k);
+            edges.push((parent.min(id), parent.max(id)));
+            current = (p, id);
+        }
+        edges
+    }
+
     proptest! {
         #![proptest_config(ProptestConfig::with_cases(64))]
+        /// The same tree, edge for edge in the same order, on every instruction set: maps built on
+        /// different CPUs are identical.
+        #[test]
+        fn dense_prim_is_the_same_scan_on_every_simd_path(points in cloud(), lattice in lattice_cloud()) {
+            for points in [&points, &lattice] {
+                let scan = prim_dense_scan(points);
+                for path in crate::simd::SimdPath::available() {
+                    prop_assert_eq!(&path.dispatch(PrimDense { points }), &scan, "{:?}", path);
+                }
+            }
+        }
+
         #[test]
         fn boruvka_weight_equals_prim(points in cloud()) {
             let fast = boruvka_kd_tree(&points);

@@ -14,6 +14,7 @@ use std::str::FromStr;
 use crate::geometry::{ImageSize, Pixel, Point3, TeachRun, distance};
 use crate::union_find::UnionFind;
 use crate::{CoreError, delaunay, emst};
+use rayon::prelude::*;
 
 /// How the nodes of one frame are joined (paper Table II).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
@@ -105,6 +106,9 @@ impl Default for BuildOptions {
         }
     }
 }
+
+/// A kept correspondence: frame A, its pixel index, frame B, its pixel index.
+type Correspondence = (u32, u32, u32, u32);
 
 /// One direction of an edge in a CSR row.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -272,19 +276,33 @@ impl PixelMap {
         let mut pairs: Vec<&crate::geometry::PairMatches> = run.pairs.iter().collect();
         pairs.sort_by_key(|p| (p.frame_a.min(p.frame_b), p.frame_a.max(p.frame_b)));
         let mut stats = BuildStats::default();
-        let mut correspondences: Vec<(u32, u32, u32, u32)> = Vec::new();
-        let mut frame_pixels: Vec<Vec<u32>> = vec![Vec::new(); frames];
-        for pair in pairs {
-            for &(pa, pb) in pair.matches.iter().step_by(options.subsample) {
-                if !usable(pair.frame_a, pa) || !usable(pair.frame_b, pb) {
-                    stats.dropped_invalid += 1;
-                    continue;
+        // The validity look-ups read scattered pixels of every pointmap (cache misses, most of this
+        // stage): pairs are checked in parallel, then gathered in pair order.
+        let kept: Vec<(Vec<Correspondence>, usize)> = pairs
+            .par_iter()
+            .map(|pair| {
+                let mut kept = Vec::new();
+                let mut dropped = 0;
+                for &(pa, pb) in pair.matches.iter().step_by(options.subsample) {
+                    if usable(pair.frame_a, pa) && usable(pair.frame_b, pb) {
+                        kept.push((pair.frame_a, size.index(pa), pair.frame_b, size.index(pb)));
+                    } else {
+                        dropped += 1;
+                    }
                 }
-                let (ia, ib) = (size.index(pa), size.index(pb));
-                correspondences.push((pair.frame_a, ia, pair.frame_b, ib));
-                frame_pixels[pair.frame_a as usize].push(ia);
-                frame_pixels[pair.frame_b as usize].push(ib);
+                (kept, dropped)
+            })
+            .collect();
+        let mut correspondences: Vec<(u32, u32, u32, u32)> =
+            Vec::with_capacity(kept.iter().map(|k| k.0.len()).sum());
+        let mut frame_pixels: Vec<Vec<u32>> = vec![Vec::new(); frames];
+        for (pair_kept, dropped) in kept {
+            stats.dropped_invalid += dropped;
+            for &(fa, ia, fb, ib) in &pair_kept {
+                frame_pixels[fa as usize].push(ia);
+                frame_pixels[fb as usize].push(ib);
             }
+            correspondences.extend(pair_kept);
         }
         stats.correspondences = correspondences.len();
 
@@ -292,19 +310,23 @@ impl PixelMap {
         let mut frame_offsets = Vec::with_capacity(frames + 1);
         frame_offsets.push(0u32);
         let mut member_pixel = Vec::new();
-        for pixels in &mut frame_pixels {
+        frame_pixels.par_iter_mut().for_each(|pixels| {
             pixels.sort_unstable();
             pixels.dedup();
+        });
+        for pixels in &frame_pixels {
             member_pixel.extend_from_slice(pixels);
             frame_offsets.push(checked_u32(member_pixel.len(), "members")?);
         }
         drop(frame_pixels);
-        let mut member_point = Vec::with_capacity(member_pixel.len());
-        for f in 0..frames {
-            let pm = &run.pointmaps[f];
-            let range = frame_offsets[f] as usize..frame_offsets[f + 1] as usize;
-            member_point.extend(member_pixel[range].iter().map(|&px| pm.points()[px as usize]));
-        }
+        let member_point: Vec<Point3> = (0..frames)
+            .into_par_iter()
+            .flat_map_iter(|f| {
+                let points = run.pointmaps[f].points();
+                let range = frame_offsets[f] as usize..frame_offsets[f + 1] as usize;
+                member_pixel[range].iter().map(move |&px| points[px as usize])
+            })
+            .collect();
         let member_of = |frame: u32, pixel: u32| -> u32 {
             let s = frame_offsets[frame as usize] as usize;
             let e = frame_offsets[frame as usize + 1] as usize;
@@ -313,7 +335,7 @@ impl PixelMap {
             (s + local) as u32
         };
         let mut inter: Vec<(u32, u32, f32)> = correspondences
-            .iter()
+            .par_iter()
             .map(|&(fa, ia, fb, ib)| (member_of(fa, ia), member_of(fb, ib), 0.0))
             .collect();
         drop(correspondences);
@@ -322,14 +344,29 @@ impl PixelMap {
 
         // 3. Intra-frame edges, weighted by 3D distance within the frame.
         let clock = std::time::Instant::now();
-        let mut edges: Vec<(u32, u32, f32)> = Vec::new();
-        for f in 0..frames {
-            let (s, e) = (frame_offsets[f] as usize, frame_offsets[f + 1] as usize);
-            let points = &member_point[s..e];
-            for (i, j) in options.intra.edges(points) {
-                let w = distance(&points[i as usize], &points[j as usize]);
-                edges.push((s as u32 + i, s as u32 + j, w));
-            }
+        // Frames are independent: built in parallel, concatenated in frame order (deterministic).
+        let per_frame: Vec<Vec<(u32, u32, f32)>> = (0..frames)
+            .into_par_iter()
+            .map(|f| {
+                let (s, e) = (frame_offsets[f] as usize, frame_offsets[f + 1] as usize);
+                let points = &member_point[s..e];
+                options
+                    .intra
+                    .edges(points)
+                    .into_iter()
+                    .map(|(i, j)| {
+                        (
+                            s as u32 + i,
+                            s as u32 + j,
+                            distance(&points[i as usize], &points[j as usize]),
+                        )
+                    })
+                    .collect()
+            })
+            .collect();
+        let mut edges: Vec<(u32, u32, f32)> = Vec::with_capacity(per_frame.iter().map(Vec::len).sum());
+        for frame_edges in per_frame {
+            edges.extend(frame_edges);
         }
         timings.intra = clock.elapsed().as_secs_f64();
 

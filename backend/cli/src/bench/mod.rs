@@ -9,6 +9,7 @@
 mod gpu;
 mod link;
 mod mast3r_nav;
+mod published;
 mod rgbd_map;
 
 use std::time::Instant;
@@ -67,6 +68,14 @@ pub struct BenchMapArgs {
     /// Print one JSON line with every figure as the last line.
     #[arg(long)]
     json: bool,
+    /// Also time the published approach in Python (networkx + scipy + numpy, the script
+    /// `backend/core/benches/published_map.py`) against ours on the same denser 178-frame bundle,
+    /// in the same run, and check that both give every node the same cost.
+    #[arg(long)]
+    published: bool,
+    /// The Python interpreter for `--published` (it needs numpy, scipy and networkx).
+    #[arg(long, default_value = "python3", requires = "published")]
+    python: String,
 }
 
 /// Correspondences per pair that give about 125 nodes per frame after ×10 subsampling (Table III).
@@ -227,6 +236,9 @@ pub fn map(args: BenchMapArgs) -> Result<()> {
     if cfg!(debug_assertions) {
         tracing::warn!("debug build: timings are not representative; use --release");
     }
+    if args.published {
+        published::check_python(&args.python)?;
+    }
     let repeats = args.repeats;
     let table3_frames: &[usize] = if args.quick { &[24, 48] } else { &[178, 417, 639] };
     let mut table3 = Vec::new();
@@ -289,7 +301,7 @@ pub fn map(args: BenchMapArgs) -> Result<()> {
         )?);
     }
 
-    let report = json!({
+    let mut report = json!({
         "bench": "map",
         "simd": mnav_core::simd::SimdPath::current().name(),
         "quick": args.quick,
@@ -298,6 +310,9 @@ pub fn map(args: BenchMapArgs) -> Result<()> {
         "table2": table2,
         "dense_costmap": dense,
     });
+    if args.published {
+        report["published"] = published::published(&args.python, repeats, args.quick)?;
+    }
     print_tables(&report);
     if args.json {
         print_json_line(&report)?;
@@ -375,6 +390,26 @@ fn print_tables(report: &Value) {
             ms(&d["brute_force_seconds"]),
             d["speedup"].as_f64().unwrap_or(0.0),
             ms(&d["bridging_seconds"]),
+        );
+    }
+    let p = &report["published"];
+    if !p.is_null() {
+        println!(
+            "\nThe published approach in Python (networkx + scipy) on {} frames, {} nodes: build + Dijkstra \
+             {} ms against ours {} ms: {:.0}x (same graph; {} / {} of the nodes cost the same within 1e-4)",
+            n(&p["frames"]),
+            n(&p["nodes"]),
+            ms(&p["python_build_and_dijkstra_seconds"]),
+            p["ours_build_and_dijkstra_seconds"]
+                .as_array()
+                .into_iter()
+                .flatten()
+                .map(ms)
+                .collect::<Vec<_>>()
+                .join(" / "),
+            p["speedup"].as_f64().unwrap_or(0.0),
+            n(&p["agreement"]["nodes_within_1e-4"]),
+            n(&p["agreement"]["nodes"]),
         );
     }
 }

@@ -3,8 +3,7 @@
 //! The goal region's nodes are the sources of a multi-source Dijkstra. When the region holds no node,
 //! its 3D centroid is joined to every node of its frame by 3D distance, as the published code does.
 
-use std::cmp::Reverse;
-use std::collections::{BinaryHeap, HashSet};
+use std::collections::HashSet;
 
 use crate::geometry::{Point3, Pointmap, distance};
 use crate::graph::{CsrGraph, PixelMap};
@@ -120,16 +119,16 @@ pub fn dijkstra(graph: &CsrGraph, sources: &[(u32, f32)]) -> NodeCosts {
     let mut done = vec![false; n];
     // Non-negative f32 order like their bit patterns: pack (cost, node) into one u64 key.
     let key = |c: f32, v: u32| ((c.to_bits() as u64) << 32) | v as u64;
-    let mut heap = BinaryHeap::with_capacity(n / 4 + sources.len());
+    let mut heap = QuaternaryHeap::with_capacity(n / 4 + sources.len());
     for &(v, c) in sources {
         let c = c.max(0.0);
         if (v as usize) < n && c < cost[v as usize] {
             cost[v as usize] = c;
-            heap.push(Reverse(key(c, v)));
+            heap.push(key(c, v));
         }
     }
     let mut same_cost: Vec<u32> = Vec::new();
-    while let Some(Reverse(k)) = heap.pop() {
+    while let Some(k) = heap.pop() {
         same_cost.push((k & 0xffff_ffff) as u32);
         while let Some(v) = same_cost.pop() {
             if done[v as usize] {
@@ -145,13 +144,73 @@ pub fn dijkstra(graph: &CsrGraph, sources: &[(u32, f32)]) -> NodeCosts {
                     if c == cv {
                         same_cost.push(arc.target);
                     } else {
-                        heap.push(Reverse(key(c, arc.target)));
+                        heap.push(key(c, arc.target));
                     }
                 }
             }
         }
     }
     NodeCosts(cost)
+}
+
+/// A min-heap of `u64` keys with four children per node: half the depth of a binary heap, and a
+/// node's children share a cache line, so the sift-down after each pop (the search's main cost)
+/// touches fewer lines.
+#[derive(Debug)]
+struct QuaternaryHeap {
+    keys: Vec<u64>,
+}
+
+impl QuaternaryHeap {
+    fn with_capacity(capacity: usize) -> Self {
+        Self {
+            keys: Vec::with_capacity(capacity),
+        }
+    }
+
+    fn push(&mut self, key: u64) {
+        let mut at = self.keys.len();
+        self.keys.push(key);
+        while at > 0 {
+            let parent = (at - 1) / 4;
+            if self.keys[parent] <= key {
+                break;
+            }
+            self.keys[at] = self.keys[parent];
+            at = parent;
+        }
+        self.keys[at] = key;
+    }
+
+    fn pop(&mut self) -> Option<u64> {
+        let last = self.keys.pop()?;
+        let Some(&top) = self.keys.first() else {
+            return Some(last);
+        };
+        // Sift `last` down from the root.
+        let len = self.keys.len();
+        let mut at = 0;
+        loop {
+            let first = 4 * at + 1;
+            if first >= len {
+                break;
+            }
+            let end = (first + 4).min(len);
+            let (mut child, mut least) = (first, self.keys[first]);
+            for c in first + 1..end {
+                if self.keys[c] < least {
+                    (child, least) = (c, self.keys[c]);
+                }
+            }
+            if last <= least {
+                break;
+            }
+            self.keys[at] = least;
+            at = child;
+        }
+        self.keys[at] = last;
+        Some(top)
+    }
 }
 
 /// Bellman–Ford on the same graph: the brute-force reference for [`dijkstra`].
@@ -223,6 +282,26 @@ mod tests {
             let mut edges: Vec<_> = edges.into_iter().filter(|e| e.0 != e.1).collect();
             let graph = CsrGraph::from_edges(n, &mut edges);
             prop_assert_eq!(dijkstra(&graph, &sources), bellman_ford(&graph, &sources));
+        }
+
+        /// Pushes and pops in any order give what the standard library's heap gives.
+        #[test]
+        fn quaternary_heap_pops_like_a_binary_heap(ops in prop::collection::vec(prop::option::of(0u64..64), 0..400)) {
+            let mut ours = QuaternaryHeap::with_capacity(4);
+            let mut reference = std::collections::BinaryHeap::new();
+            for op in ops {
+                match op {
+                    Some(key) => {
+                        ours.push(key);
+                        reference.push(std::cmp::Reverse(key));
+                    }
+                    None => prop_assert_eq!(ours.pop(), reference.pop().map(|r| r.0)),
+                }
+            }
+            while let Some(std::cmp::Reverse(key)) = reference.pop() {
+                prop_assert_eq!(ours.pop(), Some(key));
+            }
+            prop_assert_eq!(ours.pop(), None);
         }
     }
 

@@ -161,18 +161,38 @@ pub struct Texture {
     c0: Rgb,
     c1: Rgb,
     scale: f32,
+    /// The look's base colour, which depends on the seed only (planks' wood, tiles' glaze, paint,
+    /// furniture's wood or cloth): computed here rather than per pixel, by the same expression.
+    base: Rgb,
 }
 
 impl Texture {
     pub fn new(seed: u32, look: Look) -> Self {
         let hashed = hash(seed.wrapping_add(0x51ed_270b));
+        let (c0, c1) = (colour_of(hash(hashed ^ 1)), colour_of(hash(hashed ^ 2)));
+        let h = hashed;
+        let base = match look {
+            Look::Smooth => c0,
+            Look::Floor if h & 1 == 0 => {
+                mix(mix(WOOD_DARK, WOOD_LIGHT, 0.3 + 0.5 * lattice(h, 0, 0)), c0, 0.15)
+            }
+            Look::Floor => mix(mix(c0, c1, 0.5), grey(200.0), 0.4),
+            Look::Ceiling => mix(c0, grey(240.0), 0.75),
+            Look::Wall => mix(c0, grey(235.0), 0.55),
+            Look::Furniture => match h % 3 {
+                0 => mix(mix(WOOD_DARK, WOOD_LIGHT, lattice(h, 1, 0)), c0, 0.2),
+                1 => mix(c0, grey(128.0), 0.3),
+                _ => c0,
+            },
+        };
         Self {
             seed,
             look,
             hashed,
-            c0: colour_of(hash(hashed ^ 1)),
-            c1: colour_of(hash(hashed ^ 2)),
+            c0,
+            c1,
             scale: 1.5 + (hashed >> 24) as f32 / 64.0,
+            base,
         }
     }
 
@@ -236,11 +256,7 @@ impl Texture {
             let tone = lattice(h ^ 5, i, j);
             let streaks = value_noise(h ^ 0x1234, u * 40.0, v * 2.0);
             let t = 0.35 * tone + 0.45 * streaks + 0.2 * fine;
-            let wood = mix(
-                mix(WOOD_DARK, WOOD_LIGHT, 0.3 + 0.5 * lattice(h, 0, 0)),
-                self.c0,
-                0.15,
-            );
+            let wood = self.base;
             let c = mix(scale(wood, 0.7), wood, t);
             if across < 0.03 || along < 0.004 {
                 scale(c, 0.45)
@@ -254,7 +270,7 @@ impl Texture {
             if du < 0.006 || dv < 0.006 {
                 return scale(GROUT, 0.9 + 0.1 * fine);
             }
-            let base = mix(mix(self.c0, self.c1, 0.5), grey(200.0), 0.4);
+            let base = self.base;
             let tone = 0.9 + 0.2 * lattice(h ^ 9, iu, iv);
             let marble = value_noise(h, u * 6.0, v * 6.0);
             let speckle = lattice(h ^ 0x77, floor_i32(u * 120.0), floor_i32(v * 120.0));
@@ -272,7 +288,7 @@ impl Texture {
         if r2 < 0.04 {
             return LAMP;
         }
-        let paint = mix(self.c0, grey(240.0), 0.75);
+        let paint = self.base;
         if r2 < 0.0484 {
             return scale(paint, 0.6);
         }
@@ -288,7 +304,7 @@ impl Texture {
         let h = self.hashed;
         let (u, v) = (uv[0], uv[1]);
         let fine = lattice(h ^ 0xabcd, floor_i32(u * 200.0), floor_i32(v * 200.0));
-        let paint = mix(self.c0, grey(235.0), 0.55);
+        let paint = self.base;
         let plaster = scale(paint, 0.9 + 0.07 * value_noise(h, u * 3.0, v * 3.0) + 0.05 * fine);
         if !vertical {
             return plaster;
@@ -322,13 +338,13 @@ impl Texture {
                 let rings = (v * 0.5 + value_noise(h, u * 1.5, v * 0.4) * 2.5) * 7.0;
                 let band = fract(rings);
                 let fine = lattice(h ^ 0xabcd, floor_i32(u * 300.0), floor_i32(v * 60.0));
-                let wood = mix(mix(WOOD_DARK, WOOD_LIGHT, lattice(h, 1, 0)), self.c0, 0.2);
+                let wood = self.base;
                 scale(wood, 0.6 + 0.3 * band * band + 0.1 * fine)
             }
             1 => {
                 let weave = (floor_i32(u * 250.0) + floor_i32(v * 250.0)) & 1;
                 let folds = value_noise(h, u * 4.0, v * 4.0);
-                let cloth = mix(self.c0, grey(128.0), 0.3);
+                let cloth = self.base;
                 scale(cloth, 0.7 + 0.25 * folds + 0.06 * weave as f32)
             }
             _ => {

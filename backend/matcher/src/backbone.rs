@@ -106,8 +106,10 @@ impl Rows {
 
 #[derive(Debug, Clone)]
 struct Linear {
-    /// `[in, out]`, contiguous.
-    w_t: Tensor,
+    /// `[out, in]` as the checkpoint stores it (its storage shared with the loaded weights, not a
+    /// transposed copy: a copy doubled the network's memory while the weights were held); the
+    /// products read it through a transposed view.
+    w: Tensor,
     b: Tensor,
 }
 
@@ -116,7 +118,7 @@ impl Linear {
         let weight = w.get_with_shape(&format!("{name}.weight"), &[out_dim, in_dim])?;
         let b = w.get_with_shape(&format!("{name}.bias"), &[out_dim])?;
         Ok(Self {
-            w_t: weight.t()?.contiguous()?,
+            w: weight.contiguous()?,
             b,
         })
     }
@@ -129,7 +131,7 @@ impl Linear {
         let y = x
             .contiguous()?
             .reshape((rows, in_dim))?
-            .matmul(&self.w_t)?
+            .matmul(&self.w.t()?)?
             .broadcast_add(&self.b)?;
         let mut out_dims = dims;
         if let Some(l) = out_dims.last_mut() {
@@ -140,16 +142,16 @@ impl Linear {
 
     /// `dst ← dst + x·W + b` for `rows` rows of `x` (`[rows, in]`) into `dst` (`[rows, out]`).
     fn add_into(&self, x: &[f32], rows: usize, dst: &mut [f32]) -> Result<()> {
-        let (in_dim, out_dim) = self.w_t.dims2()?;
+        let (out_dim, in_dim) = self.w.dims2()?;
         with_floats(&self.b, |b| {
             kernels::add_bias_rows(dst, b);
             Ok(())
         })?;
-        with_floats(&self.w_t, |w| {
+        with_floats(&self.w, |w| {
             kernels::matmul(
                 MatMut::row_major(dst, rows, out_dim)?,
                 MatRef::row_major(x, rows, in_dim)?,
-                MatRef::row_major(w, in_dim, out_dim)?,
+                MatRef::row_major(w, out_dim, in_dim)?.t(),
                 true,
                 Threads::All,
             )

@@ -696,6 +696,7 @@ pub fn mast3r(args: BenchMast3rArgs) -> Result<()> {
         "backbone_seconds": stages.encoder + stages.decoder,
         "heads_seconds": stages.heads,
         "page_faults_per_forward": faults,
+        "peak_resident_bytes": peak_resident_bytes(),
         "batch": args.batch,
         "loop_seconds_per_frame": looped,
         "loop_seconds_per_pair": looped.map(|s| s / args.batch as f64),
@@ -703,7 +704,8 @@ pub fn mast3r(args: BenchMast3rArgs) -> Result<()> {
     });
     println!(
         "MASt3R ViT-L/ViT-B on {}, {width}x{height} pair, random weights: {:.2} s per forward, median of {} after a \
-         warm-up ({:.2} s encoder, {:.2} s decoders, {:.2} s heads); first (cold) forward {:.2} s; {} page faults per forward",
+         warm-up ({:.2} s encoder, {:.2} s decoders, {:.2} s heads); first (cold) forward {:.2} s; {} page faults per forward; \
+         peak resident {}",
         network.describe(),
         total,
         timed.len(),
@@ -712,6 +714,10 @@ pub fn mast3r(args: BenchMast3rArgs) -> Result<()> {
         stages.heads,
         first_seconds,
         faults.map_or_else(|| "?".to_string(), |f| f.to_string()),
+        peak_resident_bytes().map_or_else(
+            || "?".to_string(),
+            |b| format!("{:.2} GiB", b as f64 / (1u64 << 30) as f64)
+        ),
     );
     if let Some(s) = looped {
         println!(
@@ -814,6 +820,15 @@ impl BenchNetwork {
 
 /// Minor page faults of this process so far (Linux `/proc/self/stat`, field 10); `None` elsewhere.
 /// Each is a fresh page the kernel zeroed: the cost of memory the allocator handed back.
+/// The process's peak resident memory so far (`VmHWM`; Linux only): the network's weights, the
+/// forward's buffers and, until they are dropped, the weights it was built from.
+fn peak_resident_bytes() -> Option<u64> {
+    let status = std::fs::read_to_string("/proc/self/status").ok()?;
+    let line = status.lines().find(|l| l.starts_with("VmHWM:"))?;
+    let kib: u64 = line.split_whitespace().nth(1)?.parse().ok()?;
+    Some(kib * 1024)
+}
+
 fn minor_page_faults() -> Option<u64> {
     let stat = std::fs::read_to_string("/proc/self/stat").ok()?;
     // The command name (field 2) is in parentheses and may contain spaces: count after it.

@@ -465,20 +465,28 @@ impl GpuDecoder {
     /// Both decoders on two encoded views (the same batch size): the heads' input lists, as
     /// `mnav_matcher::Mast3rBackbone::decode` gives them.
     pub fn decode(&self, v1: &EncodedView, v2: &EncodedView) -> Result<(ViewTokens, ViewTokens)> {
-        self.decode_keeping(v1, v2, true)
+        self.decode_keeping(v1, v2, [true, true])
     }
 
     /// [`Self::decode`] reading back only what the local features read: each list holds the
     /// encoder's tokens and the last (normed) decoder layer, not the layers between.
     pub fn decode_ends(&self, v1: &EncodedView, v2: &EncodedView) -> Result<(ViewTokens, ViewTokens)> {
-        self.decode_keeping(v1, v2, false)
+        self.decode_keeping(v1, v2, [false, false])
     }
 
+    /// [`Self::decode`] reading back every layer of the first view only (the second's list as in
+    /// [`Self::decode_ends`]): what a head on the first view alone needs.
+    pub fn decode_first(&self, v1: &EncodedView, v2: &EncodedView) -> Result<(ViewTokens, ViewTokens)> {
+        self.decode_keeping(v1, v2, [true, false])
+    }
+
+    /// Decodes both views; `every_layer[i]`: whether view `i + 1`'s list holds every layer or only
+    /// the encoder's tokens and the last layer.
     fn decode_keeping(
         &self,
         v1: &EncodedView,
         v2: &EncodedView,
-        every_layer: bool,
+        every_layer: [bool; 2],
     ) -> Result<(ViewTokens, ViewTokens)> {
         let nn = &*self.nn;
         let (b, n1, e) = v1.tokens.dims3().map_err(candle_error)?;
@@ -543,8 +551,10 @@ impl GpuDecoder {
             blk2.forward(nn, (&f2, t2), (&f1, t1), &s2)?;
             nn.copy(&next1, &f1)?;
             // The last layer is read after dec_norm, below (dec_depth >= 1, validated).
-            if every_layer && hidden1.len() < self.blocks1.len() {
+            if every_layer[0] && hidden1.len() < self.blocks1.len() {
                 hidden1.push(tensor(&f1, n1)?);
+            }
+            if every_layer[1] && hidden2.len() < self.blocks2.len() {
                 hidden2.push(tensor(&f2, n2)?);
             }
         }
@@ -1120,7 +1130,8 @@ impl mnav_matcher::Mast3rBackend for GpuMast3r {
         &self,
         view: &EncodedView,
     ) -> std::result::Result<HeadOutput, mnav_matcher::MatcherError> {
-        let (v1, _) = self.decoder.decode(view, view).map_err(gpu_failed)?;
+        // Head 1 reads view 1's layers only: view 2's are not read back.
+        let (v1, _) = self.decoder.decode_first(view, view).map_err(gpu_failed)?;
         self.head1.forward(&v1, 0).map_err(gpu_failed)
     }
 

@@ -389,6 +389,17 @@ fn the_decoders_on_the_gpu_give_the_official_layers() {
         }
     }
     eprintln!("decoders: worst max-abs {worst:.2e} to the official layers and the CPU path");
+    // Reading back fewer layers changes nothing else: view 1's every layer, view 2's two ends.
+    let (f1, f2) = decoder.decode_first(&e1, &e2).unwrap();
+    assert_eq!((f1.hidden.len(), f2.hidden.len()), (depth + 1, 2));
+    for (got, want) in f1
+        .hidden
+        .iter()
+        .zip(&g1.hidden)
+        .chain(f2.hidden.iter().zip([&g2.hidden[0], &g2.hidden[depth]]))
+    {
+        assert_eq!(max_abs(got, want), 0.0);
+    }
     assert_eq!((g1.grid, g2.grid), (c1.grid, c2.grid));
     assert_eq!(
         max_abs(

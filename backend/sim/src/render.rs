@@ -15,7 +15,7 @@
 
 use crate::mesh::{Column, ColumnScratch, MeshGeometry};
 use crate::scene::{CEILING_INSTANCE, Category, FLOOR_INSTANCE, Scene};
-use crate::texture::{Look, Texture};
+use crate::texture::{LANES, Look, Texture};
 
 /// The camera: image size, horizontal field of view and height above the floor.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -209,10 +209,31 @@ impl FrameRenderer for Renderer {
     }
 }
 
+/// [`Renderer::render`]'s columns under `pulp`'s dispatch.
+struct Columns<'a> {
+    renderer: &'a mut Renderer,
+    scene: &'a Scene,
+    camera: &'a CameraSpec,
+    pose: &'a Pose2,
+    frame: &'a mut Frame,
+}
+
+impl pulp::WithSimd for Columns<'_> {
+    type Output = ();
+
+    #[inline(always)]
+    fn with_simd<S: pulp::Simd>(self, _simd: S) {
+        self.renderer
+            .render_columns(self.scene, self.camera, self.pose, self.frame);
+    }
+}
+
 /// Renders scenes; keeps per-column scratch space between frames.
 #[derive(Debug, Default)]
 pub struct Renderer {
     hits: Vec<ColumnHit>,
+    /// What each pixel of the current column sees, textured after the column is cast.
+    column: Vec<Surface>,
 }
 
 impl Renderer {
@@ -233,6 +254,20 @@ impl Renderer {
             render_mesh(mesh, camera, pose, frame);
             return;
         }
+        // Compiled for the widest instruction set the CPU has: the textures of a column's runs of
+        // one surface are computed eight pixels at a time (the same bits on every path).
+        mnav_core::simd::SimdPath::current().dispatch(Columns {
+            renderer: self,
+            scene,
+            camera,
+            pose,
+            frame,
+        });
+    }
+
+    #[inline(always)]
+    fn render_columns(&mut self, scene: &Scene, camera: &CameraSpec, pose: &Pose2, frame: &mut Frame) {
+        let (w, h) = (camera.width as usize, camera.height as usize);
         let f = camera.focal();
         let [cx, cy] = camera.principal_point();
         let (fw, rt) = (pose.forward(), pose.right());
@@ -243,19 +278,44 @@ impl Renderer {
             // Not normalised: the ray parameter t is then the camera depth z.
             let dir = [fw[0] + a * rt[0], fw[1] + a * rt[1]];
             self.collect_hits(scene, pose.position(), dir);
+            let mut column = std::mem::take(&mut self.column);
+            column.clear();
             for v in 0..h {
                 let b = (v as f32 + 0.5 - cy) / f;
                 let s = self.nearest_surface(scene, pose.position(), dir, eye, b);
                 let i = v * w + u;
                 frame.depth[i] = s.t;
                 frame.instance[i] = s.instance;
-                // Neighbouring pixels mostly see the same surface: keep its texture parameters.
-                if texture.seed() != s.texture || texture.look() != s.look {
-                    texture = Texture::new(s.texture, s.look);
-                }
-                let rgb = texture.rgb(s.uv, s.vertical);
-                frame.rgb[3 * i..3 * i + 3].copy_from_slice(&rgb);
+                column.push(s);
             }
+            // Runs of pixels on one surface, textured a vector of pixels at a time.
+            let mut start = 0;
+            while start < h {
+                let first = column[start];
+                let same = |s: &Surface| {
+                    s.texture == first.texture && s.look == first.look && s.vertical == first.vertical
+                };
+                let end = start + column[start..].iter().take_while(|s| same(s)).count();
+                if texture.seed() != first.texture || texture.look() != first.look {
+                    texture = Texture::new(first.texture, first.look);
+                }
+                for chunk in (start..end).step_by(LANES) {
+                    let n = LANES.min(end - chunk);
+                    let (mut us, mut vs) = ([0f32; LANES], [0f32; LANES]);
+                    for l in 0..LANES {
+                        // Lanes past the run repeat its last pixel; their colours are dropped.
+                        let s = &column[chunk + l.min(n - 1)];
+                        (us[l], vs[l]) = (s.uv[0], s.uv[1]);
+                    }
+                    let colours = texture.rgb_lanes(us, vs, first.vertical);
+                    for (l, rgb) in colours.iter().enumerate().take(n) {
+                        let i = (chunk + l) * w + u;
+                        frame.rgb[3 * i..3 * i + 3].copy_from_slice(rgb);
+                    }
+                }
+                start = end;
+            }
+            self.column = column;
         }
     }
 

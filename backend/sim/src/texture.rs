@@ -16,6 +16,9 @@ use serde::{Deserialize, Serialize};
 
 use crate::scene::Category;
 
+mod lanes;
+pub use lanes::LANES;
+
 /// How a scene's surfaces are textured.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]

@@ -1,0 +1,325 @@
+//! [`Texture::rgb`] for eight points of one surface at once: the same formulas, operation for
+//! operation, written as loops over lanes so that the compiler turns them into vector code where
+//! the caller runs with wide instructions (the renderer dispatches through `pulp`). Per-point
+//! branches become selections between both sides, so every lane gives the bits the scalar code
+//! gives (a property test holds them equal).
+
+use super::{FRAME, GROUT, LAMP, Look, Rgb, Texture, WOOD_DARK, grey, hash, mix, scale};
+
+/// Points per call.
+pub const LANES: usize = 8;
+
+type F = [f32; LANES];
+type I = [i32; LANES];
+type C = [Rgb; LANES];
+
+#[inline(always)]
+fn map<T: Copy, R: Copy + Default>(a: [T; LANES], f: impl Fn(T) -> R) -> [R; LANES] {
+    let mut out = [R::default(); LANES];
+    for l in 0..LANES {
+        out[l] = f(a[l]);
+    }
+    out
+}
+
+#[inline(always)]
+fn zip<A: Copy, B: Copy, R: Copy + Default>(
+    a: [A; LANES],
+    b: [B; LANES],
+    f: impl Fn(A, B) -> R,
+) -> [R; LANES] {
+    let mut out = [R::default(); LANES];
+    for l in 0..LANES {
+        out[l] = f(a[l], b[l]);
+    }
+    out
+}
+
+/// `floor_i32` of every lane (the scalar helper's arithmetic).
+#[inline(always)]
+fn floor8(x: F) -> I {
+    map(x, super::floor_i32)
+}
+
+#[inline(always)]
+fn lattice8(seed: u32, i: I, j: I) -> F {
+    zip(i, j, |i, j| super::lattice(seed, i, j))
+}
+
+/// [`super::value_noise`] with one seed per lane.
+#[inline(always)]
+fn value_noise8(seed: [u32; LANES], x: F, y: F) -> F {
+    let mut out = [0f32; LANES];
+    for l in 0..LANES {
+        out[l] = super::value_noise(seed[l], x[l], y[l]);
+    }
+    out
+}
+
+#[inline(always)]
+fn select(keep: [bool; LANES], a: C, b: C) -> C {
+    let mut out = b;
+    for l in 0..LANES {
+        if keep[l] {
+            out[l] = a[l];
+        }
+    }
+    out
+}
+
+impl Texture {
+    /// [`Self::rgb`] of `LANES` points (`u[l], v[l]`) of this surface.
+    #[inline(always)]
+    pub fn rgb_lanes(&self, u: F, v: F, vertical: bool) -> [[u8; 3]; LANES] {
+        let c = match self.look {
+            Look::Smooth => self.smooth_lanes(u, v),
+            Look::Floor => self.floor_lanes(u, v),
+            Look::Ceiling => self.ceiling_lanes(u, v),
+            Look::Wall => self.wall_lanes(u, v, vertical),
+            Look::Furniture => self.furniture_lanes(u, v, vertical),
+        };
+        let byte = |v: f32| v.clamp(0.0, 255.0) as u8;
+        map(c, |c| [byte(c[0]), byte(c[1]), byte(c[2])])
+    }
+
+    #[inline(always)]
+    fn smooth_lanes(&self, u: F, v: F) -> C {
+        let h = self.hashed;
+        let mut t = value_noise8([h; LANES], map(u, |u| u * self.scale), map(v, |v| v * self.scale));
+        let grain = lattice8(
+            h ^ 0xabcd,
+            floor8(map(u, |u| u * 50.0)),
+            floor8(map(v, |v| v * 50.0)),
+        );
+        match h % 3 {
+            1 => {
+                let s = zip(u, v, |u, v| (u + v * 0.3) * (4.0 + (h % 7) as f32));
+                let stripes = map(s, |s| s - super::floor_i32(s) as f32);
+                t = zip(t, stripes, |t, stripes| 0.7 * t + 0.3 * f32::from(stripes > 0.5));
+            }
+            2 => {
+                let tile = zip(
+                    floor8(map(u, |u| u * 3.0)),
+                    floor8(map(v, |v| v * 3.0)),
+                    |a, b| (a + b) & 1,
+                );
+                t = zip(t, tile, |t, tile| 0.75 * t + 0.25 * tile as f32);
+            }
+            _ => {}
+        }
+        let k = zip(t, grain, |t, grain| (t * 0.85 + grain * 0.15).clamp(0.0, 1.0));
+        map(k, |k| mix(self.c0, self.c1, k))
+    }
+
+    #[inline(always)]
+    fn floor_lanes(&self, u: F, v: F) -> C {
+        let h = self.hashed;
+        let fine = lattice8(
+            h ^ 0xabcd,
+            floor8(map(u, |u| u * 100.0)),
+            floor8(map(v, |v| v * 25.0)),
+        );
+        if h & 1 == 0 {
+            let width = 0.14 + ((h >> 4) & 7) as f32 * 0.01;
+            let length = 1.0 + ((h >> 7) & 3) as f32 * 0.3;
+            let i = floor8(map(u, |u| u / width));
+            let across = zip(u, i, |u, i| u / width - i as f32);
+            let lift = map(i, |i| super::lattice(h ^ 3, i, 0));
+            let shifted = zip(v, lift, |v, lift| (v + lift * length) / length);
+            let j = floor8(shifted);
+            let along = zip(shifted, j, |s, j| (s - j as f32) * length);
+            let tone = lattice8(h ^ 5, i, j);
+            let streaks = value_noise8([h ^ 0x1234; LANES], map(u, |u| u * 40.0), map(v, |v| v * 2.0));
+            let wood = self.base;
+            let mut c = [[0f32; 3]; LANES];
+            for l in 0..LANES {
+                let t = 0.35 * tone[l] + 0.45 * streaks[l] + 0.2 * fine[l];
+                c[l] = mix(scale(wood, 0.7), wood, t);
+            }
+            let joint = zip(across, along, |a, b| a < 0.03 || b < 0.004);
+            select(joint, map(c, |c| scale(c, 0.45)), c)
+        } else {
+            let size = 0.3 + ((h >> 4) & 3) as f32 * 0.1;
+            let (iu, iv) = (floor8(map(u, |u| u / size)), floor8(map(v, |v| v / size)));
+            let du = zip(u, iu, |u, iu| u - iu as f32 * size);
+            let dv = zip(v, iv, |v, iv| v - iv as f32 * size);
+            let grout = map(fine, |fine| scale(GROUT, 0.9 + 0.1 * fine));
+            let tone = map(lattice8(h ^ 9, iu, iv), |t| 0.9 + 0.2 * t);
+            let marble = value_noise8([h; LANES], map(u, |u| u * 6.0), map(v, |v| v * 6.0));
+            let speckle = lattice8(
+                h ^ 0x77,
+                floor8(map(u, |u| u * 120.0)),
+                floor8(map(v, |v| v * 120.0)),
+            );
+            let mut tile = [[0f32; 3]; LANES];
+            for l in 0..LANES {
+                tile[l] = scale(self.base, tone[l] * (0.8 + 0.15 * marble[l] + 0.1 * speckle[l]));
+            }
+            let joint = zip(du, dv, |du, dv| du < 0.006 || dv < 0.006);
+            select(joint, grout, tile)
+        }
+    }
+
+    #[inline(always)]
+    fn ceiling_lanes(&self, u: F, v: F) -> C {
+        let h = self.hashed;
+        let du = map(u, |u| super::fract(u / 2.5) * 2.5 - 1.25);
+        let dv = map(v, |v| super::fract(v / 2.5) * 2.5 - 1.25);
+        let r2 = zip(du, dv, |du, dv| du * du + dv * dv);
+        let paint = self.base;
+        let fine = lattice8(
+            h ^ 0xabcd,
+            floor8(map(u, |u| u * 200.0)),
+            floor8(map(v, |v| v * 200.0)),
+        );
+        let noise = value_noise8([h; LANES], map(u, |u| u * 2.0), map(v, |v| v * 2.0));
+        let mut c = [[0f32; 3]; LANES];
+        for l in 0..LANES {
+            c[l] = scale(paint, 0.95 + 0.04 * noise[l] + 0.03 * fine[l]);
+        }
+        let c = select(map(r2, |r2| r2 < 0.0484), [scale(paint, 0.6); LANES], c);
+        select(map(r2, |r2| r2 < 0.04), [LAMP; LANES], c)
+    }
+
+    #[inline(always)]
+    fn wall_lanes(&self, u: F, v: F, vertical: bool) -> C {
+        let h = self.hashed;
+        let fine = lattice8(
+            h ^ 0xabcd,
+            floor8(map(u, |u| u * 200.0)),
+            floor8(map(v, |v| v * 200.0)),
+        );
+        let paint = self.base;
+        let noise = value_noise8([h; LANES], map(u, |u| u * 3.0), map(v, |v| v * 3.0));
+        let mut plaster = [[0f32; 3]; LANES];
+        for l in 0..LANES {
+            plaster[l] = scale(paint, 0.9 + 0.07 * noise[l] + 0.05 * fine[l]);
+        }
+        if !vertical {
+            return plaster;
+        }
+        let board_colour = if (h >> 3) & 1 == 0 { grey(238.0) } else { WOOD_DARK };
+        let board = zip(v, fine, |v, fine| {
+            let shade = if v >= 0.09 { 0.7 } else { 0.92 + 0.08 * fine };
+            scale(board_colour, shade)
+        });
+        let k = floor8(map(u, |u| u / 1.7));
+        let x = zip(u, k, |u, k| u - k as f32 * 1.7);
+        let hung = map(k, |k| super::lattice(h ^ 21, k, 0) > 0.5);
+        let mut in_print = [false; LANES];
+        let mut on_frame = [false; LANES];
+        for l in 0..LANES {
+            in_print[l] = hung[l] && (0.45..1.25).contains(&x[l]) && (1.15..1.75).contains(&v[l]);
+            on_frame[l] = !(0.48..1.22).contains(&x[l]) || !(1.18..1.72).contains(&v[l]);
+        }
+        // The print: two colours in posterised noise, one cell seed per lane.
+        let cell = map(k, |k| hash(h ^ (k as u32).wrapping_mul(0x2545_f491)));
+        let t = value_noise8(cell, map(x, |x| x * 8.0), map(v, |v| v * 8.0));
+        let mut print = [[0f32; 3]; LANES];
+        for l in 0..LANES {
+            let bands = super::floor_i32(t[l] * 4.0) as f32 * 0.25;
+            print[l] = mix(
+                super::colour_of(hash(cell[l] ^ 11)),
+                super::colour_of(hash(cell[l] ^ 12)),
+                bands,
+            );
+        }
+        let picture = select(on_frame, [FRAME; LANES], print);
+        let c = select(in_print, picture, plaster);
+        select(map(v, |v| v < 0.1), board, c)
+    }
+
+    #[inline(always)]
+    fn furniture_lanes(&self, u: F, v: F, vertical: bool) -> C {
+        let h = self.hashed;
+        match h % 3 {
+            0 => {
+                let bend = value_noise8([h; LANES], map(u, |u| u * 1.5), map(v, |v| v * 0.4));
+                let band = zip(v, bend, |v, bend| super::fract((v * 0.5 + bend * 2.5) * 7.0));
+                let fine = lattice8(
+                    h ^ 0xabcd,
+                    floor8(map(u, |u| u * 300.0)),
+                    floor8(map(v, |v| v * 60.0)),
+                );
+                zip(band, fine, |band, fine| {
+                    scale(self.base, 0.6 + 0.3 * band * band + 0.1 * fine)
+                })
+            }
+            1 => {
+                let weave = zip(
+                    floor8(map(u, |u| u * 250.0)),
+                    floor8(map(v, |v| v * 250.0)),
+                    |a, b| (a + b) & 1,
+                );
+                let folds = value_noise8([h; LANES], map(u, |u| u * 4.0), map(v, |v| v * 4.0));
+                zip(folds, weave, |folds, weave| {
+                    scale(self.base, 0.7 + 0.25 * folds + 0.06 * weave as f32)
+                })
+            }
+            _ => {
+                let fine = lattice8(
+                    h ^ 0xabcd,
+                    floor8(map(u, |u| u * 200.0)),
+                    floor8(map(v, |v| v * 200.0)),
+                );
+                let mut c = [[0f32; 3]; LANES];
+                for l in 0..LANES {
+                    let groove =
+                        super::fract(u[l] / 0.45) < 0.025 || (vertical && super::fract(v[l] / 0.4) < 0.03);
+                    let panel = scale(self.base, 0.85 + 0.1 * fine[l]);
+                    c[l] = if groove { scale(panel, 0.5) } else { panel };
+                }
+                c
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    #![allow(clippy::unwrap_used, clippy::expect_used)]
+    use super::*;
+    use proptest::prelude::*;
+
+    struct Lanes<'t> {
+        texture: &'t Texture,
+        u: F,
+        v: F,
+        vertical: bool,
+    }
+
+    impl pulp::WithSimd for Lanes<'_> {
+        type Output = [[u8; 3]; LANES];
+
+        #[inline(always)]
+        fn with_simd<S: pulp::Simd>(self, _simd: S) -> Self::Output {
+            self.texture.rgb_lanes(self.u, self.v, self.vertical)
+        }
+    }
+
+    proptest! {
+        #![proptest_config(ProptestConfig::with_cases(512))]
+        /// Eight points at once give the scalar colours, bit for bit, for every look.
+        #[test]
+        fn lanes_equal_the_scalar_texture(
+            seed in any::<u32>(),
+            look in 0usize..5,
+            vertical in any::<bool>(),
+            points in prop::collection::vec((-40.0f32..40.0, -3.0f32..6.0), LANES),
+        ) {
+            let look = [Look::Smooth, Look::Floor, Look::Ceiling, Look::Wall, Look::Furniture][look];
+            let texture = Texture::new(seed, look);
+            let (mut u, mut v) = ([0f32; LANES], [0f32; LANES]);
+            for (l, (a, b)) in points.iter().enumerate() {
+                (u[l], v[l]) = (*a, *b);
+            }
+            // Compiled for each instruction set, as the renderer runs it.
+            for path in mnav_core::simd::SimdPath::available() {
+                let lanes = path.dispatch(Lanes { texture: &texture, u, v, vertical });
+                for l in 0..LANES {
+                    prop_assert_eq!(lanes[l], texture.rgb([u[l], v[l]], vertical), "{:?} lane {} at {:?}", path, l, (u[l], v[l]));
+                }
+            }
+        }
+    }
+}

@@ -89,7 +89,8 @@ pub(crate) fn hash(mut x: u32) -> u32 {
 #[inline]
 fn lattice(seed: u32, i: i32, j: i32) -> f32 {
     let h = hash(seed ^ (i as u32).wrapping_mul(0x9e37_79b9) ^ (j as u32).wrapping_mul(0x85eb_ca6b));
-    (h >> 8) as f32 / (1u32 << 24) as f32
+    // Through `i32` (24 bits: exact either way), which converts in one vector instruction.
+    ((h >> 8) as i32) as f32 / (1u32 << 24) as f32
 }
 
 /// `floor` without a libm call (the default x86-64 target has no SSE4.1 `roundss`).

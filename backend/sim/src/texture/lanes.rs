@@ -35,10 +35,25 @@ fn zip<A: Copy, B: Copy, R: Copy + Default>(
     out
 }
 
-/// `floor_i32` of every lane (the scalar helper's arithmetic).
+/// `floor_i32` of every lane. Float-to-integer conversions do not vectorise (Rust's saturate), so
+/// where every lane is below 2²² in size the floor is found by adding 1.5·2²³, which rounds to
+/// the nearest integer and leaves it in the low mantissa bits, then stepping down one where that
+/// rounded up: exact there, the same integers as `floor_i32`; other lanes (or NaN) take it lane by
+/// lane.
 #[inline(always)]
 fn floor8(x: F) -> I {
-    map(x, super::floor_i32)
+    const MAGIC: f32 = 12_582_912.0; // 1.5·2²³, bits 0x4B40_0000
+    let small = x.iter().fold(true, |ok, &x| ok & (x.abs() < 4_194_304.0));
+    if !small {
+        return map(x, super::floor_i32);
+    }
+    map(x, |x| {
+        let mut m = x + MAGIC;
+        if m - MAGIC > x {
+            m -= 1.0;
+        }
+        m.to_bits() as i32 - MAGIC.to_bits() as i32
+    })
 }
 
 #[inline(always)]
@@ -299,6 +314,20 @@ mod tests {
 
     proptest! {
         #![proptest_config(ProptestConfig::with_cases(512))]
+        /// The lanes' floor is `floor_i32`'s, in range and out of it.
+        #[test]
+        fn lane_floor_equals_the_scalar_floor(xs in prop::collection::vec(prop_oneof![
+            -5.0e6f32..5.0e6, -10.0f32..10.0, (-4000i32..4000).prop_map(|i| i as f32),
+            (-4000i32..4000).prop_map(|i| i as f32 + 0.5), Just(f32::NAN), Just(-0.0f32),
+        ], LANES)) {
+            let mut x = [0f32; LANES];
+            x.copy_from_slice(&xs);
+            let lanes = floor8(x);
+            for l in 0..LANES {
+                prop_assert_eq!(lanes[l], crate::texture::floor_i32(x[l]), "{}", x[l]);
+            }
+        }
+
         /// Eight points at once give the scalar colours, bit for bit, for every look.
         #[test]
         fn lanes_equal_the_scalar_texture(

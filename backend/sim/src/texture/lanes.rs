@@ -227,6 +227,11 @@ impl Texture {
             in_print[l] = hung[l] && (0.45..1.25).contains(&x[l]) && (1.15..1.75).contains(&v[l]);
             on_frame[l] = !(0.48..1.22).contains(&x[l]) || !(1.18..1.72).contains(&v[l]);
         }
+        let skirting = map(v, |v| v < 0.1);
+        if !in_print.contains(&true) {
+            // Most of a wall holds no print: its colours (six hashes a lane) are not needed.
+            return select(skirting, board, plaster);
+        }
         // The print: two colours in posterised noise, one cell seed per lane.
         let cell = map(k, |k| hash(h ^ (k as u32).wrapping_mul(0x2545_f491)));
         let t = value_noise8(cell, map(x, |x| x * 8.0), map(v, |v| v * 8.0));
@@ -241,7 +246,7 @@ impl Texture {
         }
         let picture = select(on_frame, [FRAME; LANES], print);
         let c = select(in_print, picture, plaster);
-        select(map(v, |v| v < 0.1), board, c)
+        select(skirting, board, c)
     }
 
     #[inline(always)]

@@ -453,10 +453,24 @@ fn a_pairs_descriptors_on_the_gpu_are_the_official_ones() {
     fn desc(d: &mnav_matcher::HeadDescriptors) -> mnav_matcher::DescMap<'_> {
         mnav_matcher::DescMap::new(d.height, d.width, d.desc_dim, &d.desc).unwrap()
     }
+    let (shared, official) = official_matches_found(&dir, &desc(&d1), &desc(&d2));
+    assert!(
+        shared * 100 >= official * 99,
+        "{shared} of {official} official matches"
+    );
+}
+
+/// How many of the official matches of the fixture's first pair (`pair1.readme_dot_s8`) the
+/// reciprocal search over these descriptors finds, and how many there are.
+fn official_matches_found(
+    dir: &std::path::Path,
+    view1: &mnav_matcher::DescMap,
+    view2: &mnav_matcher::DescMap,
+) -> (usize, usize) {
     let found =
-        mnav_matcher::fast_reciprocal_nns(&desc(&d1), &desc(&d2), &mnav_matcher::MatchOptions::default())
-            .unwrap();
-    let official = candle_core::safetensors::load_buffer(&bytes("matches.safetensors"), &cpu).unwrap();
+        mnav_matcher::fast_reciprocal_nns(view1, view2, &mnav_matcher::MatchOptions::default()).unwrap();
+    let bytes = std::fs::read(dir.join("matches.safetensors")).unwrap();
+    let official = candle_core::safetensors::load_buffer(&bytes, &candle_core::Device::Cpu).unwrap();
     let xy1 = official["pair1.readme_dot_s8.xy_view1"].to_vec2::<i64>().unwrap();
     let xy2 = official["pair1.readme_dot_s8.xy_view2"].to_vec2::<i64>().unwrap();
     let theirs: std::collections::HashSet<[usize; 4]> = xy1
@@ -470,11 +484,7 @@ fn a_pairs_descriptors_on_the_gpu_are_the_official_ones() {
         .zip(&found.xy2)
         .filter(|(p, q)| theirs.contains(&[p[0], p[1], q[0], q[1]]))
         .count();
-    assert!(
-        shared * 100 >= theirs.len() * 99,
-        "{shared} of {} official matches",
-        theirs.len()
-    );
+    (shared, theirs.len())
 }
 
 /// The whole network on the GPU — encoder, both decoders, both heads (DPT and local features) —
@@ -723,26 +733,9 @@ fn the_whole_network_over_f16_weights_stays_near_the_official_outputs() {
     fn desc(o: &mnav_matcher::HeadOutput) -> mnav_matcher::DescMap<'_> {
         mnav_matcher::DescMap::new(o.height, o.width, o.desc_dim, &o.desc).unwrap()
     }
-    let found =
-        mnav_matcher::fast_reciprocal_nns(&desc(&out.view1), &desc(&out.view2), &Default::default()).unwrap();
-    let official =
-        candle_core::safetensors::load_buffer(&std::fs::read(dir.join("matches.safetensors")).unwrap(), &cpu)
-            .unwrap();
-    let xy1 = official["pair1.readme_dot_s8.xy_view1"].to_vec2::<i64>().unwrap();
-    let xy2 = official["pair1.readme_dot_s8.xy_view2"].to_vec2::<i64>().unwrap();
-    let theirs: std::collections::HashSet<[usize; 4]> = xy1
-        .iter()
-        .zip(&xy2)
-        .map(|(p, q)| [p[0] as usize, p[1] as usize, q[0] as usize, q[1] as usize])
-        .collect();
-    let shared = found
-        .xy1
-        .iter()
-        .zip(&found.xy2)
-        .filter(|(p, q)| theirs.contains(&[p[0], p[1], q[0], q[1]]))
-        .count();
-    eprintln!("f16 weights: {shared} of {} official matches", theirs.len());
-    assert!(shared * 100 >= theirs.len() * 99, "{shared} of {}", theirs.len());
+    let (shared, official) = official_matches_found(&dir, &desc(&out.view1), &desc(&out.view2));
+    eprintln!("f16 weights: {shared} of {official} official matches");
+    assert!(shared * 100 >= official * 99, "{shared} of {official}");
 }
 
 /// Tolerances of f16 weights, relative to 1 + |official value|: each weight is rounded by up to

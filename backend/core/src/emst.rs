@@ -45,11 +45,6 @@ impl pulp::WithSimd for PrimDense<'_> {
     }
 }
 
-/// `0, 1, 2, …`: lane numbers.
-const IOTA: [f32; 16] = [
-    0.0, 1.0, 2.0, 3.0, 4.0, 5.0, 6.0, 7.0, 8.0, 9.0, 10.0, 11.0, 12.0, 13.0, 14.0, 15.0,
-];
-
 #[inline(always)]
 fn prim_dense_loop<S: pulp::Simd>(simd: S, points: &[Point3]) -> Vec<(u32, u32)> {
     let n = points.len();
@@ -73,7 +68,7 @@ fn prim_dense_loop<S: pulp::Simd>(simd: S, points: &[Point3]) -> Vec<(u32, u32)>
     let mut parent = vec![0f32; padded];
     let mut edges = Vec::with_capacity(n - 1);
     let (mut cx, mut cy, mut cz, mut current) = (points[0][0], points[0][1], points[0][2], 0f32);
-    let iota = simd.partial_load_f32s(&IOTA[..lanes]);
+    let iota = crate::simd::lane_numbers(simd);
     let step = simd.splat_f32s(lanes as f32);
     let inf = simd.splat_f32s(f32::INFINITY);
     for len in (1..n).rev() {

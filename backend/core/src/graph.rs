@@ -293,7 +293,7 @@ impl PixelMap {
                 (kept, dropped)
             })
             .collect();
-        let mut correspondences: Vec<(u32, u32, u32, u32)> =
+        let mut correspondences: Vec<Correspondence> =
             Vec::with_capacity(kept.iter().map(|k| k.0.len()).sum());
         let mut frame_pixels: Vec<Vec<u32>> = vec![Vec::new(); frames];
         for (pair_kept, dropped) in kept {

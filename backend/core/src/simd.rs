@@ -18,6 +18,16 @@ use std::sync::OnceLock;
 
 use pulp::{Simd, WithSimd};
 
+/// `0, 1, 2, …` as a vector of `simd`'s width (up to AVX-512's sixteen `f32` lanes): lane numbers,
+/// for masking the lanes past a slice's end or tracking where a running minimum was found.
+#[inline(always)]
+pub(crate) fn lane_numbers<S: Simd>(simd: S) -> S::f32s {
+    const NUMBERS: [f32; 16] = [
+        0.0, 1.0, 2.0, 3.0, 4.0, 5.0, 6.0, 7.0, 8.0, 9.0, 10.0, 11.0, 12.0, 13.0, 14.0, 15.0,
+    ];
+    simd.partial_load_f32s(&NUMBERS[..S::F32_LANES])
+}
+
 /// The environment variable that caps the instruction set.
 pub const SIMD_VARIABLE: &str = "MNAV_SIMD";
 

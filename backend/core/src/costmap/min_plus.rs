@@ -768,11 +768,6 @@ impl WithSimd for Prune<'_> {
     }
 }
 
-/// `0, 1, 2, …` for lane masks.
-const IOTA: [f32; PAD] = [
-    0.0, 1.0, 2.0, 3.0, 4.0, 5.0, 6.0, 7.0, 8.0, 9.0, 10.0, 11.0, 12.0, 13.0, 14.0, 15.0,
-];
-
 /// The lanes of `mask` as bits (bit `j` = lane `j`). (Not `Simd::first_true_m32s`: in pulp 0.22 it
 /// counts leading zeros of bit masks, which is the wrong end for AVX-512 and scalar masks.)
 #[inline(always)]
@@ -827,7 +822,7 @@ fn prune<S: Simd>(
     let (cs, _) = S::as_simd_f32s(&parent.c[..padded]);
     let (distances, _) = S::as_mut_simd_f32s(&mut scratch.distances[..padded]);
     let (values, _) = S::as_mut_simd_f32s(&mut scratch.values[..padded]);
-    let iota = simd.partial_load_f32s(&IOTA[..lanes]);
+    let iota = crate::simd::lane_numbers(simd);
     let valid = |chunk: usize| {
         let left = (n - chunk * lanes).min(lanes) as f32;
         simd.less_than_f32s(iota, simd.splat_f32s(left))
@@ -1131,6 +1126,12 @@ mod tests {
         }
     }
 
+    /// Corner `i` of a box (bit `j` of `i`: the maximum along axis `j`).
+    fn corner(bbox: &Aabb, i: usize) -> Point3 {
+        let pick = |j: usize| if i >> j & 1 == 0 { bbox.min[j] } else { bbox.max[j] };
+        [pick(0), pick(1), pick(2)]
+    }
+
     /// A box (some of them flat or a point) and sources: scattered ones with random costs and,
     /// mostly, a distance field from a goal (`c = |m − g|`, jittered by a few ulps), whose sources
     /// near each line to the goal nearly tie everywhere: the case the pruning bound is tightest on.
@@ -1172,17 +1173,7 @@ mod tests {
                     // corner, the centre or a random point (some of the test's samples).
                     let t = rng.unit();
                     let from = match rng.below(3) {
-                        0 => {
-                            let corner = rng.below(8);
-                            let pick = |j: usize| {
-                                if corner >> j & 1 == 0 {
-                                    bbox.min[j]
-                                } else {
-                                    bbox.max[j]
-                                }
-                            };
-                            [pick(0), pick(1), pick(2)]
-                        }
+                        0 => corner(&bbox, rng.below(8)),
                         1 => centre,
                         _ => [
                             centre[0] + (rng.unit() - 0.5) * 2.0 * half[0],
@@ -1216,12 +1207,7 @@ mod tests {
             let sources = CostSources::new(&points, &costs);
             let all = Workspace::new(&sources, 0);
             let mut rng = crate::rng::SplitMix64::new(seed);
-            let mut samples: Vec<Point3> = (0..8)
-                .map(|corner| {
-                    let pick = |j: usize| if corner >> j & 1 == 0 { bbox.min[j] } else { bbox.max[j] };
-                    [pick(0), pick(1), pick(2)]
-                })
-                .collect();
+            let mut samples: Vec<Point3> = (0..8).map(|i| corner(&bbox, i)).collect();
             samples.push(box_centre(&bbox));
             for _ in 0..200 {
                 let lerp = |j: usize, t: f32| bbox.min[j] + t * (bbox.max[j] - bbox.min[j]);

@@ -55,10 +55,10 @@ def load(bundle):
 
 
 def distances(points):
-    """All pairwise distances of float32 points, in float32 and in the order ours computes them, so
-    that near-ties order the same way in both minimum spanning trees (`distance_matrix` works in
-    float64, where a pair of edges within a rounding of each other may swap, giving another tree
-    and paths up to a percent apart)."""
+    """All pairwise distances of float32 points, in float32 and in the order ours computes them: the
+    edge weights ours uses, so that both trees weigh the same to the rounding of their sums
+    (`distance_matrix` works in float64). Exactly tied distances may still give another tree of
+    the same weight."""
     d = points[:, None, :] - points[None, :, :]
     dx, dy, dz = d[..., 0], d[..., 1], d[..., 2]
     return np.sqrt(dx * dx + dy * dy + dz * dz)
@@ -121,8 +121,8 @@ def add_goal(graph, goal, width, height, pointmaps):
     if not members:
         sys.exit("the goal frame has no node")
     pixels = np.array(members) - base
-    distances = np.linalg.norm(pointmaps[frame][pixels].astype(np.float64) - centroid, axis=1)
-    graph.add_weighted_edges_from(zip([GOAL] * len(members), members, distances.tolist()))
+    lengths = np.linalg.norm(pointmaps[frame][pixels].astype(np.float64) - centroid, axis=1)
+    graph.add_weighted_edges_from(zip([GOAL] * len(members), members, lengths.tolist()))
 
 
 def main():

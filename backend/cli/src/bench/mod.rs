@@ -70,7 +70,8 @@ pub struct BenchMapArgs {
     json: bool,
     /// Also time the published approach in Python (networkx + scipy + numpy, the script
     /// `backend/core/benches/published_map.py`) against ours on the same denser 178-frame bundle,
-    /// in the same run, and check that both give every node the same cost.
+    /// in the same run, and check that both build the same graph (nodes, reachability, each
+    /// frame's tree weight; how many nodes cost the same is reported).
     #[arg(long)]
     published: bool,
     /// The Python interpreter for `--published` (it needs numpy, scipy and networkx).
@@ -680,6 +681,7 @@ pub fn mast3r(args: BenchMast3rArgs) -> Result<()> {
         _ => None,
     };
     drop(weights);
+    let peak_resident = peak_resident_bytes();
     let report = json!({
         "bench": "mast3r",
         "simd": mnav_core::simd::SimdPath::current().name(),
@@ -696,7 +698,7 @@ pub fn mast3r(args: BenchMast3rArgs) -> Result<()> {
         "backbone_seconds": stages.encoder + stages.decoder,
         "heads_seconds": stages.heads,
         "page_faults_per_forward": faults,
-        "peak_resident_bytes": peak_resident_bytes(),
+        "peak_resident_bytes": peak_resident,
         "batch": args.batch,
         "loop_seconds_per_frame": looped,
         "loop_seconds_per_pair": looped.map(|s| s / args.batch as f64),
@@ -714,7 +716,7 @@ pub fn mast3r(args: BenchMast3rArgs) -> Result<()> {
         stages.heads,
         first_seconds,
         faults.map_or_else(|| "?".to_string(), |f| f.to_string()),
-        peak_resident_bytes().map_or_else(
+        peak_resident.map_or_else(
             || "?".to_string(),
             |b| format!("{:.2} GiB", b as f64 / (1u64 << 30) as f64)
         ),

@@ -1,6 +1,7 @@
 //! `bench map --published`: our map build and Dijkstra beside the published approach in Python
 //! (networkx + scipy + numpy; `backend/core/benches/published_map.py`, written for this project) on
-//! the same teach bundle, in the same run, with the two implementations' node costs compared.
+//! the same teach bundle, in the same run, with the two implementations' graphs checked to be the
+//! same and their node costs compared.
 
 use std::path::Path;
 use std::process::Command;
@@ -10,7 +11,7 @@ use mnav_bundle::npy::read_npy;
 use mnav_core::{BuildOptions, PixelMap};
 use serde_json::{Value, json};
 
-use super::{median_seconds, scene};
+use super::{median, median_seconds, scene};
 
 /// The baseline, carried in the binary so that the benchmark needs no checkout beside it.
 const SCRIPT: &str = include_str!("../../../core/benches/published_map.py");
@@ -37,7 +38,8 @@ pub fn check_python(python: &str) -> Result<()> {
 }
 
 /// Writes the bundle, times ours (before and after the Python runs, so that both see the same
-/// machine), runs the baseline once with `repeats` runs of its own, and checks the costs.
+/// machine), runs the baseline once with `repeats` runs of its own, and checks that both built the
+/// same graph (see [`check_agreement`]).
 pub fn published(python: &str, repeats: usize, quick: bool) -> Result<Value> {
     let dir = tempfile::tempdir().context("creating a folder for the bundle")?;
     let bundle = dir.path().join("bundle");
@@ -90,12 +92,10 @@ pub fn published(python: &str, repeats: usize, quick: bool) -> Result<Value> {
         .and_then(|line| serde_json::from_str(line).context("the Python baseline's report is not JSON"))?;
     time_ours()?;
 
-    let agreement = compare_costs(&map, &costs, &costs_dir)?;
+    let agreement = check_agreement(&map, &costs, &costs_dir)?;
     let seconds = |v: &Value, key: &str| v[key].as_f64().unwrap_or(f64::NAN);
     let python_total = seconds(&theirs, "build_seconds") + seconds(&theirs, "dijkstra_seconds");
-    let mut ours_sorted = ours.clone();
-    ours_sorted.sort_by(f64::total_cmp);
-    let ours_total = ours_sorted[ours_sorted.len() / 2];
+    let ours_total = median(&mut ours.clone());
     Ok(json!({
         "frames": map.frame_count(),
         "nodes": map.node_count(),
@@ -113,7 +113,7 @@ pub fn published(python: &str, repeats: usize, quick: bool) -> Result<Value> {
 /// held to a tolerance: synthetic frames have exactly tied distances (regular structures), where
 /// two minimum spanning trees of equal weight may pick different edges, and a path through a
 /// different tree may be a few percent longer or shorter.
-fn compare_costs(map: &PixelMap, costs: &mnav_core::NodeCosts, dir: &Path) -> Result<Value> {
+fn check_agreement(map: &PixelMap, costs: &mnav_core::NodeCosts, dir: &Path) -> Result<Value> {
     let nodes = read_npy::<i32>(&dir.join("nodes.npy"))?;
     let theirs = read_npy::<f32>(&dir.join("costs.npy"))?;
     let their_trees = read_npy::<f32>(&dir.join("tree_weights.npy"))?;

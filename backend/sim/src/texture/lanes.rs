@@ -61,6 +61,17 @@ fn lattice8(seed: u32, i: I, j: I) -> F {
     zip(i, j, |i, j| super::lattice(seed, i, j))
 }
 
+/// The lattice value of each lane's cell of a grid of `per_metre` cells per metre along `u` and
+/// `v`: `lattice(seed, floor_i32(u · per_metre[0]), floor_i32(v · per_metre[1]))`.
+#[inline(always)]
+fn cell8(seed: u32, u: F, v: F, per_metre: [f32; 2]) -> F {
+    lattice8(
+        seed,
+        floor8(map(u, |u| u * per_metre[0])),
+        floor8(map(v, |v| v * per_metre[1])),
+    )
+}
+
 /// [`super::value_noise`] with one seed per lane.
 #[inline(always)]
 fn value_noise8(seed: [u32; LANES], x: F, y: F) -> F {
@@ -101,11 +112,7 @@ impl Texture {
     fn smooth_lanes(&self, u: F, v: F) -> C {
         let h = self.hashed;
         let mut t = value_noise8([h; LANES], map(u, |u| u * self.scale), map(v, |v| v * self.scale));
-        let grain = lattice8(
-            h ^ 0xabcd,
-            floor8(map(u, |u| u * 50.0)),
-            floor8(map(v, |v| v * 50.0)),
-        );
+        let grain = cell8(h ^ 0xabcd, u, v, [50.0, 50.0]);
         match h % 3 {
             1 => {
                 let s = zip(u, v, |u, v| (u + v * 0.3) * (4.0 + (h % 7) as f32));
@@ -129,11 +136,7 @@ impl Texture {
     #[inline(always)]
     fn floor_lanes(&self, u: F, v: F) -> C {
         let h = self.hashed;
-        let fine = lattice8(
-            h ^ 0xabcd,
-            floor8(map(u, |u| u * 100.0)),
-            floor8(map(v, |v| v * 25.0)),
-        );
+        let fine = cell8(h ^ 0xabcd, u, v, [100.0, 25.0]);
         if h & 1 == 0 {
             let width = 0.14 + ((h >> 4) & 7) as f32 * 0.01;
             let length = 1.0 + ((h >> 7) & 3) as f32 * 0.3;
@@ -161,11 +164,7 @@ impl Texture {
             let grout = map(fine, |fine| scale(GROUT, 0.9 + 0.1 * fine));
             let tone = map(lattice8(h ^ 9, iu, iv), |t| 0.9 + 0.2 * t);
             let marble = value_noise8([h; LANES], map(u, |u| u * 6.0), map(v, |v| v * 6.0));
-            let speckle = lattice8(
-                h ^ 0x77,
-                floor8(map(u, |u| u * 120.0)),
-                floor8(map(v, |v| v * 120.0)),
-            );
+            let speckle = cell8(h ^ 0x77, u, v, [120.0, 120.0]);
             let mut tile = [[0f32; 3]; LANES];
             for l in 0..LANES {
                 tile[l] = scale(self.base, tone[l] * (0.8 + 0.15 * marble[l] + 0.1 * speckle[l]));
@@ -182,11 +181,7 @@ impl Texture {
         let dv = map(v, |v| super::fract(v / 2.5) * 2.5 - 1.25);
         let r2 = zip(du, dv, |du, dv| du * du + dv * dv);
         let paint = self.base;
-        let fine = lattice8(
-            h ^ 0xabcd,
-            floor8(map(u, |u| u * 200.0)),
-            floor8(map(v, |v| v * 200.0)),
-        );
+        let fine = cell8(h ^ 0xabcd, u, v, [200.0, 200.0]);
         let noise = value_noise8([h; LANES], map(u, |u| u * 2.0), map(v, |v| v * 2.0));
         let mut c = [[0f32; 3]; LANES];
         for l in 0..LANES {
@@ -199,11 +194,7 @@ impl Texture {
     #[inline(always)]
     fn wall_lanes(&self, u: F, v: F, vertical: bool) -> C {
         let h = self.hashed;
-        let fine = lattice8(
-            h ^ 0xabcd,
-            floor8(map(u, |u| u * 200.0)),
-            floor8(map(v, |v| v * 200.0)),
-        );
+        let fine = cell8(h ^ 0xabcd, u, v, [200.0, 200.0]);
         let paint = self.base;
         let noise = value_noise8([h; LANES], map(u, |u| u * 3.0), map(v, |v| v * 3.0));
         let mut plaster = [[0f32; 3]; LANES];
@@ -256,11 +247,7 @@ impl Texture {
             0 => {
                 let bend = value_noise8([h; LANES], map(u, |u| u * 1.5), map(v, |v| v * 0.4));
                 let band = zip(v, bend, |v, bend| super::fract((v * 0.5 + bend * 2.5) * 7.0));
-                let fine = lattice8(
-                    h ^ 0xabcd,
-                    floor8(map(u, |u| u * 300.0)),
-                    floor8(map(v, |v| v * 60.0)),
-                );
+                let fine = cell8(h ^ 0xabcd, u, v, [300.0, 60.0]);
                 zip(band, fine, |band, fine| {
                     scale(self.base, 0.6 + 0.3 * band * band + 0.1 * fine)
                 })
@@ -277,11 +264,7 @@ impl Texture {
                 })
             }
             _ => {
-                let fine = lattice8(
-                    h ^ 0xabcd,
-                    floor8(map(u, |u| u * 200.0)),
-                    floor8(map(v, |v| v * 200.0)),
-                );
+                let fine = cell8(h ^ 0xabcd, u, v, [200.0, 200.0]);
                 let mut c = [[0f32; 3]; LANES];
                 for l in 0..LANES {
                     let groove =

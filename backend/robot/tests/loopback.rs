@@ -258,6 +258,10 @@ fn rmw_style_across_sessions_with_attachments_and_liveliness() {
     .unwrap();
     let observer = RosNode::new(&server_side, style, "", "observer").unwrap();
     let (log, _subscription) = record_odometry(&observer, "robot1");
+    // A listener in the robot's own session hears every sample: local delivery has no queue to
+    // drop from, so there the numbering must be exactly consecutive.
+    let local_observer = RosNode::new(&robot_side, style, "", "local_observer").unwrap();
+    let (local_log, _local_subscription) = record_odometry(&local_observer, "robot1");
     let frame = link
         .wait_for_frame(0, Duration::from_secs(20))
         .unwrap()
@@ -270,24 +274,41 @@ fn rmw_style_across_sessions_with_attachments_and_liveliness() {
     assert!((k.cx - 31.5).abs() < 1e-9 && (k.cy - 23.5).abs() < 1e-9, "{k:?}");
     drive_then_vanish(&link, &log, Duration::from_millis(1000));
 
-    // Every sample has rmw_zenoh's attachment: one GID, consecutive sequence numbers, a recent time.
-    let log = log.lock().unwrap();
+    // Every sample has rmw_zenoh's attachment: one GID, increasing sequence numbers, a recent time.
     let expected_key = format!(
         "0/robot1/odom/nav_msgs::msg::dds_::Odometry_/{}",
         mnav_robot::type_hash::rihs01(Odometry::TYPE_NAME).unwrap()
     );
-    let attachments: Vec<Attachment> = log
-        .iter()
-        .map(|(_, a, key)| {
-            assert_eq!(key, &expected_key);
-            a.expect("an attachment on every rmw sample")
-        })
-        .collect();
-    assert!(attachments.len() > 10);
-    for pair in attachments.windows(2) {
+    let attachments_of = |log: &OdometryLog| -> Vec<Attachment> {
+        log.lock()
+            .unwrap()
+            .iter()
+            .map(|(_, a, key)| {
+                assert_eq!(key, &expected_key);
+                a.expect("an attachment on every rmw sample")
+            })
+            .collect()
+    };
+    let local = attachments_of(&local_log);
+    assert!(local.len() > 10);
+    for pair in local.windows(2) {
         assert_eq!(pair[1].sequence_number, pair[0].sequence_number + 1);
         assert_eq!(pair[1].gid, pair[0].gid);
     }
+    // Odometry is sent with `CongestionControl::Drop` (as rmw_zenoh does for keep-last QoS), so a
+    // loaded link may lose a sample on the way: the far side sees gaps, never repeats or reordering.
+    let attachments = attachments_of(&log);
+    assert!(attachments.len() > 10);
+    for pair in attachments.windows(2) {
+        assert!(
+            pair[1].sequence_number > pair[0].sequence_number,
+            "{} then {}",
+            pair[0].sequence_number,
+            pair[1].sequence_number
+        );
+        assert_eq!(pair[1].gid, pair[0].gid);
+    }
+    assert_eq!(attachments[0].gid, local[0].gid, "both sides hear one publisher");
     let age = mnav_robot::wall_clock_ns() - attachments[attachments.len() - 1].source_timestamp_ns;
     assert!(
         (0..5_000_000_000).contains(&age),

@@ -345,6 +345,7 @@ impl Renderer {
         self.hits.sort_unstable_by(|a, b| a.t_in.total_cmp(&b.t_in));
     }
 
+    #[inline(always)]
     fn nearest_surface(&self, scene: &Scene, origin: [f32; 2], dir: [f32; 2], eye: f32, b: f32) -> Surface {
         // Floor or ceiling first; boxes can only come nearer.
         let mut best = if b > 0.0 {

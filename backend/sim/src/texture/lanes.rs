@@ -4,14 +4,16 @@
 //! branches become selections between both sides, so every lane gives the bits the scalar code
 //! gives (a property test holds them equal).
 
-use super::{FRAME, GROUT, LAMP, Look, Rgb, Texture, WOOD_DARK, grey, hash, mix, scale};
+use super::{FRAME, GROUT, LAMP, Look, Rgb, Texture, WOOD_DARK, grey, hash, scale};
 
 /// Points per call.
 pub const LANES: usize = 8;
 
 type F = [f32; LANES];
 type I = [i32; LANES];
-type C = [Rgb; LANES];
+/// Colours of the lanes, a channel at a time (red, green, blue), so that colour arithmetic is
+/// vector arithmetic too.
+type C = [F; 3];
 
 #[inline(always)]
 fn map<T: Copy, R: Copy + Default>(a: [T; LANES], f: impl Fn(T) -> R) -> [R; LANES] {
@@ -61,6 +63,16 @@ fn lattice8(seed: u32, i: I, j: I) -> F {
     zip(i, j, |i, j| super::lattice(seed, i, j))
 }
 
+/// [`lattice8`] with one seed per lane.
+#[inline(always)]
+fn lattice8_seeds(seed: [u32; LANES], i: I, j: I) -> F {
+    let mut out = [0f32; LANES];
+    for l in 0..LANES {
+        out[l] = super::lattice(seed[l], i[l], j[l]);
+    }
+    out
+}
+
 /// The lattice value of each lane's cell of a grid of `per_metre` cells per metre along `u` and
 /// `v`: `lattice(seed, floor_i32(u · per_metre[0]), floor_i32(v · per_metre[1]))`.
 #[inline(always)]
@@ -72,12 +84,27 @@ fn cell8(seed: u32, u: F, v: F, per_metre: [f32; 2]) -> F {
     )
 }
 
-/// [`super::value_noise`] with one seed per lane.
+/// [`super::fract`] of every lane.
+#[inline(always)]
+fn fract8(x: F) -> F {
+    zip(x, floor8(x), |x, i| x - i as f32)
+}
+
+/// [`super::value_noise`] with one seed per lane, operation for operation.
 #[inline(always)]
 fn value_noise8(seed: [u32; LANES], x: F, y: F) -> F {
+    let (i, j) = (floor8(x), floor8(y));
+    let smooth = |f: f32| f * f * (3.0 - 2.0 * f);
+    let sx = map(zip(x, i, |x, i| x - i as f32), smooth);
+    let sy = map(zip(y, j, |y, j| y - j as f32), smooth);
+    let (i1, j1) = (map(i, |i| i + 1), map(j, |j| j + 1));
+    let (a, b) = (lattice8_seeds(seed, i, j), lattice8_seeds(seed, i1, j));
+    let (c, d) = (lattice8_seeds(seed, i, j1), lattice8_seeds(seed, i1, j1));
     let mut out = [0f32; LANES];
     for l in 0..LANES {
-        out[l] = super::value_noise(seed[l], x[l], y[l]);
+        let top = a[l] + (b[l] - a[l]) * sx[l];
+        let bottom = c[l] + (d[l] - c[l]) * sx[l];
+        out[l] = top + (bottom - top) * sy[l];
     }
     out
 }
@@ -85,12 +112,49 @@ fn value_noise8(seed: [u32; LANES], x: F, y: F) -> F {
 #[inline(always)]
 fn select(keep: [bool; LANES], a: C, b: C) -> C {
     let mut out = b;
-    for l in 0..LANES {
-        if keep[l] {
-            out[l] = a[l];
+    for k in 0..3 {
+        for l in 0..LANES {
+            out[k][l] = if keep[l] { a[k][l] } else { b[k][l] };
         }
     }
     out
+}
+
+/// One colour in every lane.
+#[inline(always)]
+fn splat(c: Rgb) -> C {
+    [[c[0]; LANES], [c[1]; LANES], [c[2]; LANES]]
+}
+
+/// [`super::mix`] of two colours by each lane's `t`.
+#[inline(always)]
+fn mix8(a: Rgb, b: Rgb, t: F) -> C {
+    let channel = |k: usize| map(t, |t| a[k] + (b[k] - a[k]) * t);
+    [channel(0), channel(1), channel(2)]
+}
+
+/// [`super::mix`] of each lane's two colours by its `t`.
+#[inline(always)]
+fn mix8_lanes(a: C, b: C, t: F) -> C {
+    let mut out = [[0f32; LANES]; 3];
+    for k in 0..3 {
+        for l in 0..LANES {
+            out[k][l] = a[k][l] + (b[k][l] - a[k][l]) * t[l];
+        }
+    }
+    out
+}
+
+/// [`super::scale`] of one colour by each lane's factor.
+#[inline(always)]
+fn scale8(c: Rgb, f: F) -> C {
+    [map(f, |f| c[0] * f), map(f, |f| c[1] * f), map(f, |f| c[2] * f)]
+}
+
+/// [`super::scale`] of each lane's colour by one factor.
+#[inline(always)]
+fn scale_lanes(c: C, f: f32) -> C {
+    [map(c[0], |v| v * f), map(c[1], |v| v * f), map(c[2], |v| v * f)]
 }
 
 impl Texture {
@@ -105,7 +169,11 @@ impl Texture {
             Look::Furniture => self.furniture_lanes(u, v, vertical),
         };
         let byte = |v: f32| v.clamp(0.0, 255.0) as u8;
-        map(c, |c| [byte(c[0]), byte(c[1]), byte(c[2])])
+        let mut out = [[0u8; 3]; LANES];
+        for l in 0..LANES {
+            out[l] = [byte(c[0][l]), byte(c[1][l]), byte(c[2][l])];
+        }
+        out
     }
 
     #[inline(always)]
@@ -130,7 +198,7 @@ impl Texture {
             _ => {}
         }
         let k = zip(t, grain, |t, grain| (t * 0.85 + grain * 0.15).clamp(0.0, 1.0));
-        map(k, |k| mix(self.c0, self.c1, k))
+        mix8(self.c0, self.c1, k)
     }
 
     #[inline(always)]
@@ -149,26 +217,27 @@ impl Texture {
             let tone = lattice8(h ^ 5, i, j);
             let streaks = value_noise8([h ^ 0x1234; LANES], map(u, |u| u * 40.0), map(v, |v| v * 2.0));
             let wood = self.base;
-            let mut c = [[0f32; 3]; LANES];
+            let mut t = [0f32; LANES];
             for l in 0..LANES {
-                let t = 0.35 * tone[l] + 0.45 * streaks[l] + 0.2 * fine[l];
-                c[l] = mix(scale(wood, 0.7), wood, t);
+                t[l] = 0.35 * tone[l] + 0.45 * streaks[l] + 0.2 * fine[l];
             }
+            let c = mix8(scale(wood, 0.7), wood, t);
             let joint = zip(across, along, |a, b| a < 0.03 || b < 0.004);
-            select(joint, map(c, |c| scale(c, 0.45)), c)
+            select(joint, scale_lanes(c, 0.45), c)
         } else {
             let size = 0.3 + ((h >> 4) & 3) as f32 * 0.1;
             let (iu, iv) = (floor8(map(u, |u| u / size)), floor8(map(v, |v| v / size)));
             let du = zip(u, iu, |u, iu| u - iu as f32 * size);
             let dv = zip(v, iv, |v, iv| v - iv as f32 * size);
-            let grout = map(fine, |fine| scale(GROUT, 0.9 + 0.1 * fine));
+            let grout = scale8(GROUT, map(fine, |fine| 0.9 + 0.1 * fine));
             let tone = map(lattice8(h ^ 9, iu, iv), |t| 0.9 + 0.2 * t);
             let marble = value_noise8([h; LANES], map(u, |u| u * 6.0), map(v, |v| v * 6.0));
             let speckle = cell8(h ^ 0x77, u, v, [120.0, 120.0]);
-            let mut tile = [[0f32; 3]; LANES];
+            let mut k = [0f32; LANES];
             for l in 0..LANES {
-                tile[l] = scale(self.base, tone[l] * (0.8 + 0.15 * marble[l] + 0.1 * speckle[l]));
+                k[l] = tone[l] * (0.8 + 0.15 * marble[l] + 0.1 * speckle[l]);
             }
+            let tile = scale8(self.base, k);
             let joint = zip(du, dv, |du, dv| du < 0.006 || dv < 0.006);
             select(joint, grout, tile)
         }
@@ -177,18 +246,18 @@ impl Texture {
     #[inline(always)]
     fn ceiling_lanes(&self, u: F, v: F) -> C {
         let h = self.hashed;
-        let du = map(u, |u| super::fract(u / 2.5) * 2.5 - 1.25);
-        let dv = map(v, |v| super::fract(v / 2.5) * 2.5 - 1.25);
+        let du = map(fract8(map(u, |u| u / 2.5)), |f| f * 2.5 - 1.25);
+        let dv = map(fract8(map(v, |v| v / 2.5)), |f| f * 2.5 - 1.25);
         let r2 = zip(du, dv, |du, dv| du * du + dv * dv);
         let paint = self.base;
         let fine = cell8(h ^ 0xabcd, u, v, [200.0, 200.0]);
         let noise = value_noise8([h; LANES], map(u, |u| u * 2.0), map(v, |v| v * 2.0));
-        let mut c = [[0f32; 3]; LANES];
-        for l in 0..LANES {
-            c[l] = scale(paint, 0.95 + 0.04 * noise[l] + 0.03 * fine[l]);
-        }
-        let c = select(map(r2, |r2| r2 < 0.0484), [scale(paint, 0.6); LANES], c);
-        select(map(r2, |r2| r2 < 0.04), [LAMP; LANES], c)
+        let c = scale8(
+            paint,
+            zip(noise, fine, |noise, fine| 0.95 + 0.04 * noise + 0.03 * fine),
+        );
+        let c = select(map(r2, |r2| r2 < 0.0484), splat(scale(paint, 0.6)), c);
+        select(map(r2, |r2| r2 < 0.04), splat(LAMP), c)
     }
 
     #[inline(always)]
@@ -197,18 +266,22 @@ impl Texture {
         let fine = cell8(h ^ 0xabcd, u, v, [200.0, 200.0]);
         let paint = self.base;
         let noise = value_noise8([h; LANES], map(u, |u| u * 3.0), map(v, |v| v * 3.0));
-        let mut plaster = [[0f32; 3]; LANES];
-        for l in 0..LANES {
-            plaster[l] = scale(paint, 0.9 + 0.07 * noise[l] + 0.05 * fine[l]);
-        }
+        let plaster = scale8(
+            paint,
+            zip(noise, fine, |noise, fine| 0.9 + 0.07 * noise + 0.05 * fine),
+        );
         if !vertical {
             return plaster;
         }
         let board_colour = if (h >> 3) & 1 == 0 { grey(238.0) } else { WOOD_DARK };
-        let board = zip(v, fine, |v, fine| {
-            let shade = if v >= 0.09 { 0.7 } else { 0.92 + 0.08 * fine };
-            scale(board_colour, shade)
-        });
+        let board = scale8(
+            board_colour,
+            zip(
+                v,
+                fine,
+                |v, fine| if v >= 0.09 { 0.7 } else { 0.92 + 0.08 * fine },
+            ),
+        );
         let k = floor8(map(u, |u| u / 1.7));
         let x = zip(u, k, |u, k| u - k as f32 * 1.7);
         let hung = map(k, |k| super::lattice(h ^ 21, k, 0) > 0.5);
@@ -226,16 +299,19 @@ impl Texture {
         // The print: two colours in posterised noise, one cell seed per lane.
         let cell = map(k, |k| hash(h ^ (k as u32).wrapping_mul(0x2545_f491)));
         let t = value_noise8(cell, map(x, |x| x * 8.0), map(v, |v| v * 8.0));
-        let mut print = [[0f32; 3]; LANES];
-        for l in 0..LANES {
-            let bands = super::floor_i32(t[l] * 4.0) as f32 * 0.25;
-            print[l] = mix(
-                super::colour_of(hash(cell[l] ^ 11)),
-                super::colour_of(hash(cell[l] ^ 12)),
-                bands,
-            );
-        }
-        let picture = select(on_frame, [FRAME; LANES], print);
+        let bands = map(t, |t| super::floor_i32(t * 4.0) as f32 * 0.25);
+        let colours = |salt: u32| {
+            let mut c = [[0f32; LANES]; 3];
+            for l in 0..LANES {
+                let rgb = super::colour_of(hash(cell[l] ^ salt));
+                for k in 0..3 {
+                    c[k][l] = rgb[k];
+                }
+            }
+            c
+        };
+        let print = mix8_lanes(colours(11), colours(12), bands);
+        let picture = select(on_frame, splat(FRAME), print);
         let c = select(in_print, picture, plaster);
         select(skirting, board, c)
     }
@@ -246,11 +322,12 @@ impl Texture {
         match h % 3 {
             0 => {
                 let bend = value_noise8([h; LANES], map(u, |u| u * 1.5), map(v, |v| v * 0.4));
-                let band = zip(v, bend, |v, bend| super::fract((v * 0.5 + bend * 2.5) * 7.0));
+                let band = fract8(zip(v, bend, |v, bend| (v * 0.5 + bend * 2.5) * 7.0));
                 let fine = cell8(h ^ 0xabcd, u, v, [300.0, 60.0]);
-                zip(band, fine, |band, fine| {
-                    scale(self.base, 0.6 + 0.3 * band * band + 0.1 * fine)
-                })
+                scale8(
+                    self.base,
+                    zip(band, fine, |band, fine| 0.6 + 0.3 * band * band + 0.1 * fine),
+                )
             }
             1 => {
                 let weave = zip(
@@ -259,20 +336,20 @@ impl Texture {
                     |a, b| (a + b) & 1,
                 );
                 let folds = value_noise8([h; LANES], map(u, |u| u * 4.0), map(v, |v| v * 4.0));
-                zip(folds, weave, |folds, weave| {
-                    scale(self.base, 0.7 + 0.25 * folds + 0.06 * weave as f32)
-                })
+                scale8(
+                    self.base,
+                    zip(folds, weave, |folds, weave| {
+                        0.7 + 0.25 * folds + 0.06 * weave as f32
+                    }),
+                )
             }
             _ => {
                 let fine = cell8(h ^ 0xabcd, u, v, [200.0, 200.0]);
-                let mut c = [[0f32; 3]; LANES];
-                for l in 0..LANES {
-                    let groove =
-                        super::fract(u[l] / 0.45) < 0.025 || (vertical && super::fract(v[l] / 0.4) < 0.03);
-                    let panel = scale(self.base, 0.85 + 0.1 * fine[l]);
-                    c[l] = if groove { scale(panel, 0.5) } else { panel };
-                }
-                c
+                let across = fract8(map(u, |u| u / 0.45));
+                let down = fract8(map(v, |v| v / 0.4));
+                let groove = zip(across, down, |a, d| a < 0.025 || (vertical && d < 0.03));
+                let panel = scale8(self.base, map(fine, |fine| 0.85 + 0.1 * fine));
+                select(groove, scale_lanes(panel, 0.5), panel)
             }
         }
     }

@@ -10,6 +10,7 @@
 //! Everything is `f32` with the same operation order as the candle path, except `exp` and `erf`, which
 //! are polynomial approximations (`exp` within 2 ulp, `erf` within 4e-7 relative; tested below).
 
+use mnav_core::simd::SimdPath;
 use pulp::{Simd, WithSimd};
 use rayon::prelude::*;
 
@@ -140,8 +141,21 @@ pub enum Threads {
     All,
 }
 
-/// `dst ← a·b` (or `dst ← dst + a·b` with `accumulate`).
+/// `dst ← a·b` (or `dst ← dst + a·b` with `accumulate`), on the instruction set `MNAV_SIMD` allows
+/// ([`SimdPath::current`]).
 pub fn matmul(
+    dst: MatMut<'_>,
+    a: MatRef<'_>,
+    b: MatRef<'_>,
+    accumulate: bool,
+    threads: Threads,
+) -> Result<()> {
+    matmul_on(SimdPath::current(), dst, a, b, accumulate, threads)
+}
+
+/// [`matmul`] with gemm's kernels for `path`.
+pub fn matmul_on(
+    path: SimdPath,
     dst: MatMut<'_>,
     a: MatRef<'_>,
     b: MatRef<'_>,
@@ -167,8 +181,8 @@ pub fn matmul(
         return Ok(());
     }
     let parallelism = match threads {
-        Threads::One => gemm::Parallelism::None,
-        Threads::All => gemm::Parallelism::Rayon(0),
+        Threads::One => gemm_common::Parallelism::None,
+        Threads::All => gemm_common::Parallelism::Rayon(0),
     };
     let isize_of =
         |v: usize| isize::try_from(v).map_err(|_| MatcherError::Config(format!("stride {v} too large")));
@@ -185,29 +199,145 @@ pub fn matmul(
     // memory nothing else reads.
     #[allow(unsafe_code)]
     unsafe {
-        gemm::gemm(
-            m,
-            n,
-            k,
-            dst.data.as_mut_ptr(),
-            1,
-            dst_rs,
-            accumulate,
-            a.data.as_ptr(),
-            a_cs,
-            a_rs,
-            b.data.as_ptr(),
-            b_cs,
-            b_rs,
-            1.0,
-            1.0,
-            false,
-            false,
-            false,
-            parallelism,
+        gemm_on(
+            path,
+            Product {
+                m,
+                n,
+                k,
+                dst: dst.data.as_mut_ptr(),
+                dst_rs,
+                accumulate,
+                lhs: a.data.as_ptr(),
+                lhs_cs: a_cs,
+                lhs_rs: a_rs,
+                rhs: b.data.as_ptr(),
+                rhs_cs: b_cs,
+                rhs_rs: b_rs,
+                parallelism,
+            },
         );
     }
     Ok(())
+}
+
+/// One call's operands for [`gemm_on`] (columns of `dst` are contiguous).
+struct Product {
+    m: usize,
+    n: usize,
+    k: usize,
+    dst: *mut f32,
+    dst_rs: isize,
+    accumulate: bool,
+    lhs: *const f32,
+    lhs_cs: isize,
+    lhs_rs: isize,
+    rhs: *const f32,
+    rhs_cs: isize,
+    rhs_rs: isize,
+    parallelism: gemm_common::Parallelism,
+}
+
+/// gemm's f32 product with its kernels for `path`. `gemm::gemm` takes the widest kernels the CPU
+/// has, whatever `MNAV_SIMD` says; a narrower path goes through gemm's generic driver with that
+/// instruction set's kernels, as gemm's own dispatch would call them on a CPU without more.
+///
+/// # Safety
+/// As `gemm::gemm`: every element the strides reach lies inside live buffers, `dst` is written by
+/// nothing else and its elements do not overlap.
+#[allow(unsafe_code)]
+unsafe fn gemm_on(path: SimdPath, p: Product) {
+    use gemm_common::simd::MixedSimd;
+    /// gemm's generic driver with one kernel set (`$kernels`, `$simd`, `$lanes` f32 per vector).
+    macro_rules! generic {
+        ($simd:ty, $kernels:path, $lanes:expr) => {{
+            use $kernels as kernels;
+            match <$simd as MixedSimd<f32, f32, f32, f32>>::try_new() {
+                // SAFETY: the caller's contract, which is gemm's.
+                Some(simd) => unsafe {
+                    gemm_common::gemm::gemm_basic_generic::<
+                        _,
+                        f32,
+                        { $lanes },
+                        { kernels::MR_DIV_N * $lanes },
+                        { kernels::NR },
+                        { kernels::MR_DIV_N },
+                        { kernels::H_M },
+                        { kernels::H_N },
+                    >(
+                        simd,
+                        p.m,
+                        p.n,
+                        p.k,
+                        p.dst,
+                        1,
+                        p.dst_rs,
+                        p.accumulate,
+                        p.lhs,
+                        p.lhs_cs,
+                        p.lhs_rs,
+                        p.rhs,
+                        p.rhs_cs,
+                        p.rhs_rs,
+                        1.0,
+                        1.0,
+                        false,
+                        false,
+                        false,
+                        |a, b, c| a * b + c,
+                        &kernels::UKR,
+                        &kernels::H_UKR,
+                        false,
+                        p.parallelism,
+                    )
+                },
+                // `SimdPath::current` never names a path the CPU lacks.
+                None => unsafe { widest(p) },
+            }
+        }};
+    }
+    /// gemm's own dispatch: the widest kernels this CPU has.
+    unsafe fn widest(p: Product) {
+        // SAFETY: the caller's contract, which is gemm's.
+        unsafe {
+            gemm::gemm(
+                p.m,
+                p.n,
+                p.k,
+                p.dst,
+                1,
+                p.dst_rs,
+                p.accumulate,
+                p.lhs,
+                p.lhs_cs,
+                p.lhs_rs,
+                p.rhs,
+                p.rhs_cs,
+                p.rhs_rs,
+                1.0,
+                1.0,
+                false,
+                false,
+                false,
+                p.parallelism,
+            )
+        }
+    }
+    if path == SimdPath::best() {
+        // SAFETY: the caller's contract, which is gemm's.
+        return unsafe { widest(p) };
+    }
+    #[cfg(target_arch = "x86_64")]
+    match path {
+        SimdPath::Scalar => generic!(gemm_common::simd::Scalar, gemm_f32::microkernel::scalar::f32, 1),
+        SimdPath::Avx2 => generic!(gemm_common::simd::V3, gemm_f32::microkernel::fma::f32, 8),
+        SimdPath::Avx512 => unsafe { widest(p) },
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        let _ = path;
+        unsafe { widest(p) }
+    }
 }
 
 /// `x[r, :] ← x[r, :] + bias` for every row of a row-major `[rows, bias.len()]` buffer.
@@ -633,22 +763,30 @@ mod tests {
         let before = dst.clone();
         let av = MatRef::new(&a, m, k, 2 * k, 2).expect("a view");
         let bv = MatRef::row_major(&b, n, k).expect("b view").t();
-        matmul(
-            MatMut::new(&mut dst, m, n, n + 3).expect("dst"),
-            av,
-            bv,
-            true,
-            Threads::All,
-        )
-        .expect("product");
-        for i in 0..m {
-            for j in 0..n + 3 {
-                let want = if j < n {
-                    before[i * (n + 3) + j] + (0..k).map(|p| a[i * 2 * k + 2 * p] * b[j * k + p]).sum::<f32>()
-                } else {
-                    before[i * (n + 3) + j]
-                };
-                assert!((dst[i * (n + 3) + j] - want).abs() < 1e-4, "({i}, {j})");
+        // gemm's kernels of every instruction set this CPU has, as `MNAV_SIMD` picks them.
+        for path in SimdPath::available() {
+            for threads in [Threads::One, Threads::All] {
+                dst.copy_from_slice(&before);
+                matmul_on(
+                    path,
+                    MatMut::new(&mut dst, m, n, n + 3).expect("dst"),
+                    av,
+                    bv,
+                    true,
+                    threads,
+                )
+                .expect("product");
+                for i in 0..m {
+                    for j in 0..n + 3 {
+                        let want = if j < n {
+                            before[i * (n + 3) + j]
+                                + (0..k).map(|p| a[i * 2 * k + 2 * p] * b[j * k + p]).sum::<f32>()
+                        } else {
+                            before[i * (n + 3) + j]
+                        };
+                        assert!((dst[i * (n + 3) + j] - want).abs() < 1e-4, "{path:?} ({i}, {j})");
+                    }
+                }
             }
         }
     }

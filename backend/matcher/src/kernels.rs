@@ -154,7 +154,7 @@ pub fn matmul(
 }
 
 /// [`matmul`] with gemm's kernels for `path`.
-pub fn matmul_on(
+fn matmul_on(
     path: SimdPath,
     dst: MatMut<'_>,
     a: MatRef<'_>,
@@ -248,6 +248,22 @@ struct Product {
 #[allow(unsafe_code)]
 unsafe fn gemm_on(path: SimdPath, p: Product) {
     use gemm_common::simd::MixedSimd;
+    /// `$f(pre…, the product's operands…, post…)`: gemm's entry points take the operands in the
+    /// same order, `dst ← 1·dst + 1·lhs·rhs`, nothing conjugated.
+    macro_rules! call {
+        ($f:expr, [$($pre:expr),*], [$($post:expr),*]) => {
+            $f(
+                $($pre,)*
+                p.m, p.n, p.k,
+                p.dst, 1, p.dst_rs, p.accumulate,
+                p.lhs, p.lhs_cs, p.lhs_rs,
+                p.rhs, p.rhs_cs, p.rhs_rs,
+                1.0, 1.0,
+                false, false, false,
+                $($post),*
+            )
+        };
+    }
     /// gemm's generic driver with one kernel set (`$kernels`, `$simd`, `$lanes` f32 per vector).
     macro_rules! generic {
         ($simd:ty, $kernels:path, $lanes:expr) => {{
@@ -255,88 +271,48 @@ unsafe fn gemm_on(path: SimdPath, p: Product) {
             match <$simd as MixedSimd<f32, f32, f32, f32>>::try_new() {
                 // SAFETY: the caller's contract, which is gemm's.
                 Some(simd) => unsafe {
-                    gemm_common::gemm::gemm_basic_generic::<
-                        _,
-                        f32,
-                        { $lanes },
-                        { kernels::MR_DIV_N * $lanes },
-                        { kernels::NR },
-                        { kernels::MR_DIV_N },
-                        { kernels::H_M },
-                        { kernels::H_N },
-                    >(
-                        simd,
-                        p.m,
-                        p.n,
-                        p.k,
-                        p.dst,
-                        1,
-                        p.dst_rs,
-                        p.accumulate,
-                        p.lhs,
-                        p.lhs_cs,
-                        p.lhs_rs,
-                        p.rhs,
-                        p.rhs_cs,
-                        p.rhs_rs,
-                        1.0,
-                        1.0,
-                        false,
-                        false,
-                        false,
-                        |a, b, c| a * b + c,
-                        &kernels::UKR,
-                        &kernels::H_UKR,
-                        false,
-                        p.parallelism,
+                    call!(
+                        gemm_common::gemm::gemm_basic_generic::<
+                            _,
+                            f32,
+                            { $lanes },
+                            { kernels::MR_DIV_N * $lanes },
+                            { kernels::NR },
+                            { kernels::MR_DIV_N },
+                            { kernels::H_M },
+                            { kernels::H_N },
+                        >,
+                        [simd],
+                        [
+                            |a, b, c| a * b + c,
+                            &kernels::UKR,
+                            &kernels::H_UKR,
+                            false,
+                            p.parallelism
+                        ]
                     )
                 },
                 // `SimdPath::current` never names a path the CPU lacks.
-                None => unsafe { widest(p) },
+                None => unsafe { call!(gemm::gemm, [], [p.parallelism]) },
             }
         }};
     }
-    /// gemm's own dispatch: the widest kernels this CPU has.
-    unsafe fn widest(p: Product) {
-        // SAFETY: the caller's contract, which is gemm's.
-        unsafe {
-            gemm::gemm(
-                p.m,
-                p.n,
-                p.k,
-                p.dst,
-                1,
-                p.dst_rs,
-                p.accumulate,
-                p.lhs,
-                p.lhs_cs,
-                p.lhs_rs,
-                p.rhs,
-                p.rhs_cs,
-                p.rhs_rs,
-                1.0,
-                1.0,
-                false,
-                false,
-                false,
-                p.parallelism,
-            )
-        }
-    }
     if path == SimdPath::best() {
+        // gemm's own dispatch: the widest kernels this CPU has.
         // SAFETY: the caller's contract, which is gemm's.
-        return unsafe { widest(p) };
+        return unsafe { call!(gemm::gemm, [], [p.parallelism]) };
     }
     #[cfg(target_arch = "x86_64")]
     match path {
         SimdPath::Scalar => generic!(gemm_common::simd::Scalar, gemm_f32::microkernel::scalar::f32, 1),
         SimdPath::Avx2 => generic!(gemm_common::simd::V3, gemm_f32::microkernel::fma::f32, 8),
-        SimdPath::Avx512 => unsafe { widest(p) },
+        // SAFETY: the caller's contract, which is gemm's.
+        SimdPath::Avx512 => unsafe { call!(gemm::gemm, [], [p.parallelism]) },
     }
+    // SAFETY: the caller's contract, which is gemm's.
     #[cfg(not(target_arch = "x86_64"))]
-    {
-        let _ = path;
-        unsafe { widest(p) }
+    unsafe {
+        call!(gemm::gemm, [], [p.parallelism])
     }
 }
 

@@ -58,12 +58,13 @@ fn floor8(x: F) -> I {
     })
 }
 
+/// [`super::lattice`] of each lane's cell, one seed for all lanes.
 #[inline(always)]
 fn lattice8(seed: u32, i: I, j: I) -> F {
-    zip(i, j, |i, j| super::lattice(seed, i, j))
+    lattice8_seeds([seed; LANES], i, j)
 }
 
-/// [`lattice8`] with one seed per lane.
+/// [`super::lattice`] of each lane's cell with its own seed.
 #[inline(always)]
 fn lattice8_seeds(seed: [u32; LANES], i: I, j: I) -> F {
     let mut out = [0f32; LANES];
@@ -129,8 +130,7 @@ fn splat(c: Rgb) -> C {
 /// [`super::mix`] of two colours by each lane's `t`.
 #[inline(always)]
 fn mix8(a: Rgb, b: Rgb, t: F) -> C {
-    let channel = |k: usize| map(t, |t| a[k] + (b[k] - a[k]) * t);
-    [channel(0), channel(1), channel(2)]
+    mix8_lanes(splat(a), splat(b), t)
 }
 
 /// [`super::mix`] of each lane's two colours by its `t`.

@@ -15,6 +15,13 @@
 //! episode until a whole search goes by without the episode ending; the next one goes round the
 //! other way.
 //!
+//! A stall soon after a recovery (the robot drove less than [`RecoveryConfig::repeat_distance`]
+//! since) is the same obstacle again: the controller steered straight back into the door jamb it
+//! was backed away from (houses 10007 and 10012 in `eval --matcher rgbd`, 2026-12-24: back up, turn,
+//! back into the jamb, for the rest of the episode). A repeat turns to the other side from the
+//! last recovery and then drives on along the new heading for a while (longer with each repeat),
+//! so the robot comes back to the controller beside the obstacle rather than in front of it.
+//!
 //! Units: metres and radians per control step, ROS sign conventions (positive angular = left).
 
 use serde::{Deserialize, Serialize};
@@ -43,6 +50,12 @@ pub struct RecoveryConfig {
     pub search_curve: f32,
     /// Steps turning away (at `turn_speed`) when a search's drive is blocked, before driving on.
     pub search_bump_steps: usize,
+    /// A stall after the robot drove less than this far (metres) since the last recovery handed
+    /// back is a repeat (see the module notes).
+    pub repeat_distance: f32,
+    /// Steps driving straight on (at `back_speed`) after a repeat's turn, times the number of
+    /// repeats in a row (at most three times).
+    pub escape_steps: usize,
     /// At the goal a search also starts after this many consecutive steps in which the robot moved
     /// less than `stall_fraction · back_speed`, whatever it was told: a controller that believes it
     /// has arrived dithers in place with commands too small to count as stalls.
@@ -63,6 +76,8 @@ impl Default for RecoveryConfig {
             search_steps: 40,
             search_curve: 0.1,
             search_bump_steps: 3,
+            repeat_distance: 0.6,
+            escape_steps: 4,
             goal_idle_steps: 8,
         }
     }
@@ -84,6 +99,10 @@ enum Phase {
         side: f32,
         search: bool,
     },
+    /// After a repeat's turn: straight on for `left` more steps, unless blocked.
+    Escaping {
+        left: usize,
+    },
     /// The last leg of a search at the goal: following the object's outline (it is on the side
     /// opposite `side`) for `left` more steps, the next `away` of them turning away from it.
     Searching {
@@ -104,6 +123,10 @@ pub struct StallRecovery {
     last_side: f32,
     /// The side searches at the goal go to, once one has started.
     search_side: Option<f32>,
+    /// Metres driven since the last recovery handed back (`None` before the first one).
+    travelled: Option<f32>,
+    /// Recoveries in a row that were repeats (see the module notes).
+    repeats: usize,
     recoveries: usize,
     searches: usize,
 }
@@ -116,6 +139,8 @@ impl StallRecovery {
             last_linear: 0.0,
             last_side: -1.0,
             search_side: None,
+            travelled: None,
+            repeats: 0,
             recoveries: 0,
             searches: 0,
         }
@@ -124,6 +149,11 @@ impl StallRecovery {
     /// Recoveries started so far (searches at the goal included).
     pub fn recoveries(&self) -> usize {
         self.recoveries
+    }
+
+    /// Recoveries that were repeats of the one before (see the module notes).
+    pub fn repeats(&self) -> usize {
+        self.repeats
     }
 
     /// Recoveries that were searches at the goal.
@@ -149,9 +179,12 @@ impl StallRecovery {
             Phase::Driving { stalled, idle } => {
                 let stalled = if stalled_step { stalled + 1 } else { 0 };
                 let idle = if at_goal && barely_moved { idle + 1 } else { 0 };
+                if let Some(travelled) = &mut self.travelled {
+                    *travelled += moved;
+                }
                 if stalled >= c.stall_steps || idle >= c.goal_idle_steps {
                     // Turn toward the side the controller was steering; with no side, alternate.
-                    // A search keeps the side it first took.
+                    // A search keeps the side it first took; a repeat takes the other side.
                     let steered = if proposed.1 > 1e-3 {
                         1.0
                     } else if proposed.1 < -1e-3 {
@@ -159,9 +192,12 @@ impl StallRecovery {
                     } else {
                         -self.last_side
                     };
+                    let repeat = !at_goal && self.travelled.is_some_and(|t| t < c.repeat_distance);
+                    self.repeats = if repeat { self.repeats + 1 } else { 0 };
                     let side = match (at_goal, self.search_side) {
                         (true, Some(side)) => side,
                         (true, None) => *self.search_side.insert(steered),
+                        (false, _) if repeat => -self.last_side,
                         (false, _) => steered,
                     };
                     self.last_side = side;
@@ -182,6 +218,8 @@ impl StallRecovery {
                 side,
                 search,
             },
+            // The escape is blocked: hand back (the next stall is a repeat again).
+            Phase::Escaping { .. } if stalled_step => hand_back(&mut self.travelled),
             // The search's drive is blocked: end it, and search the other way next time.
             Phase::Searching { left, side, away: 0 } if stalled_step => Phase::Searching {
                 left,
@@ -220,9 +258,20 @@ impl StallRecovery {
                         side,
                         away: 0,
                     },
-                    (false, _) => Phase::Driving { stalled: 0, idle: 0 },
+                    (false, false) if self.repeats > 0 && c.escape_steps > 0 => Phase::Escaping {
+                        left: c.escape_steps * self.repeats.min(3),
+                    },
+                    (false, _) => hand_back(&mut self.travelled),
                 };
                 ((0.0, side * c.turn_speed), next)
+            }
+            Phase::Escaping { left } => {
+                let next = if left > 1 {
+                    Phase::Escaping { left: left - 1 }
+                } else {
+                    hand_back(&mut self.travelled)
+                };
+                ((c.back_speed, 0.0), next)
             }
             Phase::Searching { left, side, away } => {
                 let next = if left > 1 {
@@ -235,7 +284,7 @@ impl StallRecovery {
                     // The whole search went by without the episode ending: the goal point is
                     // not that way round.
                     self.search_side = self.search_side.map(|s| -s);
-                    Phase::Driving { stalled: 0, idle: 0 }
+                    hand_back(&mut self.travelled)
                 };
                 // Sliding along something (moved, but clearly less than commanded): turn away a
                 // little so the drive runs along it; free: curve back toward the object.
@@ -263,6 +312,12 @@ impl StallRecovery {
             self.config.turn_steps
         }
     }
+}
+
+/// Control goes back to the controller: what it drives from here tells a repeat.
+fn hand_back(travelled: &mut Option<f32>) -> Phase {
+    *travelled = Some(0.0);
+    Phase::Driving { stalled: 0, idle: 0 }
 }
 
 #[cfg(test)]
@@ -405,6 +460,64 @@ mod tests {
         assert!(!r.recovering());
         assert_eq!(r.command(0.0, (0.05, 0.0), false), (0.05, 0.0));
         assert_eq!((r.recoveries(), r.searches()), (1, 0));
+    }
+
+    #[test]
+    fn a_stall_soon_after_a_recovery_turns_the_other_way_and_drives_on() {
+        let config = RecoveryConfig::default();
+        let mut r = StallRecovery::new(config.clone());
+        let left = (0.05, 0.02);
+        let turn = |r: &mut StallRecovery, side: f32| {
+            for _ in 0..config.turn_steps {
+                assert_eq!(r.command(0.0, left, false), (0.0, side * config.turn_speed));
+            }
+        };
+        // The first stall: back up, turn the way the controller steered (left), hand back.
+        stall_and_back_up(&mut r, &config, left, false);
+        turn(&mut r, 1.0);
+        assert!(!r.recovering());
+        assert_eq!(r.repeats(), 0);
+        // Steered straight back into it (0.2 m driven): a repeat turns right, whatever the
+        // controller steers, then drives straight on.
+        for _ in 0..3 {
+            assert_eq!(r.command(0.05, left, false), left);
+        }
+        stall_and_back_up(&mut r, &config, left, false);
+        assert_eq!(r.repeats(), 1);
+        turn(&mut r, -1.0);
+        for k in 0..config.escape_steps {
+            assert_eq!(
+                r.command(0.05, left, false),
+                (config.back_speed, 0.0),
+                "escape step {k}"
+            );
+        }
+        assert!(!r.recovering());
+        // Again: left this time, and a longer escape, until it runs into something.
+        stall_and_back_up(&mut r, &config, left, false);
+        assert_eq!(r.repeats(), 2);
+        turn(&mut r, 1.0);
+        for _ in 0..config.escape_steps {
+            assert_eq!(r.command(0.05, left, false), (config.back_speed, 0.0));
+        }
+        assert_eq!(r.command(0.001, left, false), left, "blocked: control goes back");
+        assert!(!r.recovering());
+        // After driving on more than `repeat_distance`, a stall is a first one again.
+        let steps = (config.repeat_distance / 0.05).ceil() as usize + 1;
+        for _ in 0..steps {
+            assert_eq!(r.command(0.05, (0.05, -0.02), false), (0.05, -0.02));
+        }
+        stall_and_back_up(&mut r, &config, (0.05, -0.02), false);
+        assert_eq!(r.repeats(), 0);
+        for _ in 0..config.turn_steps {
+            assert_eq!(
+                r.command(0.0, left, false),
+                (0.0, -config.turn_speed),
+                "as steered"
+            );
+        }
+        assert!(!r.recovering());
+        assert_eq!(r.recoveries(), 4);
     }
 
     #[test]

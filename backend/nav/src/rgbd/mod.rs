@@ -30,8 +30,8 @@ use crate::localiser::{Localised, Localiser, Sight};
 mod tracker;
 use tracker::overlap_distance;
 pub use tracker::{
-    FrameMatch, FramePoses, LOST_AFTER, MIN_MATCHES, RELOCALISE_INLIERS, SUBMAP, Tracker,
-    relocalisation_candidates,
+    FrameMatch, FramePoses, LOST_AFTER, MIN_MATCHES, RELOCALISE_INLIERS, SUBMAP, TRACK_GATE_FRAMES,
+    TRACK_GATE_METRES, TRACK_GATE_RADIANS, Tracker, contradicts_track, relocalisation_candidates,
 };
 
 /// Which matcher builds a simulated episode's map and localises its views.
@@ -266,8 +266,14 @@ impl RgbdMap {
                     Some(features) => self.matcher.match_from_features(&view, frame, features),
                     None => self.matcher.match_pair(&view, frame),
                 };
-                if pair.refusal().is_some()
-                    && let Some(guess) = predicted.and_then(|p| tracker.guess(&self.poses, &p, c))
+                // Refused by features, or matched by a few at a pose the track contradicts.
+                if let Some(guess) = predicted.and_then(|p| tracker.guess(&self.poses, &p, c))
+                    && (pair.refusal().is_some()
+                        || contradicts_track(
+                            &pair,
+                            &guess,
+                            tracker.last().map_or(u32::MAX, |l| l.abs_diff(c)),
+                        ))
                 {
                     pair = self.matcher.match_from_pose(&view, frame, &guess);
                 }

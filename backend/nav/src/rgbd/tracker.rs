@@ -24,6 +24,16 @@ pub const LOST_AFTER: u32 = 3;
 /// then, and chance poses between unrelated views reached 12 on the simulator's houses (true
 /// relocalisations had 30–80).
 pub const RELOCALISE_INLIERS: usize = 25;
+/// A feature match with fewer than [`RELOCALISE_INLIERS`] inliers whose pose lies further than
+/// this (metres, or radians of rotation) from where the tracked pose puts the view is a chance
+/// pose, not a correction: house 10014's Reverse, 2026-12-24, matched a map frame by 11 inliers
+/// at a pose 4.3 m and 180° from the track, and the robot followed it to a goal 1.8 m away.
+pub const TRACK_GATE_METRES: f32 = 0.5;
+pub const TRACK_GATE_RADIANS: f32 = 0.5;
+/// ... for map frames at most this many frames from the tracked one: further on, the guess comes
+/// through a chain of placements whose drift can pass the gate (house 10021's loop closure, 48
+/// frames on, was gated away when every frame was, 2026-12-24).
+pub const TRACK_GATE_FRAMES: u32 = SUBMAP as u32;
 /// Points ahead of a camera (metres) whose distance between two cameras ranks how much they see
 /// in common ([`FramePoses::nearest`]).
 const LOOK_AT: [f32; 2] = [1.0, 2.5];
@@ -117,6 +127,27 @@ pub(crate) fn overlap_distance(pose: &Isometry3<f32>) -> f32 {
             (pose * ahead - ahead).norm()
         })
         .sum()
+}
+
+/// Whether `pair`, a view matched with a map frame `frames_apart` frames from the tracked one where
+/// the tracked pose says the view lies at `guess` (the frame's camera from the view's), is a weak
+/// feature match that contradicts the track (see [`TRACK_GATE_METRES`]). Refusals, matches from
+/// the tracked pose and frames beyond [`TRACK_GATE_FRAMES`] never do.
+pub fn contradicts_track(pair: &PairMatch, guess: &Isometry3<f32>, frames_apart: u32) -> bool {
+    if frames_apart > TRACK_GATE_FRAMES {
+        return false;
+    }
+    match pair {
+        PairMatch::Matched {
+            feature_inliers,
+            second_from_first,
+            ..
+        } if (1..RELOCALISE_INLIERS).contains(feature_inliers) => {
+            let gap = guess.inverse() * second_from_first;
+            gap.translation.vector.norm() > TRACK_GATE_METRES || gap.rotation.angle() > TRACK_GATE_RADIANS
+        }
+        _ => false,
+    }
 }
 
 /// One map frame's match with the view.
@@ -362,6 +393,48 @@ mod tests {
         );
         assert!(relocalisation_candidates([(0, r - 1), (1, 0)]).is_empty());
         assert_eq!(relocalisation_candidates([(5, r), (2, r)]), vec![2, 5]);
+    }
+
+    #[test]
+    fn a_few_feature_inliers_far_from_the_track_contradict_it_and_nothing_else_does() {
+        let guess = Isometry3::translation(0.2, 0.0, 1.5);
+        let at = |pose: Isometry3<f32>, feature_inliers: usize| PairMatch::Matched {
+            second_from_first: pose,
+            feature_inliers,
+            matches: vec![(Pixel::new(0, 0), Pixel::new(0, 0)); 500],
+        };
+        let turned = |angle: f32| guess * Isometry3::rotation(nalgebra::Vector3::y() * angle);
+        // House 10014's chance pose: 11 inliers, 4.3 m and half a turn from the track.
+        let chance = Isometry3::new(
+            nalgebra::Vector3::new(-3.0, 0.0, -1.5),
+            nalgebra::Vector3::y() * std::f32::consts::PI,
+        );
+        assert!(contradicts_track(&at(chance, 11), &guess, 5));
+        // Just beyond either gate, with as many inliers as a weak match can have.
+        let beyond = guess * Isometry3::translation(TRACK_GATE_METRES + 0.01, 0.0, 0.0);
+        assert!(contradicts_track(&at(beyond, RELOCALISE_INLIERS - 1), &guess, 0));
+        assert!(contradicts_track(
+            &at(turned(TRACK_GATE_RADIANS + 0.01), 1),
+            &guess
+        ));
+        // Within the gates: a correction of the track's drift.
+        let within = guess * Isometry3::translation(TRACK_GATE_METRES - 0.01, 0.0, 0.0);
+        assert!(!contradicts_track(&at(within, 11), &guess, 1));
+        assert!(!contradicts_track(
+            &at(turned(TRACK_GATE_RADIANS - 0.01), 11),
+            &guess
+        ));
+        // Enough inliers to relocalise a lost robot overrule the track.
+        assert!(!contradicts_track(&at(chance, RELOCALISE_INLIERS), &guess, 1));
+        // Matched from the tracked pose (no feature inliers), or refused: nothing to contradict.
+        assert!(!contradicts_track(&at(chance, 0), &guess, 1));
+        assert!(!contradicts_track(
+            &PairMatch::Refused(mnav_rgbd::Refusal::PoseInliers { needed: 10 }),
+            &guess,
+            1
+        ));
+        // A frame far along the map (a loop closure): its guess has drifted through the chain.
+        assert!(!contradicts_track(&at(chance, 11), &guess, TRACK_GATE_FRAMES + 1));
     }
 
     fn matched(counts: &[(u32, usize)]) -> Vec<FrameMatch> {

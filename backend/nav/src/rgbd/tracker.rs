@@ -415,14 +415,16 @@ mod tests {
         assert!(contradicts_track(&at(beyond, RELOCALISE_INLIERS - 1), &guess, 0));
         assert!(contradicts_track(
             &at(turned(TRACK_GATE_RADIANS + 0.01), 1),
-            &guess
+            &guess,
+            TRACK_GATE_FRAMES
         ));
         // Within the gates: a correction of the track's drift.
         let within = guess * Isometry3::translation(TRACK_GATE_METRES - 0.01, 0.0, 0.0);
         assert!(!contradicts_track(&at(within, 11), &guess, 1));
         assert!(!contradicts_track(
             &at(turned(TRACK_GATE_RADIANS - 0.01), 11),
-            &guess
+            &guess,
+            1
         ));
         // Enough inliers to relocalise a lost robot overrule the track.
         assert!(!contradicts_track(&at(chance, RELOCALISE_INLIERS), &guess, 1));

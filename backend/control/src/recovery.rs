@@ -151,7 +151,7 @@ impl StallRecovery {
         self.recoveries
     }
 
-    /// Recoveries that were repeats of the one before (see the module notes).
+    /// Repeats in a row so far (see the module notes): 0 once a stall is not a repeat.
     pub fn repeats(&self) -> usize {
         self.repeats
     }

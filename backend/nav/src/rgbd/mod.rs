@@ -267,13 +267,10 @@ impl RgbdMap {
                     None => self.matcher.match_pair(&view, frame),
                 };
                 // Refused by features, or matched by a few at a pose the track contradicts.
-                if let Some(guess) = predicted.and_then(|p| tracker.guess(&self.poses, &p, c))
-                    && (pair.refusal().is_some()
-                        || contradicts_track(
-                            &pair,
-                            &guess,
-                            tracker.last().map_or(u32::MAX, |l| l.abs_diff(c)),
-                        ))
+                // (A guess needs a tracked frame, so `last` is there whenever `guess` is.)
+                if let Some(last) = tracker.last()
+                    && let Some(guess) = predicted.and_then(|p| tracker.guess(&self.poses, &p, c))
+                    && (pair.refusal().is_some() || contradicts_track(&pair, &guess, last.abs_diff(c)))
                 {
                     pair = self.matcher.match_from_pose(&view, frame, &guess);
                 }
